@@ -1,0 +1,62 @@
+//! Command-line parsing and dispatch; each subcommand module only parses, calls the library and prints.
+
+mod plan;
+mod tiles;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Errors reach `main` as one line.
+pub type CliResult = Result<ExitCode, Box<dyn std::error::Error>>;
+
+#[derive(Parser, Debug)]
+#[command(name = "hevpr", version, about = "Height-aware map databases for aerial visual place recognition")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    Plan(plan::PlanArgs),
+    Tiles(tiles::TilesArgs),
+}
+
+/// Runs the command line of this process.
+pub fn run() -> CliResult {
+    match Cli::parse().command {
+        Command::Plan(a) => plan::run(a),
+        Command::Tiles(a) => tiles::run(a),
+    }
+}
+
+/// GDAL reports errors through return values, which hevpr turns into messages naming the file, so its
+/// own printing of them is turned off; warnings are still shown.
+pub fn quiet_gdal() {
+    gdal::config::set_error_handler(|class, _code, msg| {
+        if class == gdal::errors::CplErrType::Warning {
+            eprintln!("hevpr: gdal warning: {msg}");
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_is_consistent() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn parses_plan_and_tiles() {
+        let c = Cli::try_parse_from(["hevpr", "plan", "r.toml", "--json"]).unwrap();
+        assert!(matches!(c.command, Command::Plan(ref a) if a.json));
+        let c = Cli::try_parse_from(["hevpr", "tiles", "r.toml", "--out", "d", "--levels", "125,175"]).unwrap();
+        assert!(matches!(c.command, Command::Tiles(ref a) if a.levels == vec![125, 175]));
+        assert!(Cli::try_parse_from(["hevpr", "tiles", "r.toml"]).is_err());
+        assert!(Cli::try_parse_from(["hevpr", "tiles", "r.toml", "--out", "d", "--levels", "x"]).is_err());
+    }
+}

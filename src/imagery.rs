@@ -1,0 +1,635 @@
+//! Imagery: georeferenced rasters opened with GDAL, the metric planning CRS, the mosaic of sources with
+//! their ground footprints, the 8-bit scaling of each source, and reads of square ground windows through
+//! GDAL's warper, whatever CRS a source has.
+
+use crate::recipe::{CrsChoice, ImagerySpec, Recipe, ScalingMethod, ScalingSpec};
+use crate::units::{Degrees, Epsg, Metres};
+use gdal::raster::GdalDataType;
+use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
+use gdal::{Dataset, DriverManager, GeoTransform};
+use geo::{Area, BooleanOps, BoundingRect, Coord, LineString, MultiPolygon, Polygon, Rect};
+use serde::Serialize;
+use std::ffi::{c_char, c_int, CString};
+use std::path::{Path, PathBuf};
+use std::ptr::{null, null_mut};
+
+/// Points per raster edge when a footprint is transformed, so curved edges (lat/lon to UTM) stay curved.
+const EDGE_POINTS: usize = 32;
+/// Longest side of the decimated read that percentile stretches are computed from.
+const STATS_MAX_PX: usize = 1024;
+
+/// An imagery problem, naming the file it concerns.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageryError {
+    #[error("{}: cannot open as a raster: {message}", path.display())]
+    Open { path: PathBuf, message: String },
+    #[error("{}: has no georeferencing (no geotransform); hevpr needs georeferenced imagery", path.display())]
+    NoGeoTransform { path: PathBuf },
+    #[error("{}: has no coordinate reference system", path.display())]
+    NoCrs { path: PathBuf },
+    #[error("{}: {key}: band {band} is out of range: {} has {count} band(s)", recipe.display(), image.display())]
+    BandOutOfRange { recipe: PathBuf, key: String, image: PathBuf, band: usize, count: usize },
+    #[error("{}: area.crs: {epsg} is not a projected CRS in metres ({why})", recipe.display())]
+    NotMetric { recipe: PathBuf, epsg: Epsg, why: String },
+    #[error("{}: cannot transform coordinates from {from} to {to}: {message}", path.display())]
+    Transform { path: PathBuf, from: String, to: String, message: String },
+    #[error("{}: reading pixels: {message}", path.display())]
+    Read { path: PathBuf, message: String },
+    #[error("{}: no valid pixels to compute the percentile stretch of band {band} from", path.display())]
+    NoValidPixels { path: PathBuf, band: usize },
+}
+
+fn gdal_message(e: gdal::errors::GdalError) -> String {
+    e.to_string()
+}
+
+/// A square window on the ground in the planning CRS.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GroundWindow {
+    /// West edge (metres, planning CRS).
+    pub min_x: Metres,
+    /// North edge (metres, planning CRS).
+    pub max_y: Metres,
+    /// Side length in metres.
+    pub side: Metres,
+    /// The planning CRS.
+    pub epsg: Epsg,
+}
+
+impl GroundWindow {
+    /// The window's centre (x, y) in metres.
+    pub fn centre(&self) -> (Metres, Metres) {
+        (Metres(self.min_x.0 + self.side.0 / 2.0), Metres(self.max_y.0 - self.side.0 / 2.0))
+    }
+
+    /// The window as a rectangle in planning-CRS metres.
+    pub fn rect(&self) -> Rect {
+        Rect::new(
+            Coord { x: self.min_x.0, y: self.max_y.0 - self.side.0 },
+            Coord { x: self.min_x.0 + self.side.0, y: self.max_y.0 },
+        )
+    }
+
+    /// The GDAL geotransform of this window rendered at `px` x `px` pixels.
+    fn geo_transform(&self, px: usize) -> GeoTransform {
+        let res = self.side.0 / px as f64;
+        [self.min_x.0, res, 0.0, self.max_y.0, 0.0, -res]
+    }
+}
+
+/// How one source's values become 8-bit, resolved for its bands.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "method", rename_all = "lowercase")]
+pub enum Stretch {
+    /// Values used as they are, clamped to 0..=255.
+    None,
+    /// `(v - low) / (high - low) * 255`, clamped, per band; from percentiles or a fixed range.
+    Linear { low: Vec<f64>, high: Vec<f64>, from: String },
+    /// A percentile stretch that is computed when pixels are first read.
+    Pending { low_pct: f64, high_pct: f64 },
+}
+
+impl Stretch {
+    fn apply(&self, band: usize, v: f32) -> f32 {
+        match self {
+            Stretch::None | Stretch::Pending { .. } => v.clamp(0.0, 255.0),
+            Stretch::Linear { low, high, .. } => {
+                let (lo, hi) = (low[band] as f32, high[band] as f32);
+                ((v - lo) / (hi - lo) * 255.0).clamp(0.0, 255.0)
+            }
+        }
+    }
+}
+
+/// One raster of the mosaic, with what was read of its metadata.
+#[derive(Debug, Clone, Serialize)]
+pub struct Source {
+    /// Name recorded as the tiles' source.
+    pub name: String,
+    /// Acquisition date, if the recipe gives it.
+    pub date: Option<String>,
+    pub path: PathBuf,
+    /// 1-based bands read: 3 (R, G, B) or 1 (grey).
+    pub bands: Vec<usize>,
+    /// GDAL's name of the data type of the first selected band.
+    pub data_type: String,
+    /// Raster width in pixels.
+    pub width_px: usize,
+    /// Raster height in pixels.
+    pub height_px: usize,
+    /// The source's own CRS as an authority code where it has one, else its name.
+    pub crs: String,
+    /// Ground size of one source pixel in the planning CRS at the raster centre.
+    pub pixel_size_m: Metres,
+    /// Where the raster lies, in the planning CRS.
+    #[serde(skip)]
+    pub footprint: Polygon,
+    pub stretch: Stretch,
+}
+
+/// The sources of a recipe in mosaic order (later on top) and the metric CRS they are planned in.
+#[derive(Debug, Clone)]
+pub struct Mosaic {
+    pub epsg: Epsg,
+    pub sources: Vec<Source>,
+    /// Union of the source footprints in the planning CRS.
+    pub coverage: MultiPolygon,
+    srs_wkt: String,
+}
+
+fn srs_traditional(srs: &mut SpatialRef) {
+    srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+}
+
+/// A spatial reference for an EPSG code, x = easting/longitude first.
+pub fn srs_from_epsg(epsg: Epsg) -> Result<SpatialRef, gdal::errors::GdalError> {
+    let mut srs = SpatialRef::from_epsg(epsg.0)?;
+    srs_traditional(&mut srs);
+    Ok(srs)
+}
+
+fn open_dataset(path: &Path) -> Result<Dataset, ImageryError> {
+    if !path.exists() {
+        return Err(ImageryError::Open { path: path.into(), message: "no such file".into() });
+    }
+    Dataset::open(path).map_err(|e| ImageryError::Open { path: path.into(), message: gdal_message(e) })
+}
+
+fn dataset_srs(ds: &Dataset, path: &Path) -> Result<SpatialRef, ImageryError> {
+    if ds.projection().trim().is_empty() {
+        return Err(ImageryError::NoCrs { path: path.into() });
+    }
+    let mut srs = ds.spatial_ref().map_err(|_| ImageryError::NoCrs { path: path.into() })?;
+    srs_traditional(&mut srs);
+    Ok(srs)
+}
+
+fn dataset_geo_transform(ds: &Dataset, path: &Path) -> Result<GeoTransform, ImageryError> {
+    ds.geo_transform().map_err(|_| ImageryError::NoGeoTransform { path: path.into() })
+}
+
+fn srs_label(srs: &SpatialRef) -> String {
+    match (srs.auth_name(), srs.auth_code()) {
+        (Some(name), Ok(code)) => format!("{name}:{code}"),
+        _ => srs.name().unwrap_or_else(|| "unnamed CRS".into()),
+    }
+}
+
+/// Transforms points in place, naming `path` in the error.
+fn transform(ct: &CoordTransform, xs: &mut [f64], ys: &mut [f64], path: &Path, from: &str, to: &str) -> Result<(), ImageryError> {
+    ct.transform_coords(xs, ys, &mut []).map_err(|e| ImageryError::Transform {
+        path: path.into(),
+        from: from.into(),
+        to: to.into(),
+        message: gdal_message(e),
+    })
+}
+
+/// The raster's outline in its own CRS, densified.
+fn outline(gt: &GeoTransform, width: usize, height: usize) -> (Vec<f64>, Vec<f64>) {
+    let (w, h) = (width as f64, height as f64);
+    let mut pts = Vec::with_capacity(EDGE_POINTS * 4 + 1);
+    for i in 0..EDGE_POINTS {
+        pts.push((w * i as f64 / EDGE_POINTS as f64, 0.0));
+    }
+    for i in 0..EDGE_POINTS {
+        pts.push((w, h * i as f64 / EDGE_POINTS as f64));
+    }
+    for i in 0..EDGE_POINTS {
+        pts.push((w - w * i as f64 / EDGE_POINTS as f64, h));
+    }
+    for i in 0..EDGE_POINTS {
+        pts.push((0.0, h - h * i as f64 / EDGE_POINTS as f64));
+    }
+    pts.push((0.0, 0.0));
+    pts.iter().map(|&(c, r)| (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5])).unzip()
+}
+
+struct Opened {
+    spec: ImagerySpec,
+    srs: SpatialRef,
+    gt: GeoTransform,
+    width: usize,
+    height: usize,
+    bands: Vec<usize>,
+    data_type: GdalDataType,
+}
+
+impl Mosaic {
+    /// Opens every imagery entry of the recipe (metadata only) and plans them in the recipe's CRS.
+    pub fn open(recipe: &Recipe) -> Result<Mosaic, ImageryError> {
+        let mut opened = Vec::new();
+        for (i, spec) in recipe.imagery.iter().enumerate() {
+            let ds = open_dataset(&spec.path)?;
+            let gt = dataset_geo_transform(&ds, &spec.path)?;
+            let srs = dataset_srs(&ds, &spec.path)?;
+            let (width, height) = ds.raster_size();
+            let count = ds.raster_count();
+            let bands = spec.bands.clone().unwrap_or_else(|| if count >= 3 { vec![1, 2, 3] } else { vec![1] });
+            if let Some(&band) = bands.iter().find(|&&b| b > count) {
+                return Err(ImageryError::BandOutOfRange {
+                    recipe: recipe.path.clone(),
+                    key: format!("imagery[{i}].bands"),
+                    image: spec.path.clone(),
+                    band,
+                    count,
+                });
+            }
+            let data_type = ds
+                .rasterband(bands[0])
+                .map_err(|e| ImageryError::Read { path: spec.path.clone(), message: gdal_message(e) })?
+                .band_type();
+            opened.push(Opened { spec: spec.clone(), srs, gt, width, height, bands, data_type });
+        }
+
+        let epsg = match recipe.area.crs {
+            CrsChoice::Epsg(e) => e,
+            CrsChoice::Auto => {
+                let wgs84 = srs_from_epsg(Epsg::WGS84).map_err(|e| ImageryError::NotMetric {
+                    recipe: recipe.path.clone(),
+                    epsg: Epsg::WGS84,
+                    why: gdal_message(e),
+                })?;
+                let mut bounds: Option<Rect> = None;
+                for o in &opened {
+                    let ct = CoordTransform::new(&o.srs, &wgs84).map_err(|e| ImageryError::Transform {
+                        path: o.spec.path.clone(),
+                        from: srs_label(&o.srs),
+                        to: Epsg::WGS84.to_string(),
+                        message: gdal_message(e),
+                    })?;
+                    let (mut xs, mut ys) = outline(&o.gt, o.width, o.height);
+                    transform(&ct, &mut xs, &mut ys, &o.spec.path, &srs_label(&o.srs), "EPSG:4326")?;
+                    let r = bbox_of(&xs, &ys);
+                    bounds = Some(match bounds {
+                        None => r,
+                        Some(b) => union_rect(b, r),
+                    });
+                }
+                let c = bounds.expect("recipe validation ensures at least one imagery entry").center();
+                Epsg::utm_zone_of(Degrees(c.x), Degrees(c.y))
+            }
+        };
+        let not_metric = |why: String| ImageryError::NotMetric { recipe: recipe.path.clone(), epsg, why };
+        let target = srs_from_epsg(epsg).map_err(|e| not_metric(gdal_message(e)))?;
+        if !target.is_projected() {
+            return Err(not_metric("it is not projected".into()));
+        }
+        if (target.linear_units() - 1.0).abs() > 1e-9 {
+            return Err(not_metric(format!(
+                "its unit is {}",
+                target.linear_units_name().unwrap_or_else(|| "not the metre".into())
+            )));
+        }
+        let srs_wkt = target.to_wkt().map_err(|e| not_metric(gdal_message(e)))?;
+
+        let mut sources = Vec::new();
+        for o in opened {
+            let path = o.spec.path.clone();
+            let from = srs_label(&o.srs);
+            let ct = CoordTransform::new(&o.srs, &target).map_err(|e| ImageryError::Transform {
+                path: path.clone(),
+                from: from.clone(),
+                to: epsg.to_string(),
+                message: gdal_message(e),
+            })?;
+            let (mut xs, mut ys) = outline(&o.gt, o.width, o.height);
+            transform(&ct, &mut xs, &mut ys, &path, &from, &epsg.to_string())?;
+            let footprint = Polygon::new(LineString::from(xs.iter().zip(&ys).map(|(&x, &y)| (x, y)).collect::<Vec<_>>()), vec![]);
+
+            let (cc, cr) = (o.width as f64 / 2.0, o.height as f64 / 2.0);
+            let at = |c: f64, r: f64| (o.gt[0] + c * o.gt[1] + r * o.gt[2], o.gt[3] + c * o.gt[4] + r * o.gt[5]);
+            let pts = [at(cc, cr), at(cc + 1.0, cr), at(cc, cr + 1.0)];
+            let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = pts.iter().copied().unzip();
+            transform(&ct, &mut xs, &mut ys, &path, &from, &epsg.to_string())?;
+            let dx = ((xs[1] - xs[0]).powi(2) + (ys[1] - ys[0]).powi(2)).sqrt();
+            let dy = ((xs[2] - xs[0]).powi(2) + (ys[2] - ys[0]).powi(2)).sqrt();
+
+            let stretch = initial_stretch(o.spec.scaling.as_ref(), o.data_type, o.bands.len());
+            sources.push(Source {
+                name: o.spec.display_name(),
+                date: o.spec.date.clone(),
+                path,
+                bands: o.bands,
+                data_type: o.data_type.name(),
+                width_px: o.width,
+                height_px: o.height,
+                crs: from,
+                pixel_size_m: Metres((dx * dy).sqrt()),
+                footprint,
+                stretch,
+            });
+        }
+        let coverage = sources
+            .iter()
+            .fold(MultiPolygon::new(vec![]), |acc, s| acc.union(&MultiPolygon::new(vec![s.footprint.clone()])));
+        Ok(Mosaic { epsg, sources, coverage, srs_wkt })
+    }
+
+    /// The bounding box of all sources in the planning CRS.
+    pub fn extent(&self) -> Rect {
+        self.coverage.bounding_rect().expect("a mosaic has at least one source")
+    }
+
+    /// The finest source pixel size on the ground.
+    pub fn finest_pixel(&self) -> Metres {
+        Metres(self.sources.iter().map(|s| s.pixel_size_m.0).fold(f64::INFINITY, f64::min))
+    }
+
+    /// The fraction of `window` that lies inside some source's footprint: an upper bound on its valid
+    /// fraction, known from metadata alone.
+    pub fn footprint_fraction(&self, window: &GroundWindow) -> f64 {
+        let tile = MultiPolygon::new(vec![window.rect().to_polygon()]);
+        let inside = tile.intersection(&self.coverage).unsigned_area();
+        (inside / (window.side.0 * window.side.0)).clamp(0.0, 1.0)
+    }
+
+    /// Computes pending percentile stretches from a decimated read of each such source.
+    pub fn resolve_stretches(&mut self) -> Result<(), ImageryError> {
+        for s in &mut self.sources {
+            if let Stretch::Pending { low_pct, high_pct } = s.stretch {
+                s.stretch = percentile_stretch(s, low_pct, high_pct)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// A reader with its own GDAL handles: make one per worker thread.
+    pub fn reader(&self) -> Result<TileReader<'_>, ImageryError> {
+        let mut handles = Vec::new();
+        for s in &self.sources {
+            let ds = open_dataset(&s.path)?;
+            let mut args = vec!["-of".to_string(), "VRT".to_string()];
+            for b in &s.bands {
+                args.push("-b".into());
+                args.push(b.to_string());
+            }
+            let vrt = translate(&ds, &args).map_err(|message| ImageryError::Read { path: s.path.clone(), message })?;
+            handles.push(SourceHandle { vrt, _ds: ds });
+        }
+        let mem = DriverManager::get_driver_by_name("MEM")
+            .map_err(|e| ImageryError::Read { path: PathBuf::from("MEM"), message: gdal_message(e) })?;
+        Ok(TileReader { mosaic: self, handles, mem })
+    }
+
+    /// Longitude and latitude (WGS 84) of points given in the planning CRS.
+    ///
+    /// # Units
+    /// Input in metres (planning CRS), output in degrees.
+    pub fn to_lonlat(&self, points: &[(Metres, Metres)]) -> Result<Vec<(Degrees, Degrees)>, ImageryError> {
+        let err = |message: String| ImageryError::Transform {
+            path: PathBuf::from("(tile centres)"),
+            from: self.epsg.to_string(),
+            to: Epsg::WGS84.to_string(),
+            message,
+        };
+        let from = srs_from_epsg(self.epsg).map_err(|e| err(gdal_message(e)))?;
+        let to = srs_from_epsg(Epsg::WGS84).map_err(|e| err(gdal_message(e)))?;
+        let ct = CoordTransform::new(&from, &to).map_err(|e| err(gdal_message(e)))?;
+        let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = points.iter().map(|(x, y)| (x.0, y.0)).unzip();
+        if !xs.is_empty() {
+            ct.transform_coords(&mut xs, &mut ys, &mut []).map_err(|e| err(gdal_message(e)))?;
+        }
+        Ok(xs.into_iter().zip(ys).map(|(x, y)| (Degrees(x), Degrees(y))).collect())
+    }
+
+    /// Points of a polygon given in WGS 84 longitude/latitude, in the planning CRS.
+    pub fn from_lonlat(&self, polygon: &Polygon, path: &Path) -> Result<Polygon, ImageryError> {
+        let err = |message: String| ImageryError::Transform {
+            path: path.into(),
+            from: Epsg::WGS84.to_string(),
+            to: self.epsg.to_string(),
+            message,
+        };
+        let from = srs_from_epsg(Epsg::WGS84).map_err(|e| err(gdal_message(e)))?;
+        let to = srs_from_epsg(self.epsg).map_err(|e| err(gdal_message(e)))?;
+        let ct = CoordTransform::new(&from, &to).map_err(|e| err(gdal_message(e)))?;
+        let ring = |ls: &LineString| -> Result<LineString, ImageryError> {
+            let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = ls.coords().map(|c| (c.x, c.y)).unzip();
+            ct.transform_coords(&mut xs, &mut ys, &mut []).map_err(|e| err(gdal_message(e)))?;
+            Ok(LineString::from(xs.into_iter().zip(ys).collect::<Vec<_>>()))
+        };
+        let exterior = ring(polygon.exterior())?;
+        let interiors = polygon.interiors().iter().map(ring).collect::<Result<Vec<_>, _>>()?;
+        Ok(Polygon::new(exterior, interiors))
+    }
+}
+
+fn bbox_of(xs: &[f64], ys: &[f64]) -> Rect {
+    let min_x = xs.iter().copied().fold(f64::INFINITY, f64::min);
+    let max_x = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let min_y = ys.iter().copied().fold(f64::INFINITY, f64::min);
+    let max_y = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    Rect::new(Coord { x: min_x, y: min_y }, Coord { x: max_x, y: max_y })
+}
+
+fn union_rect(a: Rect, b: Rect) -> Rect {
+    Rect::new(
+        Coord { x: a.min().x.min(b.min().x), y: a.min().y.min(b.min().y) },
+        Coord { x: a.max().x.max(b.max().x), y: a.max().y.max(b.max().y) },
+    )
+}
+
+fn initial_stretch(spec: Option<&ScalingSpec>, data_type: GdalDataType, bands: usize) -> Stretch {
+    match spec {
+        None if data_type == GdalDataType::UInt8 => Stretch::None,
+        None => Stretch::Pending { low_pct: 2.0, high_pct: 98.0 },
+        Some(s) => match s.method {
+            ScalingMethod::None => Stretch::None,
+            ScalingMethod::Percentile => Stretch::Pending {
+                low_pct: s.low_pct.unwrap_or(2.0),
+                high_pct: s.high_pct.unwrap_or(98.0),
+            },
+            ScalingMethod::Range => Stretch::Linear {
+                low: vec![s.min.expect("validated"); bands],
+                high: vec![s.max.expect("validated"); bands],
+                from: "range".into(),
+            },
+        },
+    }
+}
+
+fn percentile_stretch(s: &Source, low_pct: f64, high_pct: f64) -> Result<Stretch, ImageryError> {
+    let ds = open_dataset(&s.path)?;
+    let read_err = |e: gdal::errors::GdalError| ImageryError::Read { path: s.path.clone(), message: gdal_message(e) };
+    let scale = (s.width_px.max(s.height_px) as f64 / STATS_MAX_PX as f64).max(1.0);
+    let shape = (
+        ((s.width_px as f64 / scale).round() as usize).max(1),
+        ((s.height_px as f64 / scale).round() as usize).max(1),
+    );
+    let (mut low, mut high) = (Vec::new(), Vec::new());
+    for &b in &s.bands {
+        let band = ds.rasterband(b).map_err(read_err)?;
+        let values = band.read_as::<f64>((0, 0), (s.width_px, s.height_px), shape, None).map_err(read_err)?;
+        let mask = band.open_mask_band().map_err(read_err)?;
+        let valid = mask.read_as::<u8>((0, 0), (s.width_px, s.height_px), shape, None).map_err(read_err)?;
+        let nodata = band.no_data_value();
+        let mut v: Vec<f64> = values
+            .data()
+            .iter()
+            .zip(valid.data())
+            .filter(|(x, m)| **m > 0 && x.is_finite() && nodata.is_none_or(|nd| **x != nd))
+            .map(|(x, _)| *x)
+            .collect();
+        if v.is_empty() {
+            return Err(ImageryError::NoValidPixels { path: s.path.clone(), band: b });
+        }
+        v.sort_by(f64::total_cmp);
+        let at = |p: f64| v[((p / 100.0) * (v.len() - 1) as f64).round() as usize];
+        let (lo, mut hi) = (at(low_pct), at(high_pct));
+        if hi <= lo {
+            hi = lo + 1.0;
+        }
+        low.push(lo);
+        high.push(hi);
+    }
+    Ok(Stretch::Linear { low, high, from: format!("percentile {low_pct}-{high_pct}") })
+}
+
+struct SourceHandle {
+    // Declared first so it is dropped before the dataset it reads from.
+    vrt: Dataset,
+    _ds: Dataset,
+}
+
+/// Pixels of one ground window, composited over the mosaic.
+#[derive(Debug, Clone)]
+pub struct TilePixels {
+    /// Side in pixels.
+    pub px: usize,
+    /// Interleaved RGB, row-major from the north-west corner.
+    pub rgb: Vec<u8>,
+    /// Fraction of the window covered by valid source pixels, 0..=1.
+    pub valid_fraction: f64,
+    /// Indices (mosaic order) of the sources that gave valid pixels.
+    pub sources: Vec<usize>,
+}
+
+/// Reads ground windows; holds one GDAL handle per source, so use one reader per thread.
+pub struct TileReader<'m> {
+    mosaic: &'m Mosaic,
+    handles: Vec<SourceHandle>,
+    mem: gdal::Driver,
+}
+
+/// The resampling for a read: area-weighted average when shrinking, bilinear when enlarging.
+pub fn resampling_for(source_pixel: Metres, target_pixel: Metres) -> &'static str {
+    if target_pixel.0 > source_pixel.0 {
+        "average"
+    } else {
+        "bilinear"
+    }
+}
+
+impl TileReader<'_> {
+    /// Reads `window` at `px` x `px` pixels: each source is warped straight to the final size (average when
+    /// shrinking, bilinear when enlarging), scaled to 8 bits and composited in mosaic order by its alpha.
+    pub fn read(&mut self, window: &GroundWindow, px: usize) -> Result<TilePixels, ImageryError> {
+        let n = px * px;
+        let mut acc = vec![0f32; n * 3];
+        let mut cover = vec![0f32; n];
+        let mut used = Vec::new();
+        let rect = window.rect();
+        for (i, (source, handle)) in self.mosaic.sources.iter().zip(&self.handles).enumerate() {
+            let Some(fb) = source.footprint.bounding_rect() else { continue };
+            if fb.max().x <= rect.min().x || fb.min().x >= rect.max().x || fb.max().y <= rect.min().y || fb.min().y >= rect.max().y {
+                continue;
+            }
+            let read_err = |message: String| ImageryError::Read { path: source.path.clone(), message };
+            let nb = source.bands.len();
+            let mut dst = self
+                .mem
+                .create_with_band_type::<f32, _>("", px, px, nb + 1)
+                .map_err(|e| read_err(gdal_message(e)))?;
+            dst.set_geo_transform(&window.geo_transform(px)).map_err(|e| read_err(gdal_message(e)))?;
+            dst.set_projection(&self.mosaic.srs_wkt).map_err(|e| read_err(gdal_message(e)))?;
+            let alg = resampling_for(source.pixel_size_m, Metres(window.side.0 / px as f64));
+            warp(&handle.vrt, &dst, &["-r", alg, "-dstalpha", "-wt", "Float32", "-et", "0"]).map_err(read_err)?;
+            let band = |b: usize| -> Result<Vec<f32>, ImageryError> {
+                let band = dst.rasterband(b).map_err(|e| read_err(gdal_message(e)))?;
+                let buf = band.read_as::<f32>((0, 0), (px, px), (px, px), None).map_err(|e| read_err(gdal_message(e)))?;
+                Ok(buf.into_shape_and_vec().1)
+            };
+            let alpha = band(nb + 1)?;
+            if alpha.iter().all(|&a| a <= 0.0) {
+                continue;
+            }
+            used.push(i);
+            let colour: Vec<Vec<f32>> = (1..=nb).map(band).collect::<Result<_, _>>()?;
+            for p in 0..n {
+                let a = (alpha[p] / 255.0).clamp(0.0, 1.0);
+                if a <= 0.0 {
+                    continue;
+                }
+                for c in 0..3 {
+                    let b = if nb == 1 { 0 } else { c };
+                    let v = source.stretch.apply(b, colour[b][p]);
+                    acc[p * 3 + c] = acc[p * 3 + c] * (1.0 - a) + v * a;
+                }
+                cover[p] = cover[p] * (1.0 - a) + a;
+            }
+        }
+        let valid_fraction = cover.iter().map(|&c| c as f64).sum::<f64>() / n as f64;
+        let rgb = acc.iter().map(|&v| v.round().clamp(0.0, 255.0) as u8).collect();
+        Ok(TilePixels { px, rgb, valid_fraction, sources: used })
+    }
+}
+
+fn c_args(args: &[&str]) -> Result<Vec<CString>, String> {
+    args.iter().map(|a| CString::new(*a).map_err(|e| e.to_string())).collect()
+}
+
+fn last_gdal_error(what: &str) -> String {
+    // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated buffer.
+    let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }.to_string_lossy().into_owned();
+    if msg.trim().is_empty() {
+        format!("{what} failed")
+    } else {
+        format!("{what}: {msg}")
+    }
+}
+
+/// gdal_translate into an in-memory dataset; used for band-selecting VRTs that keep nodata and masks.
+/// The gdal crate wraps neither gdal_translate nor gdalwarp with a destination dataset, hence the FFI.
+fn translate(src: &Dataset, args: &[String]) -> Result<Dataset, String> {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let owned = c_args(&refs)?;
+    let mut argv: Vec<*mut c_char> = owned.iter().map(|s| s.as_ptr() as *mut c_char).chain([null_mut()]).collect();
+    let dest = CString::new("").expect("no NUL");
+    // SAFETY: argv is NUL-terminated and outlives the call; options are freed after use; the returned
+    // handle is owned by the new Dataset.
+    unsafe {
+        let opts = gdal_sys::GDALTranslateOptionsNew(argv.as_mut_ptr(), null_mut());
+        if opts.is_null() {
+            return Err(last_gdal_error("gdal_translate options"));
+        }
+        let mut usage: c_int = 0;
+        let h = gdal_sys::GDALTranslate(dest.as_ptr(), src.c_dataset(), opts, &mut usage);
+        gdal_sys::GDALTranslateOptionsFree(opts);
+        if h.is_null() {
+            return Err(last_gdal_error("gdal_translate"));
+        }
+        Ok(Dataset::from_c_dataset(h))
+    }
+}
+
+/// gdalwarp from `src` into the existing `dst`.
+fn warp(src: &Dataset, dst: &Dataset, args: &[&str]) -> Result<(), String> {
+    let owned = c_args(args)?;
+    let mut argv: Vec<*mut c_char> = owned.iter().map(|s| s.as_ptr() as *mut c_char).chain([null_mut()]).collect();
+    // SAFETY: as in `translate`; GDALWarp writes into dst and returns its handle, which stays owned by dst.
+    unsafe {
+        let opts = gdal_sys::GDALWarpAppOptionsNew(argv.as_mut_ptr(), null_mut());
+        if opts.is_null() {
+            return Err(last_gdal_error("gdalwarp options"));
+        }
+        let mut srcs = [src.c_dataset()];
+        let mut usage: c_int = 0;
+        let h = gdal_sys::GDALWarp(null(), dst.c_dataset(), 1, srcs.as_mut_ptr(), opts, &mut usage);
+        gdal_sys::GDALWarpAppOptionsFree(opts);
+        if h.is_null() {
+            return Err(last_gdal_error("gdalwarp"));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,11 @@
+//! hevpr: height-aware map databases for aerial visual place recognition (HE-VPR).
+//!
+//! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
+//! [`imagery`] -> [`tiles`].
+
+pub mod camera;
+pub mod imagery;
+pub mod levels;
+pub mod recipe;
+pub mod tiles;
+pub mod units;

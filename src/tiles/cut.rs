@@ -1,0 +1,194 @@
+//! Cutting a tile plan into a tile set: parallel GDAL reads (one reader per worker), PNG images and the
+//! Parquet tile index, staged in a hidden sibling directory and swapped in whole when complete.
+
+use super::index::{write_tile_index, TILE_INDEX_FILE};
+use super::{TilePlan, TilesError};
+use crate::imagery::{Mosaic, TileReader};
+use crate::recipe::Recipe;
+use crate::units::{Degrees, Epsg, Metres};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// One written tile, as listed in the tile index.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TileRecord {
+    pub tile_id: String,
+    pub level: u32,
+    pub height_m: Metres,
+    pub footprint_m: Metres,
+    /// Centre easting in the planning CRS.
+    pub x: Metres,
+    /// Centre northing in the planning CRS.
+    pub y: Metres,
+    pub epsg: Epsg,
+    pub lon: Degrees,
+    pub lat: Degrees,
+    pub source: String,
+    pub valid_fraction: f64,
+    /// The PNG's path relative to the tile set.
+    pub path: String,
+}
+
+/// Counts of one level after cutting.
+#[derive(Debug, Clone, Serialize)]
+pub struct LevelCut {
+    pub height_m: Metres,
+    pub footprint_m: Metres,
+    pub kept: usize,
+    /// Tiles under `min_valid_fraction`: by footprint without reading, or after reading.
+    pub dropped: usize,
+}
+
+/// What a cut wrote.
+#[derive(Debug, Clone, Serialize)]
+pub struct CutSummary {
+    pub out: PathBuf,
+    pub levels: Vec<LevelCut>,
+    pub tiles_read: usize,
+    pub elapsed: Duration,
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TilesError + '_ {
+    move |source| TilesError::Io { path: path.to_path_buf(), source }
+}
+
+/// Hidden siblings of `out`: the staging directory and the previous tile set during the swap.
+fn siblings(out: &Path) -> Result<(PathBuf, PathBuf), TilesError> {
+    let name = out.file_name().ok_or_else(|| TilesError::Output {
+        path: out.to_path_buf(),
+        message: "needs a directory name".into(),
+    })?;
+    let name = name.to_string_lossy();
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    Ok((parent.join(format!(".{name}.partial")), parent.join(format!(".{name}.old"))))
+}
+
+/// Prepares the staging directory, refusing an `out` that holds something other than a tile set and
+/// finishing a swap that an earlier run left half done.
+fn prepare(out: &Path) -> Result<PathBuf, TilesError> {
+    let (staging, old) = siblings(out)?;
+    if !out.exists() && old.exists() {
+        std::fs::rename(&old, out).map_err(io_err(out))?;
+    }
+    if out.exists() {
+        if !out.is_dir() {
+            return Err(TilesError::Output { path: out.into(), message: "exists and is not a directory".into() });
+        }
+        let empty = std::fs::read_dir(out).map_err(io_err(out))?.next().is_none();
+        if !empty && !out.join(TILE_INDEX_FILE).exists() {
+            return Err(TilesError::Output {
+                path: out.into(),
+                message: format!("exists and is not a tile set (no {TILE_INDEX_FILE}); choose an empty or new directory"),
+            });
+        }
+    }
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
+    }
+    std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
+    Ok(staging)
+}
+
+fn publish(staging: &Path, out: &Path) -> Result<(), TilesError> {
+    let (_, old) = siblings(out)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    if out.exists() {
+        std::fs::rename(out, &old).map_err(io_err(out))?;
+    }
+    std::fs::rename(staging, out).map_err(io_err(out))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    Ok(())
+}
+
+fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
+    image::save_buffer_with_format(path, rgb, px as u32, px as u32, image::ColorType::Rgb8, image::ImageFormat::Png)
+        .map_err(|e| TilesError::Output { path: path.into(), message: e.to_string() })
+}
+
+/// Reads every candidate tile of `plan` and writes the tile set to `out`: `level=<centre m>/<id>.png`
+/// and `tiles.parquet`. Nothing appears at `out` until the whole set is written.
+pub fn cut_tiles(recipe: &Recipe, mosaic: &mut Mosaic, plan: &TilePlan, out: &Path, progress: bool) -> Result<CutSummary, TilesError> {
+    let start = Instant::now();
+    let staging = prepare(out)?;
+    mosaic.resolve_stretches()?;
+    let mosaic: &Mosaic = mosaic;
+    let min_valid = recipe.tiles.min_valid_fraction;
+    let px = recipe.tiles.input_px as usize;
+
+    let jobs: Vec<_> = plan.levels.iter().flat_map(|lp| lp.candidates(min_valid).map(move |t| (lp, t))).collect();
+    for lp in &plan.levels {
+        let dir = staging.join(format!("level={}", lp.level.label()));
+        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+    }
+    let centres = mosaic.to_lonlat(&jobs.iter().map(|(_, t)| t.window.centre()).collect::<Vec<_>>())?;
+
+    let bar = if progress { ProgressBar::new(jobs.len() as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} tiles {bar:40} {pos}/{len} [{elapsed_precise}] {per_sec} ETA {eta}")
+            .expect("valid template"),
+    );
+    let results: Vec<Option<TileRecord>> = jobs
+        .par_iter()
+        .zip(centres.par_iter())
+        .map_init(
+            || mosaic.reader(),
+            |reader: &mut Result<TileReader, _>, ((lp, tile), (lon, lat))| {
+                let reader = reader.as_mut().map_err(|e| TilesError::Output {
+                    path: PathBuf::from("(imagery)"),
+                    message: e.to_string(),
+                })?;
+                let pixels = reader.read(&tile.window, px)?;
+                bar.inc(1);
+                if pixels.valid_fraction < min_valid {
+                    return Ok(None);
+                }
+                let rel = format!("level={}/{}.png", lp.level.label(), tile.id);
+                write_png(&staging.join(&rel), &pixels.rgb, px)?;
+                let (x, y) = tile.window.centre();
+                let source = pixels.sources.iter().map(|&i| mosaic.sources[i].name.as_str()).collect::<Vec<_>>().join(";");
+                Ok(Some(TileRecord {
+                    tile_id: tile.id.clone(),
+                    level: lp.level.index as u32,
+                    height_m: lp.level.centre_m,
+                    footprint_m: lp.level.footprint_m,
+                    x,
+                    y,
+                    epsg: mosaic.epsg,
+                    lon: *lon,
+                    lat: *lat,
+                    source,
+                    valid_fraction: pixels.valid_fraction,
+                    path: rel,
+                }))
+            },
+        )
+        .collect::<Result<_, TilesError>>()?;
+    bar.finish_and_clear();
+
+    let records: Vec<TileRecord> = results.into_iter().flatten().collect();
+    let levels = plan
+        .levels
+        .iter()
+        .map(|lp| {
+            let kept = records.iter().filter(|r| r.level as usize == lp.level.index).count();
+            LevelCut { height_m: lp.level.centre_m, footprint_m: lp.level.footprint_m, kept, dropped: lp.tiles.len() - kept }
+        })
+        .collect();
+    let sources = serde_json::to_string(&mosaic.sources).expect("sources serialise");
+    let metadata = vec![
+        ("hevpr.version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        ("hevpr.recipe".to_string(), recipe.text.clone()),
+        ("hevpr.epsg".to_string(), mosaic.epsg.0.to_string()),
+        ("hevpr.sources".to_string(), sources),
+    ];
+    write_tile_index(&staging.join(TILE_INDEX_FILE), &records, metadata)?;
+    publish(&staging, out)?;
+    Ok(CutSummary { out: out.to_path_buf(), levels, tiles_read: jobs.len(), elapsed: start.elapsed() })
+}

@@ -1,0 +1,274 @@
+//! Tiles: the mission area, the metric grid of square tiles in every level, and cutting them from the
+//! imagery into a tile set on disk (PNG images plus a Parquet tile index).
+
+mod cut;
+mod index;
+
+pub use cut::{cut_tiles, CutSummary, LevelCut, TileRecord};
+pub use index::{read_tile_index, tile_index_schema, TILE_INDEX_FILE};
+
+use crate::imagery::{GroundWindow, ImageryError, Mosaic};
+use crate::levels::Level;
+use crate::recipe::Recipe;
+use crate::units::{Epsg, Metres};
+use geo::{BoundingRect, Coord, Intersects, MultiPolygon, Polygon, Rect};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// A tiling problem, naming the file concerned.
+#[derive(Debug, thiserror::Error)]
+pub enum TilesError {
+    #[error(transparent)]
+    Imagery(#[from] ImageryError),
+    #[error("{}: {message}", path.display())]
+    Polygon { path: PathBuf, message: String },
+    #[error("{}: area: the mission area ({area}) lies outside the imagery ({imagery}), in {epsg}", recipe.display())]
+    OutsideImagery { recipe: PathBuf, area: String, imagery: String, epsg: Epsg },
+    #[error("--levels: {0}")]
+    UnknownLevel(String),
+    #[error("{}: {message}", path.display())]
+    Output { path: PathBuf, message: String },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {source}", path.display())]
+    Parquet {
+        path: PathBuf,
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+}
+
+/// One planned tile: a square ground window in one level, with a stable id.
+#[derive(Debug, Clone, Serialize)]
+pub struct TileSpec {
+    /// `h<centre height m>-r<row>-c<col>`: the same recipe and imagery give the same ids.
+    pub id: String,
+    /// Index of the level in the recipe's levels.
+    pub level: usize,
+    pub row: u32,
+    pub col: u32,
+    pub window: GroundWindow,
+    /// Share of the window inside the imagery footprints (an upper bound on its valid fraction).
+    pub footprint_fraction: f64,
+}
+
+/// The mission area in the planning CRS: the rectangle the grid covers and, for a polygon area, the
+/// polygon that tiles must touch.
+#[derive(Debug, Clone)]
+pub struct MissionArea {
+    pub rect: Rect,
+    pub polygon: Option<MultiPolygon>,
+}
+
+fn rect_text(r: &Rect) -> String {
+    format!("x {:.1}..{:.1} m, y {:.1}..{:.1} m", r.min().x, r.max().x, r.min().y, r.max().y)
+}
+
+/// The mission area of a recipe: its bbox, its polygon, or else the imagery's extent; clipped to the
+/// imagery extent, and an error when the two do not meet.
+pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, TilesError> {
+    let extent = mosaic.extent();
+    let (rect, polygon) = if let Some([x0, y0, x1, y1]) = recipe.area.bbox {
+        (Rect::new(Coord { x: x0, y: y0 }, Coord { x: x1, y: y1 }), None)
+    } else if let Some(path) = &recipe.area.polygon {
+        let lonlat = read_polygons(path)?;
+        let polys = lonlat
+            .0
+            .iter()
+            .map(|p| mosaic.from_lonlat(p, path))
+            .collect::<Result<Vec<Polygon>, _>>()?;
+        let mp = MultiPolygon::new(polys);
+        let r = mp.bounding_rect().ok_or_else(|| TilesError::Polygon {
+            path: path.clone(),
+            message: "the polygon is empty".into(),
+        })?;
+        (r, Some(mp))
+    } else {
+        (extent, None)
+    };
+    let clipped = Rect::new(
+        Coord { x: rect.min().x.max(extent.min().x), y: rect.min().y.max(extent.min().y) },
+        Coord { x: rect.max().x.min(extent.max().x), y: rect.max().y.min(extent.max().y) },
+    );
+    let meets = clipped.min().x < clipped.max().x
+        && clipped.min().y < clipped.max().y
+        && polygon.as_ref().is_none_or(|p| p.intersects(&mosaic.coverage));
+    if !meets {
+        return Err(TilesError::OutsideImagery {
+            recipe: recipe.path.clone(),
+            area: rect_text(&rect),
+            imagery: rect_text(&extent),
+            epsg: mosaic.epsg,
+        });
+    }
+    Ok(MissionArea { rect: clipped, polygon })
+}
+
+/// Polygons of a GeoJSON file (geometry, feature or feature collection), in longitude/latitude.
+pub fn read_polygons(path: &Path) -> Result<MultiPolygon, TilesError> {
+    let err = |message: String| TilesError::Polygon { path: path.to_path_buf(), message };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    let gj: geojson::GeoJson = text.parse().map_err(|e: geojson::Error| err(format!("not valid GeoJSON: {e}")))?;
+    let geometries: Vec<geojson::Geometry> = match gj {
+        geojson::GeoJson::Geometry(g) => vec![g],
+        geojson::GeoJson::Feature(f) => f.geometry.into_iter().collect(),
+        geojson::GeoJson::FeatureCollection(fc) => fc.features.into_iter().filter_map(|f| f.geometry).collect(),
+    };
+    let mut polys = Vec::new();
+    for g in geometries {
+        let geom: geo::Geometry = g.try_into().map_err(|e: geojson::Error| err(e.to_string()))?;
+        match geom {
+            geo::Geometry::Polygon(p) => polys.push(p),
+            geo::Geometry::MultiPolygon(mp) => polys.extend(mp.0),
+            other => return Err(err(format!("holds a {} where a Polygon or MultiPolygon is needed", geometry_name(&other)))),
+        }
+    }
+    if polys.is_empty() {
+        return Err(err("holds no Polygon or MultiPolygon".into()));
+    }
+    Ok(MultiPolygon::new(polys))
+}
+
+fn geometry_name(g: &geo::Geometry) -> &'static str {
+    match g {
+        geo::Geometry::Point(_) => "Point",
+        geo::Geometry::Line(_) | geo::Geometry::LineString(_) => "LineString",
+        geo::Geometry::MultiPoint(_) => "MultiPoint",
+        geo::Geometry::MultiLineString(_) => "MultiLineString",
+        geo::Geometry::GeometryCollection(_) => "GeometryCollection",
+        _ => "non-polygon geometry",
+    }
+}
+
+/// Start coordinates of tiles of `side` along [min, max] at `stride`, the last flush with `max`; a span
+/// shorter than one tile gets one tile centred on it.
+///
+/// # Units
+/// Metres.
+pub fn grid_starts(min: Metres, max: Metres, side: Metres, stride: Metres) -> Vec<Metres> {
+    let span = max.0 - min.0;
+    if span <= side.0 {
+        return vec![Metres(min.0 + (span - side.0) / 2.0)];
+    }
+    let steps = ((span - side.0) / stride.0 - 1e-9).ceil() as usize;
+    let mut starts: Vec<Metres> = (0..steps).map(|i| Metres(min.0 + i as f64 * stride.0)).collect();
+    starts.push(Metres(max.0 - side.0));
+    starts
+}
+
+/// The tiles of one level that touch the mission area; rows run north to south, columns west to east.
+pub fn plan_level(level: &Level, area: &MissionArea, stride: Metres, mosaic: &Mosaic) -> Vec<TileSpec> {
+    let side = level.footprint_m;
+    let xs = grid_starts(Metres(area.rect.min().x), Metres(area.rect.max().x), side, stride);
+    // Rows are placed from the north edge down, so flip the start positions.
+    let ys: Vec<Metres> = grid_starts(Metres(-area.rect.max().y), Metres(-area.rect.min().y), side, stride)
+        .into_iter()
+        .map(|y| Metres(-y.0))
+        .collect();
+    let mut tiles = Vec::new();
+    for (row, max_y) in ys.iter().enumerate() {
+        for (col, min_x) in xs.iter().enumerate() {
+            let window = GroundWindow { min_x: *min_x, max_y: *max_y, side, epsg: mosaic.epsg };
+            if let Some(poly) = &area.polygon {
+                if !poly.intersects(&window.rect()) {
+                    continue;
+                }
+            }
+            tiles.push(TileSpec {
+                id: format!("h{:04}-r{:04}-c{:04}", level.label(), row, col),
+                level: level.index,
+                row: row as u32,
+                col: col as u32,
+                window,
+                footprint_fraction: mosaic.footprint_fraction(&window),
+            });
+        }
+    }
+    tiles
+}
+
+/// The plan of one level, from metadata only.
+#[derive(Debug, Clone, Serialize)]
+pub struct LevelPlan {
+    pub level: Level,
+    /// Side of a tile in pixels of the finest source.
+    pub footprint_source_px: f64,
+    /// Grid positions that touch the mission area.
+    pub tiles: Vec<TileSpec>,
+    /// Tiles whose footprint share is below `min_valid_fraction`: dropped without reading pixels.
+    pub dropped_by_footprint: usize,
+}
+
+impl LevelPlan {
+    /// Tiles that may be kept (nodata inside the imagery can still drop some when pixels are read).
+    pub fn candidates(&self, min_valid: f64) -> impl Iterator<Item = &TileSpec> {
+        self.tiles.iter().filter(move |t| t.footprint_fraction >= min_valid)
+    }
+}
+
+/// Levels, tiles and the mission area of a recipe.
+#[derive(Debug, Clone)]
+pub struct TilePlan {
+    pub area: MissionArea,
+    pub levels: Vec<LevelPlan>,
+}
+
+/// Plans every level of a recipe from imagery metadata.
+pub fn plan(recipe: &Recipe, mosaic: &Mosaic) -> Result<TilePlan, TilesError> {
+    let area = mission_area(recipe, mosaic)?;
+    let min_valid = recipe.tiles.min_valid_fraction;
+    let finest = mosaic.finest_pixel();
+    let levels = recipe
+        .levels()
+        .iter()
+        .map(|level| {
+            let tiles = plan_level(level, &area, recipe.stride(level.footprint_m), mosaic);
+            let dropped_by_footprint = tiles.iter().filter(|t| t.footprint_fraction < min_valid).count();
+            LevelPlan {
+                level: *level,
+                footprint_source_px: level.footprint_m.0 / finest.0,
+                tiles,
+                dropped_by_footprint,
+            }
+        })
+        .collect();
+    Ok(TilePlan { area, levels })
+}
+
+impl TilePlan {
+    /// Keeps only the levels whose centre heights (whole metres) are listed.
+    pub fn select_levels(&mut self, centres_m: &[u32]) -> Result<(), TilesError> {
+        for c in centres_m {
+            if !self.levels.iter().any(|l| l.level.label() == *c) {
+                let known: Vec<String> = self.levels.iter().map(|l| l.level.label().to_string()).collect();
+                return Err(TilesError::UnknownLevel(format!(
+                    "{c} is not a level centre height; the levels are {} (metres)",
+                    known.join(", ")
+                )));
+            }
+        }
+        self.levels.retain(|l| centres_m.contains(&l.level.label()));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(v: &[Metres]) -> Vec<f64> {
+        v.iter().map(|x| x.0).collect()
+    }
+
+    #[test]
+    fn grid_reaches_both_edges() {
+        assert_eq!(m(&grid_starts(Metres(0.0), Metres(1000.0), Metres(300.0), Metres(150.0))), vec![0.0, 150.0, 300.0, 450.0, 600.0, 700.0]);
+        assert_eq!(m(&grid_starts(Metres(0.0), Metres(900.0), Metres(300.0), Metres(150.0))), vec![0.0, 150.0, 300.0, 450.0, 600.0]);
+        assert_eq!(m(&grid_starts(Metres(10.0), Metres(110.0), Metres(300.0), Metres(150.0))), vec![-90.0]);
+        assert_eq!(m(&grid_starts(Metres(0.0), Metres(301.0), Metres(300.0), Metres(400.0))), vec![0.0, 1.0]);
+    }
+}
