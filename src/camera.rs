@@ -17,7 +17,11 @@ pub struct Camera {
 impl Camera {
     /// A camera from its focal length in pixels.
     pub fn new(width_px: Pixels, height_px: Pixels, focal_px: Pixels) -> Self {
-        Camera { width_px, height_px, focal_px }
+        Camera {
+            width_px,
+            height_px,
+            focal_px,
+        }
     }
 
     /// A camera from its horizontal field of view: focal = (width / 2) / tan(hfov / 2).

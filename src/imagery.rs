@@ -28,11 +28,22 @@ pub enum ImageryError {
     #[error("{}: has no coordinate reference system", path.display())]
     NoCrs { path: PathBuf },
     #[error("{}: {key}: band {band} is out of range: {} has {count} band(s)", recipe.display(), image.display())]
-    BandOutOfRange { recipe: PathBuf, key: String, image: PathBuf, band: usize, count: usize },
+    BandOutOfRange {
+        recipe: PathBuf,
+        key: String,
+        image: PathBuf,
+        band: usize,
+        count: usize,
+    },
     #[error("{}: area.crs: {epsg} is not a projected CRS in metres ({why})", recipe.display())]
     NotMetric { recipe: PathBuf, epsg: Epsg, why: String },
     #[error("{}: cannot transform coordinates from {from} to {to}: {message}", path.display())]
-    Transform { path: PathBuf, from: String, to: String, message: String },
+    Transform {
+        path: PathBuf,
+        from: String,
+        to: String,
+        message: String,
+    },
     #[error("{}: reading pixels: {message}", path.display())]
     Read { path: PathBuf, message: String },
     #[error("{}: no valid pixels to compute the percentile stretch of band {band} from", path.display())]
@@ -59,14 +70,23 @@ pub struct GroundWindow {
 impl GroundWindow {
     /// The window's centre (x, y) in metres.
     pub fn centre(&self) -> (Metres, Metres) {
-        (Metres(self.min_x.0 + self.side.0 / 2.0), Metres(self.max_y.0 - self.side.0 / 2.0))
+        (
+            Metres(self.min_x.0 + self.side.0 / 2.0),
+            Metres(self.max_y.0 - self.side.0 / 2.0),
+        )
     }
 
     /// The window as a rectangle in planning-CRS metres.
     pub fn rect(&self) -> Rect {
         Rect::new(
-            Coord { x: self.min_x.0, y: self.max_y.0 - self.side.0 },
-            Coord { x: self.min_x.0 + self.side.0, y: self.max_y.0 },
+            Coord {
+                x: self.min_x.0,
+                y: self.max_y.0 - self.side.0,
+            },
+            Coord {
+                x: self.min_x.0 + self.side.0,
+                y: self.max_y.0,
+            },
         )
     }
 
@@ -84,7 +104,11 @@ pub enum Stretch {
     /// Values used as they are, clamped to 0..=255.
     None,
     /// `(v - low) / (high - low) * 255`, clamped, per band; from percentiles or a fixed range.
-    Linear { low: Vec<f64>, high: Vec<f64>, from: String },
+    Linear {
+        low: Vec<f64>,
+        high: Vec<f64>,
+        from: String,
+    },
     /// A percentile stretch that is computed when pixels are first read.
     Pending { low_pct: f64, high_pct: f64 },
 }
@@ -150,22 +174,31 @@ pub fn srs_from_epsg(epsg: Epsg) -> Result<SpatialRef, gdal::errors::GdalError> 
 
 fn open_dataset(path: &Path) -> Result<Dataset, ImageryError> {
     if !path.exists() {
-        return Err(ImageryError::Open { path: path.into(), message: "no such file".into() });
+        return Err(ImageryError::Open {
+            path: path.into(),
+            message: "no such file".into(),
+        });
     }
-    Dataset::open(path).map_err(|e| ImageryError::Open { path: path.into(), message: gdal_message(e) })
+    Dataset::open(path).map_err(|e| ImageryError::Open {
+        path: path.into(),
+        message: gdal_message(e),
+    })
 }
 
 fn dataset_srs(ds: &Dataset, path: &Path) -> Result<SpatialRef, ImageryError> {
     if ds.projection().trim().is_empty() {
         return Err(ImageryError::NoCrs { path: path.into() });
     }
-    let mut srs = ds.spatial_ref().map_err(|_| ImageryError::NoCrs { path: path.into() })?;
+    let mut srs = ds
+        .spatial_ref()
+        .map_err(|_| ImageryError::NoCrs { path: path.into() })?;
     srs_traditional(&mut srs);
     Ok(srs)
 }
 
 fn dataset_geo_transform(ds: &Dataset, path: &Path) -> Result<GeoTransform, ImageryError> {
-    ds.geo_transform().map_err(|_| ImageryError::NoGeoTransform { path: path.into() })
+    ds.geo_transform()
+        .map_err(|_| ImageryError::NoGeoTransform { path: path.into() })
 }
 
 fn srs_label(srs: &SpatialRef) -> String {
@@ -176,13 +209,21 @@ fn srs_label(srs: &SpatialRef) -> String {
 }
 
 /// Transforms points in place, naming `path` in the error.
-fn transform(ct: &CoordTransform, xs: &mut [f64], ys: &mut [f64], path: &Path, from: &str, to: &str) -> Result<(), ImageryError> {
-    ct.transform_coords(xs, ys, &mut []).map_err(|e| ImageryError::Transform {
-        path: path.into(),
-        from: from.into(),
-        to: to.into(),
-        message: gdal_message(e),
-    })
+fn transform(
+    ct: &CoordTransform,
+    xs: &mut [f64],
+    ys: &mut [f64],
+    path: &Path,
+    from: &str,
+    to: &str,
+) -> Result<(), ImageryError> {
+    ct.transform_coords(xs, ys, &mut [])
+        .map_err(|e| ImageryError::Transform {
+            path: path.into(),
+            from: from.into(),
+            to: to.into(),
+            message: gdal_message(e),
+        })
 }
 
 /// The raster's outline in its own CRS, densified.
@@ -202,7 +243,9 @@ fn outline(gt: &GeoTransform, width: usize, height: usize) -> (Vec<f64>, Vec<f64
         pts.push((0.0, h - h * i as f64 / EDGE_POINTS as f64));
     }
     pts.push((0.0, 0.0));
-    pts.iter().map(|&(c, r)| (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5])).unzip()
+    pts.iter()
+        .map(|&(c, r)| (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5]))
+        .unzip()
 }
 
 struct Opened {
@@ -225,7 +268,10 @@ impl Mosaic {
             let srs = dataset_srs(&ds, &spec.path)?;
             let (width, height) = ds.raster_size();
             let count = ds.raster_count();
-            let bands = spec.bands.clone().unwrap_or_else(|| if count >= 3 { vec![1, 2, 3] } else { vec![1] });
+            let bands = spec
+                .bands
+                .clone()
+                .unwrap_or_else(|| if count >= 3 { vec![1, 2, 3] } else { vec![1] });
             if let Some(&band) = bands.iter().find(|&&b| b > count) {
                 return Err(ImageryError::BandOutOfRange {
                     recipe: recipe.path.clone(),
@@ -237,9 +283,20 @@ impl Mosaic {
             }
             let data_type = ds
                 .rasterband(bands[0])
-                .map_err(|e| ImageryError::Read { path: spec.path.clone(), message: gdal_message(e) })?
+                .map_err(|e| ImageryError::Read {
+                    path: spec.path.clone(),
+                    message: gdal_message(e),
+                })?
                 .band_type();
-            opened.push(Opened { spec: spec.clone(), srs, gt, width, height, bands, data_type });
+            opened.push(Opened {
+                spec: spec.clone(),
+                srs,
+                gt,
+                width,
+                height,
+                bands,
+                data_type,
+            });
         }
 
         let epsg = match recipe.area.crs {
@@ -266,11 +323,17 @@ impl Mosaic {
                         Some(b) => union_rect(b, r),
                     });
                 }
-                let c = bounds.expect("recipe validation ensures at least one imagery entry").center();
+                let c = bounds
+                    .expect("recipe validation ensures at least one imagery entry")
+                    .center();
                 Epsg::utm_zone_of(Degrees(c.x), Degrees(c.y))
             }
         };
-        let not_metric = |why: String| ImageryError::NotMetric { recipe: recipe.path.clone(), epsg, why };
+        let not_metric = |why: String| ImageryError::NotMetric {
+            recipe: recipe.path.clone(),
+            epsg,
+            why,
+        };
         let target = srs_from_epsg(epsg).map_err(|e| not_metric(gdal_message(e)))?;
         if !target.is_projected() {
             return Err(not_metric("it is not projected".into()));
@@ -295,7 +358,10 @@ impl Mosaic {
             })?;
             let (mut xs, mut ys) = outline(&o.gt, o.width, o.height);
             transform(&ct, &mut xs, &mut ys, &path, &from, &epsg.to_string())?;
-            let footprint = Polygon::new(LineString::from(xs.iter().zip(&ys).map(|(&x, &y)| (x, y)).collect::<Vec<_>>()), vec![]);
+            let footprint = Polygon::new(
+                LineString::from(xs.iter().zip(&ys).map(|(&x, &y)| (x, y)).collect::<Vec<_>>()),
+                vec![],
+            );
 
             let (cc, cr) = (o.width as f64 / 2.0, o.height as f64 / 2.0);
             let at = |c: f64, r: f64| (o.gt[0] + c * o.gt[1] + r * o.gt[2], o.gt[3] + c * o.gt[4] + r * o.gt[5]);
@@ -320,10 +386,15 @@ impl Mosaic {
                 stretch,
             });
         }
-        let coverage = sources
-            .iter()
-            .fold(MultiPolygon::new(vec![]), |acc, s| acc.union(&MultiPolygon::new(vec![s.footprint.clone()])));
-        Ok(Mosaic { epsg, sources, coverage, srs_wkt })
+        let coverage = sources.iter().fold(MultiPolygon::new(vec![]), |acc, s| {
+            acc.union(&MultiPolygon::new(vec![s.footprint.clone()]))
+        });
+        Ok(Mosaic {
+            epsg,
+            sources,
+            coverage,
+            srs_wkt,
+        })
     }
 
     /// The bounding box of all sources in the planning CRS.
@@ -333,7 +404,12 @@ impl Mosaic {
 
     /// The finest source pixel size on the ground.
     pub fn finest_pixel(&self) -> Metres {
-        Metres(self.sources.iter().map(|s| s.pixel_size_m.0).fold(f64::INFINITY, f64::min))
+        Metres(
+            self.sources
+                .iter()
+                .map(|s| s.pixel_size_m.0)
+                .fold(f64::INFINITY, f64::min),
+        )
     }
 
     /// The fraction of `window` that lies inside some source's footprint: an upper bound on its valid
@@ -364,12 +440,21 @@ impl Mosaic {
                 args.push("-b".into());
                 args.push(b.to_string());
             }
-            let vrt = translate(&ds, &args).map_err(|message| ImageryError::Read { path: s.path.clone(), message })?;
+            let vrt = translate(&ds, &args).map_err(|message| ImageryError::Read {
+                path: s.path.clone(),
+                message,
+            })?;
             handles.push(SourceHandle { vrt, _ds: ds });
         }
-        let mem = DriverManager::get_driver_by_name("MEM")
-            .map_err(|e| ImageryError::Read { path: PathBuf::from("MEM"), message: gdal_message(e) })?;
-        Ok(TileReader { mosaic: self, handles, mem })
+        let mem = DriverManager::get_driver_by_name("MEM").map_err(|e| ImageryError::Read {
+            path: PathBuf::from("MEM"),
+            message: gdal_message(e),
+        })?;
+        Ok(TileReader {
+            mosaic: self,
+            handles,
+            mem,
+        })
     }
 
     /// Longitude and latitude (WGS 84) of points given in the planning CRS.
@@ -388,7 +473,8 @@ impl Mosaic {
         let ct = CoordTransform::new(&from, &to).map_err(|e| err(gdal_message(e)))?;
         let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = points.iter().map(|(x, y)| (x.0, y.0)).unzip();
         if !xs.is_empty() {
-            ct.transform_coords(&mut xs, &mut ys, &mut []).map_err(|e| err(gdal_message(e)))?;
+            ct.transform_coords(&mut xs, &mut ys, &mut [])
+                .map_err(|e| err(gdal_message(e)))?;
         }
         Ok(xs.into_iter().zip(ys).map(|(x, y)| (Degrees(x), Degrees(y))).collect())
     }
@@ -406,7 +492,8 @@ impl Mosaic {
         let ct = CoordTransform::new(&from, &to).map_err(|e| err(gdal_message(e)))?;
         let ring = |ls: &LineString| -> Result<LineString, ImageryError> {
             let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = ls.coords().map(|c| (c.x, c.y)).unzip();
-            ct.transform_coords(&mut xs, &mut ys, &mut []).map_err(|e| err(gdal_message(e)))?;
+            ct.transform_coords(&mut xs, &mut ys, &mut [])
+                .map_err(|e| err(gdal_message(e)))?;
             Ok(LineString::from(xs.into_iter().zip(ys).collect::<Vec<_>>()))
         };
         let exterior = ring(polygon.exterior())?;
@@ -425,15 +512,24 @@ fn bbox_of(xs: &[f64], ys: &[f64]) -> Rect {
 
 fn union_rect(a: Rect, b: Rect) -> Rect {
     Rect::new(
-        Coord { x: a.min().x.min(b.min().x), y: a.min().y.min(b.min().y) },
-        Coord { x: a.max().x.max(b.max().x), y: a.max().y.max(b.max().y) },
+        Coord {
+            x: a.min().x.min(b.min().x),
+            y: a.min().y.min(b.min().y),
+        },
+        Coord {
+            x: a.max().x.max(b.max().x),
+            y: a.max().y.max(b.max().y),
+        },
     )
 }
 
 fn initial_stretch(spec: Option<&ScalingSpec>, data_type: GdalDataType, bands: usize) -> Stretch {
     match spec {
         None if data_type == GdalDataType::UInt8 => Stretch::None,
-        None => Stretch::Pending { low_pct: 2.0, high_pct: 98.0 },
+        None => Stretch::Pending {
+            low_pct: 2.0,
+            high_pct: 98.0,
+        },
         Some(s) => match s.method {
             ScalingMethod::None => Stretch::None,
             ScalingMethod::Percentile => Stretch::Pending {
@@ -451,7 +547,10 @@ fn initial_stretch(spec: Option<&ScalingSpec>, data_type: GdalDataType, bands: u
 
 fn percentile_stretch(s: &Source, low_pct: f64, high_pct: f64) -> Result<Stretch, ImageryError> {
     let ds = open_dataset(&s.path)?;
-    let read_err = |e: gdal::errors::GdalError| ImageryError::Read { path: s.path.clone(), message: gdal_message(e) };
+    let read_err = |e: gdal::errors::GdalError| ImageryError::Read {
+        path: s.path.clone(),
+        message: gdal_message(e),
+    };
     let scale = (s.width_px.max(s.height_px) as f64 / STATS_MAX_PX as f64).max(1.0);
     let shape = (
         ((s.width_px as f64 / scale).round() as usize).max(1),
@@ -460,9 +559,13 @@ fn percentile_stretch(s: &Source, low_pct: f64, high_pct: f64) -> Result<Stretch
     let (mut low, mut high) = (Vec::new(), Vec::new());
     for &b in &s.bands {
         let band = ds.rasterband(b).map_err(read_err)?;
-        let values = band.read_as::<f64>((0, 0), (s.width_px, s.height_px), shape, None).map_err(read_err)?;
+        let values = band
+            .read_as::<f64>((0, 0), (s.width_px, s.height_px), shape, None)
+            .map_err(read_err)?;
         let mask = band.open_mask_band().map_err(read_err)?;
-        let valid = mask.read_as::<u8>((0, 0), (s.width_px, s.height_px), shape, None).map_err(read_err)?;
+        let valid = mask
+            .read_as::<u8>((0, 0), (s.width_px, s.height_px), shape, None)
+            .map_err(read_err)?;
         let nodata = band.no_data_value();
         let mut v: Vec<f64> = values
             .data()
@@ -472,7 +575,10 @@ fn percentile_stretch(s: &Source, low_pct: f64, high_pct: f64) -> Result<Stretch
             .map(|(x, _)| *x)
             .collect();
         if v.is_empty() {
-            return Err(ImageryError::NoValidPixels { path: s.path.clone(), band: b });
+            return Err(ImageryError::NoValidPixels {
+                path: s.path.clone(),
+                band: b,
+            });
         }
         v.sort_by(f64::total_cmp);
         let at = |p: f64| v[((p / 100.0) * (v.len() - 1) as f64).round() as usize];
@@ -483,7 +589,11 @@ fn percentile_stretch(s: &Source, low_pct: f64, high_pct: f64) -> Result<Stretch
         low.push(lo);
         high.push(hi);
     }
-    Ok(Stretch::Linear { low, high, from: format!("percentile {low_pct}-{high_pct}") })
+    Ok(Stretch::Linear {
+        low,
+        high,
+        from: format!("percentile {low_pct}-{high_pct}"),
+    })
 }
 
 struct SourceHandle {
@@ -531,23 +641,41 @@ impl TileReader<'_> {
         let mut used = Vec::new();
         let rect = window.rect();
         for (i, (source, handle)) in self.mosaic.sources.iter().zip(&self.handles).enumerate() {
-            let Some(fb) = source.footprint.bounding_rect() else { continue };
-            if fb.max().x <= rect.min().x || fb.min().x >= rect.max().x || fb.max().y <= rect.min().y || fb.min().y >= rect.max().y {
+            let Some(fb) = source.footprint.bounding_rect() else {
+                continue;
+            };
+            if fb.max().x <= rect.min().x
+                || fb.min().x >= rect.max().x
+                || fb.max().y <= rect.min().y
+                || fb.min().y >= rect.max().y
+            {
                 continue;
             }
-            let read_err = |message: String| ImageryError::Read { path: source.path.clone(), message };
+            let read_err = |message: String| ImageryError::Read {
+                path: source.path.clone(),
+                message,
+            };
             let nb = source.bands.len();
             let mut dst = self
                 .mem
                 .create_with_band_type::<f32, _>("", px, px, nb + 1)
                 .map_err(|e| read_err(gdal_message(e)))?;
-            dst.set_geo_transform(&window.geo_transform(px)).map_err(|e| read_err(gdal_message(e)))?;
-            dst.set_projection(&self.mosaic.srs_wkt).map_err(|e| read_err(gdal_message(e)))?;
+            dst.set_geo_transform(&window.geo_transform(px))
+                .map_err(|e| read_err(gdal_message(e)))?;
+            dst.set_projection(&self.mosaic.srs_wkt)
+                .map_err(|e| read_err(gdal_message(e)))?;
             let alg = resampling_for(source.pixel_size_m, Metres(window.side.0 / px as f64));
-            warp(&handle.vrt, &dst, &["-r", alg, "-dstalpha", "-wt", "Float32", "-et", "0"]).map_err(read_err)?;
+            warp(
+                &handle.vrt,
+                &dst,
+                &["-r", alg, "-dstalpha", "-wt", "Float32", "-et", "0"],
+            )
+            .map_err(read_err)?;
             let band = |b: usize| -> Result<Vec<f32>, ImageryError> {
                 let band = dst.rasterband(b).map_err(|e| read_err(gdal_message(e)))?;
-                let buf = band.read_as::<f32>((0, 0), (px, px), (px, px), None).map_err(|e| read_err(gdal_message(e)))?;
+                let buf = band
+                    .read_as::<f32>((0, 0), (px, px), (px, px), None)
+                    .map_err(|e| read_err(gdal_message(e)))?;
                 Ok(buf.into_shape_and_vec().1)
             };
             let alpha = band(nb + 1)?;
@@ -571,17 +699,26 @@ impl TileReader<'_> {
         }
         let valid_fraction = cover.iter().map(|&c| c as f64).sum::<f64>() / n as f64;
         let rgb = acc.iter().map(|&v| v.round().clamp(0.0, 255.0) as u8).collect();
-        Ok(TilePixels { px, rgb, valid_fraction, sources: used })
+        Ok(TilePixels {
+            px,
+            rgb,
+            valid_fraction,
+            sources: used,
+        })
     }
 }
 
 fn c_args(args: &[&str]) -> Result<Vec<CString>, String> {
-    args.iter().map(|a| CString::new(*a).map_err(|e| e.to_string())).collect()
+    args.iter()
+        .map(|a| CString::new(*a).map_err(|e| e.to_string()))
+        .collect()
 }
 
 fn last_gdal_error(what: &str) -> String {
     // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated buffer.
-    let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }.to_string_lossy().into_owned();
+    let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }
+        .to_string_lossy()
+        .into_owned();
     if msg.trim().is_empty() {
         format!("{what} failed")
     } else {
@@ -594,7 +731,11 @@ fn last_gdal_error(what: &str) -> String {
 fn translate(src: &Dataset, args: &[String]) -> Result<Dataset, String> {
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     let owned = c_args(&refs)?;
-    let mut argv: Vec<*mut c_char> = owned.iter().map(|s| s.as_ptr() as *mut c_char).chain([null_mut()]).collect();
+    let mut argv: Vec<*mut c_char> = owned
+        .iter()
+        .map(|s| s.as_ptr() as *mut c_char)
+        .chain([null_mut()])
+        .collect();
     let dest = CString::new("").expect("no NUL");
     // SAFETY: argv is NUL-terminated and outlives the call; options are freed after use; the returned
     // handle is owned by the new Dataset.
@@ -616,7 +757,11 @@ fn translate(src: &Dataset, args: &[String]) -> Result<Dataset, String> {
 /// gdalwarp from `src` into the existing `dst`.
 fn warp(src: &Dataset, dst: &Dataset, args: &[&str]) -> Result<(), String> {
     let owned = c_args(args)?;
-    let mut argv: Vec<*mut c_char> = owned.iter().map(|s| s.as_ptr() as *mut c_char).chain([null_mut()]).collect();
+    let mut argv: Vec<*mut c_char> = owned
+        .iter()
+        .map(|s| s.as_ptr() as *mut c_char)
+        .chain([null_mut()])
+        .collect();
     // SAFETY: as in `translate`; GDALWarp writes into dst and returns its handle, which stays owned by dst.
     unsafe {
         let opts = gdal_sys::GDALWarpAppOptionsNew(argv.as_mut_ptr(), null_mut());

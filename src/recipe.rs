@@ -23,7 +23,11 @@ pub enum RecipeError {
     Syntax { path: PathBuf, message: String },
     /// A key holds a value that is impossible.
     #[error("{}: {key}: {problem}", path.display())]
-    Invalid { path: PathBuf, key: String, problem: String },
+    Invalid {
+        path: PathBuf,
+        key: String,
+        problem: String,
+    },
 }
 
 /// The parsed, validated recipe.
@@ -106,9 +110,7 @@ impl<'de> Deserialize<'de> for CrsChoice {
             .or_else(|| text.strip_prefix("epsg:"))
             .and_then(|c| c.parse::<u32>().ok())
             .ok_or_else(|| {
-                serde::de::Error::custom(format!(
-                    "crs must be \"auto\" or \"EPSG:<code>\", not {text:?}"
-                ))
+                serde::de::Error::custom(format!("crs must be \"auto\" or \"EPSG:<code>\", not {text:?}"))
             })?;
         Ok(CrsChoice::Epsg(Epsg(code)))
     }
@@ -241,7 +243,10 @@ pub struct HeightDatabaseSpec {
 
 impl Default for HeightDatabaseSpec {
     fn default() -> Self {
-        HeightDatabaseSpec { samples_per_level: default_samples(), seed: 0 }
+        HeightDatabaseSpec {
+            samples_per_level: default_samples(),
+            seed: 0,
+        }
     }
 }
 
@@ -266,7 +271,11 @@ pub struct EncoderSpec {
 
 impl Default for EncoderSpec {
     fn default() -> Self {
-        EncoderSpec { weights: default_weights(), dtype: DescriptorDtype::default(), batch_size: 16 }
+        EncoderSpec {
+            weights: default_weights(),
+            dtype: DescriptorDtype::default(),
+            batch_size: 16,
+        }
     }
 }
 
@@ -307,8 +316,10 @@ pub struct OutputSpec {
 impl Recipe {
     /// Reads, parses and validates a recipe file.
     pub fn load(path: &Path) -> Result<Recipe, RecipeError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| RecipeError::Read { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| RecipeError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Recipe::parse(path, &text)
     }
 
@@ -316,7 +327,15 @@ impl Recipe {
     pub fn parse(path: &Path, text: &str) -> Result<Recipe, RecipeError> {
         let raw: RawRecipe = toml::from_str(text).map_err(|e| RecipeError::Syntax {
             path: path.to_path_buf(),
-            message: e.to_string().trim_end().to_string(),
+            message: match e.span() {
+                Some(span) => {
+                    let before = &text[..span.start.min(text.len())];
+                    let line = before.matches('\n').count() + 1;
+                    let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+                    format!("line {line}, column {column}: {}", e.message().trim_end())
+                }
+                None => e.message().trim_end().to_string(),
+            },
         })?;
         let base = path.parent().unwrap_or(Path::new(""));
         let mut recipe = Recipe {
@@ -349,7 +368,11 @@ impl Recipe {
     }
 
     fn invalid(&self, key: impl Into<String>, problem: impl Into<String>) -> RecipeError {
-        RecipeError::Invalid { path: self.path.clone(), key: key.into(), problem: problem.into() }
+        RecipeError::Invalid {
+            path: self.path.clone(),
+            key: key.into(),
+            problem: problem.into(),
+        }
     }
 
     fn validate(&self) -> Result<(), RecipeError> {
@@ -364,7 +387,7 @@ impl Recipe {
             return Err(self.invalid("area.name", "must not be empty"));
         }
         if let Some([x0, y0, x1, y1]) = self.area.bbox {
-            if !(x0 < x1 && y0 < y1) || ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) {
+            if !(x0 < x1 && y0 < y1 && [x0, y0, x1, y1].iter().all(|v| v.is_finite())) {
                 return Err(self.invalid(
                     "area.bbox",
                     format!("must be [min_x, min_y, max_x, max_y] with min < max, not [{x0}, {y0}, {x1}, {y1}]"),
@@ -419,23 +442,34 @@ impl Recipe {
                 }
             }
             (Some(_), Some(_)) => {
-                return Err(self.invalid("camera.hfov_deg", "give either camera.focal_px or camera.hfov_deg, not both"))
+                return Err(self.invalid(
+                    "camera.hfov_deg",
+                    "give either camera.focal_px or camera.hfov_deg, not both",
+                ))
             }
-            (None, None) => return Err(self.invalid("camera.focal_px", "missing: give camera.focal_px or camera.hfov_deg")),
+            (None, None) => {
+                return Err(self.invalid("camera.focal_px", "missing: give camera.focal_px or camera.hfov_deg"))
+            }
         }
         let lv = &self.levels;
         positive("levels.min_height_m", lv.min_height_m)?;
         positive("levels.interval_m", lv.interval_m)?;
-        if !(lv.max_height_m > lv.min_height_m) {
+        if lv.max_height_m <= lv.min_height_m || lv.max_height_m.is_nan() {
             return Err(self.invalid(
                 "levels.max_height_m",
-                format!("{} must be above levels.min_height_m ({})", lv.max_height_m, lv.min_height_m),
+                format!(
+                    "{} must be above levels.min_height_m ({})",
+                    lv.max_height_m, lv.min_height_m
+                ),
             ));
         }
         let t = &self.tiles;
         match (t.stride_m, t.stride_fraction) {
             (Some(_), Some(_)) => {
-                return Err(self.invalid("tiles.stride_fraction", "give either tiles.stride_m or tiles.stride_fraction, not both"))
+                return Err(self.invalid(
+                    "tiles.stride_fraction",
+                    "give either tiles.stride_m or tiles.stride_fraction, not both",
+                ))
             }
             (Some(s), None) => positive("tiles.stride_m", s)?,
             (None, Some(f)) => {
@@ -446,7 +480,10 @@ impl Recipe {
             (None, None) => {}
         }
         if !(0.0..=1.0).contains(&t.min_valid_fraction) {
-            return Err(self.invalid("tiles.min_valid_fraction", format!("must lie in [0, 1], not {}", t.min_valid_fraction)));
+            return Err(self.invalid(
+                "tiles.min_valid_fraction",
+                format!("must lie in [0, 1], not {}", t.min_valid_fraction),
+            ));
         }
         if !(16..=4096).contains(&t.input_px) {
             return Err(self.invalid("tiles.input_px", format!("must lie in 16..=4096, not {}", t.input_px)));
@@ -466,7 +503,10 @@ impl Recipe {
     fn validate_scaling(&self, key: &str, s: &ScalingSpec) -> Result<(), RecipeError> {
         let stray = |name: &str, present: bool| {
             if present {
-                Err(self.invalid(format!("{key}.{name}"), format!("does not apply to method {:?}", s.method)))
+                Err(self.invalid(
+                    format!("{key}.{name}"),
+                    format!("does not apply to method {:?}", s.method),
+                ))
             } else {
                 Ok(())
             }
@@ -601,15 +641,39 @@ stride_fraction = 0.5
     #[test]
     fn impossible_values() {
         let cases = [
-            (GOOD.replace("max_height_m = 600", "max_height_m = 50"), "levels.max_height_m: 50 must be above levels.min_height_m (100)"),
-            (GOOD.replace("[levels]", "[levels]\ninterval_m = 0"), "levels.interval_m: must be a positive number, not 0"),
-            (GOOD.replace("hfov_deg = 70", "focal_px = -3"), "camera.focal_px: must be a positive number, not -3"),
+            (
+                GOOD.replace("max_height_m = 600", "max_height_m = 50"),
+                "levels.max_height_m: 50 must be above levels.min_height_m (100)",
+            ),
+            (
+                GOOD.replace("[levels]", "[levels]\ninterval_m = 0"),
+                "levels.interval_m: must be a positive number, not 0",
+            ),
+            (
+                GOOD.replace("hfov_deg = 70", "focal_px = -3"),
+                "camera.focal_px: must be a positive number, not -3",
+            ),
             (GOOD.replace("hfov_deg = 70", ""), "camera.focal_px: missing"),
-            (GOOD.replace("bands = [1, 2, 3]", "bands = [1, 2]"), "imagery[0].bands: must list 3 bands"),
-            (GOOD.replace("bands = [1, 2, 3]", "bands = [0, 1, 2]"), "imagery[0].bands: band numbers start at 1"),
-            (GOOD.replace("2020-05-01", "May 2020"), "imagery[0].date: must be YYYY-MM-DD"),
-            (GOOD.replace("stride_fraction = 0.5", "stride_fraction = 1.5"), "tiles.stride_fraction: must lie in (0, 1]"),
-            (GOOD.replace("[area]\nname = \"test\"", "[area]\nname = \"test\"\ncrs = \"UTM\""), "crs must be \"auto\" or \"EPSG:<code>\""),
+            (
+                GOOD.replace("bands = [1, 2, 3]", "bands = [1, 2]"),
+                "imagery[0].bands: must list 3 bands",
+            ),
+            (
+                GOOD.replace("bands = [1, 2, 3]", "bands = [0, 1, 2]"),
+                "imagery[0].bands: band numbers start at 1",
+            ),
+            (
+                GOOD.replace("2020-05-01", "May 2020"),
+                "imagery[0].date: must be YYYY-MM-DD",
+            ),
+            (
+                GOOD.replace("stride_fraction = 0.5", "stride_fraction = 1.5"),
+                "tiles.stride_fraction: must lie in (0, 1]",
+            ),
+            (
+                GOOD.replace("[area]\nname = \"test\"", "[area]\nname = \"test\"\ncrs = \"UTM\""),
+                "crs must be \"auto\" or \"EPSG:<code>\"",
+            ),
         ];
         for (text, want) in cases {
             let msg = parse(&text).unwrap_err().to_string();
@@ -620,19 +684,40 @@ stride_fraction = 0.5
 
     #[test]
     fn no_imagery() {
-        let text = GOOD.replace("[[imagery]]\npath = \"img.tif\"\nbands = [1, 2, 3]\ndate = \"2020-05-01\"\n", "imagery = []\n");
+        let text = format!(
+            "imagery = []\n{}",
+            GOOD.replace(
+                "[[imagery]]\npath = \"img.tif\"\nbands = [1, 2, 3]\ndate = \"2020-05-01\"\n",
+                ""
+            )
+        );
         let msg = parse(&text).unwrap_err().to_string();
         assert!(msg.contains("imagery: at least one"), "{msg}");
     }
 
     #[test]
     fn scaling_checks() {
-        let text = GOOD.replace("date = \"2020-05-01\"", "[imagery.scaling]\nmethod = \"range\"\nmin = 10");
+        let text = GOOD.replace(
+            "date = \"2020-05-01\"",
+            "[imagery.scaling]\nmethod = \"range\"\nmin = 10",
+        );
         let msg = parse(&text).unwrap_err().to_string();
-        assert!(msg.contains("imagery[0].scaling.min: method \"range\" needs both min and max"), "{msg}");
-        let text = GOOD.replace("date = \"2020-05-01\"", "[imagery.scaling]\nmethod = \"percentile\"\nlow_pct = 50\nhigh_pct = 10");
-        assert!(parse(&text).unwrap_err().to_string().contains("imagery[0].scaling.high_pct"));
-        let text = GOOD.replace("date = \"2020-05-01\"", "[imagery.scaling]\nmethod = \"percentile\"\nlow_pct = 1");
+        assert!(
+            msg.contains("imagery[0].scaling.min: method \"range\" needs both min and max"),
+            "{msg}"
+        );
+        let text = GOOD.replace(
+            "date = \"2020-05-01\"",
+            "[imagery.scaling]\nmethod = \"percentile\"\nlow_pct = 50\nhigh_pct = 10",
+        );
+        assert!(parse(&text)
+            .unwrap_err()
+            .to_string()
+            .contains("imagery[0].scaling.high_pct"));
+        let text = GOOD.replace(
+            "date = \"2020-05-01\"",
+            "[imagery.scaling]\nmethod = \"percentile\"\nlow_pct = 1",
+        );
         assert!(parse(&text).is_ok());
     }
 

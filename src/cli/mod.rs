@@ -10,7 +10,11 @@ use std::process::ExitCode;
 pub type CliResult = Result<ExitCode, Box<dyn std::error::Error>>;
 
 #[derive(Parser, Debug)]
-#[command(name = "hevpr", version, about = "Height-aware map databases for aerial visual place recognition")]
+#[command(
+    name = "hevpr",
+    version,
+    about = "Height-aware map databases for aerial visual place recognition"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -131,7 +131,13 @@ pub fn run(args: PlanArgs) -> CliResult {
     }
     let [x0, y0, x1, y1] = rep.area_bbox_m;
     println!("recipe   {}", recipe.path.display());
-    println!("area     {} in EPSG:{}, {:.0} x {:.0} m", rep.area, rep.epsg, x1 - x0, y1 - y0);
+    println!(
+        "area     {} in EPSG:{}, {:.0} x {:.0} m",
+        rep.area,
+        rep.epsg,
+        x1 - x0,
+        y1 - y0
+    );
     let cam = rep.camera;
     println!(
         "camera   {} x {} px, focal {:.1} px (hfov {:.1} deg)",

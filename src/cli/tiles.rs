@@ -45,7 +45,10 @@ pub fn run(args: TilesArgs) -> CliResult {
     }
     println!("{:>9} {:>11} {:>6} {:>7}", "height_m", "footprint_m", "kept", "dropped");
     for l in &summary.levels {
-        println!("{:>9.0} {:>11.1} {:>6} {:>7}", l.height_m.0, l.footprint_m.0, l.kept, l.dropped);
+        println!(
+            "{:>9.0} {:>11.1} {:>6} {:>7}",
+            l.height_m.0, l.footprint_m.0, l.kept, l.dropped
+        );
     }
     let kept: usize = summary.levels.iter().map(|l| l.kept).sum();
     let dropped: usize = summary.levels.iter().map(|l| l.dropped).sum();

@@ -52,7 +52,10 @@ pub struct CutSummary {
 }
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TilesError + '_ {
-    move |source| TilesError::Io { path: path.to_path_buf(), source }
+    move |source| TilesError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Hidden siblings of `out`: the staging directory and the previous tile set during the swap.
@@ -62,8 +65,14 @@ fn siblings(out: &Path) -> Result<(PathBuf, PathBuf), TilesError> {
         message: "needs a directory name".into(),
     })?;
     let name = name.to_string_lossy();
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    Ok((parent.join(format!(".{name}.partial")), parent.join(format!(".{name}.old"))))
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    Ok((
+        parent.join(format!(".{name}.partial")),
+        parent.join(format!(".{name}.old")),
+    ))
 }
 
 /// Prepares the staging directory, refusing an `out` that holds something other than a tile set and
@@ -75,13 +84,18 @@ fn prepare(out: &Path) -> Result<PathBuf, TilesError> {
     }
     if out.exists() {
         if !out.is_dir() {
-            return Err(TilesError::Output { path: out.into(), message: "exists and is not a directory".into() });
+            return Err(TilesError::Output {
+                path: out.into(),
+                message: "exists and is not a directory".into(),
+            });
         }
         let empty = std::fs::read_dir(out).map_err(io_err(out))?.next().is_none();
         if !empty && !out.join(TILE_INDEX_FILE).exists() {
             return Err(TilesError::Output {
                 path: out.into(),
-                message: format!("exists and is not a tile set (no {TILE_INDEX_FILE}); choose an empty or new directory"),
+                message: format!(
+                    "exists and is not a tile set (no {TILE_INDEX_FILE}); choose an empty or new directory"
+                ),
             });
         }
     }
@@ -108,13 +122,29 @@ fn publish(staging: &Path, out: &Path) -> Result<(), TilesError> {
 }
 
 fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
-    image::save_buffer_with_format(path, rgb, px as u32, px as u32, image::ColorType::Rgb8, image::ImageFormat::Png)
-        .map_err(|e| TilesError::Output { path: path.into(), message: e.to_string() })
+    image::save_buffer_with_format(
+        path,
+        rgb,
+        px as u32,
+        px as u32,
+        image::ColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| TilesError::Output {
+        path: path.into(),
+        message: e.to_string(),
+    })
 }
 
 /// Reads every candidate tile of `plan` and writes the tile set to `out`: `level=<centre m>/<id>.png`
 /// and `tiles.parquet`. Nothing appears at `out` until the whole set is written.
-pub fn cut_tiles(recipe: &Recipe, mosaic: &mut Mosaic, plan: &TilePlan, out: &Path, progress: bool) -> Result<CutSummary, TilesError> {
+pub fn cut_tiles(
+    recipe: &Recipe,
+    mosaic: &mut Mosaic,
+    plan: &TilePlan,
+    out: &Path,
+    progress: bool,
+) -> Result<CutSummary, TilesError> {
     let start = Instant::now();
     let staging = prepare(out)?;
     mosaic.resolve_stretches()?;
@@ -122,14 +152,22 @@ pub fn cut_tiles(recipe: &Recipe, mosaic: &mut Mosaic, plan: &TilePlan, out: &Pa
     let min_valid = recipe.tiles.min_valid_fraction;
     let px = recipe.tiles.input_px as usize;
 
-    let jobs: Vec<_> = plan.levels.iter().flat_map(|lp| lp.candidates(min_valid).map(move |t| (lp, t))).collect();
+    let jobs: Vec<_> = plan
+        .levels
+        .iter()
+        .flat_map(|lp| lp.candidates(min_valid).map(move |t| (lp, t)))
+        .collect();
     for lp in &plan.levels {
         let dir = staging.join(format!("level={}", lp.level.label()));
         std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
     }
     let centres = mosaic.to_lonlat(&jobs.iter().map(|(_, t)| t.window.centre()).collect::<Vec<_>>())?;
 
-    let bar = if progress { ProgressBar::new(jobs.len() as u64) } else { ProgressBar::hidden() };
+    let bar = if progress {
+        ProgressBar::new(jobs.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_style(
         ProgressStyle::with_template("{spinner} tiles {bar:40} {pos}/{len} [{elapsed_precise}] {per_sec} ETA {eta}")
             .expect("valid template"),
@@ -152,7 +190,12 @@ pub fn cut_tiles(recipe: &Recipe, mosaic: &mut Mosaic, plan: &TilePlan, out: &Pa
                 let rel = format!("level={}/{}.png", lp.level.label(), tile.id);
                 write_png(&staging.join(&rel), &pixels.rgb, px)?;
                 let (x, y) = tile.window.centre();
-                let source = pixels.sources.iter().map(|&i| mosaic.sources[i].name.as_str()).collect::<Vec<_>>().join(";");
+                let source = pixels
+                    .sources
+                    .iter()
+                    .map(|&i| mosaic.sources[i].name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(";");
                 Ok(Some(TileRecord {
                     tile_id: tile.id.clone(),
                     level: lp.level.index as u32,
@@ -178,7 +221,12 @@ pub fn cut_tiles(recipe: &Recipe, mosaic: &mut Mosaic, plan: &TilePlan, out: &Pa
         .iter()
         .map(|lp| {
             let kept = records.iter().filter(|r| r.level as usize == lp.level.index).count();
-            LevelCut { height_m: lp.level.centre_m, footprint_m: lp.level.footprint_m, kept, dropped: lp.tiles.len() - kept }
+            LevelCut {
+                height_m: lp.level.centre_m,
+                footprint_m: lp.level.footprint_m,
+                kept,
+                dropped: lp.tiles.len() - kept,
+            }
         })
         .collect();
     let sources = serde_json::to_string(&mosaic.sources).expect("sources serialise");
@@ -190,5 +238,10 @@ pub fn cut_tiles(recipe: &Recipe, mosaic: &mut Mosaic, plan: &TilePlan, out: &Pa
     ];
     write_tile_index(&staging.join(TILE_INDEX_FILE), &records, metadata)?;
     publish(&staging, out)?;
-    Ok(CutSummary { out: out.to_path_buf(), levels, tiles_read: jobs.len(), elapsed: start.elapsed() })
+    Ok(CutSummary {
+        out: out.to_path_buf(),
+        levels,
+        tiles_read: jobs.len(),
+        elapsed: start.elapsed(),
+    })
 }

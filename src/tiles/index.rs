@@ -2,12 +2,12 @@
 
 use super::{TileRecord, TilesError};
 use crate::units::{Degrees, Epsg, Metres};
-use arrow::array::{Array, Float32Array, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array};
+use arrow::array::{Array, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
-use parquet::file::properties::WriterProperties;
 use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, LazyLock};
@@ -36,7 +36,11 @@ static SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
         Field::new(name, dt, false).with_metadata(HashMap::from([("description".to_string(), doc.to_string())]))
     };
     Arc::new(Schema::new(vec![
-        f(col::TILE_ID, DataType::Utf8, "stable id h<centre height m>-r<row>-c<col>"),
+        f(
+            col::TILE_ID,
+            DataType::Utf8,
+            "stable id h<centre height m>-r<row>-c<col>",
+        ),
         f(col::LEVEL, DataType::UInt32, "level index, 0 = lowest"),
         f(col::HEIGHT_M, DataType::Float64, "level centre height, metres"),
         f(col::FOOTPRINT_M, DataType::Float64, "tile side on the ground, metres"),
@@ -45,8 +49,12 @@ static SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
         f(col::EPSG, DataType::Int32, "EPSG code of the metric CRS of x and y"),
         f(col::LON, DataType::Float64, "tile centre longitude, degrees WGS 84"),
         f(col::LAT, DataType::Float64, "tile centre latitude, degrees WGS 84"),
-        f(col::SOURCE, DataType::Utf8, "names of the imagery sources with valid pixels, mosaic order, ';'-separated"),
-        f(col::VALID_FRACTION, DataType::Float32, "fraction of valid pixels"),
+        f(
+            col::SOURCE,
+            DataType::Utf8,
+            "names of the imagery sources with valid pixels, mosaic order, ';'-separated",
+        ),
+        f(col::VALID_FRACTION, DataType::Float64, "fraction of valid pixels"),
         f(col::PATH, DataType::Utf8, "image path relative to the tile set"),
     ]))
 });
@@ -57,15 +65,25 @@ pub fn tile_index_schema() -> SchemaRef {
 }
 
 fn pq(path: &Path) -> impl Fn(parquet::errors::ParquetError) -> TilesError + '_ {
-    move |source| TilesError::Parquet { path: path.to_path_buf(), source }
+    move |source| TilesError::Parquet {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> TilesError + '_ {
-    move |e| TilesError::Parquet { path: path.to_path_buf(), source: e.into() }
+    move |e| TilesError::Parquet {
+        path: path.to_path_buf(),
+        source: e.into(),
+    }
 }
 
 /// Writes the tile index to `path` with `metadata` as Parquet key-value metadata.
-pub(super) fn write_tile_index(path: &Path, rows: &[TileRecord], metadata: Vec<(String, String)>) -> Result<(), TilesError> {
+pub(super) fn write_tile_index(
+    path: &Path,
+    rows: &[TileRecord],
+    metadata: Vec<(String, String)>,
+) -> Result<(), TilesError> {
     let batch = RecordBatch::try_new(
         tile_index_schema(),
         vec![
@@ -79,18 +97,24 @@ pub(super) fn write_tile_index(path: &Path, rows: &[TileRecord], metadata: Vec<(
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lon.0))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lat.0))),
             Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source.as_str()))),
-            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.valid_fraction as f32))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.valid_fraction))),
             Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.path.as_str()))),
         ],
     )
     .map_err(arrow_err(path))?;
     let kv = metadata.into_iter().map(|(k, v)| KeyValue::new(k, v)).collect();
     let props = WriterProperties::builder().set_key_value_metadata(Some(kv)).build();
-    let file = std::fs::File::create(path).map_err(|source| TilesError::Io { path: path.into(), source })?;
+    let file = std::fs::File::create(path).map_err(|source| TilesError::Io {
+        path: path.into(),
+        source,
+    })?;
     let mut writer = ArrowWriter::try_new(file, tile_index_schema(), Some(props)).map_err(pq(path))?;
     writer.write(&batch).map_err(pq(path))?;
     let file = writer.into_inner().map_err(pq(path))?;
-    file.sync_all().map_err(|source| TilesError::Io { path: path.into(), source })
+    file.sync_all().map_err(|source| TilesError::Io {
+        path: path.into(),
+        source,
+    })
 }
 
 fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T, TilesError> {
@@ -105,13 +129,20 @@ fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Re
 
 /// Reads a tile index back: its rows and its key-value metadata.
 pub fn read_tile_index(path: &Path) -> Result<(Vec<TileRecord>, HashMap<String, String>), TilesError> {
-    let file = std::fs::File::open(path).map_err(|source| TilesError::Io { path: path.into(), source })?;
+    let file = std::fs::File::open(path).map_err(|source| TilesError::Io {
+        path: path.into(),
+        source,
+    })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq(path))?;
     let metadata = builder
         .metadata()
         .file_metadata()
         .key_value_metadata()
-        .map(|kv| kv.iter().map(|k| (k.key.clone(), k.value.clone().unwrap_or_default())).collect())
+        .map(|kv| {
+            kv.iter()
+                .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
+                .collect()
+        })
         .unwrap_or_default();
     let mut rows = Vec::new();
     for batch in builder.build().map_err(pq(path))? {
@@ -126,7 +157,7 @@ pub fn read_tile_index(path: &Path) -> Result<(Vec<TileRecord>, HashMap<String, 
         let lon = column::<Float64Array>(&b, col::LON, path)?;
         let lat = column::<Float64Array>(&b, col::LAT, path)?;
         let source = column::<StringArray>(&b, col::SOURCE, path)?;
-        let valid = column::<Float32Array>(&b, col::VALID_FRACTION, path)?;
+        let valid = column::<Float64Array>(&b, col::VALID_FRACTION, path)?;
         let rel = column::<StringArray>(&b, col::PATH, path)?;
         for i in 0..b.num_rows() {
             rows.push(TileRecord {
@@ -140,7 +171,7 @@ pub fn read_tile_index(path: &Path) -> Result<(Vec<TileRecord>, HashMap<String, 
                 lon: Degrees(lon.value(i)),
                 lat: Degrees(lat.value(i)),
                 source: source.value(i).to_string(),
-                valid_fraction: valid.value(i) as f64,
+                valid_fraction: valid.value(i),
                 path: rel.value(i).to_string(),
             });
         }

@@ -23,7 +23,12 @@ pub enum TilesError {
     #[error("{}: {message}", path.display())]
     Polygon { path: PathBuf, message: String },
     #[error("{}: area: the mission area ({area}) lies outside the imagery ({imagery}), in {epsg}", recipe.display())]
-    OutsideImagery { recipe: PathBuf, area: String, imagery: String, epsg: Epsg },
+    OutsideImagery {
+        recipe: PathBuf,
+        area: String,
+        imagery: String,
+        epsg: Epsg,
+    },
     #[error("--levels: {0}")]
     UnknownLevel(String),
     #[error("{}: {message}", path.display())]
@@ -65,7 +70,13 @@ pub struct MissionArea {
 }
 
 fn rect_text(r: &Rect) -> String {
-    format!("x {:.1}..{:.1} m, y {:.1}..{:.1} m", r.min().x, r.max().x, r.min().y, r.max().y)
+    format!(
+        "x {:.1}..{:.1} m, y {:.1}..{:.1} m",
+        r.min().x,
+        r.max().x,
+        r.min().y,
+        r.max().y
+    )
 }
 
 /// The mission area of a recipe: its bbox, its polygon, or else the imagery's extent; clipped to the
@@ -90,13 +101,10 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
     } else {
         (extent, None)
     };
-    let clipped = Rect::new(
-        Coord { x: rect.min().x.max(extent.min().x), y: rect.min().y.max(extent.min().y) },
-        Coord { x: rect.max().x.min(extent.max().x), y: rect.max().y.min(extent.max().y) },
-    );
-    let meets = clipped.min().x < clipped.max().x
-        && clipped.min().y < clipped.max().y
-        && polygon.as_ref().is_none_or(|p| p.intersects(&mosaic.coverage));
+    // Rect::new orders its corners, so the overlap is tested on the raw bounds first.
+    let (x0, y0) = (rect.min().x.max(extent.min().x), rect.min().y.max(extent.min().y));
+    let (x1, y1) = (rect.max().x.min(extent.max().x), rect.max().y.min(extent.max().y));
+    let meets = x0 < x1 && y0 < y1 && polygon.as_ref().is_none_or(|p| p.intersects(&mosaic.coverage));
     if !meets {
         return Err(TilesError::OutsideImagery {
             recipe: recipe.path.clone(),
@@ -105,14 +113,22 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
             epsg: mosaic.epsg,
         });
     }
-    Ok(MissionArea { rect: clipped, polygon })
+    Ok(MissionArea {
+        rect: Rect::new(Coord { x: x0, y: y0 }, Coord { x: x1, y: y1 }),
+        polygon,
+    })
 }
 
 /// Polygons of a GeoJSON file (geometry, feature or feature collection), in longitude/latitude.
 pub fn read_polygons(path: &Path) -> Result<MultiPolygon, TilesError> {
-    let err = |message: String| TilesError::Polygon { path: path.to_path_buf(), message };
+    let err = |message: String| TilesError::Polygon {
+        path: path.to_path_buf(),
+        message,
+    };
     let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-    let gj: geojson::GeoJson = text.parse().map_err(|e: geojson::Error| err(format!("not valid GeoJSON: {e}")))?;
+    let gj: geojson::GeoJson = text
+        .parse()
+        .map_err(|e: geojson::Error| err(format!("not valid GeoJSON: {e}")))?;
     let geometries: Vec<geojson::Geometry> = match gj {
         geojson::GeoJson::Geometry(g) => vec![g],
         geojson::GeoJson::Feature(f) => f.geometry.into_iter().collect(),
@@ -124,7 +140,12 @@ pub fn read_polygons(path: &Path) -> Result<MultiPolygon, TilesError> {
         match geom {
             geo::Geometry::Polygon(p) => polys.push(p),
             geo::Geometry::MultiPolygon(mp) => polys.extend(mp.0),
-            other => return Err(err(format!("holds a {} where a Polygon or MultiPolygon is needed", geometry_name(&other)))),
+            other => {
+                return Err(err(format!(
+                    "holds a {} where a Polygon or MultiPolygon is needed",
+                    geometry_name(&other)
+                )))
+            }
         }
     }
     if polys.is_empty() {
@@ -172,7 +193,12 @@ pub fn plan_level(level: &Level, area: &MissionArea, stride: Metres, mosaic: &Mo
     let mut tiles = Vec::new();
     for (row, max_y) in ys.iter().enumerate() {
         for (col, min_x) in xs.iter().enumerate() {
-            let window = GroundWindow { min_x: *min_x, max_y: *max_y, side, epsg: mosaic.epsg };
+            let window = GroundWindow {
+                min_x: *min_x,
+                max_y: *max_y,
+                side,
+                epsg: mosaic.epsg,
+            };
             if let Some(poly) = &area.polygon {
                 if !poly.intersects(&window.rect()) {
                     continue;
@@ -266,9 +292,21 @@ mod tests {
 
     #[test]
     fn grid_reaches_both_edges() {
-        assert_eq!(m(&grid_starts(Metres(0.0), Metres(1000.0), Metres(300.0), Metres(150.0))), vec![0.0, 150.0, 300.0, 450.0, 600.0, 700.0]);
-        assert_eq!(m(&grid_starts(Metres(0.0), Metres(900.0), Metres(300.0), Metres(150.0))), vec![0.0, 150.0, 300.0, 450.0, 600.0]);
-        assert_eq!(m(&grid_starts(Metres(10.0), Metres(110.0), Metres(300.0), Metres(150.0))), vec![-90.0]);
-        assert_eq!(m(&grid_starts(Metres(0.0), Metres(301.0), Metres(300.0), Metres(400.0))), vec![0.0, 1.0]);
+        assert_eq!(
+            m(&grid_starts(Metres(0.0), Metres(1000.0), Metres(300.0), Metres(150.0))),
+            vec![0.0, 150.0, 300.0, 450.0, 600.0, 700.0]
+        );
+        assert_eq!(
+            m(&grid_starts(Metres(0.0), Metres(900.0), Metres(300.0), Metres(150.0))),
+            vec![0.0, 150.0, 300.0, 450.0, 600.0]
+        );
+        assert_eq!(
+            m(&grid_starts(Metres(10.0), Metres(110.0), Metres(300.0), Metres(150.0))),
+            vec![-90.0]
+        );
+        assert_eq!(
+            m(&grid_starts(Metres(0.0), Metres(301.0), Metres(300.0), Metres(400.0))),
+            vec![0.0, 1.0]
+        );
     }
 }

@@ -1,0 +1,86 @@
+//! Helpers shared by the integration tests: the binary, the samples and recipe files in temp dirs.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_hevpr"))
+}
+
+pub fn sample(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("samples").join(name)
+}
+
+/// Runs `hevpr` with `args`; returns the output.
+pub fn hevpr(args: &[&str]) -> Output {
+    Command::new(bin()).args(args).output().expect("run hevpr")
+}
+
+/// Runs `hevpr` and asserts success, returning stdout.
+pub fn hevpr_ok(args: &[&str]) -> String {
+    let out = hevpr(args);
+    assert!(
+        out.status.success(),
+        "hevpr {:?} failed: {}\n{}",
+        args,
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Runs `hevpr`, asserts it fails cleanly (exit 2, one `hevpr:` line, no panic), and returns stderr.
+pub fn hevpr_err(args: &[&str]) -> String {
+    let out = hevpr(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "hevpr {args:?} should fail with exit 2: {stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    assert!(stderr.starts_with("hevpr: "), "error line: {stderr}");
+    stderr
+}
+
+/// Writes a recipe into `dir` and returns its path.
+pub fn write_recipe(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// A recipe on one image, with a camera whose square footprint equals the height (focal = 1000 px).
+pub fn recipe_text(image: &Path, levels: (f64, f64, f64), tiles: &str) -> String {
+    format!(
+        r#"[area]
+name = "t"
+[[imagery]]
+path = "{}"
+[camera]
+width_px = 1000
+height_px = 1000
+focal_px = 1000
+[levels]
+min_height_m = {}
+max_height_m = {}
+interval_m = {}
+[tiles]
+{}
+"#,
+        image.display(),
+        levels.0,
+        levels.1,
+        levels.2,
+        tiles
+    )
+}
+
+/// Decodes an RGB PNG.
+pub fn png_rgb(path: &Path) -> (u32, Vec<u8>) {
+    let img = image::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .to_rgb8();
+    (img.width(), img.into_raw())
+}
