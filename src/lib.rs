@@ -1,7 +1,7 @@
 //! hevpr: height-aware map databases for aerial visual place recognition (HE-VPR).
 //!
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
-//! [`imagery`] -> [`tiles`].
+//! [`imagery`] -> [`tiles`] -> [`encoder`].
 
 pub mod camera;
 pub mod imagery;
@@ -9,3 +9,4 @@ pub mod levels;
 pub mod recipe;
 pub mod tiles;
 pub mod units;
+pub mod encoder;

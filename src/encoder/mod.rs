@@ -1,0 +1,263 @@
+//! The HE-VPR encoder: configuration presets, weights, preprocessing and batched encoding of images into
+//! height (GeM) and place (SALAD) descriptors with one DINOv2 backbone pass.
+//!
+//! Make the default model, then encode: `bash scripts/default-model.sh && hevpr encode --weights
+//! models/default.safetensors tile.png --json`.
+
+mod model;
+pub mod onnx;
+pub mod pos_embed;
+pub mod preprocess;
+pub mod weights;
+
+pub use model::{HeVpr, Trace};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use weights::WeightsError;
+
+/// SALAD head sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SaladConfig {
+    pub clusters: usize,
+    pub cluster_dim: usize,
+    pub token_dim: usize,
+    /// Width of the hidden layer of the token, cluster-feature and score MLPs.
+    pub hidden: usize,
+}
+
+/// The network's sizes and switches.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Preset name, or `custom`.
+    pub architecture: String,
+    pub hidden: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub patch: usize,
+    pub mlp_ratio: usize,
+    /// Side of the stored position-embedding grid (37 for DINOv2's 518 px pretraining).
+    pub pos_grid: usize,
+    pub ln_eps: f64,
+    /// Input side in pixels; the patch grid is image_size / patch.
+    pub image_size: usize,
+    pub adapter_dim: usize,
+    pub adapter_dilation: usize,
+    /// Centre mask in the height branch's adapters.
+    pub he_centre_mask: bool,
+    /// Centre mask in the place branch's adapters.
+    pub vpr_centre_mask: bool,
+    pub height_dim: usize,
+    pub salad: SaladConfig,
+}
+
+impl Config {
+    fn dinov2(architecture: &str, hidden: usize, heads: usize) -> Config {
+        Config {
+            architecture: architecture.into(),
+            hidden,
+            depth: 12,
+            heads,
+            patch: 14,
+            mlp_ratio: 4,
+            pos_grid: 37,
+            ln_eps: 1e-6,
+            image_size: 224,
+            adapter_dim: 64,
+            adapter_dilation: 6,
+            he_centre_mask: false,
+            vpr_centre_mask: true,
+            height_dim: 128,
+            salad: SaladConfig { clusters: 64, cluster_dim: 128, token_dim: 256, hidden: 512 },
+        }
+    }
+
+    /// DINOv2 ViT-S/14 (facebookresearch/dinov2 `dinov2_vits14`: 384 wide, 12 blocks, 6 heads).
+    pub fn vits14() -> Config {
+        Config::dinov2("vits14", 384, 6)
+    }
+
+    /// DINOv2 ViT-B/14 (`dinov2_vitb14`: 768 wide, 12 blocks, 12 heads), the paper's backbone.
+    pub fn vitb14() -> Config {
+        Config::dinov2("vitb14", 768, 12)
+    }
+
+    /// A tiny configuration for tests: 48 wide, 2 blocks, a 5 x 5 position table on an 8 x 8 grid.
+    pub fn tiny() -> Config {
+        Config {
+            architecture: "tiny".into(),
+            hidden: 48,
+            depth: 2,
+            heads: 4,
+            patch: 14,
+            mlp_ratio: 4,
+            pos_grid: 5,
+            ln_eps: 1e-6,
+            image_size: 112,
+            adapter_dim: 8,
+            adapter_dilation: 6,
+            he_centre_mask: false,
+            vpr_centre_mask: true,
+            height_dim: 16,
+            salad: SaladConfig { clusters: 4, cluster_dim: 8, token_dim: 16, hidden: 32 },
+        }
+    }
+
+    /// The preset of a backbone width, if DINOv2 has one.
+    pub fn preset_for_hidden(hidden: usize) -> Option<Config> {
+        match hidden {
+            384 => Some(Config::vits14()),
+            768 => Some(Config::vitb14()),
+            _ => None,
+        }
+    }
+
+    /// Side of the patch grid.
+    pub fn grid(&self) -> usize {
+        self.image_size / self.patch
+    }
+
+    /// Dimensions of the place descriptor: token_dim + clusters x cluster_dim (8448 for the presets).
+    pub fn place_dim(&self) -> usize {
+        self.salad.token_dim + self.salad.clusters * self.salad.cluster_dim
+    }
+
+    /// Multiply-accumulate count of one image's forward pass, times two: the FLOPs the benchmark counts.
+    pub fn flops_per_image(&self) -> f64 {
+        let n = (self.grid() * self.grid() + 1) as f64;
+        let d = self.hidden as f64;
+        let mlp = d * self.mlp_ratio as f64;
+        let block = n * (3.0 * d * d + d * d + 2.0 * d * mlp) + 2.0 * n * n * d;
+        let a = self.adapter_dim as f64;
+        let adapter = (n - 1.0) * (2.0 * d * a + a * a + 9.0 * a);
+        let patch = (n - 1.0) * d * 3.0 * (self.patch * self.patch) as f64;
+        let s = &self.salad;
+        let salad = (n - 1.0) * (2.0 * d * s.hidden as f64 + s.hidden as f64 * (s.cluster_dim + s.clusters) as f64)
+            + (s.cluster_dim * s.clusters) as f64 * (n - 1.0);
+        2.0 * (patch + self.depth as f64 * (block + 2.0 * adapter) + salad)
+    }
+}
+
+/// An encoder problem, naming the file or image.
+#[derive(Debug, thiserror::Error)]
+pub enum EncoderError {
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    #[error("{}: {message}", path.display())]
+    Image { path: std::path::PathBuf, message: String },
+    #[error("encoder: {0}")]
+    Model(#[from] candle_core::Error),
+}
+
+/// The loaded model with its configuration, ready to encode batches.
+pub struct Encoder {
+    pub config: Config,
+    pub identity: weights::Identity,
+    model: HeVpr,
+    device: Device,
+}
+
+/// Descriptors of a batch, row-major: `height[i * height_dim ..]`, `place[i * place_dim ..]`.
+#[derive(Debug, Clone)]
+pub struct Descriptors {
+    pub height: Vec<f32>,
+    pub place: Vec<f32>,
+    pub height_dim: usize,
+    pub place_dim: usize,
+}
+
+impl Encoder {
+    /// Loads a project weights file (see [`weights`]); the device is the GPU when built with `cuda` and
+    /// one is present, else the CPU.
+    pub fn load(path: &Path) -> Result<Encoder, EncoderError> {
+        let device = default_device();
+        let w = weights::load(path, &device)?;
+        Encoder::from_weights(w, device)
+    }
+
+    /// Builds the model from loaded weights.
+    pub fn from_weights(w: weights::Weights, device: Device) -> Result<Encoder, EncoderError> {
+        let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &device);
+        let model = HeVpr::new(&w.config, vb)?;
+        Ok(Encoder { config: w.config, identity: w.identity, model, device })
+    }
+
+    /// The network itself, for parity checks.
+    pub fn model(&self) -> &HeVpr {
+        &self.model
+    }
+
+    /// The device tensors live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Encodes preprocessed images (`[B, 3, S, S]` as produced by [`preprocess::batch`]).
+    pub fn encode_tensor(&self, images: &Tensor) -> Result<Descriptors, EncoderError> {
+        let (h, p) = self.model.forward(&images.to_device(&self.device)?)?;
+        Ok(Descriptors {
+            height: h.flatten_all()?.to_vec1()?,
+            place: p.flatten_all()?.to_vec1()?,
+            height_dim: self.config.height_dim,
+            place_dim: self.config.place_dim(),
+        })
+    }
+
+    /// Encodes RGB images in batches of `batch_size`.
+    pub fn encode_images(&self, images: &[image::Rgb32FImage], batch_size: usize) -> Result<Descriptors, EncoderError> {
+        let mut all = Descriptors {
+            height: Vec::new(),
+            place: Vec::new(),
+            height_dim: self.config.height_dim,
+            place_dim: self.config.place_dim(),
+        };
+        for chunk in images.chunks(batch_size.max(1)) {
+            let t = preprocess::batch(chunk, self.config.image_size, &Device::Cpu)?;
+            let d = self.encode_tensor(&t)?;
+            all.height.extend(d.height);
+            all.place.extend(d.place);
+        }
+        Ok(all)
+    }
+}
+
+/// The GPU when the `cuda` feature is on and a device answers, else the CPU.
+pub fn default_device() -> Device {
+    #[cfg(feature = "cuda")]
+    if let Ok(d) = Device::new_cuda(0) {
+        return d;
+    }
+    Device::Cpu
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets() {
+        assert_eq!(Config::vitb14().place_dim(), 8448);
+        assert_eq!(Config::vits14().place_dim(), 8448);
+        assert_eq!(Config::vitb14().grid(), 16);
+        assert!(!Config::vitb14().he_centre_mask && Config::vitb14().vpr_centre_mask);
+        // ViT-B/14 at 224 is about 46 GFLOP (shared/DEPENDENCIES.md).
+        let g = Config::vitb14().flops_per_image() / 1e9;
+        assert!((40.0..50.0).contains(&g), "{g}");
+    }
+
+    #[test]
+    fn tiny_model_shapes_from_zeros() {
+        let cfg = Config::tiny();
+        let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
+        let m = HeVpr::new(&cfg, vb).unwrap();
+        let x = Tensor::zeros((2, 3, cfg.image_size, cfg.image_size), DType::F32, &Device::Cpu).unwrap();
+        let t = m.trace(&x).unwrap();
+        assert_eq!(t.blocks.len(), 2);
+        assert_eq!(t.he.dims(), &[2, 65, 48]);
+        assert_eq!(t.height.dims(), &[2, 16]);
+        assert_eq!(t.place.dims(), &[2, cfg.place_dim()]);
+    }
+}

@@ -1,0 +1,96 @@
+//! Position-embedding interpolation with PyTorch's bicubic semantics, as DINOv2's original code calls it:
+//! `F.interpolate(table, scale_factor=((g + 0.1) / M, (g + 0.1) / M), mode="bicubic")`, align_corners
+//! false, no antialias. With a scale factor given, PyTorch maps output pixel `o` to the input coordinate
+//! `(o + 0.5) / scale - 0.5` using that scale (not g / M), takes the cubic convolution kernel with
+//! A = -0.75 over the 4 x 4 neighbours and clamps indices at the border.
+
+const A: f64 = -0.75;
+
+fn cubic_weights(t: f64) -> [f64; 4] {
+    let near = |x: f64| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let far = |x: f64| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
+}
+
+/// Source index and the four kernel weights for each output position along one axis.
+fn axis_taps(output: usize, scale: f64) -> Vec<(isize, [f64; 4])> {
+    (0..output)
+        .map(|o| {
+            let real = (o as f64 + 0.5) / scale - 0.5;
+            let base = real.floor();
+            (base as isize, cubic_weights(real - base))
+        })
+        .collect()
+}
+
+/// Interpolates a `[m, m, dim]` grid (row-major, channels last) to `[g, g, dim]` the way DINOv2's
+/// original `interpolate_pos_encoding` does for a `g` x `g` patch grid.
+pub fn interpolate_dinov2(table: &[f32], m: usize, dim: usize, g: usize) -> Vec<f32> {
+    let scale = (g as f64 + 0.1) / m as f64;
+    // PyTorch computes the output size as floor(input * scale).
+    let out = (m as f64 * scale).floor() as usize;
+    debug_assert_eq!(out, g);
+    bicubic(table, m, m, dim, out, out, scale, scale)
+}
+
+/// Bicubic resampling of a `[h, w, dim]` grid to `[oh, ow, dim]` with explicit scale factors.
+#[allow(clippy::too_many_arguments)]
+pub fn bicubic(table: &[f32], h: usize, w: usize, dim: usize, oh: usize, ow: usize, sy: f64, sx: f64) -> Vec<f32> {
+    let ty = axis_taps(oh, sy);
+    let tx = axis_taps(ow, sx);
+    let at = |y: isize, x: isize, c: usize| {
+        let y = y.clamp(0, h as isize - 1) as usize;
+        let x = x.clamp(0, w as isize - 1) as usize;
+        table[(y * w + x) * dim + c] as f64
+    };
+    let mut out = vec![0f32; oh * ow * dim];
+    for (oy, &(iy, wy)) in ty.iter().enumerate() {
+        for (ox, &(ix, wx)) in tx.iter().enumerate() {
+            for c in 0..dim {
+                let mut acc = 0.0;
+                for (ky, wyk) in wy.iter().enumerate() {
+                    let mut row = 0.0;
+                    for (kx, wxk) in wx.iter().enumerate() {
+                        row += wxk * at(iy - 1 + ky as isize, ix - 1 + kx as isize, c);
+                    }
+                    acc += wyk * row;
+                }
+                out[(oy * ow + ox) * dim + c] = acc as f32;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_sum_to_one_and_identity_at_integer_positions() {
+        for t in [0.0, 0.25, 0.5, 0.9] {
+            let w = cubic_weights(t);
+            assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        }
+        assert_eq!(cubic_weights(0.0), [0.0, 1.0, 0.0, 0.0]);
+        // Scale 1 reproduces the input.
+        let table: Vec<f32> = (0..5 * 5 * 2).map(|v| v as f32 * 0.37).collect();
+        let same = bicubic(&table, 5, 5, 2, 5, 5, 1.0, 1.0);
+        for (a, b) in table.iter().zip(&same) {
+            assert!((a - b).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn linear_ramp_stays_linear_inside() {
+        // Cubic convolution reproduces linear functions away from the clamped border.
+        let m = 37;
+        let table: Vec<f32> = (0..m * m).map(|i| (i % m) as f32).collect();
+        let out = interpolate_dinov2(&table, m, 1, 16);
+        let scale = 16.1 / 37.0;
+        for x in 2..14 {
+            let expected = (x as f64 + 0.5) / scale - 0.5;
+            assert!((out[5 * 16 + x] as f64 - expected).abs() < 1e-4, "x={x}");
+        }
+    }
+}

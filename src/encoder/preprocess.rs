@@ -1,0 +1,63 @@
+//! Image preprocessing for the encoder: centre square crop, bilinear resize (antialiased when shrinking,
+//! like torchvision's Resize on PIL images), scaling to [0, 1] and ImageNet normalisation.
+
+use candle_core::{Device, Tensor};
+use image::{imageops, DynamicImage, Rgb32FImage};
+use std::path::Path;
+
+/// ImageNet channel means.
+pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet channel standard deviations.
+pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Opens a JPEG, PNG or TIFF (8 or 16 bit, grey or colour) as RGB in [0, 1].
+pub fn open(path: &Path) -> Result<Rgb32FImage, String> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| e.to_string())?
+        .with_guessed_format()
+        .map_err(|e| e.to_string())?
+        .decode()
+        .map_err(|e| e.to_string())?;
+    Ok(to_rgb32f(&img))
+}
+
+/// RGB in [0, 1] from any decoded image.
+pub fn to_rgb32f(img: &DynamicImage) -> Rgb32FImage {
+    img.to_rgb32f()
+}
+
+/// Centre-crops to a square (side = the shorter side) and resizes to `size` x `size` bilinearly.
+pub fn square(img: &Rgb32FImage, size: u32) -> Rgb32FImage {
+    let (w, h) = img.dimensions();
+    let side = w.min(h);
+    // torchvision's CenterCrop rounds the offset to the nearest pixel.
+    let (x0, y0) = (((w - side) as f64 / 2.0).round() as u32, ((h - side) as f64 / 2.0).round() as u32);
+    let crop = imageops::crop_imm(img, x0, y0, side, side).to_image();
+    if side == size {
+        crop
+    } else {
+        imageops::resize(&crop, size, size, imageops::FilterType::Triangle)
+    }
+}
+
+/// Normalised CHW values of a square RGB image.
+pub fn normalise(img: &Rgb32FImage) -> Vec<f32> {
+    let (w, h) = img.dimensions();
+    let n = (w * h) as usize;
+    let mut out = vec![0f32; 3 * n];
+    for (i, p) in img.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * n + i] = (p.0[c] - MEAN[c]) / STD[c];
+        }
+    }
+    out
+}
+
+/// A `[B, 3, size, size]` batch of preprocessed images.
+pub fn batch(images: &[Rgb32FImage], size: usize, device: &Device) -> candle_core::Result<Tensor> {
+    let mut data = Vec::with_capacity(images.len() * 3 * size * size);
+    for img in images {
+        data.extend(normalise(&square(img, size as u32)));
+    }
+    Tensor::from_vec(data, (images.len(), 3, size, size), device)
+}
