@@ -1,7 +1,9 @@
 //! Command-line parsing and dispatch; each subcommand module only parses, calls the library and prints.
 
+mod encode;
 mod plan;
 mod tiles;
+mod weights;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -24,6 +26,8 @@ pub struct Cli {
 pub enum Command {
     Plan(plan::PlanArgs),
     Tiles(tiles::TilesArgs),
+    Weights(weights::WeightsArgs),
+    Encode(encode::EncodeArgs),
 }
 
 /// Runs the command line of this process.
@@ -31,6 +35,8 @@ pub fn run() -> CliResult {
     match Cli::parse().command {
         Command::Plan(a) => plan::run(a),
         Command::Tiles(a) => tiles::run(a),
+        Command::Weights(a) => weights::run(a),
+        Command::Encode(a) => encode::run(a),
     }
 }
 

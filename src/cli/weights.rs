@@ -1,0 +1,183 @@
+//! `hevpr weights`: import encoder weights from other layouts into the project's file, and inspect files.
+
+use super::CliResult;
+use clap::{Args, Subcommand, ValueEnum};
+use hevpr::encoder::weights::{self, Format, Identity, Weights};
+use hevpr::encoder::{onnx, Config};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+/// Import, convert and inspect encoder weights.
+#[derive(Args, Debug)]
+pub struct WeightsArgs {
+    #[command(subcommand)]
+    pub command: WeightsCommand,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum WeightsCommand {
+    Import(ImportArgs),
+    Inspect(InspectArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Switch {
+    On,
+    Off,
+}
+
+/// Convert weights into the project's safetensors file (plus OUT.json); branch and head tensors that no
+/// input provides are initialised as the authors do, from --seed.
+///
+/// Example: hevpr weights import --backbone dinov2_vitb14_pretrain.pth --vpr-ckpt vpr.ckpt --out models/vitb.safetensors
+#[derive(Args, Debug)]
+pub struct ImportArgs {
+    /// Backbone weights: Meta's .pth, Hugging Face safetensors, a Dinov2 ONNX export, a project file or a
+    /// Lightning .ckpt.
+    #[arg(long)]
+    pub backbone: PathBuf,
+    /// Format of --backbone (default: from the file).
+    #[arg(long, value_enum)]
+    pub format: Option<Format>,
+    /// The authors' Lightning checkpoint of the height branch (adapters + GeM head).
+    #[arg(long)]
+    pub he_ckpt: Option<PathBuf>,
+    /// The authors' Lightning checkpoint of the place branch (adapters + SALAD head).
+    #[arg(long)]
+    pub vpr_ckpt: Option<PathBuf>,
+    /// Seed of the initialised tensors.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Input side in pixels the model runs at.
+    #[arg(long, default_value_t = 224)]
+    pub image_size: usize,
+    /// Centre mask in the height branch (default: on when --he-ckpt is given, as the authors trained; else off).
+    #[arg(long, value_enum)]
+    pub he_centre_mask: Option<Switch>,
+    /// Centre mask in the place branch (default: on).
+    #[arg(long, value_enum)]
+    pub vpr_centre_mask: Option<Switch>,
+    /// The project weights file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// List a weights file's tensors and check that the encoder finds all it needs.
+///
+/// Example: hevpr weights inspect models/default.safetensors
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    pub file: PathBuf,
+    /// Format (default: from the file).
+    #[arg(long, value_enum)]
+    pub format: Option<Format>,
+    /// Print as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn file_label(path: &Path) -> Result<String, weights::WeightsError> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(format!("{name} (sha256 {})", weights::sha256_file(path)?))
+}
+
+/// Tensors of any supported file, in the project's names.
+fn read_any(path: &Path, format: Format, branch: &str) -> Result<HashMap<String, candle_core::Tensor>, Box<dyn std::error::Error>> {
+    Ok(match format {
+        Format::Native => weights::load(path, &candle_core::Device::Cpu)?.tensors,
+        Format::Pth => weights::import_meta_pth(path)?,
+        Format::Hf => weights::import_hf(path)?,
+        Format::Onnx => onnx::import_onnx(path)?,
+        Format::Ckpt => weights::import_ckpt(path, branch)?,
+    })
+}
+
+pub fn run(args: WeightsArgs) -> CliResult {
+    match args.command {
+        WeightsCommand::Import(a) => import(a),
+        WeightsCommand::Inspect(a) => inspect(a),
+    }
+}
+
+fn import(a: ImportArgs) -> CliResult {
+    let format = match a.format {
+        Some(f) => f,
+        None => Format::detect(&a.backbone)?,
+    };
+    let mut tensors = read_any(&a.backbone, format, "he")?;
+    tensors.retain(|k, _| format == Format::Native || k.starts_with("backbone.") || format == Format::Ckpt);
+    let mut cfg = match format {
+        Format::Native => weights::read_header(&a.backbone)?.0.config,
+        _ => weights::infer_config(&a.backbone, &tensors)?,
+    };
+    cfg.image_size = a.image_size;
+    let mut source = vec![format!("backbone: {} [{format:?}]", file_label(&a.backbone)?)];
+    for (branch, ckpt) in [("he", &a.he_ckpt), ("vpr", &a.vpr_ckpt)] {
+        if let Some(path) = ckpt {
+            let t = weights::import_ckpt(path, branch)?;
+            tensors.retain(|k, _| !k.starts_with(&format!("branches.{branch}.")));
+            tensors.extend(t.into_iter().filter(|(k, _)| k.starts_with("branches.")));
+            source.push(format!("{branch}: {}", file_label(path)?));
+        }
+    }
+    cfg.he_centre_mask = match a.he_centre_mask {
+        Some(s) => s == Switch::On,
+        None => a.he_ckpt.is_some() || (format == Format::Native && cfg.he_centre_mask),
+    };
+    cfg.vpr_centre_mask = a.vpr_centre_mask.is_none_or(|s| s == Switch::On);
+    let made = weights::init_missing(&cfg, &mut tensors, a.seed)?;
+    if made > 0 {
+        source.push(format!("{made} branch and head tensors initialised as the authors do (seed {})", a.seed));
+    }
+    let identity = Identity {
+        architecture: cfg.architecture.clone(),
+        source: source.join("; "),
+        seed: (made > 0).then_some(a.seed),
+        weights_sha256: String::new(),
+    };
+    let sha = weights::save(&a.out, &Weights { config: cfg, identity, tensors })?;
+    println!("wrote {} (sha256 {sha}) and {}", a.out.display(), weights::sidecar_path(&a.out).display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn inspect(a: InspectArgs) -> CliResult {
+    let format = match a.format {
+        Some(f) => f,
+        None => Format::detect(&a.file)?,
+    };
+    let tensors = read_any(&a.file, format, "he")?;
+    let cfg: Config = match format {
+        Format::Native => weights::read_header(&a.file)?.0.config,
+        _ => weights::infer_config(&a.file, &tensors)?,
+    };
+    let expected = weights::expected_tensors(&cfg);
+    let mut rows = Vec::new();
+    let mut problems = 0;
+    for (name, shape) in &expected {
+        if format != Format::Native && !name.starts_with("backbone.") && !tensors.contains_key(name) {
+            continue;
+        }
+        let status = match tensors.get(name) {
+            None => "missing".to_string(),
+            Some(t) if t.dims() != shape.as_slice() => format!("shape {:?}, expected {shape:?}", t.dims()),
+            Some(_) => "ok".to_string(),
+        };
+        if status != "ok" {
+            problems += 1;
+        }
+        let dtype = tensors.get(name).map(|t| format!("{:?}", t.dtype())).unwrap_or_default();
+        rows.push(serde_json::json!({"name": name, "shape": shape, "dtype": dtype, "status": status}));
+    }
+    if a.json {
+        let out = serde_json::json!({"file": a.file, "format": format, "config": cfg, "tensors": rows, "problems": problems});
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{} [{format:?}] {} (hidden {}, depth {}, heads {})", a.file.display(), cfg.architecture, cfg.hidden, cfg.depth, cfg.heads);
+        for r in &rows {
+            println!("{:<64} {:<18} {:<5} {}", r["name"].as_str().unwrap_or(""), r["shape"].to_string(), r["dtype"].as_str().unwrap_or(""), r["status"].as_str().unwrap_or(""));
+        }
+        println!("{} tensors checked, {problems} problem(s)", rows.len());
+    }
+    Ok(if problems == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
