@@ -4,9 +4,9 @@
 //! [`imagery`] -> [`tiles`] -> [`encoder`].
 
 pub mod camera;
+pub mod encoder;
 pub mod imagery;
 pub mod levels;
 pub mod recipe;
 pub mod tiles;
 pub mod units;
-pub mod encoder;

@@ -9,7 +9,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/encoder")
+        .join(name)
 }
 
 fn expected(name: &str) -> HashMap<String, Tensor> {
@@ -21,7 +23,12 @@ fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
     assert_eq!(a.dims(), b.dims());
     let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
     let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-    let num: f64 = a.iter().zip(&b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
+    let num: f64 = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum::<f64>().sqrt();
     num / den
 }
@@ -32,7 +39,12 @@ fn check_trace(enc: &Encoder, exp: &HashMap<String, Tensor>, tol: f64) {
         let e = rel_err(b, &exp[&format!("blocks.{i}")]);
         assert!(e <= tol, "block {i}: relative error {e}");
     }
-    for (name, got) in [("he", &t.he), ("vpr", &t.vpr), ("height", &t.height), ("place", &t.place)] {
+    for (name, got) in [
+        ("he", &t.he),
+        ("vpr", &t.vpr),
+        ("height", &t.height),
+        ("place", &t.place),
+    ] {
         let e = rel_err(got, &exp[name]);
         assert!(e <= tol, "{name}: relative error {e}");
     }
@@ -72,7 +84,9 @@ fn descriptors_with(replace: HashMap<String, Tensor>, cfg: Config) -> (Tensor, T
     let path = Path::new("test");
     w.tensors = weights::check(path, &w.config, w.tensors).unwrap();
     let enc = Encoder::from_weights(w, Device::Cpu).unwrap();
-    enc.model().forward(&expected("tiny_expected.safetensors")["input"]).unwrap()
+    enc.model()
+        .forward(&expected("tiny_expected.safetensors")["input"])
+        .unwrap()
 }
 
 fn assert_same_descriptors(got: (Tensor, Tensor), what: &str) {
@@ -85,8 +99,16 @@ fn assert_same_descriptors(got: (Tensor, Tensor), what: &str) {
 fn meta_pth_importer() {
     let t = import_meta_pth(&fixture("tiny_meta.pth")).unwrap();
     assert!(t.contains_key("backbone.blocks.1.attn.qkv.weight"));
-    let cfg = weights::infer_config(&fixture("tiny_meta.pth"), &t);
-    assert!(cfg.is_err(), "48 wide matches no preset");
+    let err = weights::infer_config(&fixture("tiny_meta.pth"), &t, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("backbone width 48 matches no preset"), "{err}");
+    let cfg = weights::infer_config(&fixture("tiny_meta.pth"), &t, Some(4)).unwrap();
+    assert_eq!(
+        (cfg.hidden, cfg.depth, cfg.heads, cfg.pos_grid, cfg.mlp_ratio),
+        (48, 2, 4, 5, 4)
+    );
     assert_same_descriptors(descriptors_with(t, Config::tiny()), "pth");
 }
 
@@ -107,7 +129,10 @@ fn onnx_importer() {
 #[test]
 fn lightning_ckpt_importer() {
     let mut t = import_ckpt(&fixture("tiny_he.ckpt"), "he").unwrap();
-    assert!(t.contains_key("branches.he.aggregator.fc.weight"), "the older `classfier.` prefix maps to the head");
+    assert!(
+        t.contains_key("branches.he.aggregator.fc.weight"),
+        "the older `classfier.` prefix maps to the head"
+    );
     assert!(!t.keys().any(|k| k.contains("mona_adapter_attn") || k.contains("ls_a")));
     t.extend(import_ckpt(&fixture("tiny_vpr.ckpt"), "vpr").unwrap());
     // Replace every branch and head tensor of the native file with the imported ones.
@@ -126,7 +151,8 @@ fn native_file_round_trips_byte_for_byte() {
     let sha_b = weights::save(&b, &w).unwrap();
     assert_eq!(sha_a, sha_b);
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
-    let side: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(weights::sidecar_path(&a)).unwrap()).unwrap();
+    let side: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(weights::sidecar_path(&a)).unwrap()).unwrap();
     assert_eq!(side["sha256"], sha_a);
     assert_eq!(side["architecture"], "tiny");
     let back = Encoder::load(&a).unwrap();
@@ -147,7 +173,10 @@ fn position_embedding_interpolation_matches_pytorch() {
 #[test]
 fn preprocessing_agrees_with_torchvision() {
     let img = preprocess::open(&fixture("preprocess_input.png")).unwrap();
-    let t = preprocess::batch(&[img], 224, &Device::Cpu).unwrap().squeeze(0).unwrap();
+    let t = preprocess::batch(&[img], 224, &Device::Cpu)
+        .unwrap()
+        .squeeze(0)
+        .unwrap();
     let exp = &expected("preprocess_expected.safetensors")["out"];
     let a: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
     let b: Vec<f32> = exp.flatten_all().unwrap().to_vec1().unwrap();
@@ -169,24 +198,51 @@ fn malformed_weights_are_clear_errors() {
     let w = native();
     let mut missing = w.tensors.clone();
     missing.remove("branches.vpr.aggregator.dust_bin");
-    let msg = weights::check(Path::new("m.safetensors"), &w.config, missing).err().unwrap().to_string();
-    assert_eq!(msg, "m.safetensors: missing tensor branches.vpr.aggregator.dust_bin (expected shape [])");
+    let msg = weights::check(Path::new("m.safetensors"), &w.config, missing)
+        .err()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        msg,
+        "m.safetensors: missing tensor branches.vpr.aggregator.dust_bin (expected shape [])"
+    );
 
     let mut shaped = w.tensors.clone();
-    shaped.insert("backbone.blocks.0.attn.qkv.weight".into(), Tensor::zeros((10, 48), candle_core::DType::F32, &Device::Cpu).unwrap());
-    let msg = weights::check(Path::new("s.safetensors"), &w.config, shaped).err().unwrap().to_string();
-    assert_eq!(msg, "s.safetensors: tensor backbone.blocks.0.attn.qkv.weight has shape [10, 48] where [144, 48] is expected");
+    shaped.insert(
+        "backbone.blocks.0.attn.qkv.weight".into(),
+        Tensor::zeros((10, 48), candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let msg = weights::check(Path::new("s.safetensors"), &w.config, shaped)
+        .err()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        msg,
+        "s.safetensors: tensor backbone.blocks.0.attn.qkv.weight has shape [10, 48] where [144, 48] is expected"
+    );
 
     let mut typed = w.tensors.clone();
-    typed.insert("backbone.norm.bias".into(), Tensor::zeros(48, candle_core::DType::I64, &Device::Cpu).unwrap());
-    let msg = weights::check(Path::new("d.safetensors"), &w.config, typed).err().unwrap().to_string();
-    assert!(msg.contains("d.safetensors: tensor backbone.norm.bias has dtype I64"), "{msg}");
+    typed.insert(
+        "backbone.norm.bias".into(),
+        Tensor::zeros(48, candle_core::DType::I64, &Device::Cpu).unwrap(),
+    );
+    let msg = weights::check(Path::new("d.safetensors"), &w.config, typed)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        msg.contains("d.safetensors: tensor backbone.norm.bias has dtype I64"),
+        "{msg}"
+    );
 
     let garbage = tmp.path().join("garbage.pth");
     std::fs::write(&garbage, b"not a zip").unwrap();
     let msg = import_meta_pth(&garbage).err().unwrap().to_string();
     assert!(msg.contains("garbage.pth: not a readable PyTorch checkpoint"), "{msg}");
-    let msg = onnx::import_onnx(&fixture("tiny.safetensors")).err().unwrap().to_string();
+    let msg = onnx::import_onnx(&fixture("tiny.safetensors"))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(msg.contains("tiny.safetensors"), "{msg}");
     let msg = import_ckpt(&fixture("tiny_meta.pth"), "he").err().unwrap().to_string();
     assert!(msg.contains("tiny_meta.pth"), "{msg}");

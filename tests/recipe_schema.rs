@@ -15,7 +15,11 @@ fn base() -> toml::Table {
 }
 
 /// Keys that exclude each other: setting one removes the other from the base recipe.
-const EXCLUSIVE: [(&str, &str); 3] = [("focal_px", "hfov_deg"), ("stride_m", "stride_fraction"), ("bbox", "polygon")];
+const EXCLUSIVE: [(&str, &str); 3] = [
+    ("focal_px", "hfov_deg"),
+    ("stride_m", "stride_fraction"),
+    ("bbox", "polygon"),
+];
 
 fn parse(t: &toml::Table) -> Result<Recipe, String> {
     Recipe::parse(Path::new("recipes/x.toml"), &toml::to_string(t).unwrap()).map_err(|e| e.to_string())
@@ -33,11 +37,15 @@ fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
 fn every_schema_key_is_accepted_with_its_example() {
     let schema = schema();
     for (name, sec) in schema["properties"].as_object().unwrap() {
-        let props = sec.get("properties").or_else(|| sec["items"].get("properties")).unwrap();
+        let props = sec
+            .get("properties")
+            .or_else(|| sec["items"].get("properties"))
+            .unwrap();
         for (key, spec) in props.as_object().unwrap() {
-            let example = spec.get("examples").map(|e| e[0].clone()).or_else(|| {
-                (key == "method").then(|| Value::String("none".into()))
-            });
+            let example = spec
+                .get("examples")
+                .map(|e| e[0].clone())
+                .or_else(|| (key == "method").then(|| Value::String("none".into())));
             let Some(example) = example else {
                 assert!(name == "imagery", "{name}.{key} needs an example in the schema");
                 continue;
@@ -64,8 +72,22 @@ fn every_schema_key_is_accepted_with_its_example() {
 #[test]
 fn required_keys_agree() {
     let schema = schema();
-    let top: Vec<&str> = schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
-    for name in ["area", "imagery", "camera", "levels", "tiles", "height_database", "encoder", "output"] {
+    let top: Vec<&str> = schema["required"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    for name in [
+        "area",
+        "imagery",
+        "camera",
+        "levels",
+        "tiles",
+        "height_database",
+        "encoder",
+        "output",
+    ] {
         let mut t = base();
         t.remove(name);
         assert_eq!(parse(&t).is_err(), top.contains(&name), "section {name}");
@@ -88,13 +110,23 @@ fn parser_keys_are_all_in_the_schema() {
     let schema = schema();
     let recipe = parse(&base()).unwrap();
     let json = serde_json::to_value(&recipe).unwrap();
-    for name in ["area", "camera", "levels", "tiles", "height_database", "encoder", "output"] {
+    for name in [
+        "area",
+        "camera",
+        "levels",
+        "tiles",
+        "height_database",
+        "encoder",
+        "output",
+    ] {
         let props = schema["properties"][name]["properties"].as_object().unwrap();
         for key in json[name].as_object().unwrap().keys() {
             assert!(props.contains_key(key), "{name}.{key} is missing from the schema");
         }
     }
-    let props = schema["properties"]["imagery"]["items"]["properties"].as_object().unwrap();
+    let props = schema["properties"]["imagery"]["items"]["properties"]
+        .as_object()
+        .unwrap();
     for key in json["imagery"][0].as_object().unwrap().keys() {
         assert!(props.contains_key(key), "imagery.{key} is missing from the schema");
     }

@@ -63,7 +63,10 @@ pub fn run(a: EncodeArgs) -> CliResult {
                 })
             })
             .collect();
-        println!("{}", serde_json::to_string(&serde_json::json!({"encoder": enc.identity, "descriptors": rows}))?);
+        println!(
+            "{}",
+            serde_json::to_string(&serde_json::json!({"encoder": enc.identity, "descriptors": rows}))?
+        );
         return Ok(ExitCode::SUCCESS);
     }
     let out = a.out.expect("checked above");
@@ -74,11 +77,21 @@ pub fn run(a: EncodeArgs) -> CliResult {
         Field::new("height", height.data_type().clone(), false),
         Field::new("place", place.data_type().clone(), false),
     ]));
-    let batch = RecordBatch::try_new(schema.clone(), vec![Arc::new(StringArray::from(names)), Arc::new(height), Arc::new(place)])?;
-    let meta = vec![KeyValue::new("hevpr.encoder".to_string(), serde_json::to_string(&enc.identity)?)];
+    let batch = RecordBatch::try_new(
+        schema.clone(),
+        vec![Arc::new(StringArray::from(names)), Arc::new(height), Arc::new(place)],
+    )?;
+    let meta = vec![KeyValue::new(
+        "hevpr.encoder".to_string(),
+        serde_json::to_string(&enc.identity)?,
+    )];
     let props = WriterProperties::builder().set_key_value_metadata(Some(meta)).build();
     let tmp = out.with_extension("parquet.partial");
-    let mut w = ArrowWriter::try_new(std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?, schema, Some(props))?;
+    let mut w = ArrowWriter::try_new(
+        std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?,
+        schema,
+        Some(props),
+    )?;
     w.write(&batch)?;
     w.close()?;
     std::fs::rename(&tmp, &out).map_err(|e| format!("{}: {e}", out.display()))?;

@@ -52,6 +52,9 @@ pub struct ImportArgs {
     /// Input side in pixels the model runs at.
     #[arg(long, default_value_t = 224)]
     pub image_size: usize,
+    /// Attention heads, for a backbone width that matches no preset.
+    #[arg(long)]
+    pub heads: Option<usize>,
     /// Centre mask in the height branch (default: on when --he-ckpt is given, as the authors trained; else off).
     #[arg(long, value_enum)]
     pub he_centre_mask: Option<Switch>,
@@ -72,18 +75,28 @@ pub struct InspectArgs {
     /// Format (default: from the file).
     #[arg(long, value_enum)]
     pub format: Option<Format>,
+    /// Attention heads, for a backbone width that matches no preset.
+    #[arg(long)]
+    pub heads: Option<usize>,
     /// Print as JSON.
     #[arg(long)]
     pub json: bool,
 }
 
 fn file_label(path: &Path) -> Result<String, weights::WeightsError> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     Ok(format!("{name} (sha256 {})", weights::sha256_file(path)?))
 }
 
 /// Tensors of any supported file, in the project's names.
-fn read_any(path: &Path, format: Format, branch: &str) -> Result<HashMap<String, candle_core::Tensor>, Box<dyn std::error::Error>> {
+fn read_any(
+    path: &Path,
+    format: Format,
+    branch: &str,
+) -> Result<HashMap<String, candle_core::Tensor>, Box<dyn std::error::Error>> {
     Ok(match format {
         Format::Native => weights::load(path, &candle_core::Device::Cpu)?.tensors,
         Format::Pth => weights::import_meta_pth(path)?,
@@ -109,7 +122,7 @@ fn import(a: ImportArgs) -> CliResult {
     tensors.retain(|k, _| format == Format::Native || k.starts_with("backbone.") || format == Format::Ckpt);
     let mut cfg = match format {
         Format::Native => weights::read_header(&a.backbone)?.0.config,
-        _ => weights::infer_config(&a.backbone, &tensors)?,
+        _ => weights::infer_config(&a.backbone, &tensors, a.heads)?,
     };
     cfg.image_size = a.image_size;
     let mut source = vec![format!("backbone: {} [{format:?}]", file_label(&a.backbone)?)];
@@ -128,7 +141,10 @@ fn import(a: ImportArgs) -> CliResult {
     cfg.vpr_centre_mask = a.vpr_centre_mask.is_none_or(|s| s == Switch::On);
     let made = weights::init_missing(&cfg, &mut tensors, a.seed)?;
     if made > 0 {
-        source.push(format!("{made} branch and head tensors initialised as the authors do (seed {})", a.seed));
+        source.push(format!(
+            "{made} branch and head tensors initialised as the authors do (seed {})",
+            a.seed
+        ));
     }
     let identity = Identity {
         architecture: cfg.architecture.clone(),
@@ -136,8 +152,19 @@ fn import(a: ImportArgs) -> CliResult {
         seed: (made > 0).then_some(a.seed),
         weights_sha256: String::new(),
     };
-    let sha = weights::save(&a.out, &Weights { config: cfg, identity, tensors })?;
-    println!("wrote {} (sha256 {sha}) and {}", a.out.display(), weights::sidecar_path(&a.out).display());
+    let sha = weights::save(
+        &a.out,
+        &Weights {
+            config: cfg,
+            identity,
+            tensors,
+        },
+    )?;
+    println!(
+        "wrote {} (sha256 {sha}) and {}",
+        a.out.display(),
+        weights::sidecar_path(&a.out).display()
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -149,7 +176,7 @@ fn inspect(a: InspectArgs) -> CliResult {
     let tensors = read_any(&a.file, format, "he")?;
     let cfg: Config = match format {
         Format::Native => weights::read_header(&a.file)?.0.config,
-        _ => weights::infer_config(&a.file, &tensors)?,
+        _ => weights::infer_config(&a.file, &tensors, a.heads)?,
     };
     let expected = weights::expected_tensors(&cfg);
     let mut rows = Vec::new();
@@ -166,18 +193,39 @@ fn inspect(a: InspectArgs) -> CliResult {
         if status != "ok" {
             problems += 1;
         }
-        let dtype = tensors.get(name).map(|t| format!("{:?}", t.dtype())).unwrap_or_default();
+        let dtype = tensors
+            .get(name)
+            .map(|t| format!("{:?}", t.dtype()))
+            .unwrap_or_default();
         rows.push(serde_json::json!({"name": name, "shape": shape, "dtype": dtype, "status": status}));
     }
     if a.json {
-        let out = serde_json::json!({"file": a.file, "format": format, "config": cfg, "tensors": rows, "problems": problems});
+        let out =
+            serde_json::json!({"file": a.file, "format": format, "config": cfg, "tensors": rows, "problems": problems});
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{} [{format:?}] {} (hidden {}, depth {}, heads {})", a.file.display(), cfg.architecture, cfg.hidden, cfg.depth, cfg.heads);
+        println!(
+            "{} [{format:?}] {} (hidden {}, depth {}, heads {})",
+            a.file.display(),
+            cfg.architecture,
+            cfg.hidden,
+            cfg.depth,
+            cfg.heads
+        );
         for r in &rows {
-            println!("{:<64} {:<18} {:<5} {}", r["name"].as_str().unwrap_or(""), r["shape"].to_string(), r["dtype"].as_str().unwrap_or(""), r["status"].as_str().unwrap_or(""));
+            println!(
+                "{:<64} {:<18} {:<5} {}",
+                r["name"].as_str().unwrap_or(""),
+                r["shape"].to_string(),
+                r["dtype"].as_str().unwrap_or(""),
+                r["status"].as_str().unwrap_or("")
+            );
         }
         println!("{} tensors checked, {problems} problem(s)", rows.len());
     }
-    Ok(if problems == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    Ok(if problems == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
 }

@@ -71,7 +71,12 @@ impl Config {
             he_centre_mask: false,
             vpr_centre_mask: true,
             height_dim: 128,
-            salad: SaladConfig { clusters: 64, cluster_dim: 128, token_dim: 256, hidden: 512 },
+            salad: SaladConfig {
+                clusters: 64,
+                cluster_dim: 128,
+                token_dim: 256,
+                hidden: 512,
+            },
         }
     }
 
@@ -102,7 +107,12 @@ impl Config {
             he_centre_mask: false,
             vpr_centre_mask: true,
             height_dim: 16,
-            salad: SaladConfig { clusters: 4, cluster_dim: 8, token_dim: 16, hidden: 32 },
+            salad: SaladConfig {
+                clusters: 4,
+                cluster_dim: 8,
+                token_dim: 16,
+                hidden: 32,
+            },
         }
     }
 
@@ -182,7 +192,12 @@ impl Encoder {
     pub fn from_weights(w: weights::Weights, device: Device) -> Result<Encoder, EncoderError> {
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &device);
         let model = HeVpr::new(&w.config, vb)?;
-        Ok(Encoder { config: w.config, identity: w.identity, model, device })
+        Ok(Encoder {
+            config: w.config,
+            identity: w.identity,
+            model,
+            device,
+        })
     }
 
     /// The network itself, for parity checks.

@@ -10,7 +10,15 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{layer_norm, linear, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, Linear, VarBuilder};
 
 fn ln(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    layer_norm(dim, LayerNormConfig { eps, remove_mean: true, affine: true }, vb)
+    layer_norm(
+        dim,
+        LayerNormConfig {
+            eps,
+            remove_mean: true,
+            affine: true,
+        },
+        vb,
+    )
 }
 
 /// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
@@ -49,7 +57,9 @@ impl Attention {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.heads;
-        let qkv = linear3(&self.qkv, x)?.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let qkv = linear3(&self.qkv, x)?
+            .reshape((b, n, 3, self.heads, hd))?
+            .permute((2, 0, 3, 1, 4))?;
         let q = (qkv.get(0)?.contiguous()? * self.scale)?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
@@ -105,7 +115,10 @@ struct Backbone {
 impl Backbone {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let d = cfg.hidden;
-        let conv = Conv2dConfig { stride: cfg.patch, ..Default::default() };
+        let conv = Conv2dConfig {
+            stride: cfg.patch,
+            ..Default::default()
+        };
         let w = vb.get((d, 3, cfg.patch, cfg.patch), "patch_embed.proj.weight")?;
         let b = vb.get(d, "patch_embed.proj.bias")?;
         let m = cfg.pos_grid;
@@ -124,7 +137,9 @@ impl Backbone {
             patch: Conv2d::new(w, Some(b), conv),
             cls_token: vb.get((1, 1, d), "cls_token")?,
             pos_embed,
-            blocks: (0..cfg.depth).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?,
+            blocks: (0..cfg.depth)
+                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
+                .collect::<Result<_>>()?,
             norm: ln(d, cfg.ln_eps, vb.pp("norm"))?,
         })
     }
@@ -160,7 +175,12 @@ struct Mona {
 impl Mona {
     fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder) -> Result<Self> {
         let (d, a) = (cfg.hidden, cfg.adapter_dim);
-        let conv_cfg = Conv2dConfig { padding: cfg.adapter_dilation, dilation: cfg.adapter_dilation, groups: a, ..Default::default() };
+        let conv_cfg = Conv2dConfig {
+            padding: cfg.adapter_dilation,
+            dilation: cfg.adapter_dilation,
+            groups: a,
+            ..Default::default()
+        };
         let cv = vb.pp("adapter_conv.conv");
         Ok(Mona {
             norm: ln(d, 1e-5, vb.pp("norm"))?,
@@ -253,14 +273,21 @@ struct Gem {
 impl Gem {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let p = vb.get(1, "p")?.to_vec1::<f32>()?[0] as f64;
-        Ok(Gem { p, fc: linear(cfg.hidden, cfg.height_dim, vb.pp("fc"))? })
+        Ok(Gem {
+            p,
+            fc: linear(cfg.hidden, cfg.height_dim, vb.pp("fc"))?,
+        })
     }
 
     fn forward(&self, out: &Tensor) -> Result<Tensor> {
         let n = out.dim(1)?;
         let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
         let patches = out.narrow(1, 1, n - 1)?;
-        let pooled = patches.clamp(1e-6, f64::INFINITY)?.powf(self.p)?.mean(1)?.powf(1.0 / self.p)?;
+        let pooled = patches
+            .clamp(1e-6, f64::INFINITY)?
+            .powf(self.p)?
+            .mean(1)?
+            .powf(1.0 / self.p)?;
         l2_normalize(&self.fc.forward(&(pooled + cls)?)?, 1)
     }
 }
@@ -325,7 +352,10 @@ fn sinkhorn(scores: &Tensor, m: usize, n: usize) -> Result<Tensor> {
         u = (&log_a - logsumexp(&scores.broadcast_add(&v.unsqueeze(1)?)?, 2)?)?;
         v = (&log_b - logsumexp(&scores.broadcast_add(&u.unsqueeze(2)?)?, 1)?)?;
     }
-    let log_p = (scores.broadcast_add(&u.unsqueeze(2)?)?.broadcast_add(&v.unsqueeze(1)?)? - norm)?;
+    let log_p = (scores
+        .broadcast_add(&u.unsqueeze(2)?)?
+        .broadcast_add(&v.unsqueeze(1)?)?
+        - norm)?;
     log_p.exp()
 }
 
@@ -378,7 +408,13 @@ impl HeVpr {
         let vpr = self.vpr.forward(&blocks, &self.backbone.norm)?;
         let height = self.gem.forward(&he)?;
         let place = self.salad.forward(&vpr)?;
-        Ok(Trace { blocks, he, vpr, height, place })
+        Ok(Trace {
+            blocks,
+            he,
+            vpr,
+            height,
+            place,
+        })
     }
 
     /// Height and place descriptors of `[B, 3, S, S]` normalised images.

@@ -53,25 +53,48 @@ struct TensorProto {
 const FLOAT: i32 = 1;
 
 fn err(path: &Path, message: impl std::fmt::Display) -> WeightsError {
-    WeightsError::File { path: path.to_path_buf(), message: message.to_string() }
+    WeightsError::File {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
 }
 
 fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
     if t.data_type != FLOAT {
-        return Err(WeightsError::Dtype { path: path.into(), name: t.name.clone(), found: format!("ONNX data type {}", t.data_type) });
+        return Err(WeightsError::Dtype {
+            path: path.into(),
+            name: t.name.clone(),
+            found: format!("ONNX data type {}", t.data_type),
+        });
     }
     if t.data_location == 1 {
-        return Err(err(path, format!("initializer {} is stored in an external file, which is not supported", t.name)));
+        return Err(err(
+            path,
+            format!(
+                "initializer {} is stored in an external file, which is not supported",
+                t.name
+            ),
+        ));
     }
     let dims: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
     let n: usize = dims.iter().product();
     let values: Vec<f32> = if !t.raw_data.is_empty() {
-        t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        t.raw_data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
     } else {
         t.float_data.clone()
     };
     if values.len() != n {
-        return Err(err(path, format!("initializer {} holds {} values for shape {dims:?}", t.name, values.len())));
+        return Err(err(
+            path,
+            format!(
+                "initializer {} holds {} values for shape {dims:?}",
+                t.name,
+                values.len()
+            ),
+        ));
     }
     Tensor::from_vec(values, dims, &Device::Cpu).map_err(|e| err(path, e))
 }
@@ -100,7 +123,10 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
             }
             if node.op_type == "MatMul" && module.ends_with("/MatMul") {
                 let module = module.trim_end_matches("/MatMul").replace('/', ".");
-                let w = to_tensor(path, t)?.t().and_then(|w| w.contiguous()).map_err(|e| err(path, e))?;
+                let w = to_tensor(path, t)?
+                    .t()
+                    .and_then(|w| w.contiguous())
+                    .map_err(|e| err(path, e))?;
                 hidden.get_or_insert(w.dims()[1]);
                 named.insert(format!("{module}.weight"), w);
             } else if module.contains("embeddings/") {
@@ -110,7 +136,10 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
                     [1, n, _] if is_square(*n) => grid_pos = Some(to_tensor(path, t)?),
                     [1, d, m, m2] if m == m2 => {
                         let g = to_tensor(path, t)?;
-                        let g = g.reshape((1, *d, m * m2)).and_then(|g| g.transpose(1, 2)).map_err(|e| err(path, e))?;
+                        let g = g
+                            .reshape((1, *d, m * m2))
+                            .and_then(|g| g.transpose(1, 2))
+                            .map_err(|e| err(path, e))?;
                         grid_pos = Some(g);
                     }
                     _ => {}
@@ -121,7 +150,10 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
     let has_table = named.keys().any(|k| k.ends_with("embeddings.position_embeddings"));
     if !has_table {
         let (Some(c), Some(g)) = (cls_pos, grid_pos) else {
-            return Err(err(path, "found no position embeddings (embeddings.position_embeddings, or its class and grid parts)"));
+            return Err(err(
+                path,
+                "found no position embeddings (embeddings.position_embeddings, or its class and grid parts)",
+            ));
         };
         let table = Tensor::cat(&[c, g], 1).map_err(|e| err(path, e))?;
         named.insert("embeddings.position_embeddings".into(), table);

@@ -31,7 +31,10 @@ pub fn square(img: &Rgb32FImage, size: u32) -> Rgb32FImage {
     let (w, h) = img.dimensions();
     let side = w.min(h);
     // torchvision's CenterCrop rounds the offset to the nearest pixel.
-    let (x0, y0) = (((w - side) as f64 / 2.0).round() as u32, ((h - side) as f64 / 2.0).round() as u32);
+    let (x0, y0) = (
+        ((w - side) as f64 / 2.0).round() as u32,
+        ((h - side) as f64 / 2.0).round() as u32,
+    );
     let crop = imageops::crop_imm(img, x0, y0, side, side).to_image();
     if side == size {
         crop

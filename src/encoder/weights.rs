@@ -23,15 +23,27 @@ pub enum WeightsError {
     #[error("{}: {message}", path.display())]
     File { path: PathBuf, message: String },
     #[error("{}: missing tensor {name} (expected shape {expected:?})", path.display())]
-    Missing { path: PathBuf, name: String, expected: Vec<usize> },
+    Missing {
+        path: PathBuf,
+        name: String,
+        expected: Vec<usize>,
+    },
     #[error("{}: tensor {name} has shape {found:?} where {expected:?} is expected", path.display())]
-    Shape { path: PathBuf, name: String, found: Vec<usize>, expected: Vec<usize> },
+    Shape {
+        path: PathBuf,
+        name: String,
+        found: Vec<usize>,
+        expected: Vec<usize>,
+    },
     #[error("{}: tensor {name} has dtype {found}, not a floating-point type", path.display())]
     Dtype { path: PathBuf, name: String, found: String },
 }
 
 fn file_err(path: &Path, message: impl std::fmt::Display) -> WeightsError {
-    WeightsError::File { path: path.to_path_buf(), message: message.to_string() }
+    WeightsError::File {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
 }
 
 /// Where the weights came from, recorded in the file and in every database built with it.
@@ -138,18 +150,33 @@ pub fn expected_tensors(cfg: &Config) -> BTreeMap<String, Vec<usize>> {
 
 /// Checks that `tensors` hold every tensor `cfg` needs, with its shape and a float dtype; converts them
 /// to f32. Extra tensors are dropped.
-pub fn check(path: &Path, cfg: &Config, tensors: HashMap<String, Tensor>) -> Result<HashMap<String, Tensor>, WeightsError> {
+pub fn check(
+    path: &Path,
+    cfg: &Config,
+    tensors: HashMap<String, Tensor>,
+) -> Result<HashMap<String, Tensor>, WeightsError> {
     let mut tensors = tensors;
     let mut out = HashMap::new();
     for (name, shape) in expected_tensors(cfg) {
-        let t = tensors
-            .remove(&name)
-            .ok_or_else(|| WeightsError::Missing { path: path.into(), name: name.clone(), expected: shape.clone() })?;
+        let t = tensors.remove(&name).ok_or_else(|| WeightsError::Missing {
+            path: path.into(),
+            name: name.clone(),
+            expected: shape.clone(),
+        })?;
         if !matches!(t.dtype(), DType::F32 | DType::F16 | DType::BF16 | DType::F64) {
-            return Err(WeightsError::Dtype { path: path.into(), name, found: format!("{:?}", t.dtype()) });
+            return Err(WeightsError::Dtype {
+                path: path.into(),
+                name,
+                found: format!("{:?}", t.dtype()),
+            });
         }
         if t.dims() != shape.as_slice() {
-            return Err(WeightsError::Shape { path: path.into(), name, found: t.dims().to_vec(), expected: shape });
+            return Err(WeightsError::Shape {
+                path: path.into(),
+                name,
+                found: t.dims().to_vec(),
+                expected: shape,
+            });
         }
         let t = t.to_dtype(DType::F32).map_err(|e| file_err(path, e))?;
         out.insert(name, t);
@@ -174,11 +201,19 @@ pub fn read_header(path: &Path) -> Result<(Header, Vec<u8>), WeightsError> {
         .metadata()
         .as_ref()
         .and_then(|m| m.get(HEADER_KEY))
-        .ok_or_else(|| file_err(path, format!("no `{HEADER_KEY}` header: not an hevpr weights file (use `hevpr weights import`)")))?;
+        .ok_or_else(|| {
+            file_err(
+                path,
+                format!("no `{HEADER_KEY}` header: not an hevpr weights file (use `hevpr weights import`)"),
+            )
+        })?;
     let header: Header =
         serde_json::from_str(json).map_err(|e| file_err(path, format!("header `{HEADER_KEY}`: {e}")))?;
     if header.format_version != FORMAT_VERSION {
-        return Err(file_err(path, format!("weights format {} is not {FORMAT_VERSION}", header.format_version)));
+        return Err(file_err(
+            path,
+            format!("weights format {} is not {FORMAT_VERSION}", header.format_version),
+        ));
     }
     Ok((header, bytes))
 }
@@ -190,7 +225,11 @@ pub fn load(path: &Path, device: &Device) -> Result<Weights, WeightsError> {
     let tensors = check(path, &header.config, tensors)?;
     let mut identity = header.identity;
     identity.weights_sha256 = format!("{:x}", Sha256::digest(&bytes));
-    Ok(Weights { config: header.config, identity, tensors })
+    Ok(Weights {
+        config: header.config,
+        identity,
+        tensors,
+    })
 }
 
 /// Writes a project weights file (aside, then renamed) and its JSON sidecar `<path>.json`.
@@ -198,13 +237,23 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
     let tensors = check(path, &w.config, w.tensors.clone())?;
     let mut identity = w.identity.clone();
     identity.weights_sha256 = String::new();
-    let header = Header { format_version: FORMAT_VERSION, config: w.config.clone(), identity };
-    let meta = HashMap::from([(HEADER_KEY.to_string(), serde_json::to_string(&header).expect("header serialises"))]);
+    let header = Header {
+        format_version: FORMAT_VERSION,
+        config: w.config.clone(),
+        identity,
+    };
+    let meta = HashMap::from([(
+        HEADER_KEY.to_string(),
+        serde_json::to_string(&header).expect("header serialises"),
+    )]);
     let data: Vec<(String, Vec<u8>, Vec<usize>)> = expected_tensors(&w.config)
         .into_keys()
         .map(|k| {
             let t = &tensors[&k];
-            let v: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).map_err(|e| file_err(path, e))?;
+            let v: Vec<f32> = t
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .map_err(|e| file_err(path, e))?;
             Ok((k, v.iter().flat_map(|x| x.to_le_bytes()).collect(), t.dims().to_vec()))
         })
         .collect::<Result<_, WeightsError>>()?;
@@ -263,7 +312,11 @@ pub fn init_missing(cfg: &Config, tensors: &mut HashMap<String, Tensor>, seed: u
         }
         let n: usize = shape.iter().product();
         let leaf = name.rsplit('.').next().unwrap_or("");
-        let is_conv = shape.len() == 4 || (leaf == "bias" && expected.get(&name.replace(".bias", ".weight")).is_some_and(|s| s.len() == 4));
+        let is_conv = shape.len() == 4
+            || (leaf == "bias"
+                && expected
+                    .get(&name.replace(".bias", ".weight"))
+                    .is_some_and(|s| s.len() == 4));
         let norm_like = name.contains("norm") || leaf == "gammax";
         let values: Vec<f32> = if leaf == "p" {
             vec![3.0]
@@ -319,7 +372,11 @@ pub enum Format {
 impl Format {
     /// Guesses the format from the file.
     pub fn detect(path: &Path) -> Result<Format, WeightsError> {
-        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
         Ok(match ext.as_str() {
             "pth" | "pt" | "bin" => Format::Pth,
             "ckpt" => Format::Ckpt,
@@ -331,7 +388,12 @@ impl Format {
                     Format::Hf
                 }
             }
-            _ => return Err(file_err(path, "cannot tell the weights format from the extension; pass --format")),
+            _ => {
+                return Err(file_err(
+                    path,
+                    "cannot tell the weights format from the extension; pass --format",
+                ))
+            }
         })
     }
 }
@@ -361,7 +423,10 @@ fn hf_to_meta(name: &str) -> Option<String> {
     let simple = [
         ("embeddings.cls_token", "cls_token"),
         ("embeddings.position_embeddings", "pos_embed"),
-        ("embeddings.patch_embeddings.projection.weight", "patch_embed.proj.weight"),
+        (
+            "embeddings.patch_embeddings.projection.weight",
+            "patch_embed.proj.weight",
+        ),
         ("embeddings.patch_embeddings.projection.bias", "patch_embed.proj.bias"),
         ("layernorm.weight", "norm.weight"),
         ("layernorm.bias", "norm.bias"),
@@ -401,10 +466,15 @@ pub fn from_hf_names(path: &Path, raw: HashMap<String, Tensor>) -> Result<HashMa
     let mut out = HashMap::new();
     let mut qkv: BTreeMap<String, [Option<Tensor>; 3]> = BTreeMap::new();
     for (k, v) in raw {
-        let start = ["embeddings.", "encoder.", "layernorm."].iter().filter_map(|s| k.find(s)).min();
+        let start = ["embeddings.", "encoder.", "layernorm."]
+            .iter()
+            .filter_map(|s| k.find(s))
+            .min();
         let Some(start) = start else { continue };
         let Some(m) = hf_to_meta(&k[start..]) else { continue };
-        let slot = ["attn.query.", "attn.key.", "attn.value."].iter().position(|s| m.contains(s));
+        let slot = ["attn.query.", "attn.key.", "attn.value."]
+            .iter()
+            .position(|s| m.contains(s));
         match slot {
             Some(j) => {
                 let key = m.replace(["attn.query.", "attn.key.", "attn.value."][j], "attn.qkv.");
@@ -423,7 +493,10 @@ pub fn from_hf_names(path: &Path, raw: HashMap<String, Tensor>) -> Result<HashMa
         out.insert(format!("backbone.{k}"), t);
     }
     if out.is_empty() {
-        return Err(file_err(path, "holds no Hugging Face Dinov2 tensors (embeddings.*, encoder.layer.*)"));
+        return Err(file_err(
+            path,
+            "holds no Hugging Face Dinov2 tensors (embeddings.*, encoder.layer.*)",
+        ));
     }
     Ok(out)
 }
@@ -454,21 +527,55 @@ pub fn import_ckpt(path: &Path, branch: &str) -> Result<HashMap<String, Tensor>,
         }
     }
     if !out.keys().any(|k| k.starts_with("branches.")) {
-        return Err(file_err(path, "state_dict holds no adapter (backbone.blocks.N.mona_adapter_ffn.*) or head (aggregator.*) tensors"));
+        return Err(file_err(
+            path,
+            "state_dict holds no adapter (backbone.blocks.N.mona_adapter_ffn.*) or head (aggregator.*) tensors",
+        ));
     }
     Ok(out)
 }
 
 /// The configuration a set of backbone tensors fits: the preset of its width, with its depth and
 /// position grid read from the shapes.
-pub fn infer_config(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<Config, WeightsError> {
+///
+/// A width that matches no preset needs `heads`; its branches and heads then take the presets' sizes.
+pub fn infer_config(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    heads: Option<usize>,
+) -> Result<Config, WeightsError> {
     let cls = tensors
         .get("backbone.cls_token")
         .ok_or_else(|| file_err(path, "missing tensor backbone.cls_token: cannot tell the backbone size"))?;
     let hidden = *cls.dims().last().unwrap_or(&0);
-    let mut cfg = Config::preset_for_hidden(hidden)
-        .ok_or_else(|| file_err(path, format!("backbone width {hidden} matches no preset (384 = ViT-S/14, 768 = ViT-B/14)")))?;
-    cfg.depth = (0..).take_while(|i| tensors.contains_key(&format!("backbone.blocks.{i}.norm1.weight"))).count();
+    let mut cfg = match (Config::preset_for_hidden(hidden), heads) {
+        (Some(mut preset), heads) => {
+            preset.heads = heads.unwrap_or(preset.heads);
+            preset
+        }
+        (None, Some(heads)) if heads > 0 && hidden % heads == 0 => {
+            let mut c = Config::vitb14();
+            c.architecture = "custom".into();
+            c.hidden = hidden;
+            c.heads = heads;
+            c
+        }
+        (None, _) => {
+            return Err(file_err(
+                path,
+                format!("backbone width {hidden} matches no preset (384 = ViT-S/14, 768 = ViT-B/14); give the number of attention heads"),
+            ))
+        }
+    };
+    if let Some(w) = tensors.get("backbone.patch_embed.proj.weight") {
+        cfg.patch = w.dims().get(2).copied().unwrap_or(cfg.patch);
+    }
+    if let Some(w) = tensors.get("backbone.blocks.0.mlp.fc1.weight") {
+        cfg.mlp_ratio = w.dims()[0] / hidden.max(1);
+    }
+    cfg.depth = (0..)
+        .take_while(|i| tensors.contains_key(&format!("backbone.blocks.{i}.norm1.weight")))
+        .count();
     if let Some(pe) = tensors.get("backbone.pos_embed") {
         let n = pe.dims().get(1).copied().unwrap_or(1) - 1;
         cfg.pos_grid = (n as f64).sqrt().round() as usize;
@@ -493,9 +600,15 @@ mod tests {
         let w = v(&a, k);
         let std = (w.iter().map(|x| x * x).sum::<f32>() / w.len() as f32).sqrt();
         assert!((0.012..0.028).contains(&std), "{std}");
-        assert!(v(&a, "branches.he.blocks.0.mona_adapter_ffn.gamma").iter().all(|&x| x == 1e-6));
-        assert!(v(&a, "branches.he.blocks.0.mona_adapter_ffn.gammax").iter().all(|&x| x == 1.0));
-        assert!(v(&a, "branches.he.blocks.0.mona_adapter_ffn.project1.bias").iter().all(|&x| x == 0.0));
+        assert!(v(&a, "branches.he.blocks.0.mona_adapter_ffn.gamma")
+            .iter()
+            .all(|&x| x == 1e-6));
+        assert!(v(&a, "branches.he.blocks.0.mona_adapter_ffn.gammax")
+            .iter()
+            .all(|&x| x == 1.0));
+        assert!(v(&a, "branches.he.blocks.0.mona_adapter_ffn.project1.bias")
+            .iter()
+            .all(|&x| x == 0.0));
         assert_eq!(v(&a, "branches.he.aggregator.p"), vec![3.0]);
         let conv = v(&a, "branches.he.blocks.0.mona_adapter_ffn.adapter_conv.conv.weight");
         assert!(conv.iter().all(|x| x.abs() <= 1.0 / 3.0) && conv.iter().any(|x| x.abs() > 0.1));
@@ -506,8 +619,14 @@ mod tests {
 
     #[test]
     fn hf_names_map_to_meta() {
-        assert_eq!(hf_to_meta("encoder.layer.3.layer_scale2.lambda1").unwrap(), "blocks.3.ls2.gamma");
-        assert_eq!(hf_to_meta("encoder.layer.0.attention.output.dense.bias").unwrap(), "blocks.0.attn.proj.bias");
+        assert_eq!(
+            hf_to_meta("encoder.layer.3.layer_scale2.lambda1").unwrap(),
+            "blocks.3.ls2.gamma"
+        );
+        assert_eq!(
+            hf_to_meta("encoder.layer.0.attention.output.dense.bias").unwrap(),
+            "blocks.0.attn.proj.bias"
+        );
         assert_eq!(hf_to_meta("embeddings.position_embeddings").unwrap(), "pos_embed");
         assert!(hf_to_meta("embeddings.mask_token").is_none());
     }
