@@ -165,7 +165,10 @@ struct Mona {
     gamma: Tensor,
     gammax: Tensor,
     project1: Linear,
-    conv: Conv2d,
+    /// Depth-wise 3x3 kernel as `[3, 3, A]` (tap-major, channels last) and its bias `[A]`.
+    dw_weight: Tensor,
+    dw_bias: Tensor,
+    dilation: usize,
     projector: Linear,
     project2: Linear,
     centre_mask: bool,
@@ -175,19 +178,15 @@ struct Mona {
 impl Mona {
     fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder) -> Result<Self> {
         let (d, a) = (cfg.hidden, cfg.adapter_dim);
-        let conv_cfg = Conv2dConfig {
-            padding: cfg.adapter_dilation,
-            dilation: cfg.adapter_dilation,
-            groups: a,
-            ..Default::default()
-        };
         let cv = vb.pp("adapter_conv.conv");
         Ok(Mona {
             norm: ln(d, 1e-5, vb.pp("norm"))?,
             gamma: vb.get(d, "gamma")?,
             gammax: vb.get(d, "gammax")?,
             project1: linear(d, a, vb.pp("project1"))?,
-            conv: Conv2d::new(cv.get((a, 1, 3, 3), "weight")?, Some(cv.get(a, "bias")?), conv_cfg),
+            dw_weight: cv.get((a, 1, 3, 3), "weight")?.reshape((a, 9))?.t()?.reshape((3, 3, a))?.contiguous()?,
+            dw_bias: cv.get(a, "bias")?,
+            dilation: cfg.adapter_dilation,
             projector: conv1x1_as_linear(a, a, vb.pp("adapter_conv.projector"))?,
             project2: linear(a, d, vb.pp("project2"))?,
             centre_mask,
@@ -203,13 +202,32 @@ impl Mona {
         let x = (self.norm.forward(&identity)?.broadcast_mul(&self.gamma)? + identity.broadcast_mul(&self.gammax)?)?;
         let p = linear3(&self.project1, &x)?;
         let a = p.dim(2)?;
-        let p = p.reshape((b, g, g, a))?.permute((0, 3, 1, 2))?.contiguous()?;
-        let z = (self.conv.forward(&p)? + &p)?;
-        let zt = z.permute((0, 2, 3, 1))?.reshape((b, g * g, a))?;
-        let zt = (linear3(&self.projector, &zt)? + zt)?;
+        let p = p.reshape((b, g, g, a))?;
+        let z = (self.depthwise(&p)? + &p)?.reshape((b, g * g, a))?;
+        let zt = (linear3(&self.projector, &z)? + z)?;
         let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
         let out = linear3(&self.project2, &zt.gelu_erf()?)?;
         Tensor::cat(&[&c, &(identity + out)?], 1)
+    }
+}
+
+impl Mona {
+    /// The dilated depth-wise 3x3 convolution (zero padding = dilation, so the grid keeps its size) on a
+    /// channels-last `[B, g, g, A]` map, as nine shifted multiply-adds: candle's grouped conv2d runs one
+    /// convolution per channel, which made this tiny layer a third of the branches' time.
+    fn depthwise(&self, p: &Tensor) -> Result<Tensor> {
+        let (_, g, _, _) = p.dims4()?;
+        let d = self.dilation;
+        let padded = p.pad_with_zeros(1, d, d)?.pad_with_zeros(2, d, d)?;
+        let mut acc = p.zeros_like()?.broadcast_add(&self.dw_bias)?;
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let tap = padded.narrow(1, ky * d, g)?.narrow(2, kx * d, g)?;
+                let w = self.dw_weight.get(ky)?.get(kx)?;
+                acc = (acc + tap.broadcast_mul(&w)?)?;
+            }
+        }
+        Ok(acc)
     }
 }
 
@@ -415,6 +433,24 @@ impl HeVpr {
             height,
             place,
         })
+    }
+
+    /// Wall time of each stage of one forward pass (backbone, each branch, each head), for profiles.
+    pub fn profile(&self, images: &Tensor) -> Result<Vec<(&'static str, std::time::Duration)>> {
+        let time = |f: &dyn Fn() -> Result<Tensor>| -> Result<(Tensor, std::time::Duration)> {
+            let t = std::time::Instant::now();
+            let out = f()?;
+            out.device().synchronize()?;
+            Ok((out, t.elapsed()))
+        };
+        let t = std::time::Instant::now();
+        let blocks = self.backbone.blocks(images)?;
+        let backbone = t.elapsed();
+        let (he, t_he) = time(&|| self.he.forward(&blocks, &self.backbone.norm))?;
+        let (vpr, t_vpr) = time(&|| self.vpr.forward(&blocks, &self.backbone.norm))?;
+        let (_, t_gem) = time(&|| self.gem.forward(&he))?;
+        let (_, t_salad) = time(&|| self.salad.forward(&vpr))?;
+        Ok(vec![("backbone", backbone), ("he branch", t_he), ("vpr branch", t_vpr), ("gem head", t_gem), ("salad head", t_salad)])
     }
 
     /// Height and place descriptors of `[B, 3, S, S]` normalised images.
