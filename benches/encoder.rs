@@ -15,8 +15,21 @@ fn model(cfg: &Config) -> Encoder {
         let v = if name.ends_with(".p") { 3.0 } else { 0.01 };
         tensors.insert(name, Tensor::full(v as f32, shape.as_slice(), &Device::Cpu).unwrap());
     }
-    let identity = Identity { architecture: cfg.architecture.clone(), source: "bench".into(), seed: None, weights_sha256: String::new() };
-    Encoder::from_weights(Weights { config: cfg.clone(), identity, tensors }, Device::Cpu).unwrap()
+    let identity = Identity {
+        architecture: cfg.architecture.clone(),
+        source: "bench".into(),
+        seed: None,
+        weights_sha256: String::new(),
+    };
+    Encoder::from_weights(
+        Weights {
+            config: cfg.clone(),
+            identity,
+            tensors,
+        },
+        Device::Cpu,
+    )
+    .unwrap()
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -26,7 +39,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let dev = Device::Cpu;
-    let n = 1024;
+    let n = 2048;
     let a = Tensor::randn(0f32, 1.0, (n, n), &dev).unwrap();
     let b = Tensor::randn(0f32, 1.0, (n, n), &dev).unwrap();
     a.matmul(&b).unwrap();
@@ -42,7 +55,10 @@ fn main() {
     for cfg in [Config::vits14(), Config::vitb14()] {
         let enc = model(&cfg);
         for batch in [1usize, 16] {
-            let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev).unwrap().to_dtype(DType::F32).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap();
             enc.encode_tensor(&x).unwrap();
             let reps = if batch == 1 { 5 } else { 2 };
             let times: Vec<f64> = (0..reps)
@@ -64,7 +80,10 @@ fn main() {
         let x = Tensor::randn(0f32, 1.0, (16, 3, 224, 224), &dev).unwrap();
         let prof = enc.model().profile(&x).unwrap();
         let total: f64 = prof.iter().map(|(_, d)| d.as_secs_f64()).sum();
-        let parts: Vec<String> = prof.iter().map(|(n, d)| format!("{n} {:.0}%", 100.0 * d.as_secs_f64() / total)).collect();
+        let parts: Vec<String> = prof
+            .iter()
+            .map(|(n, d)| format!("{n} {:.0}%", 100.0 * d.as_secs_f64() / total))
+            .collect();
         println!("candle {} batch=16 profile: {}", cfg.architecture, parts.join(", "));
     }
 }

@@ -247,3 +247,46 @@ fn malformed_weights_are_clear_errors() {
     let msg = import_ckpt(&fixture("tiny_meta.pth"), "he").err().unwrap().to_string();
     assert!(msg.contains("tiny_meta.pth"), "{msg}");
 }
+
+#[test]
+fn reads_jpeg_png_and_tiff_in_8_and_16_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = image::open(fixture("preprocess_input.png")).unwrap().to_rgb8();
+    let wide: image::ImageBuffer<image::Rgb<u16>, Vec<u16>> =
+        image::ImageBuffer::from_fn(src.width(), src.height(), |x, y| {
+            image::Rgb(src.get_pixel(x, y).0.map(|v| v as u16 * 257))
+        });
+    let paths = [
+        tmp.path().join("a.tif"),
+        tmp.path().join("b16.tif"),
+        tmp.path().join("c.jpg"),
+        tmp.path().join("d.png"),
+    ];
+    src.save(&paths[0]).unwrap();
+    wide.save(&paths[1]).unwrap();
+    src.save(&paths[2]).unwrap();
+    image::DynamicImage::ImageRgb8(src.clone())
+        .to_luma16()
+        .save(&paths[3])
+        .unwrap();
+    let base = preprocess::open(&fixture("preprocess_input.png")).unwrap();
+    for (p, tol) in [(&paths[0], 1e-6), (&paths[1], 1e-6), (&paths[2], 0.05)] {
+        let img = preprocess::open(p).unwrap();
+        assert_eq!(img.dimensions(), base.dimensions());
+        let diff = img
+            .as_raw()
+            .iter()
+            .zip(base.as_raw())
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / img.as_raw().len() as f32;
+        assert!(diff <= tol, "{}: mean difference {diff}", p.display());
+    }
+    let grey = preprocess::open(&paths[3]).unwrap();
+    assert!(
+        grey.pixels().all(|p| p.0[0] == p.0[1] && p.0[1] == p.0[2]),
+        "16-bit grey becomes grey RGB"
+    );
+    let err = preprocess::open(&fixture("gen_fixtures.py")).err().unwrap();
+    assert!(!err.is_empty());
+}

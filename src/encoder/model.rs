@@ -54,18 +54,21 @@ impl Attention {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, timer: &mut Timer) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.heads;
-        let qkv = linear3(&self.qkv, x)?
-            .reshape((b, n, 3, self.heads, hd))?
-            .permute((2, 0, 3, 1, 4))?;
+        let qkv = linear3(&self.qkv, x)?;
+        timer.lap("linear layers");
+        let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let q = (qkv.get(0)?.contiguous()? * self.scale)?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
         let attn = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
         let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
-        linear3(&self.proj, &out)
+        timer.lap("attention (QK^T, softmax, AV)");
+        let out = linear3(&self.proj, &out)?;
+        timer.lap("linear layers");
+        Ok(out)
     }
 }
 
@@ -94,12 +97,24 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let a = self.attn.forward(&self.norm1.forward(x)?)?.broadcast_mul(&self.ls1)?;
+    fn forward(&self, x: &Tensor, timer: &mut Timer) -> Result<Tensor> {
+        timer.lap("other");
+        let n1 = self.norm1.forward(x)?;
+        timer.lap("layer norms");
+        let a = self.attn.forward(&n1, timer)?.broadcast_mul(&self.ls1)?;
         let x = (x + a)?;
-        let h = linear3(&self.fc1, &self.norm2.forward(&x)?)?.gelu_erf()?;
-        let m = linear3(&self.fc2, &h)?.broadcast_mul(&self.ls2)?;
-        x + m
+        timer.lap("other");
+        let n2 = self.norm2.forward(&x)?;
+        timer.lap("layer norms");
+        let h = linear3(&self.fc1, &n2)?;
+        timer.lap("linear layers");
+        let h = h.gelu_erf()?;
+        timer.lap("gelu");
+        let m = linear3(&self.fc2, &h)?;
+        timer.lap("linear layers");
+        let out = (x + m.broadcast_mul(&self.ls2)?)?;
+        timer.lap("other");
+        Ok(out)
     }
 }
 
@@ -145,14 +160,15 @@ impl Backbone {
     }
 
     /// Every block's output, x_1 ..= x_depth.
-    fn blocks(&self, images: &Tensor) -> Result<Vec<Tensor>> {
+    fn blocks(&self, images: &Tensor, timer: &mut Timer) -> Result<Vec<Tensor>> {
         let b = images.dim(0)?;
         let x = self.patch.forward(images)?.flatten_from(2)?.transpose(1, 2)?;
         let cls = self.cls_token.broadcast_as((b, 1, self.cls_token.dim(2)?))?;
         let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_embed)?;
         let mut outs = Vec::with_capacity(self.blocks.len());
+        timer.lap("patch embedding");
         for blk in &self.blocks {
-            x = blk.forward(&x)?;
+            x = blk.forward(&x, timer)?;
             outs.push(x.clone());
         }
         Ok(outs)
@@ -184,7 +200,12 @@ impl Mona {
             gamma: vb.get(d, "gamma")?,
             gammax: vb.get(d, "gammax")?,
             project1: linear(d, a, vb.pp("project1"))?,
-            dw_weight: cv.get((a, 1, 3, 3), "weight")?.reshape((a, 9))?.t()?.reshape((3, 3, a))?.contiguous()?,
+            dw_weight: cv
+                .get((a, 1, 3, 3), "weight")?
+                .reshape((a, 9))?
+                .t()?
+                .reshape((3, 3, a))?
+                .contiguous()?,
             dw_bias: cv.get(a, "bias")?,
             dilation: cfg.adapter_dilation,
             projector: conv1x1_as_linear(a, a, vb.pp("adapter_conv.projector"))?,
@@ -383,6 +404,39 @@ fn logsumexp(x: &Tensor, dim: usize) -> Result<Tensor> {
     (s + max)?.squeeze(dim)
 }
 
+/// Accumulates wall time per named part of a forward pass when on; free when off.
+struct Timer {
+    last: Option<std::time::Instant>,
+    spans: Vec<(&'static str, std::time::Duration)>,
+}
+
+impl Timer {
+    fn on() -> Self {
+        Timer {
+            last: Some(std::time::Instant::now()),
+            spans: Vec::new(),
+        }
+    }
+
+    fn off() -> Self {
+        Timer {
+            last: None,
+            spans: Vec::new(),
+        }
+    }
+
+    /// Adds the time since the previous lap to `part`.
+    fn lap(&mut self, part: &'static str) {
+        let Some(last) = self.last else { return };
+        let now = std::time::Instant::now();
+        match self.spans.iter_mut().find(|(p, _)| *p == part) {
+            Some((_, d)) => *d += now - last,
+            None => self.spans.push((part, now - last)),
+        }
+        self.last = Some(now);
+    }
+}
+
 /// Everything one forward computes, for parity checks.
 pub struct Trace {
     /// x_1 ..= x_depth of the backbone.
@@ -421,7 +475,7 @@ impl HeVpr {
 
     /// One backbone pass for `[B, 3, S, S]` normalised images; both branches read its block outputs.
     pub fn trace(&self, images: &Tensor) -> Result<Trace> {
-        let blocks = self.backbone.blocks(images)?;
+        let blocks = self.backbone.blocks(images, &mut Timer::off())?;
         let he = self.he.forward(&blocks, &self.backbone.norm)?;
         let vpr = self.vpr.forward(&blocks, &self.backbone.norm)?;
         let height = self.gem.forward(&he)?;
@@ -435,22 +489,20 @@ impl HeVpr {
         })
     }
 
-    /// Wall time of each stage of one forward pass (backbone, each branch, each head), for profiles.
+    /// Wall time of each part of one forward pass: the backbone's layer norms, linear layers, attention
+    /// and GELU, then each branch and head. CPU ops run synchronously, so laps time them.
     pub fn profile(&self, images: &Tensor) -> Result<Vec<(&'static str, std::time::Duration)>> {
-        let time = |f: &dyn Fn() -> Result<Tensor>| -> Result<(Tensor, std::time::Duration)> {
-            let t = std::time::Instant::now();
-            let out = f()?;
-            out.device().synchronize()?;
-            Ok((out, t.elapsed()))
-        };
-        let t = std::time::Instant::now();
-        let blocks = self.backbone.blocks(images)?;
-        let backbone = t.elapsed();
-        let (he, t_he) = time(&|| self.he.forward(&blocks, &self.backbone.norm))?;
-        let (vpr, t_vpr) = time(&|| self.vpr.forward(&blocks, &self.backbone.norm))?;
-        let (_, t_gem) = time(&|| self.gem.forward(&he))?;
-        let (_, t_salad) = time(&|| self.salad.forward(&vpr))?;
-        Ok(vec![("backbone", backbone), ("he branch", t_he), ("vpr branch", t_vpr), ("gem head", t_gem), ("salad head", t_salad)])
+        let mut timer = Timer::on();
+        let blocks = self.backbone.blocks(images, &mut timer)?;
+        let he = self.he.forward(&blocks, &self.backbone.norm)?;
+        timer.lap("he branch");
+        let vpr = self.vpr.forward(&blocks, &self.backbone.norm)?;
+        timer.lap("vpr branch");
+        self.gem.forward(&he)?;
+        timer.lap("gem head");
+        self.salad.forward(&vpr)?;
+        timer.lap("salad head");
+        Ok(timer.spans)
     }
 
     /// Height and place descriptors of `[B, 3, S, S]` normalised images.

@@ -82,15 +82,12 @@ mod tests {
     }
 
     #[test]
-    fn linear_ramp_stays_linear_inside() {
-        // Cubic convolution reproduces linear functions away from the clamped border.
-        let m = 37;
-        let table: Vec<f32> = (0..m * m).map(|i| (i % m) as f32).collect();
-        let out = interpolate_dinov2(&table, m, 1, 16);
-        let scale = 16.1 / 37.0;
-        for x in 2..14 {
-            let expected = (x as f64 + 0.5) / scale - 0.5;
-            assert!((out[5 * 16 + x] as f64 - expected).abs() < 1e-4, "x={x}");
-        }
+    fn constant_table_stays_constant_to_the_borders() {
+        // The kernel sums to one and border indices are clamped, so a constant survives everywhere; the
+        // PyTorch fixture test (tests/encoder.rs) checks general values.
+        let table = vec![0.75f32; 37 * 37 * 3];
+        let out = interpolate_dinov2(&table, 37, 3, 16);
+        assert_eq!(out.len(), 16 * 16 * 3);
+        assert!(out.iter().all(|v| (v - 0.75).abs() < 1e-6));
     }
 }
