@@ -1,12 +1,14 @@
 //! hevpr: height-aware map databases for aerial visual place recognition (HE-VPR).
 //!
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
-//! [`imagery`] -> [`tiles`] -> [`encoder`].
+//! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`].
 
 pub mod camera;
+pub mod database;
 pub mod encoder;
 pub mod imagery;
 pub mod levels;
 pub mod recipe;
+pub mod shards;
 pub mod tiles;
 pub mod units;

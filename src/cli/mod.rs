@@ -1,5 +1,6 @@
 //! Command-line parsing and dispatch; each subcommand module only parses, calls the library and prints.
 
+mod build;
 mod encode;
 mod plan;
 mod tiles;
@@ -26,6 +27,8 @@ pub struct Cli {
 pub enum Command {
     Plan(plan::PlanArgs),
     Tiles(tiles::TilesArgs),
+    Build(build::BuildArgs),
+    Info(build::InfoArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
 }
@@ -35,6 +38,8 @@ pub fn run() -> CliResult {
     match Cli::parse().command {
         Command::Plan(a) => plan::run(a),
         Command::Tiles(a) => tiles::run(a),
+        Command::Build(a) => build::run_build(a),
+        Command::Info(a) => build::run_info(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
     }

@@ -1,0 +1,177 @@
+//! `hevpr build` and `hevpr info`.
+
+use super::plan::human_bytes;
+use super::CliResult;
+use clap::Args;
+use hevpr::database::{self, BuildOptions, Manifest};
+use hevpr::encoder::Encoder;
+use hevpr::recipe::Recipe;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Build the whole map database of a recipe: tiles, both descriptors, shards, manifest. Rerun after an
+/// interruption to resume.
+///
+/// Example: hevpr build recipes/sample.toml
+#[derive(Args, Debug)]
+pub struct BuildArgs {
+    /// The recipe (TOML).
+    pub recipe: PathBuf,
+    /// Database directory (default: the recipe's [output] path).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Build over a database of another recipe or encoder.
+    #[arg(long)]
+    pub force: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// No progress bars.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Show a database's snapshot, levels, counts, bytes, encoder and recipe.
+///
+/// Example: hevpr info build/sample-db --verify
+#[derive(Args, Debug)]
+pub struct InfoArgs {
+    /// The database directory.
+    pub db: PathBuf,
+    /// Print as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Check every shard's checksum, row count and schema.
+    #[arg(long)]
+    pub verify: bool,
+}
+
+/// The weights a recipe names: a file, or `default` for models/default.safetensors (or
+/// $HEVPR_DEFAULT_WEIGHTS).
+fn weights_path(recipe: &Recipe) -> Result<PathBuf, Box<dyn std::error::Error>> {
+    if recipe.encoder.weights != "default" {
+        return Ok(PathBuf::from(&recipe.encoder.weights));
+    }
+    let p = std::env::var_os("HEVPR_DEFAULT_WEIGHTS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("models/default.safetensors"));
+    if !p.exists() {
+        return Err(format!(
+            "{}: encoder.weights: the default model {} is absent; make it with scripts/default-model.sh",
+            recipe.path.display(),
+            p.display()
+        )
+        .into());
+    }
+    Ok(p)
+}
+
+pub fn run_build(a: BuildArgs) -> CliResult {
+    let recipe = Recipe::load(&a.recipe)?;
+    let out = match (&a.out, &recipe.output) {
+        (Some(o), _) => o.clone(),
+        (None, Some(o)) => o.path.clone(),
+        (None, None) => {
+            return Err(format!(
+                "{}: output.path: missing; give [output] path or --out",
+                recipe.path.display()
+            )
+            .into())
+        }
+    };
+    let encoder = Encoder::load(&weights_path(&recipe)?)?;
+    let progress = !a.quiet && std::io::stderr().is_terminal();
+    let (manifest, s) = database::build(
+        &recipe,
+        &encoder,
+        &BuildOptions {
+            out: out.clone(),
+            force: a.force,
+            progress,
+        },
+    )?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"db": out, "summary": s, "snapshot": manifest.snapshot}))?
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "built {} (snapshot {}): {} tiles in {} levels ({} dropped), {} height samples, {} shards ({} written, {} reused), {}",
+        out.display(),
+        manifest.snapshot,
+        s.tiles_kept,
+        manifest.levels.len(),
+        s.tiles_dropped,
+        s.height_samples,
+        manifest.shards.len(),
+        s.shards_written,
+        s.shards_reused,
+        human_bytes(s.bytes)
+    );
+    let images = (s.tiles_kept + s.height_samples) as f64;
+    println!(
+        "time {:.1} s ({:.2} images/s): read {:.1} s, encode {:.1} s, write {:.1} s",
+        s.total_s,
+        images / s.total_s.max(1e-9),
+        s.read_s,
+        s.encode_s,
+        s.write_s
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn run_info(a: InfoArgs) -> CliResult {
+    let m = Manifest::load(&a.db)?;
+    if a.verify {
+        m.verify(&a.db)?;
+    }
+    if a.json {
+        let mut v = serde_json::to_value(&m)?;
+        v["total_bytes"] = m.total_bytes().into();
+        v["verified"] = a.verify.into();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!("database {} snapshot {} ({})", a.db.display(), m.snapshot, m.created_by);
+    println!("area     {} in EPSG:{}", m.area, m.epsg);
+    println!(
+        "encoder  {} {}-D place, {}-D height, {:?}, weights sha256 {}",
+        m.encoder.architecture, m.encoder.place_dims, m.encoder.height_dims, m.encoder.dtype, m.encoder.weights_sha256
+    );
+    println!("         {}", m.encoder.source);
+    println!(
+        "{:>5} {:>9} {:>11} {:>6} {:>7} {:>10}",
+        "level", "height_m", "footprint_m", "tiles", "dropped", "bytes"
+    );
+    for l in &m.levels {
+        let bytes: u64 = m
+            .shards
+            .iter()
+            .filter(|s| s.level == Some(l.index))
+            .map(|s| s.bytes)
+            .sum();
+        println!(
+            "{:>5} {:>9.0} {:>11.1} {:>6} {:>7} {:>10}",
+            l.index,
+            l.centre_m,
+            l.footprint_m,
+            l.tiles,
+            l.dropped,
+            human_bytes(bytes)
+        );
+    }
+    let h = m.shards.iter().find(|s| s.kind == database::ShardKind::Height);
+    if let Some(h) = h {
+        println!("height database: {} samples, {}", h.rows, human_bytes(h.bytes));
+    }
+    println!(
+        "{} shards, {}{}",
+        m.shards.len(),
+        human_bytes(m.total_bytes()),
+        if a.verify { ", all verified" } else { "" }
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,246 @@
+//! Reading shards: scalar columns through arrow with a projection, and the descriptor column straight
+//! from its pages. arrow-rs decodes FixedSizeList<Float16> at about 6 s per 100k x 8448 values
+//! (shared/DEPENDENCIES.md); the shards hevpr writes hold that column as uncompressed PLAIN v2 pages,
+//! whose value bytes are the little-endian floats themselves, so they are copied as they are. Files
+//! laid out otherwise (rewritten by another tool) go through arrow's reader instead.
+
+use super::{col, err, ShardError};
+use crate::recipe::DescriptorDtype;
+use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, Float64Array, StringArray, UInt32Array};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
+use parquet::basic::{Encoding, Type as PhysicalType};
+use parquet::column::page::Page;
+use parquet::file::reader::{FileReader, SerializedFileReader};
+use std::path::Path;
+
+/// A shard's descriptors as one contiguous row-major matrix, in their stored type.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DescriptorMatrix {
+    F16 {
+        rows: usize,
+        dims: usize,
+        values: Vec<half::f16>,
+    },
+    F32 {
+        rows: usize,
+        dims: usize,
+        values: Vec<f32>,
+    },
+}
+
+impl DescriptorMatrix {
+    pub fn rows(&self) -> usize {
+        match self {
+            DescriptorMatrix::F16 { rows, .. } | DescriptorMatrix::F32 { rows, .. } => *rows,
+        }
+    }
+
+    pub fn dims(&self) -> usize {
+        match self {
+            DescriptorMatrix::F16 { dims, .. } | DescriptorMatrix::F32 { dims, .. } => *dims,
+        }
+    }
+
+    pub fn dtype(&self) -> DescriptorDtype {
+        match self {
+            DescriptorMatrix::F16 { .. } => DescriptorDtype::F16,
+            DescriptorMatrix::F32 { .. } => DescriptorDtype::F32,
+        }
+    }
+
+    /// Row `i` as f32.
+    pub fn row_f32(&self, i: usize) -> Vec<f32> {
+        match self {
+            DescriptorMatrix::F16 { dims, values, .. } => {
+                values[i * dims..(i + 1) * dims].iter().map(|v| v.to_f32()).collect()
+            }
+            DescriptorMatrix::F32 { dims, values, .. } => values[i * dims..(i + 1) * dims].to_vec(),
+        }
+    }
+}
+
+/// Scalar columns of a place shard row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlaceRow {
+    pub tile_id: String,
+    pub level: u32,
+    pub height_m: f64,
+    pub footprint_m: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lon: f64,
+    pub lat: f64,
+    pub source: String,
+    pub source_date: Option<String>,
+    pub source_fingerprint: String,
+}
+
+fn column<'a, T: 'static>(b: &'a arrow::array::RecordBatch, name: &str, path: &Path) -> Result<&'a T, ShardError> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| err(path, format!("column {name} is missing or has the wrong type")))
+}
+
+/// Reads every column of a place shard but the descriptor.
+pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRow>, ShardError> {
+    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let names = [
+        col::TILE_ID,
+        col::LEVEL,
+        col::HEIGHT_M,
+        col::FOOTPRINT_M,
+        col::X,
+        col::Y,
+        col::LON,
+        col::LAT,
+        col::SOURCE,
+        col::SOURCE_DATE,
+        col::SOURCE_FINGERPRINT,
+    ];
+    let mask = ProjectionMask::columns(builder.parquet_schema(), names);
+    let mut out = Vec::new();
+    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
+        let b = batch.map_err(|e| err(path, e))?;
+        let s = |n| column::<StringArray>(&b, n, path);
+        let f = |n| column::<Float64Array>(&b, n, path);
+        let (ids, src, date, fp) = (
+            s(col::TILE_ID)?,
+            s(col::SOURCE)?,
+            s(col::SOURCE_DATE)?,
+            s(col::SOURCE_FINGERPRINT)?,
+        );
+        let level = column::<UInt32Array>(&b, col::LEVEL, path)?;
+        let (h, fpm, x, y, lon, lat) = (
+            f(col::HEIGHT_M)?,
+            f(col::FOOTPRINT_M)?,
+            f(col::X)?,
+            f(col::Y)?,
+            f(col::LON)?,
+            f(col::LAT)?,
+        );
+        for i in 0..b.num_rows() {
+            out.push(PlaceRow {
+                tile_id: ids.value(i).into(),
+                level: level.value(i),
+                height_m: h.value(i),
+                footprint_m: fpm.value(i),
+                x: x.value(i),
+                y: y.value(i),
+                lon: lon.value(i),
+                lat: lat.value(i),
+                source: src.value(i).into(),
+                source_date: (!date.is_null(i)).then(|| date.value(i).to_string()),
+                source_fingerprint: fp.value(i).into(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Reads the descriptor column of a place or height shard into one matrix.
+pub fn read_descriptors(path: &Path) -> Result<DescriptorMatrix, ShardError> {
+    match read_pages(path)? {
+        Some(m) => Ok(m),
+        None => read_with_arrow(path),
+    }
+}
+
+/// The page-copy path; `None` when the file is not laid out as hevpr writes it.
+fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
+    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
+    let reader = SerializedFileReader::new(file).map_err(|e| err(path, e))?;
+    let meta = reader.metadata();
+    let schema = meta.file_metadata().schema_descr();
+    let Some(ci) = (0..schema.num_columns())
+        .find(|&i| schema.column(i).path().parts().first().map(String::as_str) == Some(col::DESCRIPTOR))
+    else {
+        return Err(err(path, format!("has no {} column", col::DESCRIPTOR)));
+    };
+    let descr = schema.column(ci);
+    let dtype = match (descr.physical_type(), descr.type_length()) {
+        (PhysicalType::FLOAT, _) => DescriptorDtype::F32,
+        (PhysicalType::FIXED_LEN_BYTE_ARRAY, 2) => DescriptorDtype::F16,
+        _ => return Err(err(path, "descriptor values are neither f32 nor f16")),
+    };
+    let rows = meta.file_metadata().num_rows() as usize;
+    let width = dtype.bytes() as usize;
+    let mut bytes: Vec<u8> = Vec::new();
+    for rg in 0..reader.num_row_groups() {
+        let group = reader.get_row_group(rg).map_err(|e| err(path, e))?;
+        let mut pages = group.get_column_page_reader(ci).map_err(|e| err(path, e))?;
+        while let Some(page) = pages.get_next_page().map_err(|e| err(path, e))? {
+            match page {
+                // The page reader has already decompressed a v2 page's values; its levels never are.
+                Page::DataPageV2 {
+                    buf,
+                    encoding: Encoding::PLAIN,
+                    num_nulls: 0,
+                    def_levels_byte_len,
+                    rep_levels_byte_len,
+                    ..
+                } => {
+                    bytes.extend_from_slice(&buf[(def_levels_byte_len + rep_levels_byte_len) as usize..]);
+                }
+                _ => return Ok(None),
+            }
+        }
+    }
+    if rows == 0 || bytes.len() % (rows * width) != 0 {
+        return Ok(None);
+    }
+    let dims = bytes.len() / width / rows;
+    Ok(Some(match dtype {
+        DescriptorDtype::F16 => DescriptorMatrix::F16 {
+            rows,
+            dims,
+            values: bytes
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]))
+                .collect(),
+        },
+        DescriptorDtype::F32 => DescriptorMatrix::F32 {
+            rows,
+            dims,
+            values: bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        },
+    }))
+}
+
+fn read_with_arrow(path: &Path) -> Result<DescriptorMatrix, ShardError> {
+    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let mask = ProjectionMask::columns(builder.parquet_schema(), [col::DESCRIPTOR]);
+    let (mut f16s, mut f32s, mut rows, mut dims) = (Vec::new(), Vec::new(), 0, 0);
+    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
+        let b = batch.map_err(|e| err(path, e))?;
+        let list = column::<FixedSizeListArray>(&b, col::DESCRIPTOR, path)?;
+        dims = list.value_length() as usize;
+        rows += list.len();
+        let values = list.values();
+        if let Some(v) = values.as_any().downcast_ref::<Float16Array>() {
+            f16s.extend_from_slice(v.values());
+        } else if let Some(v) = values.as_any().downcast_ref::<Float32Array>() {
+            f32s.extend_from_slice(v.values());
+        } else {
+            return Err(err(path, "descriptor values are neither f32 nor f16"));
+        }
+    }
+    Ok(if f32s.is_empty() && !f16s.is_empty() {
+        DescriptorMatrix::F16 {
+            rows,
+            dims,
+            values: f16s,
+        }
+    } else {
+        DescriptorMatrix::F32 {
+            rows,
+            dims,
+            values: f32s,
+        }
+    })
+}

@@ -1,0 +1,229 @@
+//! Writing shards: one RecordBatch per file against the schema, written aside and renamed.
+
+use super::{col, err, height_schema, meta, place_schema, square_wkb, ShardError, SHARD_ROWS};
+use crate::recipe::DescriptorDtype;
+use arrow::array::{
+    ArrayRef, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, Float64Array, RecordBatch, StringArray,
+    UInt32Array,
+};
+use arrow::datatypes::{DataType, Field, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterVersion};
+use parquet::schema::types::ColumnPath;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::Path;
+use std::sync::Arc;
+
+/// One tile of a place shard.
+#[derive(Debug, Clone)]
+pub struct PlaceRecord {
+    pub tile_id: String,
+    pub level: u32,
+    pub height_m: f64,
+    pub footprint_m: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lon: f64,
+    pub lat: f64,
+    pub source: String,
+    pub source_date: Option<String>,
+    pub source_fingerprint: String,
+}
+
+/// One sample of a height shard.
+#[derive(Debug, Clone)]
+pub struct HeightRecord {
+    pub sample_id: String,
+    pub level: u32,
+    pub height_m: f64,
+    pub footprint_m: f64,
+    pub x: f64,
+    pub y: f64,
+    pub source: String,
+}
+
+/// A written shard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// File name inside the directory it was written to.
+    pub path: String,
+    pub rows: usize,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+fn descriptor_column(
+    values: &[f32],
+    dims: usize,
+    dtype: DescriptorDtype,
+) -> Result<ArrayRef, arrow::error::ArrowError> {
+    let (item, data): (DataType, ArrayRef) = match dtype {
+        DescriptorDtype::F16 => (
+            DataType::Float16,
+            Arc::new(Float16Array::from_iter_values(
+                values.iter().map(|&v| half::f16::from_f32(v)),
+            )),
+        ),
+        DescriptorDtype::F32 => (DataType::Float32, Arc::new(Float32Array::from(values.to_vec()))),
+    };
+    Ok(Arc::new(FixedSizeListArray::try_new(
+        Arc::new(Field::new("item", item, false)),
+        dims as i32,
+        data,
+        None,
+    )?))
+}
+
+fn properties(kv: Vec<(String, String)>) -> WriterProperties {
+    let descriptor = ColumnPath::new(vec![col::DESCRIPTOR.into(), "list".into(), "item".into()]);
+    // Uncompressed v2 pages without dictionary or statistics on the descriptor column: descriptors
+    // barely compress (shared/DEPENDENCIES.md), and the fast loader copies those pages as they are.
+    WriterProperties::builder()
+        .set_writer_version(WriterVersion::PARQUET_2_0)
+        .set_compression(Compression::UNCOMPRESSED)
+        .set_max_row_group_row_count(Some(SHARD_ROWS))
+        .set_column_dictionary_enabled(descriptor.clone(), false)
+        .set_column_statistics_enabled(descriptor, EnabledStatistics::None)
+        .set_key_value_metadata(Some(kv.into_iter().map(|(k, v)| KeyValue::new(k, v)).collect()))
+        .build()
+}
+
+/// Writes `batch` into `dir` as `<stem>-<sha256 prefix>.parquet` via a temporary file, fsynced and
+/// renamed: the name changes with the content, so a file an existing manifest lists is never replaced.
+fn write_file(
+    dir: &Path,
+    stem: &str,
+    schema: SchemaRef,
+    batch: RecordBatch,
+    kv: Vec<(String, String)>,
+) -> Result<ShardInfo, ShardError> {
+    std::fs::create_dir_all(dir).map_err(|e| err(dir, e))?;
+    let tmp = dir.join(format!(".{stem}.tmp-{}", std::process::id()));
+    let batch_rows = batch.num_rows();
+    let file = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
+    let result = (|| {
+        let mut w = ArrowWriter::try_new(file, schema, Some(properties(kv))).map_err(|e| err(&tmp, e))?;
+        w.write(&batch).map_err(|e| err(&tmp, e))?;
+        let file = w.into_inner().map_err(|e| err(&tmp, e))?;
+        file.sync_all().map_err(|e| err(&tmp, e))
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    let bytes = std::fs::read(&tmp).map_err(|e| err(&tmp, e))?;
+    let sha = format!("{:x}", Sha256::digest(&bytes));
+    let name = format!("{stem}-{}.parquet", &sha[..16]);
+    let path = dir.join(&name);
+    std::fs::rename(&tmp, &path).map_err(|e| err(&path, e))?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(ShardInfo {
+        path: name,
+        rows: batch_rows,
+        bytes: bytes.len() as u64,
+        sha256: sha,
+    })
+}
+
+/// Common metadata of a shard.
+pub fn shard_metadata(kind: &str, encoder_json: &str, epsg: u32, dims: usize) -> Vec<(String, String)> {
+    vec![
+        (meta::KIND.into(), kind.into()),
+        (meta::ENCODER.into(), encoder_json.into()),
+        (meta::EPSG.into(), epsg.to_string()),
+        (meta::DIMS.into(), dims.to_string()),
+    ]
+}
+
+/// Writes a place shard: the records and their L2-normalised descriptors (`rows x dims`, row-major),
+/// with GeoParquet metadata for the footprint polygons (`projjson` is the CRS of x and y).
+#[allow(clippy::too_many_arguments)]
+pub fn write_place_shard(
+    dir: &Path,
+    stem: &str,
+    rows: &[PlaceRecord],
+    descriptors: &[f32],
+    dims: usize,
+    dtype: DescriptorDtype,
+    mut kv: Vec<(String, String)>,
+    projjson: &str,
+) -> Result<ShardInfo, ShardError> {
+    let path = &dir.join(stem);
+    let schema = place_schema(dtype, dims);
+    let geoms: Vec<Vec<u8>> = rows.iter().map(|r| square_wkb(r.x, r.y, r.footprint_m)).collect();
+    let bbox = rows.iter().fold(
+        [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY],
+        |b, r| {
+            let h = r.footprint_m / 2.0;
+            [
+                b[0].min(r.x - h),
+                b[1].min(r.y - h),
+                b[2].max(r.x + h),
+                b[3].max(r.y + h),
+            ]
+        },
+    );
+    let crs: serde_json::Value = serde_json::from_str(projjson).map_err(|e| err(path, format!("PROJJSON: {e}")))?;
+    let geo = serde_json::json!({
+        "version": "1.1.0",
+        "primary_column": col::GEOMETRY,
+        "columns": {col::GEOMETRY: {"encoding": "WKB", "geometry_types": ["Polygon"], "crs": crs, "bbox": bbox}},
+    });
+    kv.push((meta::GEO.into(), geo.to_string()));
+    let batch = RecordBatch::try_new(
+        schema.clone(),
+        vec![
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.tile_id.as_str()))),
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.level))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.height_m))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.footprint_m))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.x))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.y))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lon))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lat))),
+            Arc::new(BinaryArray::from_iter_values(geoms.iter())),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source.as_str()))),
+            Arc::new(StringArray::from_iter(rows.iter().map(|r| r.source_date.as_deref()))),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.source_fingerprint.as_str()),
+            )),
+            descriptor_column(descriptors, dims, dtype).map_err(|e| err(path, e))?,
+        ],
+    )
+    .map_err(|e| err(path, e))?;
+    write_file(dir, stem, schema, batch, kv)
+}
+
+/// Writes a height shard.
+pub fn write_height_shard(
+    dir: &Path,
+    stem: &str,
+    rows: &[HeightRecord],
+    descriptors: &[f32],
+    dims: usize,
+    dtype: DescriptorDtype,
+    kv: Vec<(String, String)>,
+) -> Result<ShardInfo, ShardError> {
+    let path = &dir.join(stem);
+    let schema = height_schema(dtype, dims);
+    let batch = RecordBatch::try_new(
+        schema.clone(),
+        vec![
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.sample_id.as_str()))),
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.level))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.height_m))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.footprint_m))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.x))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.y))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source.as_str()))),
+            descriptor_column(descriptors, dims, dtype).map_err(|e| err(path, e))?,
+        ],
+    )
+    .map_err(|e| err(path, e))?;
+    write_file(dir, stem, schema, batch, kv)
+}

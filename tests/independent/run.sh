@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Builds a small database with a tiny encoder and reads it back with pyarrow (PyPI), independently of
+# hevpr's own reader. Needs a release build and python3 with pip.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+venv=build/venv-independent
+[ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+"$venv/bin/python" -c "import pyarrow, numpy" 2>/dev/null || "$venv/bin/pip" install -q pyarrow numpy
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+bin=target/release/hevpr
+$bin weights import --backbone tests/fixtures/encoder/tiny_meta.pth --heads 4 --image-size 112 --out "$work/tiny.safetensors" > /dev/null
+for dtype in f16 f32; do
+  sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
+      -e "s#dtype = \"f16\"#dtype = \"$dtype\"#" -e "s#stride_fraction = 1.0#stride_fraction = 0.5#" recipes/sample.toml > "$work/r.toml"
+  $bin build "$work/r.toml" --out "$work/db-$dtype" -q > /dev/null
+  $bin info "$work/db-$dtype" --json --verify > "$work/info.json"
+  "$venv/bin/python" tests/independent/check_db.py "$work/db-$dtype" "$work/info.json"
+done
