@@ -313,3 +313,44 @@ fn full_disk_is_a_clear_error() {
     assert!(!mnt.join("db/manifest.json").exists());
     Command::new("umount").arg(&mnt).status().unwrap();
 }
+
+#[test]
+fn sample_builds_with_the_default_model() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors");
+    if !model.exists() {
+        eprintln!("models/default.safetensors is absent: run scripts/default-model.sh; skipping");
+        return;
+    }
+    // recipes/sample.toml on its two highest levels, so the real ViT-S encoder stays quick.
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
+        .unwrap()
+        .replace("../samples/", &format!("{}/", sample("").display()))
+        .replace("min_height_m = 100", "min_height_m = 500")
+        .replace("weights = \"default\"", &format!("weights = \"{}\"", model.display()))
+        .replace("samples_per_level = 20", "samples_per_level = 3");
+    let r = write_recipe(tmp.path(), "sample.toml", &text);
+    let db = tmp.path().join("db");
+    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    let m = Manifest::load(&db).unwrap();
+    m.verify(&db).unwrap();
+    assert_eq!((m.encoder.architecture.as_str(), m.encoder.place_dims, m.levels.len()), ("vits14", 8448, 2));
+    let recipe = Recipe::load(&r).unwrap();
+    let mosaic = Mosaic::open(&recipe).unwrap();
+    let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
+    let enc = Encoder::load(&model).unwrap();
+    let mut reader = mosaic.reader().unwrap();
+    for lp in &plan.levels {
+        let shard = m.shards.iter().find(|s| s.level == Some(lp.level.index)).unwrap();
+        let rows = read_place_rows(&db.join(&shard.path)).unwrap();
+        let ids: Vec<&str> = rows.iter().map(|r| r.tile_id.as_str()).collect();
+        let want: Vec<&str> = lp.tiles.iter().map(|t| t.id.as_str()).collect();
+        assert_eq!(ids, want);
+        let desc = read_descriptors(&db.join(&shard.path)).unwrap();
+        let p = reader.read(&lp.tiles[1].window, 224).unwrap();
+        let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(224, 224, p.rgb).unwrap()).to_rgb32f();
+        let d = enc.encode_images(&[img], 1).unwrap();
+        let worst = desc.row_f32(1).iter().zip(&d.place).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst < 2e-3, "descriptor off by {worst}");
+    }
+}

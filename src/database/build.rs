@@ -137,8 +137,14 @@ fn to_image(p: &TilePixels) -> image::Rgb32FImage {
     image::DynamicImage::ImageRgb8(rgb).to_rgb32f()
 }
 
-/// One valid window: its index in the input, its pixels, its height and place descriptors.
-type Encoded = (usize, TilePixels, Vec<f32>, Vec<f32>);
+/// What is kept of a tile's pixels once encoded: their hash and the sources that gave them.
+struct Provenance {
+    fingerprint: String,
+    sources: Vec<usize>,
+}
+
+/// One valid window: its index in the input, its provenance, its height and place descriptors.
+type Encoded = (usize, Provenance, Vec<f32>, Vec<f32>);
 
 /// Reads `windows` and encodes the valid ones: a reader thread feeds batches through a bounded queue
 /// while this thread encodes. Returns (index into `windows`, pixels, height descriptor, place descriptor).
@@ -187,7 +193,15 @@ fn read_and_encode(
             for (k, (i, p)) in valid.into_iter().enumerate() {
                 let h = d.height[k * d.height_dim..(k + 1) * d.height_dim].to_vec();
                 let pl = d.place[k * d.place_dim..(k + 1) * d.place_dim].to_vec();
-                out.push((i, p, h, pl));
+                out.push((
+                    i,
+                    Provenance {
+                        fingerprint: fingerprint(&p),
+                        sources: p.sources,
+                    },
+                    h,
+                    pl,
+                ));
             }
         }
         Ok::<(), DatabaseError>(())
@@ -199,7 +213,7 @@ fn fingerprint(p: &TilePixels) -> String {
     sha256_hex(&p.rgb)[..32].to_string()
 }
 
-fn names_and_dates(mosaic: &Mosaic, p: &TilePixels) -> (String, Option<String>) {
+fn names_and_dates(mosaic: &Mosaic, p: &Provenance) -> (String, Option<String>) {
     let names = p
         .sources
         .iter()
@@ -373,7 +387,7 @@ pub fn build(
                     lat: lat.0,
                     source,
                     source_date,
-                    source_fingerprint: fingerprint(p),
+                    source_fingerprint: p.fingerprint.clone(),
                 });
                 desc.extend_from_slice(pl);
             }

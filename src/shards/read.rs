@@ -143,7 +143,7 @@ pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRow>, ShardError> {
 pub fn read_descriptors(path: &Path) -> Result<DescriptorMatrix, ShardError> {
     match read_pages(path)? {
         Some(m) => Ok(m),
-        None => read_with_arrow(path),
+        None => read_descriptors_arrow(path),
     }
 }
 
@@ -211,7 +211,8 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
     }))
 }
 
-fn read_with_arrow(path: &Path) -> Result<DescriptorMatrix, ShardError> {
+/// Reads the descriptor column through arrow's list decoding: the general path for any writer's files.
+pub fn read_descriptors_arrow(path: &Path) -> Result<DescriptorMatrix, ShardError> {
     let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
     let mask = ProjectionMask::columns(builder.parquet_schema(), [col::DESCRIPTOR]);
@@ -243,4 +244,51 @@ fn read_with_arrow(path: &Path) -> Result<DescriptorMatrix, ShardError> {
             values: f32s,
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shards::{shard_metadata, write_height_shard, HeightRecord};
+
+    #[test]
+    fn hevpr_files_take_the_page_copy_path_and_agree_with_arrow() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows: Vec<HeightRecord> = (0..300)
+            .map(|i| HeightRecord {
+                sample_id: format!("s{i}"),
+                level: 0,
+                height_m: 1.0,
+                footprint_m: 1.0,
+                x: 0.0,
+                y: 0.0,
+                source: "s".into(),
+            })
+            .collect();
+        let desc: Vec<f32> = (0..300 * 128)
+            .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+            .collect();
+        for dtype in [DescriptorDtype::F16, DescriptorDtype::F32] {
+            let info = write_height_shard(
+                dir.path(),
+                &format!("{dtype:?}"),
+                &rows,
+                &desc,
+                128,
+                dtype,
+                shard_metadata("height", "{}", 1, 128),
+            )
+            .unwrap();
+            let path = dir.path().join(info.path);
+            let fast = read_pages(&path).unwrap().expect("hevpr's own layout is page-copied");
+            assert_eq!(fast, read_descriptors_arrow(&path).unwrap());
+            assert_eq!((fast.rows(), fast.dims(), fast.dtype()), (300, 128, dtype));
+            let tol = if dtype == DescriptorDtype::F16 { 1e-3 } else { 0.0 };
+            assert!(fast
+                .row_f32(17)
+                .iter()
+                .zip(&desc[17 * 128..18 * 128])
+                .all(|(a, b)| (a - b).abs() <= tol));
+        }
+    }
 }

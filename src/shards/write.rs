@@ -86,6 +86,8 @@ fn properties(kv: Vec<(String, String)>) -> WriterProperties {
         .set_compression(Compression::UNCOMPRESSED)
         .set_max_row_group_row_count(Some(SHARD_ROWS))
         .set_column_dictionary_enabled(descriptor.clone(), false)
+        // Version 2 pages would otherwise encode f16 (FIXED_LEN_BYTE_ARRAY) as DELTA_BYTE_ARRAY.
+        .set_column_encoding(descriptor.clone(), parquet::basic::Encoding::PLAIN)
         .set_column_statistics_enabled(descriptor, EnabledStatistics::None)
         .set_key_value_metadata(Some(kv.into_iter().map(|(k, v)| KeyValue::new(k, v)).collect()))
         .build()

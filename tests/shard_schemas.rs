@@ -1,0 +1,100 @@
+//! The published shard and manifest schemas (schemas/) agree with the code that writes them.
+
+use arrow::datatypes::{DataType, SchemaRef};
+use hevpr::recipe::DescriptorDtype;
+use hevpr::shards::{height_schema, place_schema};
+use serde_json::Value;
+use std::path::Path;
+
+fn load(name: &str) -> Value {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas").join(name);
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn check(published: &Value, schema: SchemaRef) {
+    let cols = published["columns"].as_array().unwrap();
+    assert_eq!(cols.len(), schema.fields().len());
+    for (c, f) in cols.iter().zip(schema.fields()) {
+        assert_eq!(c["name"], f.name().as_str());
+        assert_eq!(c["nullable"], f.is_nullable(), "{}", f.name());
+        let t = match f.data_type() {
+            DataType::FixedSizeList(..) => "FixedSizeList<Float16|Float32>".to_string(),
+            other => format!("{other:?}"),
+        };
+        assert_eq!(c["arrow_type"], t.as_str(), "{}", f.name());
+    }
+}
+
+#[test]
+fn shard_schemas_match_the_code() {
+    for dtype in [DescriptorDtype::F16, DescriptorDtype::F32] {
+        check(&load("place-shard.schema.json"), place_schema(dtype, 8448));
+        check(&load("height-shard.schema.json"), height_schema(dtype, 128));
+    }
+}
+
+/// Every key of a real manifest is in the JSON Schema and every required key is present.
+pub fn manifest_agrees(manifest: &Value) {
+    let schema = load("manifest.schema.json");
+    fn walk(value: &Value, schema: &Value, at: &str) {
+        if let (Some(obj), Some(props)) = (value.as_object(), schema.get("properties").and_then(|p| p.as_object())) {
+            for k in obj.keys() {
+                assert!(props.contains_key(k), "{at}.{k} is not in schemas/manifest.schema.json");
+                walk(&obj[k], &props[k], &format!("{at}.{k}"));
+            }
+            for r in schema["required"].as_array().unwrap() {
+                assert!(obj.contains_key(r.as_str().unwrap()), "{at}: required {r} missing");
+            }
+        } else if let (Some(arr), Some(items)) = (value.as_array(), schema.get("items")) {
+            for v in arr {
+                walk(v, items, &format!("{at}[]"));
+            }
+        }
+    }
+    walk(manifest, &schema, "manifest");
+}
+
+#[test]
+fn manifest_schema_matches_a_built_manifest() {
+    // A manifest as `Manifest` serialises it, from a minimal hand-made value.
+    let m = hevpr::database::Manifest {
+        format_version: 1,
+        snapshot: 1,
+        created_by: "hevpr".into(),
+        area: "a".into(),
+        epsg: 32618,
+        recipe_sha256: "0".repeat(64),
+        recipe: String::new(),
+        camera: hevpr::camera::Camera::new(
+            hevpr::units::Pixels(1.0),
+            hevpr::units::Pixels(1.0),
+            hevpr::units::Pixels(1.0),
+        ),
+        levels: vec![hevpr::database::LevelEntry {
+            index: 0,
+            centre_m: 1.0,
+            min_m: 0.0,
+            max_m: 2.0,
+            footprint_m: 1.0,
+            tiles: 1,
+            dropped: 0,
+        }],
+        encoder: hevpr::database::EncoderEntry {
+            architecture: "x".into(),
+            weights_sha256: "0".repeat(64),
+            source: String::new(),
+            height_dims: 128,
+            place_dims: 8448,
+            dtype: DescriptorDtype::F16,
+        },
+        shards: vec![hevpr::database::ShardEntry {
+            kind: hevpr::database::ShardKind::Place,
+            level: Some(0),
+            path: "p".into(),
+            rows: 1,
+            bytes: 1,
+            sha256: "0".repeat(64),
+        }],
+    };
+    manifest_agrees(&serde_json::to_value(&m).unwrap());
+}
