@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-bin=target/release/hevpr
+bin=${CARGO_TARGET_DIR:-target}/release/hevpr
 $bin weights import --backbone tests/fixtures/encoder/tiny_meta.pth --heads 4 --image-size 112 --out "$work/tiny.safetensors" > /dev/null
 for frac in 1.0 0.5 0.25 0.15; do
   sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \

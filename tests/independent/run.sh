@@ -8,7 +8,7 @@ venv=build/venv-independent
 "$venv/bin/python" -c "import pyarrow, numpy" 2>/dev/null || "$venv/bin/pip" install -q pyarrow numpy
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-bin=target/release/hevpr
+bin=${CARGO_TARGET_DIR:-target}/release/hevpr
 $bin weights import --backbone tests/fixtures/encoder/tiny_meta.pth --heads 4 --image-size 112 --out "$work/tiny.safetensors" > /dev/null
 for dtype in f16 f32; do
   sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
