@@ -190,13 +190,9 @@ fn killed_build_resumes_to_the_clean_database() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let reused = v["summary"]["shards_reused"].as_u64().unwrap();
     assert!(reused > 0, "finished shards are reused: {v}");
-    let got: Vec<_> = files(&db).into_iter().filter(|(p, _)| !p.contains(".tmp-")).collect();
-    let stray: Vec<_> = files(&db)
-        .into_iter()
-        .filter(|(p, _)| p.contains(".tmp-"))
-        .map(|(p, _)| p)
-        .collect();
-    assert_eq!(got.len(), want.len(), "same files (stray temporaries: {stray:?})");
+    let got = files(&db);
+    let names: Vec<&String> = got.iter().map(|(p, _)| p).collect();
+    assert_eq!(got.len(), want.len(), "same files, no temporaries left: {names:?}");
     for ((pa, a), (pb, b)) in got.iter().zip(&want) {
         assert_eq!(pa, pb);
         assert!(a == b, "{pa} differs from the clean build");
@@ -334,7 +330,10 @@ fn sample_builds_with_the_default_model() {
     hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
     let m = Manifest::load(&db).unwrap();
     m.verify(&db).unwrap();
-    assert_eq!((m.encoder.architecture.as_str(), m.encoder.place_dims, m.levels.len()), ("vits14", 8448, 2));
+    assert_eq!(
+        (m.encoder.architecture.as_str(), m.encoder.place_dims, m.levels.len()),
+        ("vits14", 8448, 2)
+    );
     let recipe = Recipe::load(&r).unwrap();
     let mosaic = Mosaic::open(&recipe).unwrap();
     let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
@@ -350,7 +349,12 @@ fn sample_builds_with_the_default_model() {
         let p = reader.read(&lp.tiles[1].window, 224).unwrap();
         let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(224, 224, p.rgb).unwrap()).to_rgb32f();
         let d = enc.encode_images(&[img], 1).unwrap();
-        let worst = desc.row_f32(1).iter().zip(&d.place).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let worst = desc
+            .row_f32(1)
+            .iter()
+            .zip(&d.place)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         assert!(worst < 2e-3, "descriptor off by {worst}");
     }
 }

@@ -137,6 +137,7 @@ pub fn run_info(a: InfoArgs) -> CliResult {
     }
     println!("database {} snapshot {} ({})", a.db.display(), m.snapshot, m.created_by);
     println!("area     {} in EPSG:{}", m.area, m.epsg);
+    println!("recipe   sha256 {} (its text: hevpr info --json)", m.recipe_sha256);
     println!(
         "encoder  {} {}-D place, {}-D height, {:?}, weights sha256 {}",
         m.encoder.architecture, m.encoder.place_dims, m.encoder.height_dims, m.encoder.dtype, m.encoder.weights_sha256

@@ -264,6 +264,24 @@ fn height_windows(recipe: &Recipe, mosaic: &Mosaic, lp: &LevelPlan, area: &tiles
     out
 }
 
+/// Removes the temporary files an interrupted build left (`.<name>.tmp-<pid>`): never listed anywhere.
+fn remove_temporaries(db: &Path) -> Result<(), DatabaseError> {
+    let mut dirs = vec![db.to_path_buf(), db.join("height")];
+    if let Ok(levels) = std::fs::read_dir(db.join("place")) {
+        dirs.extend(levels.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()));
+    }
+    for dir in dirs {
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for e in entries.filter_map(|e| e.ok()) {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.contains(".tmp-") {
+                std::fs::remove_file(e.path()).map_err(|err| db_err(&e.path(), err))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 fn style(bar: &ProgressBar, what: &str) {
     let t =
         format!("{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}}] {{per_sec}} ETA {{eta}} {{msg}}");
@@ -321,6 +339,7 @@ pub fn build(
     let batch = recipe.encoder.batch_size;
     let min_valid = recipe.tiles.min_valid_fraction;
 
+    remove_temporaries(db)?;
     let mut journal = Journal::load(db, &recipe_sha, &weights_sha);
     if let Some(m) = &previous {
         journal.adopt(m);
