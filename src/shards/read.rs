@@ -4,7 +4,7 @@
 //! whose value bytes are the little-endian floats themselves, so they are copied as they are. Files
 //! laid out otherwise (rewritten by another tool) go through arrow's reader instead.
 
-use super::{col, err, ShardError};
+use super::{col, err, PlaceRecord, ShardError};
 use crate::recipe::DescriptorDtype;
 use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, Float64Array, StringArray, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -60,22 +60,6 @@ impl DescriptorMatrix {
     }
 }
 
-/// Scalar columns of a place shard row.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PlaceRow {
-    pub tile_id: String,
-    pub level: u32,
-    pub height_m: f64,
-    pub footprint_m: f64,
-    pub x: f64,
-    pub y: f64,
-    pub lon: f64,
-    pub lat: f64,
-    pub source: String,
-    pub source_date: Option<String>,
-    pub source_fingerprint: String,
-}
-
 fn column<'a, T: 'static>(b: &'a arrow::array::RecordBatch, name: &str, path: &Path) -> Result<&'a T, ShardError> {
     b.column_by_name(name)
         .and_then(|c| c.as_any().downcast_ref::<T>())
@@ -83,7 +67,7 @@ fn column<'a, T: 'static>(b: &'a arrow::array::RecordBatch, name: &str, path: &P
 }
 
 /// Reads every column of a place shard but the descriptor.
-pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRow>, ShardError> {
+pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
     let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
     let names = [
@@ -121,7 +105,7 @@ pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRow>, ShardError> {
             f(col::LAT)?,
         );
         for i in 0..b.num_rows() {
-            out.push(PlaceRow {
+            out.push(PlaceRecord {
                 tile_id: ids.value(i).into(),
                 level: level.value(i),
                 height_m: h.value(i),

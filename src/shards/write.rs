@@ -17,8 +17,8 @@ use sha2::{Digest, Sha256};
 use std::path::Path;
 use std::sync::Arc;
 
-/// One tile of a place shard.
-#[derive(Debug, Clone)]
+/// One tile of a place shard: every column but the descriptor.
+#[derive(Debug, Clone, PartialEq)]
 pub struct PlaceRecord {
     pub tile_id: String,
     pub level: u32,
