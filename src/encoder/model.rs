@@ -230,9 +230,7 @@ impl Mona {
         let out = linear3(&self.project2, &zt.gelu_erf()?)?;
         Tensor::cat(&[&c, &(identity + out)?], 1)
     }
-}
 
-impl Mona {
     /// The dilated depth-wise 3x3 convolution (zero padding = dilation, so the grid keeps its size) on a
     /// channels-last `[B, g, g, A]` map, as nine shifted multiply-adds: candle's grouped conv2d runs one
     /// convolution per channel, which made this tiny layer a third of the branches' time.
