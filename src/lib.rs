@@ -1,7 +1,7 @@
 //! hevpr: height-aware map databases for aerial visual place recognition (HE-VPR).
 //!
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
-//! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`].
+//! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] -> [`search`].
 
 pub mod camera;
 pub mod database;
@@ -9,6 +9,7 @@ pub mod encoder;
 pub mod imagery;
 pub mod levels;
 pub mod recipe;
+pub mod search;
 pub mod shards;
 pub mod tiles;
 pub mod units;

@@ -123,6 +123,24 @@ pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
     Ok(out)
 }
 
+/// The level index of every row of a height shard.
+pub fn read_height_levels(path: &Path) -> Result<Vec<usize>, ShardError> {
+    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let mask = ProjectionMask::columns(builder.parquet_schema(), [col::LEVEL]);
+    let mut out = Vec::new();
+    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
+        let b = batch.map_err(|e| err(path, e))?;
+        out.extend(
+            column::<UInt32Array>(&b, col::LEVEL, path)?
+                .values()
+                .iter()
+                .map(|&l| l as usize),
+        );
+    }
+    Ok(out)
+}
+
 /// Reads the descriptor column of a place or height shard into one matrix.
 pub fn read_descriptors(path: &Path) -> Result<DescriptorMatrix, ShardError> {
     match read_pages(path)? {

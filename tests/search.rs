@@ -1,0 +1,71 @@
+//! The search core on a built database: a tile used as its own query comes back first, in every level;
+//! two-stage search equals full search when the height stage's K covers every level.
+
+mod common;
+
+use common::*;
+use hevpr::encoder::Encoder;
+use hevpr::imagery::Mosaic;
+use hevpr::recipe::Recipe;
+use hevpr::search::Searcher;
+use std::path::Path;
+
+#[test]
+fn tiles_find_themselves_and_two_stage_covers_full() {
+    let tmp = tempfile::tempdir().unwrap();
+    let w = tmp.path().join("tiny.safetensors");
+    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
+    hevpr_ok(&[
+        "weights",
+        "import",
+        "--backbone",
+        pth.to_str().unwrap(),
+        "--heads",
+        "4",
+        "--image-size",
+        "112",
+        "--out",
+        w.to_str().unwrap(),
+    ]);
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
+        .unwrap()
+        .replace("../samples/", &format!("{}/", sample("").display()))
+        .replace("min_height_m = 100", "min_height_m = 400")
+        .replace("weights = \"default\"", &format!("weights = \"{}\"", w.display()))
+        .replace("dtype = \"f16\"", "dtype = \"f32\"")
+        .replace("samples_per_level = 20", "samples_per_level = 3");
+    let r = write_recipe(tmp.path(), "r.toml", &text);
+    let db = tmp.path().join("db");
+    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    let s = Searcher::open(&db).unwrap();
+    let enc = Encoder::load(&w).unwrap();
+    let recipe = Recipe::load(&r).unwrap();
+    let mosaic = Mosaic::open(&recipe).unwrap();
+    let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
+    let mut reader = mosaic.reader().unwrap();
+    let all_samples = s
+        .manifest
+        .shards
+        .iter()
+        .find(|x| x.kind == hevpr::database::ShardKind::Height)
+        .unwrap()
+        .rows;
+    let full_bytes: u64 = (0..s.manifest.levels.len()).map(|l| s.level(l).unwrap().bytes()).sum();
+    for lp in &plan.levels {
+        let t = &lp.tiles[lp.tiles.len() / 2];
+        let p = reader.read(&t.window, 224).unwrap();
+        let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(224, 224, p.rgb).unwrap()).to_rgb32f();
+        let d = enc.encode_images(&[img], 1).unwrap();
+        let full = s.locate(&d.height, &d.place, 5, 5, true).unwrap();
+        assert_eq!(full.hits[0].record.tile_id, t.id, "level {}", lp.level.label());
+        assert!((full.hits[0].score - 1.0).abs() < 1e-4);
+        assert!(full.hits.windows(2).all(|w| w[0].score >= w[1].score));
+        assert_eq!(full.bytes_searched, full_bytes);
+        let two = s.locate(&d.height, &d.place, all_samples, 5, false).unwrap();
+        assert_eq!(two.levels_searched.len(), s.manifest.levels.len());
+        assert_eq!(two.hits, full.hits);
+        let one = s.locate(&d.height, &d.place, 1, 5, false).unwrap();
+        assert_eq!(one.levels_searched.len(), 1);
+        assert!(one.bytes_searched < full_bytes);
+    }
+}
