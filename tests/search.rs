@@ -68,4 +68,54 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
         assert_eq!(one.levels_searched.len(), 1);
         assert!(one.bytes_searched < full_bytes);
     }
+
+    // The same through `hevpr query`: tiles cut by `hevpr tiles` as query images.
+    let tiles = tmp.path().join("tiles");
+    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q"]);
+    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
+        .unwrap()
+        .0;
+    let picks: Vec<&hevpr::tiles::TileRecord> = [0, index.len() / 2, index.len() - 1]
+        .iter()
+        .map(|&i| &index[i])
+        .collect();
+    let mut args = vec![
+        "query".to_string(),
+        db.display().to_string(),
+        "--weights".into(),
+        w.display().to_string(),
+        "--full".into(),
+        "--json".into(),
+    ];
+    args.extend(picks.iter().map(|p| tiles.join(&p.path).display().to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let v: serde_json::Value = serde_json::from_str(&hevpr_ok(&args)).unwrap();
+    for (ans, pick) in v["answers"].as_array().unwrap().iter().zip(&picks) {
+        assert_eq!(ans["hits"][0]["tile_id"], pick.tile_id.as_str());
+        assert_eq!(
+            ans["levels_searched"].as_array().unwrap().len(),
+            s.manifest.levels.len()
+        );
+    }
+    let other = tmp.path().join("other.safetensors");
+    hevpr_ok(&[
+        "weights",
+        "import",
+        "--backbone",
+        pth.to_str().unwrap(),
+        "--heads",
+        "4",
+        "--seed",
+        "9",
+        "--out",
+        other.to_str().unwrap(),
+    ]);
+    let err = hevpr_err(&[
+        "query",
+        db.to_str().unwrap(),
+        "--weights",
+        other.to_str().unwrap(),
+        tiles.join(&picks[0].path).to_str().unwrap(),
+    ]);
+    assert!(err.contains("is not the encoder"), "{err}");
 }

@@ -3,6 +3,7 @@
 mod build;
 mod encode;
 mod plan;
+mod query;
 mod tiles;
 mod weights;
 
@@ -29,6 +30,7 @@ pub enum Command {
     Tiles(tiles::TilesArgs),
     Build(build::BuildArgs),
     Info(build::InfoArgs),
+    Query(query::QueryArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
 }
@@ -40,6 +42,7 @@ pub fn run() -> CliResult {
         Command::Tiles(a) => tiles::run(a),
         Command::Build(a) => build::run_build(a),
         Command::Info(a) => build::run_info(a),
+        Command::Query(a) => query::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
     }
