@@ -615,6 +615,15 @@ pub struct TilePixels {
     pub sources: Vec<usize>,
 }
 
+impl TilePixels {
+    /// The pixels as RGB in [0, 1], the encoder's input.
+    pub fn to_rgb32f(&self) -> image::Rgb32FImage {
+        let rgb =
+            image::RgbImage::from_raw(self.px as u32, self.px as u32, self.rgb.clone()).expect("px * px * 3 bytes");
+        image::DynamicImage::ImageRgb8(rgb).to_rgb32f()
+    }
+}
+
 /// Reads ground windows; holds one GDAL handle per source, so use one reader per thread.
 pub struct TileReader<'m> {
     mosaic: &'m Mosaic,

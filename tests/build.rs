@@ -13,25 +13,6 @@ use hevpr::shards::{read_descriptors, read_place_rows};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-/// A tiny encoder made from the committed fixture by `hevpr weights import`.
-fn tiny_weights(dir: &Path) -> PathBuf {
-    let out = dir.join("tiny.safetensors");
-    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
-    hevpr_ok(&[
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
-        "--image-size",
-        "112",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    out
-}
-
 fn recipe(dir: &Path, weights: &Path, dtype: &str, levels: (u32, u32)) -> PathBuf {
     let text = format!(
         r#"[area]
@@ -132,10 +113,7 @@ fn built_shards_match_the_plan_and_the_encoder() {
             assert_eq!((m_desc.rows(), m_desc.dims()), (rows.len(), 8448));
             // Re-encode three of the tiles independently of the build's pipeline.
             for i in [0, rows.len() / 2, rows.len() - 1] {
-                let p = reader.read(&lp.tiles[i].window, 224).unwrap();
-                let img =
-                    image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(224, 224, p.rgb).unwrap()).to_rgb32f();
-                let d = enc.encode_images(&[img], 1).unwrap();
+                let d = encode_window(&mut reader, &enc, &lp.tiles[i].window);
                 let got = m_desc.row_f32(i);
                 let tol = if dtype == "f16" { 2e-3 } else { 1e-5 };
                 let worst = got
@@ -319,13 +297,14 @@ fn sample_builds_with_the_default_model() {
     }
     // recipes/sample.toml on its two highest levels, so the real ViT-S encoder stays quick.
     let tmp = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
-        .unwrap()
-        .replace("../samples/", &format!("{}/", sample("").display()))
-        .replace("min_height_m = 100", "min_height_m = 500")
-        .replace("weights = \"default\"", &format!("weights = \"{}\"", model.display()))
-        .replace("samples_per_level = 20", "samples_per_level = 3");
-    let r = write_recipe(tmp.path(), "sample.toml", &text);
+    let r = sample_recipe(
+        tmp.path(),
+        &model,
+        &[
+            ("min_height_m = 100", "min_height_m = 500"),
+            ("samples_per_level = 20", "samples_per_level = 3"),
+        ],
+    );
     let db = tmp.path().join("db");
     hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
     let m = Manifest::load(&db).unwrap();
@@ -346,9 +325,7 @@ fn sample_builds_with_the_default_model() {
         let want: Vec<&str> = lp.tiles.iter().map(|t| t.id.as_str()).collect();
         assert_eq!(ids, want);
         let desc = read_descriptors(&db.join(&shard.path)).unwrap();
-        let p = reader.read(&lp.tiles[1].window, 224).unwrap();
-        let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(224, 224, p.rgb).unwrap()).to_rgb32f();
-        let d = enc.encode_images(&[img], 1).unwrap();
+        let d = encode_window(&mut reader, &enc, &lp.tiles[1].window);
         let worst = desc
             .row_f32(1)
             .iter()

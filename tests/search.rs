@@ -13,28 +13,17 @@ use std::path::Path;
 #[test]
 fn tiles_find_themselves_and_two_stage_covers_full() {
     let tmp = tempfile::tempdir().unwrap();
-    let w = tmp.path().join("tiny.safetensors");
+    let w = tiny_weights(tmp.path());
     let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
-    hevpr_ok(&[
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
-        "--image-size",
-        "112",
-        "--out",
-        w.to_str().unwrap(),
-    ]);
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
-        .unwrap()
-        .replace("../samples/", &format!("{}/", sample("").display()))
-        .replace("min_height_m = 100", "min_height_m = 400")
-        .replace("weights = \"default\"", &format!("weights = \"{}\"", w.display()))
-        .replace("dtype = \"f16\"", "dtype = \"f32\"")
-        .replace("samples_per_level = 20", "samples_per_level = 3");
-    let r = write_recipe(tmp.path(), "r.toml", &text);
+    let r = sample_recipe(
+        tmp.path(),
+        &w,
+        &[
+            ("min_height_m = 100", "min_height_m = 400"),
+            ("dtype = \"f16\"", "dtype = \"f32\""),
+            ("samples_per_level = 20", "samples_per_level = 3"),
+        ],
+    );
     let db = tmp.path().join("db");
     hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
     let s = Searcher::open(&db).unwrap();
@@ -53,9 +42,7 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
     let full_bytes: u64 = (0..s.manifest.levels.len()).map(|l| s.level(l).unwrap().bytes()).sum();
     for lp in &plan.levels {
         let t = &lp.tiles[lp.tiles.len() / 2];
-        let p = reader.read(&t.window, 224).unwrap();
-        let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(224, 224, p.rgb).unwrap()).to_rgb32f();
-        let d = enc.encode_images(&[img], 1).unwrap();
+        let d = encode_window(&mut reader, &enc, &t.window);
         let full = s.locate(&d.height, &d.place, 5, 5, true).unwrap();
         assert_eq!(full.hits[0].record.tile_id, t.id, "level {}", lp.level.label());
         assert!((full.hits[0].score - 1.0).abs() < 1e-4);

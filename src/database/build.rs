@@ -132,11 +132,6 @@ fn read_batch(mosaic: &Mosaic, windows: &[GroundWindow], px: usize) -> Result<Ve
         .collect()
 }
 
-fn to_image(p: &TilePixels) -> image::Rgb32FImage {
-    let rgb = image::RgbImage::from_raw(p.px as u32, p.px as u32, p.rgb.clone()).expect("px * px * 3 bytes");
-    image::DynamicImage::ImageRgb8(rgb).to_rgb32f()
-}
-
 /// What is kept of a tile's pixels once encoded: their hash and the sources that gave them.
 struct Provenance {
     fingerprint: String,
@@ -187,7 +182,7 @@ fn read_and_encode(
                 continue;
             }
             let start = Instant::now();
-            let images: Vec<_> = valid.iter().map(|(_, p)| to_image(p)).collect();
+            let images: Vec<_> = valid.iter().map(|(_, p)| p.to_rgb32f()).collect();
             let d = encoder.encode_images(&images, batch)?;
             t.encode += start.elapsed();
             for (k, (i, p)) in valid.into_iter().enumerate() {

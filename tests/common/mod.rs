@@ -84,3 +84,45 @@ pub fn png_rgb(path: &Path) -> (u32, Vec<u8>) {
         .to_rgb8();
     (img.width(), img.into_raw())
 }
+
+/// A tiny encoder made from the committed fixture by `hevpr weights import` (48 wide, 112 px input).
+pub fn tiny_weights(dir: &Path) -> PathBuf {
+    let out = dir.join("tiny.safetensors");
+    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
+    hevpr_ok(&[
+        "weights",
+        "import",
+        "--backbone",
+        pth.to_str().unwrap(),
+        "--heads",
+        "4",
+        "--image-size",
+        "112",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    out
+}
+
+/// recipes/sample.toml with absolute imagery paths, `weights` as its encoder and `edits` applied.
+pub fn sample_recipe(dir: &Path, weights: &Path, edits: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
+        .unwrap()
+        .replace("../samples/", &format!("{}/", sample("").display()))
+        .replace("weights = \"default\"", &format!("weights = \"{}\"", weights.display()));
+    for (from, to) in edits {
+        assert!(text.contains(from), "recipes/sample.toml has no {from:?}");
+        text = text.replace(from, to);
+    }
+    write_recipe(dir, "sample.toml", &text)
+}
+
+/// The encoder's descriptors of one ground window read at 224 px.
+pub fn encode_window(
+    reader: &mut hevpr::imagery::TileReader,
+    enc: &hevpr::encoder::Encoder,
+    window: &hevpr::imagery::GroundWindow,
+) -> hevpr::encoder::Descriptors {
+    enc.encode_images(&[reader.read(window, 224).unwrap().to_rgb32f()], 1)
+        .unwrap()
+}
