@@ -7,7 +7,7 @@ use common::*;
 use hevpr::encoder::Encoder;
 use hevpr::imagery::Mosaic;
 use hevpr::recipe::Recipe;
-use hevpr::search::Searcher;
+use hevpr::search::{LookupOptions, Queries, Searcher};
 use std::path::Path;
 
 #[test]
@@ -39,22 +39,77 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
         .find(|x| x.kind == hevpr::database::ShardKind::Height)
         .unwrap()
         .rows;
-    let full_bytes: u64 = (0..s.manifest.levels.len()).map(|l| s.level(l).unwrap().bytes()).sum();
+    let full_bytes: u64 = (0..s.manifest.levels.len())
+        .map(|l| s.level(l).unwrap().0.bytes())
+        .sum();
+    assert_eq!(full_bytes, s.full_bytes());
+    let opts = |k, full| LookupOptions {
+        heights_top: k,
+        top: 5,
+        full,
+    };
+    let (mut heights, mut places) = (Vec::new(), Vec::new());
+    let mut singles = Vec::new();
     for lp in &plan.levels {
         let t = &lp.tiles[lp.tiles.len() / 2];
         let d = encode_window(&mut reader, &enc, &t.window);
-        let full = s.locate(&d.height, &d.place, 5, 5, true).unwrap();
+        let full = s.locate(&d.height, &d.place, opts(5, true)).unwrap();
         assert_eq!(full.hits[0].record.tile_id, t.id, "level {}", lp.level.label());
         assert!((full.hits[0].score - 1.0).abs() < 1e-4);
         assert!(full.hits.windows(2).all(|w| w[0].score >= w[1].score));
         assert_eq!(full.bytes_searched, full_bytes);
-        let two = s.locate(&d.height, &d.place, all_samples, 5, false).unwrap();
+        let two = s.locate(&d.height, &d.place, opts(all_samples, false)).unwrap();
         assert_eq!(two.levels_searched.len(), s.manifest.levels.len());
         assert_eq!(two.hits, full.hits);
-        let one = s.locate(&d.height, &d.place, 1, 5, false).unwrap();
+        let one = s.locate(&d.height, &d.place, opts(1, false)).unwrap();
         assert_eq!(one.levels_searched.len(), 1);
         assert!(one.bytes_searched < full_bytes);
+        assert_eq!(one.bytes_loaded, 0, "every level is cached by now");
+        heights.extend_from_slice(&d.height);
+        places.extend_from_slice(&d.place);
+        singles.push((one, two));
     }
+
+    // A batch gives each query the answer it gets alone.
+    let q = Queries {
+        height: &heights,
+        place: &places,
+        count: singles.len(),
+    };
+    let batch_one = s.locate_batch(q, opts(1, false)).unwrap();
+    let batch_all = s.locate_batch(q, opts(all_samples, false)).unwrap();
+    for ((one, all), (b1, ball)) in singles.iter().zip(batch_one.iter().zip(&batch_all)) {
+        assert_eq!(b1.levels_searched, one.levels_searched);
+        assert_eq!(b1.bytes_searched, one.bytes_searched);
+        assert_eq!(ball.levels_searched, all.levels_searched);
+        for (x, y) in b1.hits.iter().chain(&ball.hits).zip(one.hits.iter().chain(&all.hits)) {
+            assert_eq!(x.record.tile_id, y.record.tile_id);
+            assert!((x.score - y.score).abs() < 1e-5);
+        }
+    }
+
+    // A budget smaller than any level holds one level at a time: full searches still answer the same,
+    // evicting as they go, and count the bytes they load.
+    let small = Searcher::open_with_budget(&db, 1).unwrap();
+    let last = s.level(s.manifest.levels.len() - 1).unwrap().0.bytes();
+    let tight = small.locate_batch(q, opts(5, true)).unwrap();
+    for (t, (_, all)) in tight.iter().zip(&singles) {
+        assert_eq!(t.hits[0].record.tile_id, all.hits[0].record.tile_id);
+    }
+    let st = small.cache_stats();
+    assert_eq!((st.resident_bytes, st.levels), (last, 1), "{st:?}");
+    assert_eq!(st.loaded_bytes, full_bytes);
+    assert_eq!(st.evictions as usize, s.manifest.levels.len() - 1);
+    assert_eq!(tight[0].bytes_loaded, full_bytes);
+    let again = small
+        .locate(
+            &heights[..s.manifest.encoder.height_dims],
+            &places[..s.manifest.encoder.place_dims],
+            opts(5, true),
+        )
+        .unwrap();
+    assert_eq!(again.bytes_loaded, full_bytes, "every level reloaded");
+    assert_eq!(small.cache_stats().loaded_bytes, 2 * full_bytes);
 
     // The same through `hevpr query`: tiles cut by `hevpr tiles` as query images.
     let tiles = tmp.path().join("tiles");

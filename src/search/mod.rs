@@ -1,82 +1,23 @@
 //! Search: exact inner-product retrieval over a database's descriptor matrices. The height stage picks
 //! the distinct levels among the top-K height hits; the place stage searches only those levels (or all of
-//! them when none of the picked levels exists, or when asked), as DESIGN.md's two-stage lookup.
+//! them when none of the picked levels exists, or when asked), as DESIGN.md's two-stage lookup. Level
+//! matrices load on first use into an LRU cache under a byte budget.
 
-use crate::database::{DatabaseError, Manifest, ShardKind};
+mod cache;
+mod kernel;
+
+pub use cache::{CacheStats, LevelCache};
+pub use kernel::{scores, scores_batch, top_n};
+
+use crate::database::{db_err, DatabaseError, Manifest, ShardKind};
+use crate::recipe::DescriptorDtype;
 use crate::shards::{self, DescriptorMatrix, PlaceRecord};
-use half::slice::HalfFloatSliceExt;
-use rayon::prelude::*;
-use std::collections::{BinaryHeap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
+use std::time::Instant;
 
-/// Rows scored per parallel task: large enough to amortise the task, small enough to spread over cores.
-const ROWS_PER_TASK: usize = 256;
-
-/// Inner products of `query` with every row of `m`. f16 rows are widened a block at a time (F16C where
-/// the CPU has it, through `half`), then dotted in f32; the loops are plain slices the compiler
-/// vectorises, which no kernel crate in the tree offers for mixed f16 x f32.
-pub fn scores(m: &DescriptorMatrix, query: &[f32]) -> Vec<f32> {
-    let dims = m.dims();
-    assert_eq!(query.len(), dims, "query has {} dims, the matrix {dims}", query.len());
-    let dot = |row: &[f32]| row.iter().zip(query).map(|(a, b)| a * b).sum::<f32>();
-    let mut out = vec![0f32; m.rows()];
-    match m {
-        DescriptorMatrix::F32 { values, .. } => {
-            out.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each(|(c, chunk)| {
-                for (k, s) in chunk.iter_mut().enumerate() {
-                    let r = c * ROWS_PER_TASK + k;
-                    *s = dot(&values[r * dims..(r + 1) * dims]);
-                }
-            });
-        }
-        DescriptorMatrix::F16 { values, .. } => {
-            out.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each_init(
-                || vec![0f32; dims],
-                |buf, (c, chunk)| {
-                    for (k, s) in chunk.iter_mut().enumerate() {
-                        let r = c * ROWS_PER_TASK + k;
-                        values[r * dims..(r + 1) * dims].convert_to_f32_slice(buf);
-                        *s = dot(buf);
-                    }
-                },
-            );
-        }
-    }
-    out
-}
-
-#[derive(PartialEq)]
-struct Hit(f32, usize);
-
-impl Eq for Hit {}
-
-impl PartialOrd for Hit {
-    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(other))
-    }
-}
-
-impl Ord for Hit {
-    // Reversed, so the heap's top is the worst kept hit; ties keep the lower row.
-    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
-        other.0.total_cmp(&self.0).then(self.1.cmp(&other.1))
-    }
-}
-
-/// The `n` best (row, score) pairs, best first, by a heap bounded at `n`.
-pub fn top_n(scores: &[f32], n: usize) -> Vec<(usize, f32)> {
-    let mut heap = BinaryHeap::with_capacity(n + 1);
-    for (i, &s) in scores.iter().enumerate() {
-        heap.push(Hit(s, i));
-        if heap.len() > n {
-            heap.pop();
-        }
-    }
-    let mut v: Vec<(usize, f32)> = heap.into_iter().map(|Hit(s, i)| (i, s)).collect();
-    v.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-    v
-}
+/// The memory budget for level matrices when none is given: 4 GiB.
+pub const DEFAULT_BUDGET_BYTES: u64 = 4 << 30;
 
 /// One level's sub-database in memory.
 pub struct LevelMatrix {
@@ -98,140 +39,305 @@ pub struct PlaceHit {
     pub score: f32,
 }
 
+/// Milliseconds per stage of one lookup. In a batch each query carries the batch's time divided by its
+/// size, so sums over queries stay true.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    pub encode_ms: f64,
+    pub height_ms: f64,
+    pub place_ms: f64,
+}
+
+impl StageTimes {
+    pub fn total_ms(&self) -> f64 {
+        self.encode_ms + self.height_ms + self.place_ms
+    }
+}
+
+/// How a lookup searches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LookupOptions {
+    /// Height hits whose distinct levels are searched (K).
+    pub heights_top: usize,
+    /// Place hits returned (N).
+    pub top: usize,
+    /// Search every level, skipping the height stage.
+    pub full: bool,
+}
+
+impl Default for LookupOptions {
+    fn default() -> Self {
+        LookupOptions {
+            heights_top: 5,
+            top: 5,
+            full: false,
+        }
+    }
+}
+
 /// The answer of one lookup.
 #[derive(Debug, Clone)]
 pub struct Answer {
     pub hits: Vec<PlaceHit>,
-    /// Level indices whose sub-databases were searched.
+    /// Level indices whose sub-databases were searched, in ascending order.
     pub levels_searched: Vec<usize>,
     /// True when the height stage's levels were absent and every level was searched instead.
     pub fallback: bool,
     /// Descriptor bytes scored in the place stage.
     pub bytes_searched: u64,
+    /// Descriptor bytes this lookup read from shards into the cache.
+    pub bytes_loaded: u64,
+    pub times: StageTimes,
 }
 
-/// An opened database: its manifest and height matrix, with level matrices loaded on first use.
+/// Queries for a batch lookup: `count` height descriptors and `count` place descriptors, row-major.
+#[derive(Debug, Clone, Copy)]
+pub struct Queries<'a> {
+    pub height: &'a [f32],
+    pub place: &'a [f32],
+    pub count: usize,
+}
+
+/// An opened database snapshot: its manifest and height matrix, with level matrices loaded on first use.
 pub struct Searcher {
     pub db: PathBuf,
     pub manifest: Manifest,
     height_levels: Vec<usize>,
     height: DescriptorMatrix,
-    levels: Mutex<HashMap<usize, Arc<LevelMatrix>>>,
+    cache: LevelCache<LevelMatrix>,
 }
 
 impl Searcher {
-    /// Opens `db`: reads the manifest and the height database.
+    /// Opens `db` with the default memory budget.
     pub fn open(db: &Path) -> Result<Searcher, DatabaseError> {
+        Searcher::open_with_budget(db, DEFAULT_BUDGET_BYTES)
+    }
+
+    /// Opens `db`: reads the manifest and the height database; level matrices are held under
+    /// `budget_bytes` of descriptors.
+    pub fn open_with_budget(db: &Path, budget_bytes: u64) -> Result<Searcher, DatabaseError> {
         let manifest = Manifest::load(db)?;
         let h = manifest
             .shards
             .iter()
             .find(|s| s.kind == ShardKind::Height)
-            .ok_or_else(|| crate::database::db_err(&db.join("manifest.json"), "lists no height shard"))?;
+            .ok_or_else(|| db_err(&db.join("manifest.json"), "lists no height shard"))?;
         let path = db.join(&h.path);
         let height = shards::read_descriptors(&path)?;
         let height_levels = shards::read_height_levels(&path)?;
+        if let Some(&bad) = height_levels.iter().find(|&&l| l >= manifest.levels.len()) {
+            return Err(db_err(
+                &path,
+                format!(
+                    "level: {bad} is not one of the manifest's {} levels",
+                    manifest.levels.len()
+                ),
+            ));
+        }
         Ok(Searcher {
             db: db.to_path_buf(),
             manifest,
             height_levels,
             height,
-            levels: Mutex::new(HashMap::new()),
+            cache: LevelCache::new(budget_bytes),
         })
     }
 
-    /// A level's matrix, loading its shards on first use.
-    pub fn level(&self, index: usize) -> Result<Arc<LevelMatrix>, DatabaseError> {
-        if let Some(m) = self.levels.lock().expect("cache lock").get(&index) {
-            return Ok(m.clone());
-        }
-        let mut rows = Vec::new();
-        let mut parts = Vec::new();
-        for s in self
-            .manifest
-            .shards
-            .iter()
-            .filter(|s| s.kind == ShardKind::Place && s.level == Some(index))
-        {
-            let path = self.db.join(&s.path);
-            rows.extend(shards::read_place_rows(&path)?);
-            parts.push(shards::read_descriptors(&path)?);
-        }
-        let descriptors = concat(parts, self.manifest.encoder.place_dims, self.manifest.encoder.dtype);
-        let m = Arc::new(LevelMatrix { rows, descriptors });
-        self.levels.lock().expect("cache lock").insert(index, m.clone());
-        Ok(m)
-    }
-
-    /// The distinct levels among the top `k` height hits, best first.
-    pub fn height_levels(&self, height_query: &[f32], k: usize) -> Vec<usize> {
-        let mut out = Vec::new();
-        for (row, _) in top_n(&scores(&self.height, height_query), k) {
-            let l = self.height_levels[row];
-            if !out.contains(&l) {
-                out.push(l);
-            }
-        }
-        out
-    }
-
-    /// Two-stage lookup (or a full search with `full`): the `top` best tiles.
-    pub fn locate(
-        &self,
-        height_query: &[f32],
-        place_query: &[f32],
-        k: usize,
-        top: usize,
-        full: bool,
-    ) -> Result<Answer, DatabaseError> {
-        let existing: Vec<usize> = self
-            .manifest
+    /// Levels that hold tiles.
+    pub fn existing_levels(&self) -> Vec<usize> {
+        self.manifest
             .levels
             .iter()
             .filter(|l| l.tiles > 0)
             .map(|l| l.index)
-            .collect();
-        let (mut levels, mut fallback) = (Vec::new(), false);
-        if !full {
-            levels = self
-                .height_levels(height_query, k)
+            .collect()
+    }
+
+    /// Descriptor bytes of every level together: the cost of a full search.
+    pub fn full_bytes(&self) -> u64 {
+        let per_row = self.manifest.encoder.place_dims as u64 * self.manifest.encoder.dtype.bytes();
+        self.manifest.levels.iter().map(|l| l.tiles as u64 * per_row).sum()
+    }
+
+    pub fn cache_stats(&self) -> CacheStats {
+        self.cache.stats()
+    }
+
+    /// A level's matrix, loading its shards on first use; the flag says whether this call loaded it.
+    pub fn level(&self, index: usize) -> Result<(Arc<LevelMatrix>, bool), DatabaseError> {
+        self.cache.get_or_load(index, || {
+            let mut rows = Vec::new();
+            let mut parts = Vec::new();
+            for s in self
+                .manifest
+                .shards
+                .iter()
+                .filter(|s| s.kind == ShardKind::Place && s.level == Some(index))
+            {
+                let path = self.db.join(&s.path);
+                rows.extend(shards::read_place_rows(&path)?);
+                parts.push(shards::read_descriptors(&path)?);
+            }
+            let descriptors = concat(parts, self.manifest.encoder.place_dims, self.manifest.encoder.dtype);
+            let m = LevelMatrix { rows, descriptors };
+            let bytes = m.bytes();
+            Ok((m, bytes))
+        })
+    }
+
+    /// The distinct levels among the top `k` height hits of each of `count` queries, best first.
+    pub fn height_levels(&self, height: &[f32], count: usize, k: usize) -> Vec<Vec<usize>> {
+        let rows = self.height.rows();
+        let all = scores_batch(&self.height, height, count);
+        (0..count)
+            .map(|i| {
+                let mut out = Vec::new();
+                for (row, _) in top_n(&all[i * rows..(i + 1) * rows], k) {
+                    let l = self.height_levels[row];
+                    if !out.contains(&l) {
+                        out.push(l);
+                    }
+                }
+                out
+            })
+            .collect()
+    }
+
+    /// Two-stage lookup (or a full search) of one query.
+    pub fn locate(&self, height: &[f32], place: &[f32], opts: LookupOptions) -> Result<Answer, DatabaseError> {
+        let q = Queries {
+            height,
+            place,
+            count: 1,
+        };
+        Ok(self.locate_batch(q, opts)?.pop().expect("one answer"))
+    }
+
+    /// Two-stage lookups of a batch: the height stage is one matrix product for the batch, and each level
+    /// is scored once against every query that picked it.
+    pub fn locate_batch(&self, q: Queries, opts: LookupOptions) -> Result<Vec<Answer>, DatabaseError> {
+        let (hd, pd) = (self.manifest.encoder.height_dims, self.manifest.encoder.place_dims);
+        assert_eq!(q.height.len(), q.count * hd, "height queries");
+        assert_eq!(q.place.len(), q.count * pd, "place queries");
+        let existing = self.existing_levels();
+        let t = Instant::now();
+        let mut answers: Vec<Answer> = if opts.full {
+            (0..q.count).map(|_| empty_answer(existing.clone(), false)).collect()
+        } else {
+            self.height_levels(q.height, q.count, opts.heights_top)
                 .into_iter()
-                .filter(|l| existing.contains(l))
+                .map(|picked| {
+                    let mut levels: Vec<usize> = picked.into_iter().filter(|l| existing.contains(l)).collect();
+                    let fallback = levels.is_empty();
+                    if fallback {
+                        levels = existing.clone();
+                    }
+                    levels.sort_unstable();
+                    empty_answer(levels, fallback)
+                })
+                .collect()
+        };
+        let height_ms = if opts.full { 0.0 } else { per_query_ms(t, q.count) };
+
+        let t = Instant::now();
+        let mut wanted: Vec<usize> = answers.iter().flat_map(|a| a.levels_searched.clone()).collect();
+        wanted.sort_unstable();
+        wanted.dedup();
+        for l in wanted {
+            let who: Vec<usize> = (0..q.count)
+                .filter(|&i| answers[i].levels_searched.contains(&l))
                 .collect();
-            fallback = levels.is_empty();
-        }
-        if full || fallback {
-            levels = existing;
-        }
-        let mut hits: Vec<PlaceHit> = Vec::new();
-        let mut bytes = 0;
-        for &l in &levels {
-            let m = self.level(l)?;
-            bytes += m.bytes();
-            for (row, score) in top_n(&scores(&m.descriptors, place_query), top) {
-                hits.push(PlaceHit {
-                    record: m.rows[row].clone(),
-                    score,
-                });
+            let (m, loaded) = self.level(l)?;
+            let place: Vec<f32> = who
+                .iter()
+                .flat_map(|&i| q.place[i * pd..(i + 1) * pd].to_vec())
+                .collect();
+            let rows = m.descriptors.rows();
+            let all = scores_batch(&m.descriptors, &place, who.len());
+            for (j, &i) in who.iter().enumerate() {
+                let a = &mut answers[i];
+                a.bytes_searched += m.bytes();
+                if loaded {
+                    a.bytes_loaded += m.bytes();
+                }
+                for (row, score) in top_n(&all[j * rows..(j + 1) * rows], opts.top) {
+                    a.hits.push(PlaceHit {
+                        record: m.rows[row].clone(),
+                        score,
+                    });
+                }
             }
         }
-        hits.sort_by(|a, b| {
-            b.score
-                .total_cmp(&a.score)
-                .then(a.record.tile_id.cmp(&b.record.tile_id))
-        });
-        hits.truncate(top);
-        Ok(Answer {
-            hits,
-            levels_searched: levels,
-            fallback,
-            bytes_searched: bytes,
+        let place_ms = per_query_ms(t, q.count);
+        for a in &mut answers {
+            a.hits.sort_by(|x, y| {
+                y.score
+                    .total_cmp(&x.score)
+                    .then(x.record.tile_id.cmp(&y.record.tile_id))
+            });
+            a.hits.truncate(opts.top);
+            a.times.height_ms = height_ms;
+            a.times.place_ms = place_ms;
+        }
+        Ok(answers)
+    }
+}
+
+impl Answer {
+    /// The answer as JSON: per hit the tile, its level and height, its centre in the database's metric
+    /// CRS (`epsg`) and in WGS 84, and its square footprint as a bbox in that CRS.
+    pub fn to_json(&self, manifest: &Manifest) -> serde_json::Value {
+        let hits: Vec<serde_json::Value> = self
+            .hits
+            .iter()
+            .map(|h| {
+                let r = &h.record;
+                let half = r.footprint_m / 2.0;
+                serde_json::json!({
+                    "tile_id": r.tile_id, "level": r.level, "height_m": r.height_m,
+                    "x": r.x, "y": r.y, "lon": r.lon, "lat": r.lat,
+                    "footprint": {
+                        "epsg": manifest.epsg, "side_m": r.footprint_m,
+                        "bbox": [r.x - half, r.y - half, r.x + half, r.y + half],
+                    },
+                    "source": r.source, "score": h.score,
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "hits": hits,
+            "levels_searched": self.levels_searched,
+            "levels_searched_m": self.levels_searched.iter().map(|&l| manifest.levels[l].centre_m).collect::<Vec<_>>(),
+            "fallback": self.fallback,
+            "bytes_searched": self.bytes_searched,
+            "bytes_loaded": self.bytes_loaded,
+            "time_ms": {
+                "encode": self.times.encode_ms, "height": self.times.height_ms,
+                "place": self.times.place_ms, "total": self.times.total_ms(),
+            },
         })
     }
 }
 
-fn concat(parts: Vec<DescriptorMatrix>, dims: usize, dtype: crate::recipe::DescriptorDtype) -> DescriptorMatrix {
-    use crate::recipe::DescriptorDtype;
+fn empty_answer(levels_searched: Vec<usize>, fallback: bool) -> Answer {
+    Answer {
+        hits: Vec::new(),
+        levels_searched,
+        fallback,
+        bytes_searched: 0,
+        bytes_loaded: 0,
+        times: StageTimes::default(),
+    }
+}
+
+fn per_query_ms(since: Instant, count: usize) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3 / count.max(1) as f64
+}
+
+fn concat(mut parts: Vec<DescriptorMatrix>, dims: usize, dtype: DescriptorDtype) -> DescriptorMatrix {
+    if parts.len() == 1 && parts[0].dtype() == dtype {
+        return parts.pop().expect("one part");
+    }
     let rows = parts.iter().map(|p| p.rows()).sum();
     match dtype {
         DescriptorDtype::F16 => DescriptorMatrix::F16 {
@@ -256,46 +362,5 @@ fn concat(parts: Vec<DescriptorMatrix>, dims: usize, dtype: crate::recipe::Descr
                 })
                 .collect(),
         },
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn top_n_is_exact_and_ordered() {
-        let s = [0.1, 0.9, -0.3, 0.9, 0.5, 0.7];
-        assert_eq!(top_n(&s, 3), vec![(1, 0.9), (3, 0.9), (5, 0.7)]);
-        assert_eq!(top_n(&s, 10).len(), 6);
-        assert!(top_n(&s, 0).is_empty());
-    }
-
-    #[test]
-    fn f16_and_f32_scores_agree_with_a_plain_dot() {
-        let (rows, dims) = (700, 40);
-        let v: Vec<f32> = (0..rows * dims)
-            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 100.0)
-            .collect();
-        let q: Vec<f32> = (0..dims).map(|i| (i as f32 - 20.0) / 40.0).collect();
-        let want: Vec<f32> = (0..rows)
-            .map(|r| (0..dims).map(|d| v[r * dims + d] * q[d]).sum())
-            .collect();
-        let f32m = DescriptorMatrix::F32 {
-            rows,
-            dims,
-            values: v.clone(),
-        };
-        let f16m = DescriptorMatrix::F16 {
-            rows,
-            dims,
-            values: v.iter().map(|&x| half::f16::from_f32(x)).collect(),
-        };
-        for (a, b) in scores(&f32m, &q).iter().zip(&want) {
-            assert!((a - b).abs() < 1e-5);
-        }
-        for (a, b) in scores(&f16m, &q).iter().zip(&want) {
-            assert!((a - b).abs() < 1e-2);
-        }
     }
 }

@@ -1,0 +1,223 @@
+//! Exact inner-product kernels over descriptor matrices, and the bounded top-N.
+
+use crate::shards::DescriptorMatrix;
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
+use std::collections::BinaryHeap;
+
+/// Rows scored per parallel task: large enough to amortise the task, small enough to spread over cores
+/// and, widened to f32 at 8448 dims, to stay within a core's L2 share.
+const ROWS_PER_TASK: usize = 64;
+
+/// Inner products of `query` with every row of `m`. One query is a matrix-vector product bound by memory
+/// bandwidth, so rows stream through a plain dot the compiler vectorises; f16 rows are widened a row at a
+/// time (F16C through `half`), which no kernel crate in the tree offers for mixed f16 x f32.
+pub fn scores(m: &DescriptorMatrix, query: &[f32]) -> Vec<f32> {
+    let dims = m.dims();
+    assert_eq!(query.len(), dims, "query has {} dims, the matrix {dims}", query.len());
+    let dot = |row: &[f32]| row.iter().zip(query).map(|(a, b)| a * b).sum::<f32>();
+    let mut out = vec![0f32; m.rows()];
+    match m {
+        DescriptorMatrix::F32 { values, .. } => {
+            out.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each(|(c, chunk)| {
+                for (k, s) in chunk.iter_mut().enumerate() {
+                    let r = c * ROWS_PER_TASK + k;
+                    *s = dot(&values[r * dims..(r + 1) * dims]);
+                }
+            });
+        }
+        DescriptorMatrix::F16 { values, .. } => {
+            out.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each_init(
+                || vec![0f32; dims],
+                |buf, (c, chunk)| {
+                    for (k, s) in chunk.iter_mut().enumerate() {
+                        let r = c * ROWS_PER_TASK + k;
+                        values[r * dims..(r + 1) * dims].convert_to_f32_slice(buf);
+                        *s = dot(buf);
+                    }
+                },
+            );
+        }
+    }
+    out
+}
+
+/// Inner products of `q` queries (row-major, `q x dims`) with every row of `m`, query-major: element
+/// `i * rows + r` scores query `i` against row `r`. Several queries are one matrix product per block of
+/// rows through the `gemm` crate, so each row is read from memory once for the whole batch; f16 blocks
+/// are widened to f32 first.
+pub fn scores_batch(m: &DescriptorMatrix, queries: &[f32], q: usize) -> Vec<f32> {
+    let (rows, dims) = (m.rows(), m.dims());
+    assert_eq!(
+        queries.len(),
+        q * dims,
+        "{} query values for {q} queries of {dims} dims",
+        queries.len()
+    );
+    if q == 1 {
+        return scores(m, queries);
+    }
+    // Row-major by database row (rows x q), so each task owns a contiguous slice of the output.
+    let mut by_row = vec![0f32; rows * q];
+    let block = |values: &[f32], dst: &mut [f32]| {
+        let nb = dst.len() / q;
+        // SAFETY: dst is nb x q (row stride q), lhs is the nb x dims block (row stride dims), rhs is the
+        // transpose of the q x dims query matrix (element (k, i) at i * dims + k); all lie in their slices.
+        unsafe {
+            gemm::gemm(
+                nb,
+                q,
+                dims,
+                dst.as_mut_ptr(),
+                1,
+                q as isize,
+                false,
+                values.as_ptr(),
+                1,
+                dims as isize,
+                queries.as_ptr(),
+                dims as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            )
+        }
+    };
+    match m {
+        DescriptorMatrix::F32 { values, .. } => {
+            by_row
+                .par_chunks_mut(ROWS_PER_TASK * q)
+                .enumerate()
+                .for_each(|(c, dst)| {
+                    let r0 = c * ROWS_PER_TASK;
+                    let nb = dst.len() / q;
+                    block(&values[r0 * dims..(r0 + nb) * dims], dst);
+                });
+        }
+        DescriptorMatrix::F16 { values, .. } => {
+            by_row.par_chunks_mut(ROWS_PER_TASK * q).enumerate().for_each_init(
+                || vec![0f32; ROWS_PER_TASK * dims],
+                |buf, (c, dst)| {
+                    let r0 = c * ROWS_PER_TASK;
+                    let nb = dst.len() / q;
+                    let wide = &mut buf[..nb * dims];
+                    values[r0 * dims..(r0 + nb) * dims].convert_to_f32_slice(wide);
+                    block(wide, dst);
+                },
+            );
+        }
+    }
+    let mut out = vec![0f32; rows * q];
+    for (r, row) in by_row.chunks_exact(q).enumerate() {
+        for (i, &s) in row.iter().enumerate() {
+            out[i * rows + r] = s;
+        }
+    }
+    out
+}
+
+#[derive(PartialEq)]
+struct Hit(f32, usize);
+
+impl Eq for Hit {}
+
+impl PartialOrd for Hit {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Hit {
+    // Reversed, so the heap's top is the worst kept hit; ties keep the lower row.
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        other.0.total_cmp(&self.0).then(self.1.cmp(&other.1))
+    }
+}
+
+/// The `n` best (row, score) pairs, best first, by a heap bounded at `n`.
+pub fn top_n(scores: &[f32], n: usize) -> Vec<(usize, f32)> {
+    let mut heap = BinaryHeap::with_capacity(n + 1);
+    for (i, &s) in scores.iter().enumerate() {
+        heap.push(Hit(s, i));
+        if heap.len() > n {
+            heap.pop();
+        }
+    }
+    let mut v: Vec<(usize, f32)> = heap.into_iter().map(|Hit(s, i)| (i, s)).collect();
+    v.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn matrices(rows: usize, dims: usize) -> (Vec<f32>, DescriptorMatrix, DescriptorMatrix) {
+        let v: Vec<f32> = (0..rows * dims)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 100.0)
+            .collect();
+        let f32m = DescriptorMatrix::F32 {
+            rows,
+            dims,
+            values: v.clone(),
+        };
+        let f16m = DescriptorMatrix::F16 {
+            rows,
+            dims,
+            values: v.iter().map(|&x| half::f16::from_f32(x)).collect(),
+        };
+        (v, f32m, f16m)
+    }
+
+    fn plain(v: &[f32], dims: usize, q: &[f32]) -> Vec<f32> {
+        v.chunks_exact(dims)
+            .map(|row| row.iter().zip(q).map(|(a, b)| a * b).sum())
+            .collect()
+    }
+
+    #[test]
+    fn top_n_is_exact_and_ordered() {
+        let s = [0.1, 0.9, -0.3, 0.9, 0.5, 0.7];
+        assert_eq!(top_n(&s, 3), vec![(1, 0.9), (3, 0.9), (5, 0.7)]);
+        assert_eq!(top_n(&s, 10).len(), 6);
+        assert!(top_n(&s, 0).is_empty());
+    }
+
+    #[test]
+    fn f16_and_f32_scores_agree_with_a_plain_dot() {
+        let (rows, dims) = (700, 40);
+        let (v, f32m, f16m) = matrices(rows, dims);
+        let q: Vec<f32> = (0..dims).map(|i| (i as f32 - 20.0) / 40.0).collect();
+        let want = plain(&v, dims, &q);
+        for (a, b) in scores(&f32m, &q).iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5);
+        }
+        for (a, b) in scores(&f16m, &q).iter().zip(&want) {
+            assert!((a - b).abs() < 1e-2);
+        }
+    }
+
+    #[test]
+    fn a_batch_equals_its_queries_one_by_one() {
+        // 131 rows: two full blocks and a ragged one.
+        let (rows, dims, nq) = (131, 33, 5);
+        let (v, f32m, f16m) = matrices(rows, dims);
+        let qs: Vec<f32> = (0..nq * dims).map(|i| ((i * 13 % 29) as f32 - 14.0) / 30.0).collect();
+        for (m, tol) in [(&f32m, 1e-5), (&f16m, 1e-2)] {
+            let got = scores_batch(m, &qs, nq);
+            assert_eq!(got.len(), rows * nq);
+            for i in 0..nq {
+                let want = plain(&v, dims, &qs[i * dims..(i + 1) * dims]);
+                let one = scores(m, &qs[i * dims..(i + 1) * dims]);
+                for r in 0..rows {
+                    assert!((got[i * rows + r] - want[r]).abs() < tol, "query {i} row {r}");
+                    assert!((got[i * rows + r] - one[r]).abs() < 1e-4, "query {i} row {r}");
+                }
+            }
+        }
+    }
+}
