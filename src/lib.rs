@@ -10,6 +10,7 @@ pub mod imagery;
 pub mod levels;
 pub mod recipe;
 pub mod search;
+pub mod serve;
 pub mod shards;
 pub mod tiles;
 pub mod units;

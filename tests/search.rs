@@ -161,3 +161,67 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
     ]);
     assert!(err.contains("is not the encoder"), "{err}");
 }
+
+#[test]
+fn sample_tiles_find_themselves_with_the_default_model() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors");
+    if !model.exists() {
+        eprintln!("models/default.safetensors is absent: run scripts/default-model.sh; skipping");
+        return;
+    }
+    // recipes/sample.toml on its 400-600 m levels, f16 as shipped, with the real ViT-S encoder.
+    let tmp = tempfile::tempdir().unwrap();
+    let r = sample_recipe(
+        tmp.path(),
+        &model,
+        &[
+            ("min_height_m = 100", "min_height_m = 400"),
+            ("samples_per_level = 20", "samples_per_level = 4"),
+        ],
+    );
+    let db = tmp.path().join("db");
+    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    let tiles = tmp.path().join("tiles");
+    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q"]);
+    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
+        .unwrap()
+        .0;
+    let s = Searcher::open(&db).unwrap();
+    let levels = s.manifest.levels.len();
+    assert!(levels >= 4);
+    // Two tiles of every level.
+    let mut picks = Vec::new();
+    for l in 0..levels as u32 {
+        let of_level: Vec<_> = index.iter().filter(|t| t.level == l).collect();
+        picks.push(of_level[0]);
+        picks.push(of_level[of_level.len() * 2 / 3]);
+    }
+    let run = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "query".to_string(),
+            db.display().to_string(),
+            "--weights".into(),
+            model.display().to_string(),
+            "--json".into(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        args.extend(picks.iter().map(|p| tiles.join(&p.path).display().to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        serde_json::from_str(&hevpr_ok(&args)).unwrap()
+    };
+    let all_samples = (levels * 4).to_string();
+    let full = run(&["--full"]);
+    let two = run(&["--heights-top", &all_samples]);
+    for ((f, t), pick) in full["answers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(two["answers"].as_array().unwrap())
+        .zip(&picks)
+    {
+        assert_eq!(f["hits"][0]["tile_id"], pick.tile_id.as_str());
+        assert!(f["hits"][0]["score"].as_f64().unwrap() > 0.99);
+        assert_eq!(t["levels_searched"].as_array().unwrap().len(), levels);
+        assert_eq!(t["hits"], f["hits"], "K covering every level equals full search");
+    }
+}

@@ -4,6 +4,7 @@ mod build;
 mod encode;
 mod plan;
 mod query;
+mod serve;
 mod tiles;
 mod weights;
 
@@ -31,6 +32,7 @@ pub enum Command {
     Build(build::BuildArgs),
     Info(build::InfoArgs),
     Query(query::QueryArgs),
+    Serve(serve::ServeArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
 }
@@ -43,6 +45,7 @@ pub fn run() -> CliResult {
         Command::Build(a) => build::run_build(a),
         Command::Info(a) => build::run_info(a),
         Command::Query(a) => query::run(a),
+        Command::Serve(a) => serve::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
     }

@@ -26,21 +26,33 @@ pub fn to_rgb32f(img: &DynamicImage) -> Rgb32FImage {
     img.to_rgb32f()
 }
 
-/// Centre-crops to a square (side = the shorter side) and resizes to `size` x `size` bilinearly.
-pub fn square(img: &Rgb32FImage, size: u32) -> Rgb32FImage {
-    let (w, h) = img.dimensions();
+/// The centred square (side = the shorter side) of a `w` x `h` image: (x0, y0, side).
+fn centre_square(w: u32, h: u32) -> (u32, u32, u32) {
     let side = w.min(h);
     // torchvision's CenterCrop rounds the offset to the nearest pixel.
-    let (x0, y0) = (
-        ((w - side) as f64 / 2.0).round() as u32,
-        ((h - side) as f64 / 2.0).round() as u32,
-    );
-    let crop = imageops::crop_imm(img, x0, y0, side, side).to_image();
-    if side == size {
+    let offset = |len: u32| ((len - side) as f64 / 2.0).round() as u32;
+    (offset(w), offset(h), side)
+}
+
+fn resize_to(crop: Rgb32FImage, size: u32) -> Rgb32FImage {
+    if crop.width() == size {
         crop
     } else {
         imageops::resize(&crop, size, size, imageops::FilterType::Triangle)
     }
+}
+
+/// Centre-crops to a square (side = the shorter side) and resizes to `size` x `size` bilinearly.
+pub fn square(img: &Rgb32FImage, size: u32) -> Rgb32FImage {
+    let (x0, y0, side) = centre_square(img.width(), img.height());
+    resize_to(imageops::crop_imm(img, x0, y0, side, side).to_image(), size)
+}
+
+/// [`square`] of a decoded image of any pixel type, cropping before the widening to f32 so a large photo
+/// is never held as f32 whole; the result is the same.
+pub fn square_from(img: &DynamicImage, size: u32) -> Rgb32FImage {
+    let (x0, y0, side) = centre_square(img.width(), img.height());
+    resize_to(img.crop_imm(x0, y0, side, side).to_rgb32f(), size)
 }
 
 /// Normalised CHW values of a square RGB image.

@@ -1,0 +1,66 @@
+//! `hevpr serve`: the HTTP API.
+
+use super::query::SearchArgs;
+use super::CliResult;
+use clap::Args;
+use hevpr::serve::{self, Limits, ServeOptions};
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Answer lookups over HTTP: POST /v1/locate, GET /v1/info, /v1/health, /metrics.
+///
+/// Example: hevpr serve build/sample-db --addr 127.0.0.1:8080, then
+/// curl --data-binary @photo.jpg 'http://127.0.0.1:8080/v1/locate?heights_top=5&top=5'
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    /// The database directory.
+    pub db: PathBuf,
+    /// Address to listen on (port 0 picks a free port, printed on stdout).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    #[command(flatten)]
+    pub search: SearchArgs,
+    /// Largest request body.
+    #[arg(long, default_value = "32MiB", value_name = "BYTES")]
+    pub max_body: bytesize::ByteSize,
+    /// Largest image, in pixels (width x height), checked before decoding.
+    #[arg(long, default_value_t = 50_000_000)]
+    pub max_pixels: u64,
+    /// Queries encoded together at most.
+    #[arg(long, default_value_t = 8)]
+    pub max_batch: usize,
+    /// Queries waiting for the encoder at most; more are answered 503.
+    #[arg(long, default_value_t = 64)]
+    pub queue: usize,
+    /// Milliseconds between checks of the manifest for a new snapshot.
+    #[arg(long, default_value_t = 1000)]
+    pub poll_ms: u64,
+}
+
+pub fn run(a: ServeArgs) -> CliResult {
+    if a.max_batch == 0 || a.queue == 0 || a.poll_ms == 0 {
+        return Err("--max-batch, --queue and --poll-ms must be at least 1".into());
+    }
+    let (searcher, encoder) = a.search.open(&a.db)?;
+    let opts = ServeOptions {
+        limits: Limits {
+            max_body_bytes: usize::try_from(a.max_body.as_u64()).unwrap_or(usize::MAX),
+            max_pixels: a.max_pixels,
+            ..Limits::default()
+        },
+        max_batch: a.max_batch,
+        queue: a.queue,
+        poll: Duration::from_millis(a.poll_ms),
+        memory_budget_bytes: a.search.memory_budget.as_u64(),
+    };
+    let snapshot = searcher.manifest.snapshot;
+    let db = a.db.display().to_string();
+    serve::run(searcher, encoder, a.addr, opts, |addr| {
+        println!("hevpr serve: listening on http://{addr} (snapshot {snapshot} of {db})");
+        let _ = std::io::stdout().flush();
+    })?;
+    Ok(ExitCode::SUCCESS)
+}

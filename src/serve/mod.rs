@@ -1,0 +1,385 @@
+//! `hevpr serve`: the HTTP API of DESIGN.md on axum and tokio. Requests share one model, on one encoder
+//! thread that batches whatever queries are waiting, and one level cache; image decoding runs on the
+//! blocking pool, a few at a time. Limits: the body size (a layer), the pixel count read from the image
+//! header before any decoding, the encoder queue's length. A new snapshot is picked up by polling the
+//! manifest; SIGTERM or Ctrl-C stops accepting and lets running requests finish.
+
+mod error;
+mod metrics;
+mod snapshot;
+mod worker;
+
+pub use error::ApiError;
+pub use snapshot::{Refresh, Snapshots};
+
+use crate::encoder::{preprocess, Encoder};
+use crate::search::{LookupOptions, Searcher};
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
+use axum::http::{header, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use image::{ImageFormat, ImageReader, Rgb32FImage};
+use metrics::Metrics;
+use serde::Deserialize;
+use std::io::Cursor;
+use std::net::SocketAddr;
+use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::{oneshot, Semaphore};
+
+/// Limits on what a request may ask.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Request body bytes.
+    pub max_body_bytes: usize,
+    /// Image width x height, read from the header before decoding.
+    pub max_pixels: u64,
+    /// The largest `top` and `heights_top`.
+    pub max_top: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_body_bytes: 32 << 20,
+            max_pixels: 50_000_000,
+            max_top: 1000,
+        }
+    }
+}
+
+/// How the server runs.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub limits: Limits,
+    /// Queries encoded together at most.
+    pub max_batch: usize,
+    /// Queries waiting for the encoder at most; more get 503.
+    pub queue: usize,
+    /// How often the manifest is checked for a new snapshot.
+    pub poll: Duration,
+    /// The level cache's budget for snapshots opened later.
+    pub memory_budget_bytes: u64,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        ServeOptions {
+            limits: Limits::default(),
+            max_batch: 8,
+            queue: 64,
+            poll: Duration::from_secs(1),
+            memory_budget_bytes: crate::search::DEFAULT_BUDGET_BYTES,
+        }
+    }
+}
+
+/// A server problem before it serves.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("--addr {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+struct AppState {
+    snapshots: Arc<Snapshots>,
+    jobs: SyncSender<worker::Job>,
+    metrics: Metrics,
+    limits: Limits,
+    decoders: Semaphore,
+    image_size: u32,
+    encoder: crate::encoder::weights::Identity,
+}
+
+type Shared = Arc<AppState>;
+
+/// Serves `searcher` with `encoder` (the one it was built with) on `addr` until SIGTERM or Ctrl-C;
+/// `on_listen` gets the bound address (port 0 picks a free one).
+pub fn run(
+    searcher: Searcher,
+    encoder: Encoder,
+    addr: SocketAddr,
+    opts: ServeOptions,
+    on_listen: impl FnOnce(SocketAddr),
+) -> Result<(), ServeError> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let snapshots = Arc::new(Snapshots::new(
+        searcher,
+        opts.memory_budget_bytes,
+        encoder.identity.weights_sha256.clone(),
+    ));
+    let (jobs, queue) = sync_channel(opts.queue);
+    let state = Arc::new(AppState {
+        snapshots: snapshots.clone(),
+        jobs,
+        metrics: Metrics::new(),
+        limits: opts.limits,
+        decoders: Semaphore::new(std::thread::available_parallelism().map_or(2, |n| n.get())),
+        image_size: encoder.config.image_size as u32,
+        encoder: encoder.identity.clone(),
+    });
+    let max_batch = opts.max_batch.max(1);
+    let worker_snapshots = snapshots.clone();
+    let worker = std::thread::Builder::new()
+        .name("hevpr-encoder".into())
+        .spawn(move || worker::run(encoder, worker_snapshots, queue, max_batch))?;
+    rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|source| ServeError::Bind { addr, source })?;
+        on_listen(listener.local_addr()?);
+        let watcher = tokio::spawn(watch(state.clone(), opts.poll));
+        let app = router(state);
+        let served = axum::serve(listener, app).with_graceful_shutdown(shutdown()).await;
+        watcher.abort();
+        served.map_err(ServeError::from)
+    })?;
+    // The router and its state (the queue's sender) are gone: the worker drains and exits.
+    drop(rt);
+    let _ = worker.join();
+    Ok(())
+}
+
+fn router(state: Shared) -> Router {
+    let body_limit = state.limits.max_body_bytes;
+    Router::new()
+        .route("/v1/locate", post(locate))
+        .route("/v1/info", get(info))
+        .route("/v1/health", get(health))
+        .route("/metrics", get(metrics_text))
+        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
+        .layer(middleware::from_fn_with_state(state.clone(), count_requests))
+        .layer(DefaultBodyLimit::max(body_limit))
+        .with_state(state)
+}
+
+async fn shutdown() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+    eprintln!("hevpr serve: shutting down; running requests finish");
+}
+
+async fn watch(state: Shared, every: Duration) {
+    let mut tick = tokio::time::interval(every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let snapshots = state.snapshots.clone();
+        match tokio::task::spawn_blocking(move || snapshots.refresh()).await {
+            Ok(Refresh::Switched(n)) => {
+                state.metrics.snapshot_switches.inc();
+                eprintln!("hevpr serve: now serving snapshot {n}");
+            }
+            Ok(Refresh::Refused(why)) => {
+                state.metrics.snapshot_refused.inc();
+                eprintln!("hevpr serve: new snapshot not served: {why}");
+            }
+            Ok(Refresh::Unchanged) | Err(_) => {}
+        }
+    }
+}
+
+async fn count_requests(State(state): State<Shared>, req: Request, next: Next) -> Response {
+    let endpoint = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "other".to_string(), |p| p.as_str().to_string());
+    let res = next.run(req).await;
+    state.metrics.count_request(&endpoint, res.status().as_u16());
+    res
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LocateParams {
+    heights_top: Option<usize>,
+    top: Option<usize>,
+    full: Option<bool>,
+}
+
+async fn locate(
+    State(state): State<Shared>,
+    params: Result<Query<LocateParams>, axum::extract::rejection::QueryRejection>,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let t0 = Instant::now();
+    let Query(p) = params?;
+    let body = body?;
+    let defaults = LookupOptions::default();
+    let opts = LookupOptions {
+        heights_top: p.heights_top.unwrap_or(defaults.heights_top),
+        top: p.top.unwrap_or(defaults.top),
+        full: p.full.unwrap_or(false),
+    };
+    for (name, v) in [("heights_top", opts.heights_top), ("top", opts.top)] {
+        if v == 0 || v > state.limits.max_top {
+            return Err(ApiError::bad_request(format!(
+                "query string: {name}: {v} is not between 1 and {}",
+                state.limits.max_top
+            )));
+        }
+    }
+    if body.is_empty() {
+        return Err(ApiError::bad_request(
+            "request body: empty; send a JPEG, PNG or TIFF image",
+        ));
+    }
+
+    let permit = state.decoders.acquire().await.map_err(ApiError::internal)?;
+    let (size, max_pixels) = (state.image_size, state.limits.max_pixels);
+    let image = tokio::task::spawn_blocking(move || decode_square(&body, size, max_pixels))
+        .await
+        .map_err(ApiError::internal)??;
+    drop(permit);
+    let decode_s = t0.elapsed().as_secs_f64();
+
+    let (reply, answer) = oneshot::channel();
+    let job = worker::Job {
+        image,
+        opts,
+        queued: Instant::now(),
+        reply,
+    };
+    state.jobs.try_send(job).map_err(|e| match e {
+        TrySendError::Full(_) => ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "busy: the encoder queue is full; retry later",
+        ),
+        TrySendError::Disconnected(_) => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting down"),
+    })?;
+    let located = answer
+        .await
+        .map_err(|_| ApiError::internal("the encoder worker stopped"))??;
+
+    let a = &located.answer;
+    let m = &state.metrics;
+    m.observe_stage("decode", decode_s);
+    m.observe_stage("queue", located.queue_ms / 1e3);
+    m.observe_stage("encode", a.times.encode_ms / 1e3);
+    m.observe_stage("height", a.times.height_ms / 1e3);
+    m.observe_stage("place", a.times.place_ms / 1e3);
+    m.observe_stage("total", t0.elapsed().as_secs_f64());
+    m.bytes_searched.inc_by(a.bytes_searched);
+    m.bytes_loaded.inc_by(a.bytes_loaded);
+    m.batch_size.observe(located.batch as f64);
+
+    let manifest = &located.snapshot.manifest;
+    let mut v = a.to_json(manifest);
+    v["snapshot"] = manifest.snapshot.into();
+    v["epsg"] = manifest.epsg.into();
+    v["batch"] = located.batch.into();
+    v["time_ms"]["decode"] = (decode_s * 1e3).into();
+    v["time_ms"]["queue"] = located.queue_ms.into();
+    v["time_ms"]["total"] = (t0.elapsed().as_secs_f64() * 1e3).into();
+    Ok(Json(v))
+}
+
+/// Decodes an image body to the encoder's square input, refusing by its header what would decode to more
+/// than `max_pixels`, so a decompression bomb is never inflated.
+fn decode_square(body: &[u8], size: u32, max_pixels: u64) -> Result<Rgb32FImage, ApiError> {
+    let reader = || {
+        let r = ImageReader::new(Cursor::new(body))
+            .with_guessed_format()
+            .map_err(ApiError::internal)?;
+        match r.format() {
+            Some(ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::Tiff) => Ok(r),
+            _ => Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "request body: not a JPEG, PNG or TIFF image",
+            )),
+        }
+    };
+    let (w, h) = reader()?
+        .into_dimensions()
+        .map_err(|e| ApiError::bad_request(format!("image header: {e}")))?;
+    let pixels = w as u64 * h as u64;
+    if pixels > max_pixels {
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("image: {w} x {h} = {pixels} pixels is over the limit of {max_pixels} (--max-pixels)"),
+        ));
+    }
+    if w == 0 || h == 0 {
+        return Err(ApiError::bad_request(format!("image: {w} x {h} has no pixels")));
+    }
+    let mut r = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(w);
+    limits.max_image_height = Some(h);
+    // Room for the decoded image at 16-bit RGBA, and the decoder's own buffers.
+    limits.max_alloc = Some(pixels * 8 + (64 << 20));
+    r.limits(limits);
+    let img = r
+        .decode()
+        .map_err(|e| ApiError::bad_request(format!("image: cannot decode: {e}")))?;
+    Ok(preprocess::square_from(&img, size))
+}
+
+async fn info(State(state): State<Shared>) -> Json<serde_json::Value> {
+    let s = state.snapshots.current();
+    let m = &s.manifest;
+    let c = s.cache_stats();
+    Json(serde_json::json!({
+        "db": s.db,
+        "snapshot": m.snapshot,
+        "area": m.area,
+        "epsg": m.epsg,
+        "camera": m.camera,
+        "levels": m.levels,
+        "encoder": m.encoder,
+        "loaded_encoder": {"architecture": state.encoder.architecture, "weights_sha256": state.encoder.weights_sha256},
+        "place_bytes": s.full_bytes(),
+        "shards": m.shards.len(),
+        "cache": {
+            "budget_bytes": c.budget_bytes, "resident_bytes": c.resident_bytes, "levels": c.levels,
+            "loaded_bytes": c.loaded_bytes, "hits": c.hits, "misses": c.misses, "evictions": c.evictions,
+        },
+        "limits": {
+            "max_body_bytes": state.limits.max_body_bytes, "max_pixels": state.limits.max_pixels,
+            "max_top": state.limits.max_top,
+        },
+    }))
+}
+
+async fn health(State(state): State<Shared>) -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok", "snapshot": state.snapshots.current().manifest.snapshot}))
+}
+
+async fn metrics_text(State(state): State<Shared>) -> impl IntoResponse {
+    let s = state.snapshots.current();
+    let c = s.cache_stats();
+    let m = &state.metrics;
+    m.cache_resident_bytes.set(c.resident_bytes as i64);
+    m.cache_budget_bytes.set(c.budget_bytes as i64);
+    m.cache_levels.set(c.levels as i64);
+    m.snapshot.set(s.manifest.snapshot as i64);
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        m.encode(),
+    )
+}
