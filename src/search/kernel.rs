@@ -9,13 +9,33 @@ use std::collections::BinaryHeap;
 /// and, widened to f32 at 8448 dims, to stay within a core's L2 share.
 const ROWS_PER_TASK: usize = 64;
 
+/// Rows per gemm call in a batch: enough for gemm's blocking to pay, few enough to spread over cores.
+const BATCH_ROWS_PER_TASK: usize = 256;
+
+/// Independent partial sums of [`dot`]: a single running sum is a chain of dependent adds the compiler
+/// may not reorder, which bounds a scan by add latency instead of memory bandwidth.
+const LANES: usize = 32;
+
+/// The inner product of two equal-length slices, in [`LANES`] partial sums the compiler vectorises.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..LANES {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// Inner products of `query` with every row of `m`. One query is a matrix-vector product bound by memory
-/// bandwidth, so rows stream through a plain dot the compiler vectorises; f16 rows are widened a row at a
-/// time (F16C through `half`), which no kernel crate in the tree offers for mixed f16 x f32.
+/// bandwidth, so rows stream through [`dot`] or [`dot_f16`]: no kernel crate in the tree offers a mixed
+/// f16 x f32 dot, and a gemm call per row costs more than the row.
 pub fn scores(m: &DescriptorMatrix, query: &[f32]) -> Vec<f32> {
     let dims = m.dims();
     assert_eq!(query.len(), dims, "query has {} dims, the matrix {dims}", query.len());
-    let dot = |row: &[f32]| row.iter().zip(query).map(|(a, b)| a * b).sum::<f32>();
+    let dot = |row: &[f32]| dot(row, query);
     let mut out = vec![0f32; m.rows()];
     match m {
         DescriptorMatrix::F32 { values, .. } => {
@@ -27,19 +47,58 @@ pub fn scores(m: &DescriptorMatrix, query: &[f32]) -> Vec<f32> {
             });
         }
         DescriptorMatrix::F16 { values, .. } => {
-            out.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each_init(
-                || vec![0f32; dims],
-                |buf, (c, chunk)| {
-                    for (k, s) in chunk.iter_mut().enumerate() {
-                        let r = c * ROWS_PER_TASK + k;
-                        values[r * dims..(r + 1) * dims].convert_to_f32_slice(buf);
-                        *s = dot(buf);
-                    }
-                },
-            );
+            out.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each(|(c, chunk)| {
+                for (k, s) in chunk.iter_mut().enumerate() {
+                    let r = c * ROWS_PER_TASK + k;
+                    *s = dot_f16(&values[r * dims..(r + 1) * dims], query);
+                }
+            });
         }
     }
     out
+}
+
+/// The inner product of f16 values with f32 values. On x86-64 with F16C and FMA the widening is fused
+/// into the multiply-add, so the f16 matrix is read once at memory speed; `half` converts whole slices
+/// only, which costs a store and a reload of every row. Elsewhere rows are widened through `half`.
+pub fn dot_f16(a: &[half::f16], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+        && std::arch::is_x86_feature_detected!("f16c")
+    {
+        // SAFETY: the CPU has the features the function is compiled for, and the lengths are equal.
+        return unsafe { dot_f16_avx2(a, b) };
+    }
+    let mut wide = vec![0f32; a.len()];
+    a.convert_to_f32_slice(&mut wide);
+    dot(&wide, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn dot_f16_avx2(a: &[half::f16], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = a.len();
+    let (pa, pb) = (a.as_ptr() as *const u16, b.as_ptr());
+    let mut acc = [_mm256_setzero_ps(); 4];
+    let mut i = 0;
+    while i + 32 <= n {
+        for (j, acc) in acc.iter_mut().enumerate() {
+            let h = _mm_loadu_si128(pa.add(i + 8 * j) as *const __m128i);
+            *acc = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(pb.add(i + 8 * j)), *acc);
+        }
+        i += 32;
+    }
+    let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+    let mut lanes = [0f32; 8];
+    _mm256_storeu_ps(lanes.as_mut_ptr(), s);
+    let mut total: f32 = lanes.iter().sum();
+    for k in i..n {
+        total += a[k].to_f32() * b[k];
+    }
+    total
 }
 
 /// Inner products of `q` queries (row-major, `q x dims`) with every row of `m`, query-major: element
@@ -57,6 +116,7 @@ pub fn scores_batch(m: &DescriptorMatrix, queries: &[f32], q: usize) -> Vec<f32>
     if q == 1 {
         return scores(m, queries);
     }
+    const ROWS_PER_TASK: usize = BATCH_ROWS_PER_TASK;
     // Row-major by database row (rows x q), so each task owns a contiguous slice of the output.
     let mut by_row = vec![0f32; rows * q];
     let block = |values: &[f32], dst: &mut [f32]| {

@@ -7,7 +7,7 @@ mod cache;
 mod kernel;
 
 pub use cache::{CacheStats, LevelCache};
-pub use kernel::{scores, scores_batch, top_n};
+pub use kernel::{dot, scores, scores_batch, top_n};
 
 use crate::database::{db_err, DatabaseError, Manifest, ShardKind};
 use crate::recipe::DescriptorDtype;
