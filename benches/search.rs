@@ -131,7 +131,7 @@ fn main() {
         DescriptorMatrix::F32 { values, .. } => values.iter().map(|&v| half::f16::from_f32(v)).collect(),
     };
     let level_name = format!("level {:.0} m", s.manifest.levels[biggest].centre_m);
-    let mut cases = vec![
+    let mut cases = [
         Case {
             name: level_name,
             matrix: DescriptorMatrix::F16 {

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the bundled sample: system packages, the default encoder, the plan, the database of
 # recipes/sample.toml (837 tiles in 10 levels; about 4 minutes on 2 cores), its summary, and one lookup
-# of a tile of the 275 m level used as a query photo.
+# of a tile of the 275 m level used as a query photo, from the command line and over HTTP (hevpr serve).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -11,3 +11,16 @@ cargo run --release --quiet -- build recipes/sample.toml
 cargo run --release --quiet -- info build/sample-db --verify
 cargo run --release --quiet -- tiles recipes/sample.toml --out build/sample-tiles --levels 275 -q
 cargo run --release --quiet -- query build/sample-db build/sample-tiles/level=275/h0275-r0002-c0003.png --top 3
+
+# The same lookup over HTTP: serve on a free loopback port, post the tile, stop with SIGTERM.
+log=$(mktemp)
+"${CARGO_TARGET_DIR:-target}/release/hevpr" serve build/sample-db --addr 127.0.0.1:0 > "$log" 2>&1 &
+pid=$!
+for _ in $(seq 100); do grep -q listening "$log" && break; sleep 0.1; done
+url=$(grep -o 'http://[0-9.:]*' "$log")
+echo "POST $url/v1/locate?top=3:"
+curl -sS --data-binary @build/sample-tiles/level=275/h0275-r0002-c0003.png "$url/v1/locate?top=3" \
+  | grep -o '"tile_id":"[^"]*"\|"score":[0-9.]*' | paste - - | head -3
+kill -TERM $pid
+wait $pid
+rm -f "$log"
