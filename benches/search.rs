@@ -230,7 +230,12 @@ fn main() {
         };
         let full_bytes = s.full_bytes() as f64;
         let mut rows = Vec::new();
-        for (label, k, full) in [("K=1", 1, false), ("K=5", 5, false), ("K=10", 10, false), ("full", 1, true)] {
+        for (label, k, full) in [
+            ("K=1", 1, false),
+            ("K=5", 5, false),
+            ("K=10", 10, false),
+            ("full", 1, true),
+        ] {
             let opts = LookupOptions {
                 heights_top: k,
                 top: 5,
@@ -239,7 +244,11 @@ fn main() {
             let a = s.locate_batch(q, opts).unwrap();
             let frac = a.iter().map(|a| a.bytes_searched as f64 / full_bytes).sum::<f64>() / a.len() as f64;
             let levels = a.iter().map(|a| a.levels_searched.len() as f64).sum::<f64>() / a.len() as f64;
-            let r1 = a.iter().zip(&ids).filter(|(a, id)| a.hits[0].record.tile_id == **id).count() as f64
+            let r1 = a
+                .iter()
+                .zip(&ids)
+                .filter(|(a, id)| a.hits[0].record.tile_id == **id)
+                .count() as f64
                 / a.len() as f64;
             println!(
                 "two-stage {label:<5}: {:.1}% of the database's bytes searched, {levels:.2} levels, tile itself first for {:.0}% of {} queries",
@@ -251,11 +260,17 @@ fn main() {
         }
         fractions = serde_json::json!({"queries": images.len(), "rows": rows});
     } else {
-        println!("{} is absent: skipping bytes searched at K = 1, 5, 10", weights.display());
+        println!(
+            "{} is absent: skipping bytes searched at K = 1, 5, 10",
+            weights.display()
+        );
     }
     let report = serde_json::json!({
         "threads": threads, "read_gb_per_s": read_gbs, "copy_gb_per_s": copy_gbs,
         "results": results, "bytes_searched": fractions,
     });
-    write_raw(&out.join("hevpr.json"), serde_json::to_string_pretty(&report).unwrap().as_bytes());
+    write_raw(
+        &out.join("hevpr.json"),
+        serde_json::to_string_pretty(&report).unwrap().as_bytes(),
+    );
 }

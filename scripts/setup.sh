@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Installs the system packages hevpr builds and tests with (Debian 12: GDAL 3.6 and PROJ 9.1 come with
 # libgdal-dev; gdal-bin gives the tests an independent gdalwarp; curl talks to `hevpr serve` in
-# scripts/sample.sh). Safe to run again.
+# scripts/sample.sh; DejaVu Sans labels the plots of `hevpr eval`). Safe to run again.
 set -euo pipefail
 need=()
-for p in libgdal-dev gdal-bin pkg-config curl; do
+for p in libgdal-dev gdal-bin pkg-config curl fonts-dejavu-core; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
 done
 if [ ${#need[@]} -gt 0 ]; then

@@ -172,6 +172,32 @@ pub fn srs_from_epsg(epsg: Epsg) -> Result<SpatialRef, gdal::errors::GdalError> 
     Ok(srs)
 }
 
+/// Points transformed from one CRS to another (x = easting or longitude first); `path` names what the
+/// points came from in errors.
+pub fn transform_points(
+    from: Epsg,
+    to: Epsg,
+    points: &[(f64, f64)],
+    path: &Path,
+) -> Result<Vec<(f64, f64)>, ImageryError> {
+    let err = |message: String| ImageryError::Transform {
+        path: path.into(),
+        from: from.to_string(),
+        to: to.to_string(),
+        message,
+    };
+    if from == to || points.is_empty() {
+        return Ok(points.to_vec());
+    }
+    let a = srs_from_epsg(from).map_err(|e| err(gdal_message(e)))?;
+    let b = srs_from_epsg(to).map_err(|e| err(gdal_message(e)))?;
+    let ct = CoordTransform::new(&a, &b).map_err(|e| err(gdal_message(e)))?;
+    let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = points.iter().copied().unzip();
+    ct.transform_coords(&mut xs, &mut ys, &mut [])
+        .map_err(|e| err(gdal_message(e)))?;
+    Ok(xs.into_iter().zip(ys).collect())
+}
+
 fn open_dataset(path: &Path) -> Result<Dataset, ImageryError> {
     if !path.exists() {
         return Err(ImageryError::Open {

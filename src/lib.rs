@@ -6,11 +6,13 @@
 pub mod camera;
 pub mod database;
 pub mod encoder;
+pub mod eval;
 pub mod imagery;
 pub mod levels;
 pub mod recipe;
 pub mod search;
 pub mod serve;
 pub mod shards;
+pub mod staging;
 pub mod tiles;
 pub mod units;

@@ -2,6 +2,7 @@
 
 mod build;
 mod encode;
+mod eval;
 mod plan;
 mod query;
 mod serve;
@@ -33,6 +34,7 @@ pub enum Command {
     Info(build::InfoArgs),
     Query(query::QueryArgs),
     Serve(serve::ServeArgs),
+    Eval(eval::EvalArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
 }
@@ -46,6 +48,7 @@ pub fn run() -> CliResult {
         Command::Info(a) => build::run_info(a),
         Command::Query(a) => query::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Eval(a) => eval::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
     }

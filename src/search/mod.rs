@@ -39,6 +39,14 @@ pub struct PlaceHit {
     pub score: f32,
 }
 
+/// A hit in the height database: the sample's row and its level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeightHit {
+    pub row: usize,
+    pub level: usize,
+    pub score: f32,
+}
+
 /// Milliseconds per stage of one lookup. In a batch each query carries the batch's time divided by its
 /// size, so sums over queries stay true.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -185,17 +193,33 @@ impl Searcher {
         })
     }
 
-    /// The distinct levels among the top `k` height hits of each of `count` queries, best first.
-    pub fn height_levels(&self, height: &[f32], count: usize, k: usize) -> Vec<Vec<usize>> {
+    /// The top `n` height hits of each of `count` queries (row-major descriptors), best first.
+    pub fn height_hits(&self, height: &[f32], count: usize, n: usize) -> Vec<Vec<HeightHit>> {
         let rows = self.height.rows();
         let all = scores_batch(&self.height, height, count);
         (0..count)
             .map(|i| {
+                top_n(&all[i * rows..(i + 1) * rows], n)
+                    .into_iter()
+                    .map(|(row, score)| HeightHit {
+                        row,
+                        level: self.height_levels[row],
+                        score,
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// The distinct levels among the top `k` height hits of each of `count` queries, best first.
+    pub fn height_levels(&self, height: &[f32], count: usize, k: usize) -> Vec<Vec<usize>> {
+        self.height_hits(height, count, k)
+            .into_iter()
+            .map(|hits| {
                 let mut out = Vec::new();
-                for (row, _) in top_n(&all[i * rows..(i + 1) * rows], k) {
-                    let l = self.height_levels[row];
-                    if !out.contains(&l) {
-                        out.push(l);
+                for h in hits {
+                    if !out.contains(&h.level) {
+                        out.push(h.level);
                     }
                 }
                 out

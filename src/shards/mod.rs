@@ -7,7 +7,9 @@ mod read;
 mod write;
 
 pub use read::{read_descriptors, read_descriptors_arrow, read_height_levels, read_place_rows, DescriptorMatrix};
-pub use write::{shard_metadata, write_height_shard, write_place_shard, HeightRecord, PlaceRecord, ShardInfo};
+pub use write::{
+    shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, HeightRecord, PlaceRecord, ShardInfo,
+};
 
 use crate::recipe::DescriptorDtype;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};

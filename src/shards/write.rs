@@ -3,8 +3,8 @@
 use super::{col, err, height_schema, meta, place_schema, square_wkb, ShardError, SHARD_ROWS};
 use crate::recipe::DescriptorDtype;
 use arrow::array::{
-    ArrayRef, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, Float64Array, RecordBatch, StringArray,
-    UInt32Array,
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, Float64Array, RecordBatch,
+    StringArray, UInt32Array,
 };
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -228,4 +228,47 @@ pub fn write_height_shard(
     )
     .map_err(|e| err(path, e))?;
     write_file(dir, stem, schema, batch, kv)
+}
+
+/// A table of query or image descriptors (f32, not a database shard): the named images, `extra` columns
+/// and the height and place descriptors, with `encoder_json` as `hevpr.encoder` metadata. Written aside
+/// and renamed.
+pub fn write_descriptor_table(
+    path: &Path,
+    images: Vec<String>,
+    extra: Vec<(Field, ArrayRef)>,
+    height: (&[f32], usize),
+    place: (&[f32], usize),
+    encoder_json: &str,
+) -> Result<(), ShardError> {
+    let vectors = |(values, dim): (&[f32], usize)| {
+        let item = Arc::new(Field::new("item", DataType::Float32, false));
+        FixedSizeListArray::try_new(item, dim as i32, Arc::new(Float32Array::from(values.to_vec())), None)
+            .map_err(|e| err(path, e))
+    };
+    let (h, p) = (vectors(height)?, vectors(place)?);
+    let mut fields = vec![Field::new("image", DataType::Utf8, false)];
+    let mut columns: Vec<ArrayRef> = vec![Arc::new(StringArray::from(images))];
+    for (f, c) in extra {
+        fields.push(f);
+        columns.push(c);
+    }
+    fields.push(Field::new("height", h.data_type().clone(), false));
+    fields.push(Field::new("place", p.data_type().clone(), false));
+    columns.push(Arc::new(h));
+    columns.push(Arc::new(p));
+    let schema = Arc::new(arrow::datatypes::Schema::new(fields));
+    let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| err(path, e))?;
+    let props = WriterProperties::builder()
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "hevpr.encoder".to_string(),
+            encoder_json.to_string(),
+        )]))
+        .build();
+    let tmp = path.with_extension("parquet.partial");
+    let file = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
+    let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| err(&tmp, e))?;
+    w.write(&batch).map_err(|e| err(&tmp, e))?;
+    w.close().map_err(|e| err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| err(path, e))
 }

@@ -5,6 +5,7 @@ use super::index::{write_tile_index, TILE_INDEX_FILE};
 use super::{TilePlan, TilesError};
 use crate::imagery::{Mosaic, TileReader};
 use crate::recipe::Recipe;
+use crate::staging::Staged;
 use crate::units::{Degrees, Epsg, Metres};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -58,67 +59,11 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TilesError + '_ {
     }
 }
 
-/// Hidden siblings of `out`: the staging directory and the previous tile set during the swap.
-fn siblings(out: &Path) -> Result<(PathBuf, PathBuf), TilesError> {
-    let name = out.file_name().ok_or_else(|| TilesError::Output {
-        path: out.to_path_buf(),
-        message: "needs a directory name".into(),
-    })?;
-    let name = name.to_string_lossy();
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    Ok((
-        parent.join(format!(".{name}.partial")),
-        parent.join(format!(".{name}.old")),
-    ))
-}
-
-/// Prepares the staging directory, refusing an `out` that holds something other than a tile set and
-/// finishing a swap that an earlier run left half done.
-fn prepare(out: &Path) -> Result<PathBuf, TilesError> {
-    let (staging, old) = siblings(out)?;
-    if !out.exists() && old.exists() {
-        std::fs::rename(&old, out).map_err(io_err(out))?;
+fn staging_err(e: crate::staging::StagingError) -> TilesError {
+    TilesError::Output {
+        path: e.path,
+        message: e.message,
     }
-    if out.exists() {
-        if !out.is_dir() {
-            return Err(TilesError::Output {
-                path: out.into(),
-                message: "exists and is not a directory".into(),
-            });
-        }
-        let empty = std::fs::read_dir(out).map_err(io_err(out))?.next().is_none();
-        if !empty && !out.join(TILE_INDEX_FILE).exists() {
-            return Err(TilesError::Output {
-                path: out.into(),
-                message: format!(
-                    "exists and is not a tile set (no {TILE_INDEX_FILE}); choose an empty or new directory"
-                ),
-            });
-        }
-    }
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
-    }
-    std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
-    Ok(staging)
-}
-
-fn publish(staging: &Path, out: &Path) -> Result<(), TilesError> {
-    let (_, old) = siblings(out)?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
-    }
-    if out.exists() {
-        std::fs::rename(out, &old).map_err(io_err(out))?;
-    }
-    std::fs::rename(staging, out).map_err(io_err(out))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
-    }
-    Ok(())
 }
 
 fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
@@ -146,7 +91,8 @@ pub fn cut_tiles(
     progress: bool,
 ) -> Result<CutSummary, TilesError> {
     let start = Instant::now();
-    let staging = prepare(out)?;
+    let staged = Staged::begin(out, TILE_INDEX_FILE, "a tile set").map_err(staging_err)?;
+    let staging = staged.dir.clone();
     mosaic.resolve_stretches()?;
     let mosaic: &Mosaic = mosaic;
     let min_valid = recipe.tiles.min_valid_fraction;
@@ -237,7 +183,7 @@ pub fn cut_tiles(
         ("hevpr.sources".to_string(), sources),
     ];
     write_tile_index(&staging.join(TILE_INDEX_FILE), &records, metadata)?;
-    publish(&staging, out)?;
+    staged.publish().map_err(staging_err)?;
     Ok(CutSummary {
         out: out.to_path_buf(),
         levels,

@@ -1,0 +1,142 @@
+//! `hevpr eval`: offline evaluation of a labelled query set.
+
+use super::query::SearchArgs;
+use super::CliResult;
+use clap::Args;
+use hevpr::eval::{evaluate, queries, EvalOptions, QueryFormat};
+use hevpr::units::Epsg;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Score a labelled query set with full and two-stage search: place and height recall, memory usage,
+/// performance ratio, latency; writes a report folder (report.json, report.md, PNG plots).
+///
+/// Example: hevpr eval build/sample-db samples/queries/queries.csv --recipe recipes/sample.toml --out build/sample-eval
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// The database directory.
+    pub db: PathBuf,
+    /// The query set: a CSV file (hevpr's columns or UAV-VisLoc's) or a folder of named images.
+    pub queries: PathBuf,
+    /// The query set's layout.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub format: QueryFormat,
+    /// UTM zone of VPR-methods-evaluation names (e.g. 18N, 33S or EPSG:32618), when the names lack it.
+    #[arg(long, value_parser = parse_zone)]
+    pub zone: Option<Epsg>,
+    #[command(flatten)]
+    pub search: SearchArgs,
+    /// The report folder (replaced whole when the run ends).
+    #[arg(long, default_value = "eval-report")]
+    pub out: PathBuf,
+    /// Place recall thresholds in metres.
+    #[arg(long, value_delimiter = ',', default_value = "100,200")]
+    pub thresholds: Vec<f64>,
+    /// K of the two-stage modes.
+    #[arg(long, value_delimiter = ',', default_value = "1,5,10")]
+    pub ks: Vec<usize>,
+    /// The recipe the database was built from: its imagery gives the tiles of the picture grid.
+    #[arg(long)]
+    pub recipe: Option<PathBuf>,
+    /// Example queries in the picture grid.
+    #[arg(long, default_value_t = 8)]
+    pub examples: usize,
+    /// Queries per encoder batch.
+    #[arg(long, default_value_t = 16)]
+    pub batch_size: usize,
+    /// No progress bar.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// A UTM zone as `18N`/`18S` or an EPSG code.
+fn parse_zone(s: &str) -> Result<Epsg, String> {
+    if let Some(code) = s.strip_prefix("EPSG:").or_else(|| s.strip_prefix("epsg:")) {
+        return code.parse().map(Epsg).map_err(|_| format!("{s:?} is not an EPSG code"));
+    }
+    let (num, hemi) = s.split_at(s.len().saturating_sub(1));
+    let zone: u32 = num
+        .parse()
+        .map_err(|_| format!("{s:?} is not a UTM zone like 18N or 33S"))?;
+    if !(1..=60).contains(&zone) {
+        return Err(format!("{s:?}: UTM zones are 1 to 60"));
+    }
+    match hemi {
+        "N" | "n" => Ok(Epsg(32600 + zone)),
+        "S" | "s" => Ok(Epsg(32700 + zone)),
+        _ => Err(format!("{s:?} is not a UTM zone like 18N or 33S")),
+    }
+}
+
+pub fn run(a: EvalArgs) -> CliResult {
+    if a.batch_size == 0 || a.thresholds.iter().any(|t| !(t.is_finite() && *t > 0.0)) || a.ks.contains(&0) {
+        return Err("--batch-size and --ks must be at least 1, --thresholds positive metres".into());
+    }
+    let set = queries::read(&a.queries, a.format, a.zone)?;
+    let (searcher, encoder) = a.search.open(&a.db)?;
+    let opts = EvalOptions {
+        thresholds_m: a.thresholds.clone(),
+        ks: a.ks.clone(),
+        batch_size: a.batch_size,
+        progress: !a.quiet,
+        examples: a.examples,
+        recipe: a.recipe.clone(),
+        command: std::env::args().collect(),
+    };
+    let r = evaluate(&searcher, &encoder, &set, &a.out, &opts)?;
+    let t0 = hevpr::eval::metrics_key(r.thresholds_m[0]);
+    println!(
+        "{} queries ({:?}) against {} in {:.1} s ({:.2} queries/s); report in {}",
+        set.queries.len(),
+        set.format,
+        a.db.display(),
+        r.timing.total_s,
+        r.timing.queries_per_s,
+        a.out.display()
+    );
+    println!(
+        "{:<12} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8}",
+        "mode",
+        format!("R@1 {t0}m"),
+        "R@5",
+        "R@10",
+        "R@20",
+        "memory",
+        "ratio"
+    );
+    for m in &r.modes {
+        let rec = &m.place_recall[&t0];
+        println!(
+            "{:<12} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}% {:>8}",
+            m.name,
+            100.0 * rec[0],
+            100.0 * rec[1],
+            100.0 * rec[2],
+            100.0 * rec[3],
+            100.0 * m.memory_usage,
+            m.performance_ratio[&t0].map_or("-".into(), |v| format!("{v:.3}"))
+        );
+    }
+    let h = &r.height;
+    println!(
+        "height: R@1 {:.1}% within 50 m, {:.1}% within 100 m, mean error {}",
+        100.0 * h.recall["50"][0],
+        100.0 * h.recall["100"][0],
+        h.mean_abs_error_m.map_or("-".into(), |e| format!("{e:.1} m"))
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zones() {
+        assert_eq!(parse_zone("18N"), Ok(Epsg(32618)));
+        assert_eq!(parse_zone("33s"), Ok(Epsg(32733)));
+        assert_eq!(parse_zone("EPSG:32610"), Ok(Epsg(32610)));
+        assert!(parse_zone("61N").is_err());
+        assert!(parse_zone("18X").is_err());
+    }
+}

@@ -1,0 +1,472 @@
+//! `hevpr eval`: a labelled query set through full and two-stage search, scored with the paper's metrics
+//! (MODEL-SPEC, "Evaluation conventions") into a report folder: report.json, report.md, PNG plots, a
+//! picture grid of examples, and the query descriptors (descriptors.parquet) for independent checks.
+
+pub mod metrics;
+mod plots;
+pub mod queries;
+mod report;
+pub mod synth;
+
+pub use queries::{QueryFormat, QueryRecord, QuerySet};
+
+use crate::database::{sha256_hex, DatabaseError, EncoderEntry, MANIFEST};
+use crate::encoder::{preprocess, Encoder};
+use crate::imagery::transform_points;
+use crate::search::{LookupOptions, Queries, Searcher};
+use crate::units::Epsg;
+use indicatif::{ProgressBar, ProgressStyle};
+use queries::Position;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Place recall is reported at these N.
+pub const RECALL_NS: [usize; 4] = [1, 5, 10, 20];
+/// Height recall is reported at these N.
+pub const HEIGHT_NS: [usize; 3] = [1, 5, 10];
+/// Height recall thresholds in metres.
+pub const HEIGHT_THRESHOLDS_M: [f64; 2] = [50.0, 100.0];
+
+/// An evaluation problem, naming the file.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Queries(#[from] queries::QueryError),
+    #[error(transparent)]
+    Database(#[from] DatabaseError),
+    #[error(transparent)]
+    Imagery(#[from] crate::imagery::ImageryError),
+    #[error(transparent)]
+    Encoder(#[from] crate::encoder::EncoderError),
+    #[error(transparent)]
+    Staging(#[from] crate::staging::StagingError),
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+}
+
+pub(crate) fn file_err(path: &Path, message: impl std::fmt::Display) -> EvalError {
+    EvalError::File {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+/// What to evaluate and how.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Place recall thresholds in metres.
+    pub thresholds_m: Vec<f64>,
+    /// K of the two-stage modes.
+    pub ks: Vec<usize>,
+    pub batch_size: usize,
+    pub progress: bool,
+    /// Example queries in the picture grid.
+    pub examples: usize,
+    /// The recipe the database was built from, to read tile pixels for the picture grid.
+    pub recipe: Option<PathBuf>,
+    /// The command line, recorded in the report.
+    pub command: Vec<String>,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            thresholds_m: vec![100.0, 200.0],
+            ks: vec![1, 5, 10],
+            batch_size: 16,
+            progress: false,
+            examples: 8,
+            recipe: None,
+            command: Vec::new(),
+        }
+    }
+}
+
+/// p50 and p95 of a latency, in milliseconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p95: f64,
+}
+
+/// One search mode's results.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModeReport {
+    /// `full` or `HE-VPR(K)`.
+    pub name: String,
+    /// K of the height stage; None for full search.
+    pub k: Option<usize>,
+    /// Recall at each of RECALL_NS, by threshold in metres.
+    pub place_recall: BTreeMap<String, Vec<f64>>,
+    /// Mean over queries of descriptor bytes searched over the full database's.
+    pub memory_usage: f64,
+    /// (R@1 + R@5 + R@10) over full search's, by threshold.
+    pub performance_ratio: BTreeMap<String, Option<f64>>,
+    pub levels_searched_mean: f64,
+    /// Queries whose predicted levels were all absent, so every level was searched.
+    pub fallbacks: usize,
+    /// Per stage (encode, height, place, total); encode is a batch's time over its size.
+    pub latency_ms: BTreeMap<String, Percentiles>,
+}
+
+/// Height estimation results.
+#[derive(Debug, Clone, Serialize)]
+pub struct HeightReport {
+    /// Recall at each of HEIGHT_NS, by threshold in metres.
+    pub recall: BTreeMap<String, Vec<f64>>,
+    pub mean_abs_error_m: Option<f64>,
+    /// Level centres (m) labelling the confusion matrix's rows (truth) and columns (top-1 height hit).
+    pub levels_m: Vec<f64>,
+    pub confusion: Vec<Vec<usize>>,
+    /// Queries with a height outside every level, left out of the matrix.
+    pub outside_levels: usize,
+}
+
+/// One query's outcome in one mode.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModeHits {
+    pub tile_ids: Vec<String>,
+    pub distances_m: Vec<f64>,
+    pub levels_searched: Vec<usize>,
+    pub bytes_searched: u64,
+}
+
+/// One query's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueryOutcome {
+    pub image: PathBuf,
+    /// Ground truth in the database's metric CRS (metres).
+    pub x: f64,
+    pub y: f64,
+    pub height_m: Option<f64>,
+    /// Distance to the nearest tile centre of any level, metres.
+    pub nearest_tile_m: f64,
+    /// Labels (level centre heights, m) of the top height hits.
+    pub height_hits_m: Vec<f64>,
+    /// By mode name.
+    pub modes: BTreeMap<String, ModeHits>,
+}
+
+/// Timing of the whole run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    pub read_s: f64,
+    pub encode_s: f64,
+    pub search_s: f64,
+    pub total_s: f64,
+    pub queries_per_s: f64,
+}
+
+/// Everything `report.json` holds.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub hevpr_version: String,
+    pub command: Vec<String>,
+    pub database: serde_json::Value,
+    pub encoder: EncoderEntry,
+    pub queries: serde_json::Value,
+    pub thresholds_m: Vec<f64>,
+    pub recall_ns: Vec<usize>,
+    pub height_ns: Vec<usize>,
+    pub height_thresholds_m: Vec<f64>,
+    /// Queries without any tile within each threshold, by threshold: left out of place recall.
+    pub no_positive: BTreeMap<String, usize>,
+    pub height: HeightReport,
+    pub modes: Vec<ModeReport>,
+    pub timing: Timing,
+    pub per_query: Vec<QueryOutcome>,
+}
+
+/// How report maps key a threshold in metres: `100`, `12.5`.
+pub fn metrics_key(m: f64) -> String {
+    format!("{m}")
+}
+
+use metrics_key as key;
+
+/// Ground truth of every query in `epsg`, metres.
+fn ground_truth(set: &QuerySet, epsg: Epsg) -> Result<Vec<(f64, f64)>, EvalError> {
+    let mut out = vec![(0.0, 0.0); set.queries.len()];
+    let mut by_crs: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
+    for (i, q) in set.queries.iter().enumerate() {
+        let from = match q.position {
+            Position::LonLat { .. } => Epsg::WGS84,
+            Position::Projected { epsg, .. } => epsg,
+        };
+        by_crs.entry(from.0).or_default().push(i);
+    }
+    for (from, idx) in by_crs {
+        let pts: Vec<(f64, f64)> = idx
+            .iter()
+            .map(|&i| match set.queries[i].position {
+                Position::LonLat { lon, lat } => (lon.0, lat.0),
+                Position::Projected { x, y, .. } => (x.0, y.0),
+            })
+            .collect();
+        for (&i, p) in idx.iter().zip(transform_points(Epsg(from), epsg, &pts, &set.source)?) {
+            out[i] = p;
+        }
+    }
+    Ok(out)
+}
+
+/// Runs the query set through every mode and writes the report folder `out`.
+pub fn evaluate(
+    searcher: &Searcher,
+    encoder: &Encoder,
+    set: &QuerySet,
+    out: &Path,
+    opts: &EvalOptions,
+) -> Result<Report, EvalError> {
+    let t_all = Instant::now();
+    let m = &searcher.manifest;
+    let staged = crate::staging::Staged::begin(out, "report.json", "an evaluation report")?;
+    let truth = ground_truth(set, Epsg(m.epsg))?;
+
+    // Every tile centre, for positives and distances.
+    let levels = searcher.existing_levels();
+    let mut centres = Vec::new();
+    for &l in &levels {
+        let (lm, _) = searcher.level(l)?;
+        centres.extend(lm.rows.iter().map(|r| (r.x, r.y)));
+    }
+    let nearest: Vec<f64> = truth
+        .par_iter()
+        .map(|&(x, y)| {
+            centres
+                .iter()
+                .map(|&(cx, cy)| (cx - x).hypot(cy - y))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+
+    // Encode in batches; decoding runs in parallel.
+    let n = set.queries.len();
+    let bar = if opts.progress {
+        let b = ProgressBar::new(n as u64);
+        b.set_style(
+            ProgressStyle::with_template("encoding queries {bar:40} {pos}/{len} {per_sec} eta {eta}")
+                .expect("template"),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let (mut height, mut place) = (Vec::new(), Vec::new());
+    let mut encode_ms = vec![0.0; n];
+    let (mut read_s, mut encode_s) = (0.0, 0.0);
+    let batch = opts.batch_size.max(1);
+    for (b, chunk) in set.queries.chunks(batch).enumerate() {
+        let t = Instant::now();
+        let images = chunk
+            .par_iter()
+            .map(|q| preprocess::open(&q.image).map_err(|e| file_err(&q.image, e)))
+            .collect::<Result<Vec<_>, _>>()?;
+        read_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let d = encoder.encode_images(&images, batch)?;
+        let s = t.elapsed().as_secs_f64();
+        encode_s += s;
+        for i in 0..chunk.len() {
+            encode_ms[b * batch + i] = s * 1e3 / chunk.len() as f64;
+        }
+        height.extend_from_slice(&d.height);
+        place.extend_from_slice(&d.place);
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+
+    let t_search = Instant::now();
+    let label = |l: usize| m.levels[l].centre_m;
+    let max_n = *RECALL_NS.iter().max().expect("non-empty");
+    let max_h = *HEIGHT_NS.iter().max().expect("non-empty");
+    let height_hits: Vec<Vec<f64>> = searcher
+        .height_hits(&height, n, max_h)
+        .into_iter()
+        .map(|hs| hs.into_iter().map(|h| label(h.level)).collect())
+        .collect();
+    let mut modes: Vec<(String, Option<usize>, LookupOptions)> = vec![(
+        "full".into(),
+        None,
+        LookupOptions {
+            heights_top: 1,
+            top: max_n,
+            full: true,
+        },
+    )];
+    for &k in &opts.ks {
+        modes.push((
+            format!("HE-VPR({k})"),
+            Some(k),
+            LookupOptions {
+                heights_top: k,
+                top: max_n,
+                full: false,
+            },
+        ));
+    }
+    let (hd, pd) = (m.encoder.height_dims, m.encoder.place_dims);
+    let full_bytes = searcher.full_bytes() as f64;
+    let mut outcomes: Vec<QueryOutcome> = (0..n)
+        .map(|i| QueryOutcome {
+            image: set.queries[i].image.clone(),
+            x: truth[i].0,
+            y: truth[i].1,
+            height_m: set.queries[i].height.map(|h| h.0),
+            nearest_tile_m: nearest[i],
+            height_hits_m: height_hits[i].clone(),
+            modes: BTreeMap::new(),
+        })
+        .collect();
+    let mut mode_reports = Vec::new();
+    let mut full_recall: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for (name, k, lookup) in &modes {
+        let mut stage: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+        let (mut usage, mut levels_n, mut fallbacks) = (0.0, 0.0, 0);
+        for start in (0..n).step_by(batch) {
+            let end = (start + batch).min(n);
+            let q = Queries {
+                height: &height[start * hd..end * hd],
+                place: &place[start * pd..end * pd],
+                count: end - start,
+            };
+            for (j, a) in searcher.locate_batch(q, *lookup)?.into_iter().enumerate() {
+                let i = start + j;
+                let (x, y) = truth[i];
+                usage += a.bytes_searched as f64 / full_bytes;
+                levels_n += a.levels_searched.len() as f64;
+                fallbacks += a.fallback as usize;
+                let e = encode_ms[i];
+                for (s, v) in [
+                    ("encode", e),
+                    ("height", a.times.height_ms),
+                    ("place", a.times.place_ms),
+                    ("total", e + a.times.height_ms + a.times.place_ms),
+                ] {
+                    stage.entry(s).or_default().push(v);
+                }
+                outcomes[i].modes.insert(
+                    name.clone(),
+                    ModeHits {
+                        tile_ids: a.hits.iter().map(|h| h.record.tile_id.clone()).collect(),
+                        distances_m: a.hits.iter().map(|h| (h.record.x - x).hypot(h.record.y - y)).collect(),
+                        levels_searched: a.levels_searched.clone(),
+                        bytes_searched: a.bytes_searched,
+                    },
+                );
+            }
+        }
+        let distances: Vec<Vec<f64>> = outcomes.iter().map(|o| o.modes[name].distances_m.clone()).collect();
+        let mut place_recall = BTreeMap::new();
+        let mut ratio = BTreeMap::new();
+        for &t in &opts.thresholds_m {
+            let pos: Vec<bool> = nearest.iter().map(|&d| d <= t).collect();
+            let r = metrics::place_recall(&distances, &pos, &RECALL_NS, t);
+            if k.is_none() {
+                full_recall.insert(key(t), r.clone());
+            }
+            ratio.insert(key(t), metrics::performance_ratio(&r, &full_recall[&key(t)]));
+            place_recall.insert(key(t), r);
+        }
+        let latency_ms = stage
+            .into_iter()
+            .map(|(s, v)| {
+                let p = |q| metrics::percentile(&v, q).unwrap_or(0.0);
+                (
+                    s.to_string(),
+                    Percentiles {
+                        p50: p(50.0),
+                        p95: p(95.0),
+                    },
+                )
+            })
+            .collect();
+        mode_reports.push(ModeReport {
+            name: name.clone(),
+            k: *k,
+            place_recall,
+            memory_usage: usage / n as f64,
+            performance_ratio: ratio,
+            levels_searched_mean: levels_n / n as f64,
+            fallbacks,
+            latency_ms,
+        });
+    }
+    let search_s = t_search.elapsed().as_secs_f64();
+
+    // Height estimation.
+    let truth_h: Vec<Option<f64>> = outcomes.iter().map(|o| o.height_m).collect();
+    let mut recall = BTreeMap::new();
+    for t in HEIGHT_THRESHOLDS_M {
+        recall.insert(key(t), metrics::height_recall(&height_hits, &truth_h, &HEIGHT_NS, t));
+    }
+    let levels_m: Vec<f64> = m.levels.iter().map(|l| l.centre_m).collect();
+    let mut confusion = vec![vec![0usize; m.levels.len()]; m.levels.len()];
+    let mut outside_levels = 0;
+    for o in &outcomes {
+        let (Some(h), Some(&top)) = (o.height_m, o.height_hits_m.first()) else {
+            continue;
+        };
+        let true_level = m.levels.iter().position(|l| h >= l.min_m && h < l.max_m);
+        let predicted = levels_m.iter().position(|&c| c == top);
+        match (true_level, predicted) {
+            (Some(t), Some(p)) => confusion[t][p] += 1,
+            _ => outside_levels += 1,
+        }
+    }
+    let no_positive = opts
+        .thresholds_m
+        .iter()
+        .map(|&t| (key(t), nearest.iter().filter(|&&d| d > t).count()))
+        .collect();
+
+    let manifest_sha256 = std::fs::read(searcher.db.join(MANIFEST))
+        .map(|b| sha256_hex(&b))
+        .unwrap_or_default();
+    let total_s = t_all.elapsed().as_secs_f64();
+    let report = Report {
+        hevpr_version: env!("CARGO_PKG_VERSION").into(),
+        command: opts.command.clone(),
+        database: serde_json::json!({
+            "path": searcher.db, "snapshot": m.snapshot, "manifest_sha256": manifest_sha256,
+            "area": m.area, "epsg": m.epsg, "levels_m": levels_m,
+            "tiles": m.levels.iter().map(|l| l.tiles).sum::<usize>(), "place_bytes": searcher.full_bytes(),
+        }),
+        encoder: m.encoder.clone(),
+        queries: serde_json::json!({
+            "source": set.source, "format": set.format, "count": n,
+            "with_height": truth_h.iter().filter(|h| h.is_some()).count(),
+        }),
+        thresholds_m: opts.thresholds_m.clone(),
+        recall_ns: RECALL_NS.to_vec(),
+        height_ns: HEIGHT_NS.to_vec(),
+        height_thresholds_m: HEIGHT_THRESHOLDS_M.to_vec(),
+        no_positive,
+        height: HeightReport {
+            recall,
+            mean_abs_error_m: metrics::height_mean_abs_error(&height_hits, &truth_h),
+            levels_m,
+            confusion,
+            outside_levels,
+        },
+        modes: mode_reports,
+        timing: Timing {
+            read_s,
+            encode_s,
+            search_s,
+            total_s,
+            queries_per_s: n as f64 / total_s,
+        },
+        per_query: outcomes,
+    };
+    let encoded = report::Encoded {
+        height: &height,
+        place: &place,
+    };
+    report::write(&staged.dir, &report, searcher, encoder, set, encoded, opts)?;
+    staged.publish()?;
+    Ok(report)
+}

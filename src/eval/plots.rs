@@ -1,0 +1,310 @@
+//! The report's pictures: recall@N per mode, memory usage against performance ratio, the height confusion
+//! matrix (plotters, labelled in DejaVu Sans), and a grid of example queries with their top tiles.
+
+use super::{file_err, EvalError, Report};
+use crate::imagery::{GroundWindow, Mosaic};
+use crate::recipe::Recipe;
+use crate::units::{Epsg, Metres};
+use image::{Rgb, RgbImage};
+use plotters::prelude::*;
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::OnceLock;
+
+const FONT_PATHS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers a TrueType font as plotters' sans-serif: $HEVPR_FONT, else DejaVu Sans where Debian, Arch or
+/// Fedora put it.
+fn font() -> Result<(), String> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<String> = std::env::var("HEVPR_FONT")
+            .into_iter()
+            .chain(FONT_PATHS.iter().map(|s| s.to_string()))
+            .collect();
+        let path = candidates
+            .iter()
+            .find(|p| Path::new(p).exists())
+            .ok_or("plots need a TrueType font: install fonts-dejavu-core, or set HEVPR_FONT to a .ttf file")?;
+        let bytes: &'static [u8] = Box::leak(
+            std::fs::read(path)
+                .map_err(|e| format!("{path}: {e}"))?
+                .into_boxed_slice(),
+        );
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{path}: not a TrueType font"))
+    })
+    .clone()
+}
+
+fn save(path: &Path, buf: &[u8], (w, h): (u32, u32)) -> Result<(), EvalError> {
+    image::save_buffer(path, buf, w, h, image::ExtendedColorType::Rgb8).map_err(|e| file_err(path, e))
+}
+
+const SIZE: (u32, u32) = (1000, 480);
+
+fn palette(i: usize) -> RGBColor {
+    [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ][i % 6]
+}
+
+/// recall.png: place recall against N, one line per mode, a panel per threshold.
+pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
+    let path = dir.join("recall.png");
+    let e = |m: String| file_err(&path, m);
+    font().map_err(e)?;
+    let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+        let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
+        for (panel, t) in panels.iter().zip(&r.thresholds_m) {
+            let key = super::key(*t);
+            let mut chart = ChartBuilder::on(panel)
+                .caption(format!("Place recall, positives within {t} m"), ("sans-serif", 20))
+                .margin(12)
+                .x_label_area_size(36)
+                .y_label_area_size(48)
+                .build_cartesian_2d(0f64..21f64, 0f64..1.02f64)
+                .map_err(|x| e(x.to_string()))?;
+            chart
+                .configure_mesh()
+                .x_desc("N")
+                .y_desc("R@N")
+                .draw()
+                .map_err(|x| e(x.to_string()))?;
+            for (i, m) in r.modes.iter().enumerate() {
+                let pts: Vec<(f64, f64)> = r
+                    .recall_ns
+                    .iter()
+                    .zip(&m.place_recall[&key])
+                    .map(|(&n, &v)| (n as f64, v))
+                    .collect();
+                let c = palette(i);
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                    .map_err(|x| e(x.to_string()))?
+                    .label(m.name.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                    .map_err(|x| e(x.to_string()))?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .border_style(BLACK)
+                .background_style(WHITE.mix(0.8))
+                .label_font(("sans-serif", 15))
+                .draw()
+                .map_err(|x| e(x.to_string()))?;
+        }
+        root.present().map_err(|x| e(x.to_string()))?;
+    }
+    save(&path, &buf, SIZE)
+}
+
+/// memory.png: performance ratio against memory usage, a point per mode, a panel per threshold.
+pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
+    let path = dir.join("memory.png");
+    let e = |m: String| file_err(&path, m);
+    font().map_err(e)?;
+    let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+        let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
+        for (panel, t) in panels.iter().zip(&r.thresholds_m) {
+            let key = super::key(*t);
+            let top = r
+                .modes
+                .iter()
+                .filter_map(|m| m.performance_ratio[&key])
+                .fold(1.0f64, f64::max)
+                * 1.1;
+            let mut chart = ChartBuilder::on(panel)
+                .caption(format!("Memory against performance ({t} m)"), ("sans-serif", 20))
+                .margin(12)
+                .x_label_area_size(36)
+                .y_label_area_size(48)
+                .build_cartesian_2d(0f64..1.05f64, 0f64..top)
+                .map_err(|x| e(x.to_string()))?;
+            chart
+                .configure_mesh()
+                .x_desc("memory usage (bytes searched / full)")
+                .y_desc("performance ratio")
+                .draw()
+                .map_err(|x| e(x.to_string()))?;
+            for (i, m) in r.modes.iter().enumerate() {
+                let Some(ratio) = m.performance_ratio[&key] else {
+                    continue;
+                };
+                let p = (m.memory_usage, ratio);
+                let c = palette(i);
+                chart
+                    .draw_series([Circle::new(p, 6, c.filled())])
+                    .map_err(|x| e(x.to_string()))?;
+                chart
+                    .draw_series([Text::new(m.name.clone(), p, ("sans-serif", 15))])
+                    .map_err(|x| e(x.to_string()))?;
+            }
+        }
+        root.present().map_err(|x| e(x.to_string()))?;
+    }
+    save(&path, &buf, SIZE)
+}
+
+/// height_confusion.png: true level (rows) against the top-1 height hit's level (columns).
+pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
+    let path = dir.join("height_confusion.png");
+    let e = |m: String| file_err(&path, m);
+    font().map_err(e)?;
+    let size = (640u32, 600u32);
+    let n = r.height.levels_m.len();
+    let most = r.height.confusion.iter().flatten().copied().max().unwrap_or(0).max(1);
+    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+        let labels = r.height.levels_m.clone();
+        // Cells are centred on integer coordinates, so ticks fall on level indices.
+        let fmt = move |v: &f64| {
+            let near = v.round();
+            if (v - near).abs() > 1e-6 || near < 0.0 {
+                return String::new();
+            }
+            labels.get(near as usize).map(|h| format!("{h:.0}")).unwrap_or_default()
+        };
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Height: true level (rows) and top-1 height hit", ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(-0.5f64..n as f64 - 0.5, n as f64 - 0.5..-0.5f64)
+            .map_err(|x| e(x.to_string()))?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_labels(n + 1)
+            .y_labels(n + 1)
+            .x_label_formatter(&fmt)
+            .y_label_formatter(&fmt)
+            .x_desc("predicted level (m)")
+            .y_desc("true level (m)")
+            .draw()
+            .map_err(|x| e(x.to_string()))?;
+        for (t, row) in r.height.confusion.iter().enumerate() {
+            for (p, &c) in row.iter().enumerate() {
+                let shade = 255 - (200 * c / most) as u8;
+                let colour = RGBColor(shade, shade, 255);
+                let (x0, y0) = (p as f64 - 0.5, t as f64 - 0.5);
+                chart
+                    .draw_series([Rectangle::new([(x0, y0), (x0 + 1.0, y0 + 1.0)], colour.filled())])
+                    .map_err(|x| e(x.to_string()))?;
+                if c > 0 {
+                    chart
+                        .draw_series([Text::new(format!("{c}"), (x0 + 0.35, y0 + 0.4), ("sans-serif", 14))])
+                        .map_err(|x| e(x.to_string()))?;
+                }
+            }
+        }
+        root.present().map_err(|x| e(x.to_string()))?;
+    }
+    save(&path, &buf, size)
+}
+
+/// What the picture grid shows.
+pub struct ExampleGrid<'a> {
+    /// The mode whose hits are shown.
+    pub mode: &'a str,
+    /// The database's recipe, whose imagery gives the tile pixels.
+    pub recipe: &'a Path,
+    pub count: usize,
+    pub threshold_m: f64,
+    pub epsg: Epsg,
+    /// Each tile's centre and side, metres.
+    pub tiles: HashMap<String, (f64, f64, f64)>,
+}
+
+const THUMB: u32 = 128;
+const GAP: u32 = 8;
+const BORDER: u32 = 5;
+
+/// examples.png: a row per example query, its picture then its top tiles, framed green when the tile lies
+/// within the threshold of the query and red otherwise. Returns the examples' indices.
+pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>, EvalError> {
+    let ExampleGrid {
+        mode,
+        recipe: recipe_path,
+        count,
+        threshold_m,
+        epsg,
+        tiles,
+    } = grid;
+    let (count, threshold_m) = (*count, *threshold_m);
+    let path = dir.join("examples.png");
+    let recipe = Recipe::load(recipe_path).map_err(|x| file_err(recipe_path, x))?;
+    let mosaic = Mosaic::open(&recipe)?;
+    let mut reader = mosaic.reader()?;
+    let n = r.per_query.len();
+    let picks: Vec<usize> = (0..count.min(n)).map(|i| i * n / count.min(n)).collect();
+    let cols = 6u32;
+    let cell = THUMB + 2 * BORDER + GAP;
+    let mut canvas = RgbImage::from_pixel(cols * cell + GAP, picks.len() as u32 * cell + GAP, Rgb([255, 255, 255]));
+    let to_rgb8 = |img: &image::Rgb32FImage| -> RgbImage {
+        let sq = crate::encoder::preprocess::square(img, THUMB);
+        RgbImage::from_fn(THUMB, THUMB, |x, y| {
+            let p = sq.get_pixel(x, y).0;
+            Rgb(p.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
+        })
+    };
+    for (row, &i) in picks.iter().enumerate() {
+        let q = &r.per_query[i];
+        let y0 = GAP + row as u32 * cell;
+        let query = crate::encoder::preprocess::open(&q.image).map_err(|x| file_err(&q.image, x))?;
+        let mut place = |col: u32, thumb: &RgbImage, frame: Rgb<u8>| {
+            let x0 = GAP + col * cell;
+            for y in 0..THUMB + 2 * BORDER {
+                for x in 0..THUMB + 2 * BORDER {
+                    canvas.put_pixel(x0 + x, y0 + y, frame);
+                }
+            }
+            image::imageops::replace(&mut canvas, thumb, (x0 + BORDER) as i64, (y0 + BORDER) as i64);
+        };
+        place(0, &to_rgb8(&query), Rgb([90, 90, 90]));
+        let hits = &q.modes[*mode];
+        for (k, (id, d)) in hits
+            .tile_ids
+            .iter()
+            .zip(&hits.distances_m)
+            .take(cols as usize - 1)
+            .enumerate()
+        {
+            let Some(&(x, y, side)) = tiles.get(id) else {
+                continue;
+            };
+            let window = GroundWindow {
+                min_x: Metres(x - side / 2.0),
+                max_y: Metres(y + side / 2.0),
+                side: Metres(side),
+                epsg: *epsg,
+            };
+            let tile = reader.read(&window, THUMB as usize)?.to_rgb32f();
+            let frame = if *d <= threshold_m {
+                Rgb([30, 170, 60])
+            } else {
+                Rgb([210, 40, 40])
+            };
+            place(k as u32 + 1, &to_rgb8(&tile), frame);
+        }
+    }
+    canvas.save(&path).map_err(|x| file_err(&path, x))?;
+    Ok(picks)
+}

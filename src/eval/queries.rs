@@ -1,0 +1,396 @@
+//! Labelled query sets: where each query photo was taken and from what height. Readers for hevpr's CSV
+//! (what `hevpr synth-queries` writes), VPR-methods-evaluation folders, the HE-VPR datasets' file names
+//! (GEStudio, MHFlight) and UAV-VisLoc's CSV.
+
+use crate::units::{Degrees, Epsg, Metres};
+use std::path::{Path, PathBuf};
+
+/// A query set's layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum QueryFormat {
+    /// A CSV file for hevpr's columns or UAV-VisLoc's, a folder for VPR-methods-evaluation names.
+    Auto,
+    /// `image, lat, lon` or `image, x, y, epsg`, then `height_m`, optional `yaw_deg`.
+    Csv,
+    /// VPR-methods-evaluation: `@UTM_east@UTM_north@zone_number@zone_letter@lat@lon@...@height@...@.jpg`.
+    Vpr,
+    /// GEStudio: `@..@lat@lon@alt@...`.
+    Gestudio,
+    /// MHFlight: `@..@lon@lat@alt@...`.
+    Mhflight,
+    /// UAV-VisLoc: `num, filename, date, lat, lon, height, ...`; images beside the CSV or in `drone/`.
+    Visloc,
+}
+
+/// Where a query was taken.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub enum Position {
+    LonLat { lon: Degrees, lat: Degrees },
+    Projected { x: Metres, y: Metres, epsg: Epsg },
+}
+
+/// One labelled query.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct QueryRecord {
+    pub image: PathBuf,
+    pub position: Position,
+    /// Flight height above ground, when the set records it.
+    pub height: Option<Metres>,
+    pub yaw: Option<Degrees>,
+}
+
+/// A query set as read.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct QuerySet {
+    pub source: PathBuf,
+    pub format: QueryFormat,
+    pub queries: Vec<QueryRecord>,
+}
+
+/// A problem with a query set, naming the file (and line or field).
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct QueryError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+fn qerr(path: &Path, message: impl std::fmt::Display) -> QueryError {
+    QueryError {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
+
+fn is_image(p: &Path) -> bool {
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// Reads a query set. `zone` gives the UTM zone of VPR names that lack one (or overrides theirs).
+pub fn read(path: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<QuerySet, QueryError> {
+    if !path.exists() {
+        return Err(qerr(path, "no such file or folder"));
+    }
+    let format = match format {
+        QueryFormat::Auto if path.is_dir() => QueryFormat::Vpr,
+        QueryFormat::Auto => {
+            let header = csv_header(path)?;
+            if header.iter().any(|h| h == "filename") && header.iter().any(|h| h == "num") {
+                QueryFormat::Visloc
+            } else {
+                QueryFormat::Csv
+            }
+        }
+        f => f,
+    };
+    let queries = match format {
+        QueryFormat::Csv => read_csv(path)?,
+        QueryFormat::Visloc => read_visloc(path)?,
+        QueryFormat::Vpr | QueryFormat::Gestudio | QueryFormat::Mhflight => read_folder(path, format, zone)?,
+        QueryFormat::Auto => unreachable!("resolved above"),
+    };
+    if queries.is_empty() {
+        return Err(qerr(path, "holds no queries"));
+    }
+    Ok(QuerySet {
+        source: path.to_path_buf(),
+        format,
+        queries,
+    })
+}
+
+fn csv_reader(path: &Path) -> Result<csv::Reader<std::fs::File>, QueryError> {
+    csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .map_err(|e| qerr(path, e))
+}
+
+fn csv_header(path: &Path) -> Result<Vec<String>, QueryError> {
+    let mut r = csv_reader(path)?;
+    let h = r.headers().map_err(|e| qerr(path, e))?;
+    Ok(h.iter().map(|s| s.to_ascii_lowercase()).collect())
+}
+
+/// Rows of a CSV as (line, field getter by column name).
+struct Rows {
+    path: PathBuf,
+    columns: Vec<String>,
+    records: Vec<(u64, csv::StringRecord)>,
+}
+
+impl Rows {
+    fn open(path: &Path) -> Result<Rows, QueryError> {
+        let columns = csv_header(path)?;
+        let mut records = Vec::new();
+        for r in csv_reader(path)?.records() {
+            let r = r.map_err(|e| qerr(path, e))?;
+            let line = r.position().map_or(0, |p| p.line());
+            records.push((line, r));
+        }
+        Ok(Rows {
+            path: path.to_path_buf(),
+            columns,
+            records,
+        })
+    }
+
+    fn has(&self, name: &str) -> bool {
+        self.columns.iter().any(|c| c == name)
+    }
+
+    fn need(&self, names: &[&str]) -> Result<(), QueryError> {
+        for n in names {
+            if !self.has(n) {
+                return Err(qerr(
+                    &self.path,
+                    format!("header: no `{n}` column (the columns are {})", self.columns.join(", ")),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn text<'r>(&self, row: &'r (u64, csv::StringRecord), name: &str) -> Result<&'r str, QueryError> {
+        let i = self.columns.iter().position(|c| c == name).expect("checked by need");
+        match row.1.get(i) {
+            Some(v) if !v.is_empty() => Ok(v),
+            _ => Err(qerr(&self.path, format!("line {}: {name}: empty", row.0))),
+        }
+    }
+
+    fn optional<'r>(&self, row: &'r (u64, csv::StringRecord), name: &str) -> Option<&'r str> {
+        let i = self.columns.iter().position(|c| c == name)?;
+        row.1.get(i).filter(|v| !v.is_empty())
+    }
+
+    fn number(&self, row: &(u64, csv::StringRecord), name: &str, range: (f64, f64)) -> Result<f64, QueryError> {
+        let t = self.text(row, name)?;
+        self.parse(row.0, name, t, range)
+    }
+
+    fn parse(&self, line: u64, name: &str, t: &str, range: (f64, f64)) -> Result<f64, QueryError> {
+        let v: f64 = t
+            .parse()
+            .map_err(|_| qerr(&self.path, format!("line {line}: {name}: {t:?} is not a number")))?;
+        if !v.is_finite() || v < range.0 || v > range.1 {
+            return Err(qerr(
+                &self.path,
+                format!("line {line}: {name}: {v} is outside [{}, {}]", range.0, range.1),
+            ));
+        }
+        Ok(v)
+    }
+}
+
+const LAT: (f64, f64) = (-90.0, 90.0);
+const LON: (f64, f64) = (-180.0, 180.0);
+const ANY: (f64, f64) = (f64::MIN, f64::MAX);
+const HEIGHT: (f64, f64) = (0.0, 100_000.0);
+
+fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
+    let rows = Rows::open(path)?;
+    rows.need(&["image", "height_m"])?;
+    let lonlat = rows.has("lat") && rows.has("lon");
+    if !lonlat {
+        rows.need(&["x", "y", "epsg"]).map_err(|_| {
+            qerr(
+                path,
+                "header: needs `lat` and `lon`, or `x`, `y` and `epsg`, besides `image` and `height_m`",
+            )
+        })?;
+    }
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut out = Vec::new();
+    for row in &rows.records {
+        let position = if lonlat {
+            Position::LonLat {
+                lon: Degrees(rows.number(row, "lon", LON)?),
+                lat: Degrees(rows.number(row, "lat", LAT)?),
+            }
+        } else {
+            let e = rows.text(row, "epsg")?;
+            let code = e.trim_start_matches("EPSG:").trim_start_matches("epsg:");
+            let epsg = code
+                .parse::<u32>()
+                .map_err(|_| qerr(path, format!("line {}: epsg: {e:?} is not an EPSG code", row.0)))?;
+            Position::Projected {
+                x: Metres(rows.number(row, "x", ANY)?),
+                y: Metres(rows.number(row, "y", ANY)?),
+                epsg: Epsg(epsg),
+            }
+        };
+        let yaw = match rows.optional(row, "yaw_deg") {
+            Some(t) => Some(Degrees(rows.parse(row.0, "yaw_deg", t, (-360.0, 360.0))?)),
+            None => None,
+        };
+        out.push(QueryRecord {
+            image: dir.join(rows.text(row, "image")?),
+            position,
+            height: Some(Metres(rows.number(row, "height_m", HEIGHT)?)),
+            yaw,
+        });
+    }
+    Ok(out)
+}
+
+fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
+    let rows = Rows::open(path)?;
+    rows.need(&["filename", "lat", "lon", "height"])?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut out = Vec::new();
+    for row in &rows.records {
+        let name = rows.text(row, "filename")?;
+        let beside = dir.join(name);
+        let image = if beside.exists() {
+            beside
+        } else {
+            dir.join("drone").join(name)
+        };
+        out.push(QueryRecord {
+            image,
+            position: Position::LonLat {
+                lon: Degrees(rows.number(row, "lon", LON)?),
+                lat: Degrees(rows.number(row, "lat", LAT)?),
+            },
+            height: Some(Metres(rows.number(row, "height", HEIGHT)?)),
+            yaw: None,
+        });
+    }
+    Ok(out)
+}
+
+fn read_folder(dir: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Vec<QueryRecord>, QueryError> {
+    if !dir.is_dir() {
+        return Err(qerr(dir, format!("{format:?} query sets are folders of images")));
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| qerr(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && is_image(p))
+        .collect();
+    files.sort();
+    files.iter().map(|f| parse_name(f, format, zone)).collect()
+}
+
+/// The query a file name describes.
+pub fn parse_name(file: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<QueryRecord, QueryError> {
+    let name = file.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+    let fields: Vec<&str> = name.split('@').collect();
+    let num = |i: usize, what: &str, range: (f64, f64)| -> Result<f64, QueryError> {
+        let t = fields.get(i).copied().unwrap_or_default();
+        let v: f64 = t.parse().map_err(|_| {
+            qerr(
+                file,
+                format!("file name: field {i} ({what}): {t:?} is not a number (the {format:?} naming is expected)"),
+            )
+        })?;
+        if !(range.0..=range.1).contains(&v) {
+            return Err(qerr(
+                file,
+                format!(
+                    "file name: field {i} ({what}): {v} is outside [{}, {}]",
+                    range.0, range.1
+                ),
+            ));
+        }
+        Ok(v)
+    };
+    if fields.len() < 5 || !fields[0].is_empty() {
+        return Err(qerr(
+            file,
+            format!("file name: not @-separated fields starting with @ (the {format:?} naming is expected)"),
+        ));
+    }
+    let (position, height) = match format {
+        QueryFormat::Vpr => {
+            let epsg = match zone {
+                Some(z) => z,
+                None => {
+                    let number = num(3, "UTM zone number", (1.0, 60.0))?;
+                    let letter = fields[4].chars().next().unwrap_or(' ').to_ascii_uppercase();
+                    if !letter.is_ascii_alphabetic() {
+                        return Err(qerr(
+                            file,
+                            format!(
+                                "file name: field 4 (UTM zone letter): {:?} is not a letter; pass --zone",
+                                fields[4]
+                            ),
+                        ));
+                    }
+                    Epsg(if letter >= 'N' { 32600 } else { 32700 } + number as u32)
+                }
+            };
+            let position = Position::Projected {
+                x: Metres(num(1, "UTM east", ANY)?),
+                y: Metres(num(2, "UTM north", ANY)?),
+                epsg,
+            };
+            // Field 12 is the height in the convention; many sets leave it empty.
+            let height = match fields.get(12).filter(|t| !t.is_empty()) {
+                Some(_) => Some(Metres(num(12, "height", HEIGHT)?)),
+                None => None,
+            };
+            (position, height)
+        }
+        QueryFormat::Gestudio | QueryFormat::Mhflight => {
+            let (lat_i, lon_i) = if format == QueryFormat::Gestudio {
+                (2, 3)
+            } else {
+                (3, 2)
+            };
+            let position = Position::LonLat {
+                lon: Degrees(num(lon_i, "longitude", LON)?),
+                lat: Degrees(num(lat_i, "latitude", LAT)?),
+            };
+            (position, Some(Metres(num(4, "altitude", HEIGHT)?)))
+        }
+        _ => unreachable!("folder formats only"),
+    };
+    Ok(QueryRecord {
+        image: file.to_path_buf(),
+        position,
+        height,
+        yaw: None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_of_each_convention() {
+        let q = parse_name(
+            Path::new("@0543256.96@4178906.70@10@S@037.75643@-122.50731@x@@@@@250@@@.jpg"),
+            QueryFormat::Vpr,
+            None,
+        )
+        .unwrap();
+        assert_eq!(
+            q.position,
+            Position::Projected {
+                x: Metres(543256.96),
+                y: Metres(4178906.70),
+                epsg: Epsg(32610)
+            }
+        );
+        assert_eq!(q.height, Some(Metres(250.0)));
+        let q = parse_name(Path::new("@a@-33.9@18.4@@@@@@@@@@@@.png"), QueryFormat::Vpr, None);
+        assert!(q.unwrap_err().to_string().contains("field 3 (UTM zone number)"));
+        let g = parse_name(Path::new("@7@36.1@120.3@450@x@.jpg"), QueryFormat::Gestudio, None).unwrap();
+        let m = parse_name(Path::new("@7@120.3@36.1@450@x@.jpg"), QueryFormat::Mhflight, None).unwrap();
+        assert_eq!(g.position, m.position);
+        assert_eq!(g.height, Some(Metres(450.0)));
+        let e = parse_name(Path::new("@7@36.1@x@450@.jpg"), QueryFormat::Gestudio, None).unwrap_err();
+        assert!(
+            e.to_string().contains("field 3 (longitude): \"x\" is not a number"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,250 @@
+//! Writing the report folder: report.json, report.md, descriptors.parquet and the pictures.
+
+use super::{file_err, plots, EvalError, EvalOptions, QuerySet, Report};
+use crate::encoder::Encoder;
+use crate::search::Searcher;
+use crate::units::Epsg;
+use arrow::array::{ArrayRef, Float64Array};
+use arrow::datatypes::{DataType, Field};
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+fn pct(v: f64) -> String {
+    format!("{:.1}", 100.0 * v)
+}
+
+/// The query descriptors, row-major.
+pub struct Encoded<'a> {
+    pub height: &'a [f32],
+    pub place: &'a [f32],
+}
+
+/// Writes every file of the report into `dir`.
+pub fn write(
+    dir: &Path,
+    r: &Report,
+    searcher: &Searcher,
+    encoder: &Encoder,
+    set: &QuerySet,
+    encoded: Encoded,
+    opts: &EvalOptions,
+) -> Result<(), EvalError> {
+    let Encoded { height, place } = encoded;
+    let json = dir.join("report.json");
+    let text = serde_json::to_string_pretty(r).map_err(|e| file_err(&json, e))?;
+    std::fs::write(&json, text).map_err(|e| file_err(&json, e))?;
+
+    let col = |name: &str, v: Vec<Option<f64>>| -> (Field, ArrayRef) {
+        (
+            Field::new(name, DataType::Float64, true),
+            Arc::new(Float64Array::from(v)),
+        )
+    };
+    let q = &r.per_query;
+    crate::shards::write_descriptor_table(
+        &dir.join("descriptors.parquet"),
+        set.queries.iter().map(|q| q.image.display().to_string()).collect(),
+        vec![
+            col("x", q.iter().map(|o| Some(o.x)).collect()),
+            col("y", q.iter().map(|o| Some(o.y)).collect()),
+            col("height_m", q.iter().map(|o| o.height_m).collect()),
+        ],
+        (height, searcher.manifest.encoder.height_dims),
+        (place, searcher.manifest.encoder.place_dims),
+        &serde_json::to_string(&encoder.identity).map_err(|e| file_err(&json, e))?,
+    )
+    .map_err(|e| file_err(dir, e))?;
+
+    let mut notes = Vec::new();
+    for f in [plots::recall, plots::memory, plots::confusion] {
+        if let Err(e) = f(dir, r) {
+            notes.push(format!("A plot was not drawn: {e}"));
+        }
+    }
+    let grid_mode = r
+        .modes
+        .iter()
+        .find(|m| m.k == Some(5))
+        .or_else(|| r.modes.first())
+        .map(|m| m.name.clone())
+        .unwrap_or_default();
+    let mut examples = Vec::new();
+    match &opts.recipe {
+        Some(recipe) if opts.examples > 0 => {
+            let mut tiles = HashMap::new();
+            for l in searcher.existing_levels() {
+                for t in &searcher.level(l)?.0.rows {
+                    tiles.insert(t.tile_id.clone(), (t.x, t.y, t.footprint_m));
+                }
+            }
+            let grid = plots::ExampleGrid {
+                mode: &grid_mode,
+                recipe,
+                count: opts.examples,
+                threshold_m: r.thresholds_m.first().copied().unwrap_or(100.0),
+                epsg: Epsg(searcher.manifest.epsg),
+                tiles,
+            };
+            examples = plots::examples(dir, r, &grid)?;
+        }
+        _ => notes.push("No picture grid: pass --recipe (the database's recipe) to draw example tiles.".into()),
+    }
+    let md = markdown(r, &grid_mode, &examples, &notes);
+    let path = dir.join("report.md");
+    std::fs::write(&path, md).map_err(|e| file_err(&path, e))
+}
+
+fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -> String {
+    let mut s = String::new();
+    let db = &r.database;
+    let _ = writeln!(
+        s,
+        "# HE-VPR evaluation: {}, snapshot {}\n",
+        db["area"].as_str().unwrap_or("?"),
+        db["snapshot"]
+    );
+    let _ = writeln!(
+        s,
+        "- Database: `{}` ({} tiles in {} levels, EPSG:{}, {} descriptors, {} place bytes)",
+        db["path"].as_str().unwrap_or("?"),
+        db["tiles"],
+        db["levels_m"].as_array().map_or(0, |a| a.len()),
+        db["epsg"],
+        serde_json::to_value(r.encoder.dtype)
+            .unwrap_or_default()
+            .as_str()
+            .unwrap_or("?"),
+        db["place_bytes"]
+    );
+    let _ = writeln!(
+        s,
+        "- Encoder: {} (weights sha256 {})",
+        r.encoder.architecture, r.encoder.weights_sha256
+    );
+    let _ = writeln!(
+        s,
+        "- Queries: `{}` ({}), {} queries, {} with a height",
+        r.queries["source"].as_str().unwrap_or("?"),
+        r.queries["format"].as_str().unwrap_or("?"),
+        r.queries["count"],
+        r.queries["with_height"]
+    );
+    let _ = writeln!(s, "- Command: `{}`", r.command.join(" "));
+    let _ = writeln!(
+        s,
+        "- Time: {:.1} s ({:.2} queries/s): reading {:.1} s, encoding {:.1} s, searching {:.1} s\n",
+        r.timing.total_s, r.timing.queries_per_s, r.timing.read_s, r.timing.encode_s, r.timing.search_s
+    );
+
+    let _ = writeln!(s, "## Height estimation (%)\n");
+    let mut head = String::from("| Method |");
+    let mut rule = String::from("|---|");
+    for t in &r.height_thresholds_m {
+        for n in &r.height_ns {
+            let _ = write!(head, " R@{n} ({t} m) |");
+            rule.push_str("---|");
+        }
+    }
+    let _ = writeln!(s, "{head} E_avg (m) |\n{rule}---|");
+    let mut row = String::from("| HE branch |");
+    for t in &r.height_thresholds_m {
+        for v in &r.height.recall[&super::key(*t)] {
+            let _ = write!(row, " {} |", pct(*v));
+        }
+    }
+    let mae = r.height.mean_abs_error_m.map_or("-".into(), |m| format!("{m:.1}"));
+    let _ = writeln!(s, "{row} {mae} |\n");
+
+    let _ = writeln!(s, "## Place recognition (%)\n");
+    let mut head = String::from("| Method |");
+    let mut rule = String::from("|---|");
+    for t in &r.thresholds_m {
+        for n in &r.recall_ns {
+            let _ = write!(head, " R@{n} ({t} m) |");
+            rule.push_str("---|");
+        }
+    }
+    for t in &r.thresholds_m {
+        let _ = write!(head, " Perf. ratio ({t} m) |");
+        rule.push_str("---|");
+    }
+    let _ = writeln!(
+        s,
+        "{head} Memory usage | Levels searched | Fallbacks |\n{rule}---|---|---|"
+    );
+    for m in &r.modes {
+        let mut row = format!("| {} |", m.name);
+        for t in &r.thresholds_m {
+            for v in &m.place_recall[&super::key(*t)] {
+                let _ = write!(row, " {} |", pct(*v));
+            }
+        }
+        for t in &r.thresholds_m {
+            let v = m.performance_ratio[&super::key(*t)];
+            let _ = write!(row, " {} |", v.map_or("-".into(), |v| format!("{v:.3}")));
+        }
+        let _ = writeln!(
+            row,
+            " {}% | {:.2} | {} |",
+            pct(m.memory_usage),
+            m.levels_searched_mean,
+            m.fallbacks
+        );
+        s.push_str(&row);
+    }
+    let _ = writeln!(s);
+    for t in &r.thresholds_m {
+        let _ = writeln!(
+            s,
+            "Queries with no tile within {t} m (left out of place recall at {t} m): {}.",
+            r.no_positive[&super::key(*t)]
+        );
+    }
+
+    let _ = writeln!(s, "\n## Latency per query (ms, p50 / p95)\n");
+    let _ = writeln!(s, "| Method | encode | height | place | total |\n|---|---|---|---|---|");
+    for m in &r.modes {
+        let mut row = format!("| {} |", m.name);
+        for stage in ["encode", "height", "place", "total"] {
+            let p = &m.latency_ms[stage];
+            let _ = write!(row, " {:.2} / {:.2} |", p.p50, p.p95);
+        }
+        let _ = writeln!(s, "{row}");
+    }
+    let _ = writeln!(s, "\nEncode times are a batch's time divided by its size.\n");
+
+    let _ = writeln!(s, "## Plots\n");
+    let _ = writeln!(s, "![Place recall against N](recall.png)\n");
+    let _ = writeln!(s, "![Memory usage against performance ratio](memory.png)\n");
+    let _ = writeln!(s, "![Height confusion matrix](height_confusion.png)\n");
+    if !examples.is_empty() {
+        let _ = writeln!(
+            s,
+            "## Examples ({grid_mode}, top 5; green: within {} m)\n\n![Examples](examples.png)\n",
+            r.thresholds_m.first().copied().unwrap_or(100.0)
+        );
+        let _ = writeln!(
+            s,
+            "| row | query | height (m) | top-1 tile | its distance (m) |\n|---|---|---|---|---|"
+        );
+        for (row, &i) in examples.iter().enumerate() {
+            let q = &r.per_query[i];
+            let h = &q.modes[grid_mode];
+            let _ = writeln!(
+                s,
+                "| {} | `{}` | {} | {} | {:.0} |",
+                row + 1,
+                q.image.display(),
+                q.height_m.map_or("-".into(), |h| format!("{h:.0}")),
+                h.tile_ids.first().map_or("-", |t| t.as_str()),
+                h.distances_m.first().copied().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    for n in notes {
+        let _ = writeln!(s, "\n{n}");
+    }
+    s
+}
