@@ -6,6 +6,7 @@ mod eval;
 mod plan;
 mod query;
 mod serve;
+mod synth;
 mod tiles;
 mod weights;
 
@@ -35,6 +36,7 @@ pub enum Command {
     Query(query::QueryArgs),
     Serve(serve::ServeArgs),
     Eval(eval::EvalArgs),
+    SynthQueries(synth::SynthArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
 }
@@ -49,6 +51,7 @@ pub fn run() -> CliResult {
         Command::Query(a) => query::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::SynthQueries(a) => synth::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
     }
