@@ -196,9 +196,10 @@ const HEIGHT: (f64, f64) = (0.0, 100_000.0);
 fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     let rows = Rows::open(path)?;
     rows.need(&["image", "height_m"])?;
-    let lonlat = rows.has("lat") && rows.has("lon");
-    if !lonlat {
-        rows.need(&["x", "y", "epsg"]).map_err(|_| {
+    // Projected coordinates are exact where both kinds are given.
+    let lonlat = !(rows.has("x") && rows.has("y") && rows.has("epsg"));
+    if lonlat {
+        rows.need(&["lat", "lon"]).map_err(|_| {
             qerr(
                 path,
                 "header: needs `lat` and `lon`, or `x`, `y` and `epsg`, besides `image` and `height_m`",

@@ -72,7 +72,10 @@ pub fn synth_queries(
     opts: &SynthOptions,
 ) -> Result<Vec<SynthQuery>, EvalError> {
     if opts.heights.is_empty() || opts.count == 0 || opts.width_px < 16 {
-        return Err(file_err(out, "needs at least one height, one query and an image width of 16 px or more"));
+        return Err(file_err(
+            out,
+            "needs at least one height, one query and an image width of 16 px or more",
+        ));
     }
     let area = crate::tiles::mission_area(recipe, &Mosaic::open(recipe)?).map_err(|e| file_err(&recipe.path, e))?;
     let mut source = recipe.clone();
@@ -91,7 +94,10 @@ pub fn synth_queries(
     if mosaic.epsg != planned {
         return Err(file_err(
             imagery.unwrap_or(&recipe.path),
-            format!("plans in {} where the recipe plans in {planned}; set [area] crs in the recipe", mosaic.epsg),
+            format!(
+                "plans in {} where the recipe plans in {planned}; set [area] crs in the recipe",
+                mosaic.epsg
+            ),
         ));
     }
     let mut reader = mosaic.reader()?;
@@ -101,7 +107,12 @@ pub fn synth_queries(
     let staged = Staged::begin(out, QUERIES_CSV, "a query set")?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let noise = Normal::new(0.0, (opts.jitter / 20.0).max(1e-12)).expect("positive sigma");
-    let (x0, y0, x1, y1) = (area.rect.min().x, area.rect.min().y, area.rect.max().x, area.rect.max().y);
+    let (x0, y0, x1, y1) = (
+        area.rect.min().x,
+        area.rect.min().y,
+        area.rect.max().x,
+        area.rect.max().y,
+    );
     let mut made = Vec::new();
     let mut csv = String::from("image,x,y,epsg,lat,lon,height_m,yaw_deg\n");
     for i in 0..opts.count {
@@ -112,7 +123,10 @@ pub fn synth_queries(
         if diag >= (x1 - x0).min(y1 - y0) {
             return Err(file_err(
                 &recipe.path,
-                format!("heights: a frame at {} m ({diag:.0} m across) does not fit in the mission area", h.0),
+                format!(
+                    "heights: a frame at {} m ({diag:.0} m across) does not fit in the mission area",
+                    h.0
+                ),
             ));
         }
         let m_per_px = frame_w / out_w as f64;
@@ -136,7 +150,10 @@ pub fn synth_queries(
             if tries >= 200 {
                 return Err(file_err(
                     &recipe.path,
-                    format!("no frame at {} m with {} valid pixels in 200 tries", h.0, opts.min_valid_fraction),
+                    format!(
+                        "no frame at {} m with {} valid pixels in 200 tries",
+                        h.0, opts.min_valid_fraction
+                    ),
                 ));
             }
         };

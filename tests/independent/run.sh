@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Builds a small database with a tiny encoder and reads it back with pyarrow (PyPI), independently of
-# hevpr's own reader. Needs a release build and python3 with pip.
+# hevpr's own reader; then evaluates simulated queries on it and recomputes the report with numpy. Needs a
+# release build and python3 with pip.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv=build/venv-independent
@@ -16,4 +17,11 @@ for dtype in f16 f32; do
   $bin build "$work/r.toml" --out "$work/db-$dtype" -q > /dev/null
   $bin info "$work/db-$dtype" --json --verify > "$work/info.json"
   "$venv/bin/python" tests/independent/check_db.py "$work/db-$dtype" "$work/info.json"
+done
+# `hevpr eval` against numpy: simulated queries through each database, every metric recomputed.
+$bin synth-queries "$work/r.toml" --heights 150,250,350,450,550 --count 30 --out "$work/queries" > /dev/null
+for dtype in f16 f32; do
+  $bin eval "$work/db-$dtype" "$work/queries/queries.csv" --weights "$work/tiny.safetensors" --recipe "$work/r.toml" \
+      --examples 4 --out "$work/eval-$dtype" -q > /dev/null
+  "$venv/bin/python" tests/independent/check_eval.py "$work/db-$dtype" "$work/eval-$dtype"
 done
