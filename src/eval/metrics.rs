@@ -117,10 +117,8 @@ mod tests {
 
     #[test]
     fn ratio_and_percentiles() {
-        assert_eq!(
-            performance_ratio(&[0.5, 0.6, 0.7, 0.9], &[0.5, 0.8, 0.9, 1.0]),
-            Some(0.8)
-        );
+        let r = performance_ratio(&[0.5, 0.6, 0.7, 0.9], &[0.5, 0.8, 0.9, 1.0]).unwrap();
+        assert!((r - 1.8 / 2.2).abs() < 1e-12, "R@20 is not in the sum: {r}");
         assert_eq!(performance_ratio(&[0.5], &[0.0]), None);
         let v = [4.0, 1.0, 3.0, 2.0, 5.0];
         assert_eq!(percentile(&v, 50.0), Some(3.0));

@@ -382,8 +382,13 @@ mod tests {
             }
         );
         assert_eq!(q.height, Some(Metres(250.0)));
-        let q = parse_name(Path::new("@a@-33.9@18.4@@@@@@@@@@@@.png"), QueryFormat::Vpr, None);
-        assert!(q.unwrap_err().to_string().contains("field 3 (UTM zone number)"));
+        let q = parse_name(Path::new("@100@200@x@S@@@@@@@@@@@.png"), QueryFormat::Vpr, None);
+        assert!(q
+            .unwrap_err()
+            .to_string()
+            .contains("field 3 (UTM zone number): \"x\" is not a number"));
+        let q = parse_name(Path::new("@100@200@18@@@@@@@@@@@@.png"), QueryFormat::Vpr, None);
+        assert!(q.unwrap_err().to_string().contains("field 4 (UTM zone letter)"));
         let g = parse_name(Path::new("@7@36.1@120.3@450@x@.jpg"), QueryFormat::Gestudio, None).unwrap();
         let m = parse_name(Path::new("@7@120.3@36.1@450@x@.jpg"), QueryFormat::Mhflight, None).unwrap();
         assert_eq!(g.position, m.position);
