@@ -65,6 +65,7 @@ fn manifest_schema_matches_a_built_manifest() {
         epsg: 32618,
         recipe_sha256: "0".repeat(64),
         recipe: String::new(),
+        recipe_path: Some("/r.toml".into()),
         camera: hevpr::camera::Camera::new(
             hevpr::units::Pixels(1.0),
             hevpr::units::Pixels(1.0),

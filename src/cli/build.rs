@@ -49,7 +49,7 @@ pub struct InfoArgs {
 
 /// The weights a recipe names: a file, or `default` for models/default.safetensors (or
 /// $HEVPR_DEFAULT_WEIGHTS).
-fn weights_path(recipe: &Recipe) -> Result<PathBuf, Box<dyn std::error::Error>> {
+pub fn weights_path(recipe: &Recipe) -> Result<PathBuf, Box<dyn std::error::Error>> {
     if recipe.encoder.weights != "default" {
         return Ok(PathBuf::from(&recipe.encoder.weights));
     }
@@ -128,10 +128,12 @@ pub fn run_info(a: InfoArgs) -> CliResult {
     if a.verify {
         m.verify(&a.db)?;
     }
+    let history = database::snapshots::history(&a.db)?;
     if a.json {
         let mut v = serde_json::to_value(&m)?;
         v["total_bytes"] = m.total_bytes().into();
         v["verified"] = a.verify.into();
+        v["history"] = serde_json::to_value(&history)?;
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
     }
@@ -174,5 +176,17 @@ pub fn run_info(a: InfoArgs) -> CliResult {
         human_bytes(m.total_bytes()),
         if a.verify { ", all verified" } else { "" }
     );
+    println!("snapshots (hevpr rollback DB --to N):");
+    for h in &history {
+        println!(
+            "  {:>4} {:>6} tiles {:>4} shards {:>10}{}{}",
+            h.snapshot,
+            h.tiles,
+            h.shards,
+            human_bytes(h.bytes),
+            if h.live { "  live" } else { "" },
+            if h.complete { "" } else { "  (files removed by gc)" }
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

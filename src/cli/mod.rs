@@ -8,6 +8,7 @@ mod query;
 mod serve;
 mod synth;
 mod tiles;
+mod update;
 mod weights;
 
 use clap::{Parser, Subcommand};
@@ -33,6 +34,9 @@ pub enum Command {
     Tiles(tiles::TilesArgs),
     Build(build::BuildArgs),
     Info(build::InfoArgs),
+    Update(update::UpdateArgs),
+    Rollback(update::RollbackArgs),
+    Gc(update::GcArgs),
     Query(query::QueryArgs),
     Serve(serve::ServeArgs),
     Eval(eval::EvalArgs),
@@ -48,6 +52,9 @@ pub fn run() -> CliResult {
         Command::Tiles(a) => tiles::run(a),
         Command::Build(a) => build::run_build(a),
         Command::Info(a) => build::run_info(a),
+        Command::Update(a) => update::run_update(a),
+        Command::Rollback(a) => update::run_rollback(a),
+        Command::Gc(a) => update::run_gc(a),
         Command::Query(a) => query::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Eval(a) => eval::run(a),

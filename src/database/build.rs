@@ -3,8 +3,8 @@
 //! rerun reuses the recorded shards whose checksums still hold, and the manifest is replaced last.
 
 use super::{
-    db_err, sha256_hex, DatabaseError, EncoderEntry, LevelEntry, Manifest, ShardEntry, ShardKind, FORMAT_VERSION,
-    MANIFEST,
+    db_err, sha256_hex, snapshots, DatabaseError, EncoderEntry, LevelEntry, Manifest, ShardEntry, ShardKind,
+    FORMAT_VERSION, MANIFEST,
 };
 use crate::encoder::Encoder;
 use crate::imagery::{srs_from_epsg, GroundWindow, Mosaic, TilePixels, TileReader};
@@ -16,7 +16,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::sync_channel;
 use std::time::{Duration, Instant};
@@ -116,6 +116,9 @@ struct Timings {
     read: Duration,
     encode: Duration,
     write: Duration,
+    /// Windows encoded, and windows whose descriptors were kept.
+    encoded: usize,
+    reused: usize,
 }
 
 /// Tiles read in parallel (one reader per worker) for one encoder batch.
@@ -141,19 +144,35 @@ struct Provenance {
 /// One valid window: its index in the input, its provenance, its height and place descriptors.
 type Encoded = (usize, Provenance, Vec<f32>, Vec<f32>);
 
-/// Reads `windows` and encodes the valid ones: a reader thread feeds batches through a bounded queue
-/// while this thread encodes. Returns (index into `windows`, pixels, height descriptor, place descriptor).
-#[allow(clippy::too_many_arguments)]
-fn read_and_encode(
-    mosaic: &Mosaic,
-    encoder: &Encoder,
-    windows: &[GroundWindow],
+/// Descriptors kept from the previous snapshot: (window index, pixel fingerprint) -> (height, place).
+type ReuseFn<'a> = &'a dyn Fn(usize, &str) -> Option<(Vec<f32>, Vec<f32>)>;
+
+/// How windows are read and encoded.
+struct ReadJob<'a> {
+    mosaic: &'a Mosaic,
+    encoder: &'a Encoder,
     px: usize,
     batch: usize,
     min_valid: f64,
+}
+
+/// Reads `windows` and encodes the valid ones whose descriptors `reuse` does not give: a reader thread
+/// feeds batches through a bounded queue while this thread encodes. Returns (index into `windows`,
+/// provenance, height descriptor, place descriptor).
+fn read_and_encode(
+    job: &ReadJob,
+    windows: &[GroundWindow],
+    reuse: ReuseFn,
     bar: &ProgressBar,
     t: &mut Timings,
 ) -> Result<Vec<Encoded>, DatabaseError> {
+    let ReadJob {
+        mosaic,
+        encoder,
+        px,
+        batch,
+        min_valid,
+    } = *job;
     let (tx, rx) = sync_channel::<Result<(usize, Vec<TilePixels>, Duration), DatabaseError>>(2);
     let mut out = Vec::new();
     std::thread::scope(|s| {
@@ -178,14 +197,34 @@ fn read_and_encode(
                 .filter(|(_, p)| p.valid_fraction >= min_valid)
                 .map(|(j, p)| (first + j, p))
                 .collect();
-            if valid.is_empty() {
+            let mut fresh = Vec::new();
+            for (i, p) in valid {
+                let fp = fingerprint(&p);
+                match reuse(i, &fp) {
+                    Some((h, pl)) => {
+                        t.reused += 1;
+                        out.push((
+                            i,
+                            Provenance {
+                                fingerprint: fp,
+                                sources: p.sources,
+                            },
+                            h,
+                            pl,
+                        ));
+                    }
+                    None => fresh.push((i, p)),
+                }
+            }
+            if fresh.is_empty() {
                 continue;
             }
             let start = Instant::now();
-            let images: Vec<_> = valid.iter().map(|(_, p)| p.to_rgb32f()).collect();
+            let images: Vec<_> = fresh.iter().map(|(_, p)| p.to_rgb32f()).collect();
             let d = encoder.encode_images(&images, batch)?;
             t.encode += start.elapsed();
-            for (k, (i, p)) in valid.into_iter().enumerate() {
+            t.encoded += fresh.len();
+            for (k, (i, p)) in fresh.into_iter().enumerate() {
                 let h = d.height[k * d.height_dim..(k + 1) * d.height_dim].to_vec();
                 let pl = d.place[k * d.place_dim..(k + 1) * d.place_dim].to_vec();
                 out.push((
@@ -201,6 +240,7 @@ fn read_and_encode(
         }
         Ok::<(), DatabaseError>(())
     })?;
+    out.sort_by_key(|e| e.0);
     Ok(out)
 }
 
@@ -277,6 +317,159 @@ fn remove_temporaries(db: &Path) -> Result<(), DatabaseError> {
     Ok(())
 }
 
+/// The snapshot an update starts from: its rows and descriptors, loaded a level at a time.
+struct Previous<'a> {
+    db: &'a Path,
+    manifest: Manifest,
+}
+
+/// One level of the previous snapshot.
+#[derive(Default)]
+struct OldLevel {
+    /// By tile id: the row and its place descriptor.
+    tiles: HashMap<String, (PlaceRecord, Vec<f32>)>,
+    /// By chunk number: the shard and its rows, to keep a shard whose rows are unchanged.
+    chunks: HashMap<usize, (ShardEntry, Vec<PlaceRecord>)>,
+}
+
+/// The chunk number in a place shard's file name (`part-<chunk>-<sha>.parquet`).
+fn chunk_of(path: &str) -> Option<usize> {
+    path.rsplit('/')
+        .next()?
+        .strip_prefix("part-")?
+        .split('-')
+        .next()?
+        .parse()
+        .ok()
+}
+
+impl Previous<'_> {
+    /// The previous snapshot's level with this centre height, if it had one.
+    fn level(&self, centre_m: f64) -> Result<OldLevel, DatabaseError> {
+        let mut out = OldLevel::default();
+        let Some(old) = self.manifest.levels.iter().find(|l| l.centre_m == centre_m) else {
+            return Ok(out);
+        };
+        for e in self
+            .manifest
+            .shards
+            .iter()
+            .filter(|e| e.kind == ShardKind::Place && e.level == Some(old.index))
+        {
+            let path = self.db.join(&e.path);
+            let rows = shards::read_place_rows(&path)?;
+            let desc = shards::read_descriptors(&path)?;
+            for (i, r) in rows.iter().enumerate() {
+                out.tiles.insert(r.tile_id.clone(), (r.clone(), desc.row_f32(i)));
+            }
+            if let Some(c) = chunk_of(&e.path) {
+                out.chunks.insert(c, (e.clone(), rows));
+            }
+        }
+        Ok(out)
+    }
+
+    /// The height database: its shard, rows, and by sample centre the fingerprint and descriptor.
+    #[allow(clippy::type_complexity)]
+    fn height(
+        &self,
+    ) -> Result<
+        Option<(
+            ShardEntry,
+            Vec<HeightRecord>,
+            HashMap<(u32, u64, u64), (String, Vec<f32>)>,
+        )>,
+        DatabaseError,
+    > {
+        let Some(e) = self.manifest.shards.iter().find(|e| e.kind == ShardKind::Height) else {
+            return Ok(None);
+        };
+        let path = self.db.join(&e.path);
+        let rows = shards::read_height_rows(&path)?;
+        let desc = shards::read_descriptors(&path)?;
+        let by_centre = rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                (
+                    (r.level, r.x.to_bits(), r.y.to_bits()),
+                    (r.source_fingerprint.clone(), desc.row_f32(i)),
+                )
+            })
+            .collect();
+        Ok(Some((e.clone(), rows, by_centre)))
+    }
+}
+
+/// What an update changed in one level, comparing the tiles of the two snapshots.
+#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+pub struct LevelChange {
+    pub centre_m: u32,
+    /// Same tile, same pixels: the descriptor is kept.
+    pub kept: usize,
+    /// Same tile, changed pixels.
+    pub changed: usize,
+    pub added: usize,
+    pub removed: usize,
+}
+
+/// What `update` did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct UpdateSummary {
+    pub from_snapshot: u64,
+    pub to_snapshot: u64,
+    pub levels: Vec<LevelChange>,
+    /// Tiles and height samples encoded in this run, and those whose descriptors were kept.
+    pub encoded: usize,
+    pub reused: usize,
+    pub height_samples_changed: usize,
+    pub shards_written: usize,
+    pub shards_kept: usize,
+    pub bytes_written: u64,
+    pub total_s: f64,
+}
+
+fn level_changes(old: &Manifest, new: &Manifest, db: &Path) -> Result<Vec<LevelChange>, DatabaseError> {
+    let rows = |m: &Manifest, index: usize| -> Result<HashMap<String, String>, DatabaseError> {
+        let mut out = HashMap::new();
+        for e in m
+            .shards
+            .iter()
+            .filter(|e| e.kind == ShardKind::Place && e.level == Some(index))
+        {
+            for r in shards::read_place_rows(&db.join(&e.path))? {
+                out.insert(r.tile_id, r.source_fingerprint);
+            }
+        }
+        Ok(out)
+    };
+    let mut centres: Vec<f64> = old.levels.iter().chain(&new.levels).map(|l| l.centre_m).collect();
+    centres.sort_by(f64::total_cmp);
+    centres.dedup();
+    let mut out = Vec::new();
+    for c in centres {
+        let get = |m: &Manifest| match m.levels.iter().find(|l| l.centre_m == c) {
+            Some(l) => rows(m, l.index),
+            None => Ok(HashMap::new()),
+        };
+        let (a, b) = (get(old)?, get(new)?);
+        let mut ch = LevelChange {
+            centre_m: c.round() as u32,
+            ..LevelChange::default()
+        };
+        for (id, fp) in &b {
+            match a.get(id) {
+                Some(f) if f == fp => ch.kept += 1,
+                Some(_) => ch.changed += 1,
+                None => ch.added += 1,
+            }
+        }
+        ch.removed = a.keys().filter(|id| !b.contains_key(*id)).count();
+        out.push(ch);
+    }
+    Ok(out)
+}
+
 fn style(bar: &ProgressBar, what: &str) {
     let t =
         format!("{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}}] {{per_sec}} ETA {{eta}} {{msg}}");
@@ -289,14 +482,13 @@ pub fn build(
     encoder: &Encoder,
     opts: &BuildOptions,
 ) -> Result<(Manifest, BuildSummary), DatabaseError> {
-    let start = Instant::now();
     let db = &opts.out;
     let recipe_sha = sha256_hex(recipe.text.as_bytes());
-    let weights_sha = encoder.identity.weights_sha256.clone();
-    let mut previous = None;
+    let weights_sha = &encoder.identity.weights_sha256;
+    let mut adopt = None;
     if db.join(MANIFEST).exists() {
         let old = Manifest::load(db)?;
-        let same = old.recipe_sha256 == recipe_sha && old.encoder.weights_sha256 == weights_sha;
+        let same = old.recipe_sha256 == recipe_sha && old.encoder.weights_sha256 == *weights_sha;
         if !opts.force && !same {
             return Err(db_err(
                 db,
@@ -304,7 +496,7 @@ pub fn build(
             ));
         }
         if same {
-            previous = Some(old);
+            adopt = Some(old);
         }
     } else if db.exists()
         && !db.join(JOURNAL_DIR).join(JOURNAL).exists()
@@ -315,6 +507,85 @@ pub fn build(
             "exists, is not empty and holds no manifest.json; choose an empty or new directory",
         ));
     }
+    let (m, summary, _) = run(recipe, encoder, opts, adopt, None)?;
+    Ok((m, summary))
+}
+
+/// Brings the database in `opts.out` up to `recipe` (edited imagery, areas or dates) with the encoder it
+/// was built with: every tile is read again, and only tiles and height samples whose pixels changed, or
+/// that are new, are encoded; shards whose rows are unchanged are kept; the result is published as a new
+/// snapshot. A changed encoder or camera changes every descriptor, so it is refused: rebuild instead.
+pub fn update(
+    recipe: &Recipe,
+    encoder: &Encoder,
+    opts: &BuildOptions,
+) -> Result<(Manifest, UpdateSummary), DatabaseError> {
+    let start = Instant::now();
+    let db = &opts.out;
+    let old = Manifest::load(db)?;
+    if old.encoder.weights_sha256 != encoder.identity.weights_sha256 {
+        return Err(db_err(
+            &db.join(MANIFEST),
+            format!(
+                "was built with encoder {}, not {}: every descriptor changes, so rebuild with hevpr build --force",
+                old.encoder.weights_sha256, encoder.identity.weights_sha256
+            ),
+        ));
+    }
+    if old.camera != recipe.camera() {
+        return Err(db_err(
+            &recipe.path,
+            "camera: differs from the database's: every footprint changes, so rebuild with hevpr build --force",
+        ));
+    }
+    if old.encoder.dtype != recipe.encoder.dtype {
+        return Err(db_err(
+            &recipe.path,
+            "encoder.dtype: differs from the database's: rebuild with hevpr build --force",
+        ));
+    }
+    let previous = Previous {
+        db,
+        manifest: old.clone(),
+    };
+    let (m, _, t) = run(recipe, encoder, opts, None, Some(&previous))?;
+    let written: Vec<&ShardEntry> = m.shards.iter().filter(|s| !old.shards.contains(s)).collect();
+    let summary = UpdateSummary {
+        from_snapshot: old.snapshot,
+        to_snapshot: m.snapshot,
+        levels: level_changes(&old, &m, db)?,
+        encoded: t.encoded,
+        reused: t.reused,
+        height_samples_changed: t.height_changed,
+        shards_written: written.len(),
+        shards_kept: m.shards.len() - written.len(),
+        bytes_written: written.iter().map(|s| s.bytes).sum(),
+        total_s: start.elapsed().as_secs_f64(),
+    };
+    Ok((m, summary))
+}
+
+/// Counts of a run that only an update reports.
+#[derive(Default)]
+struct RunCounts {
+    encoded: usize,
+    reused: usize,
+    height_changed: usize,
+}
+
+/// The pipeline shared by build and update: `adopt` is a finished snapshot of the same recipe whose shards
+/// a rerun reuses; `previous` is the snapshot an update keeps unchanged descriptors and shards from.
+fn run(
+    recipe: &Recipe,
+    encoder: &Encoder,
+    opts: &BuildOptions,
+    adopt: Option<Manifest>,
+    previous: Option<&Previous>,
+) -> Result<(Manifest, BuildSummary, RunCounts), DatabaseError> {
+    let start = Instant::now();
+    let db = &opts.out;
+    let recipe_sha = sha256_hex(recipe.text.as_bytes());
+    let weights_sha = encoder.identity.weights_sha256.clone();
     std::fs::create_dir_all(db).map_err(|e| db_err(db, e))?;
     let probe = db.join(format!(".write-test-{}", std::process::id()));
     std::fs::write(&probe, b"").map_err(|e| db_err(db, format!("cannot write here: {e}")))?;
@@ -336,9 +607,16 @@ pub fn build(
 
     remove_temporaries(db)?;
     let mut journal = Journal::load(db, &recipe_sha, &weights_sha);
-    if let Some(m) = &previous {
+    if let Some(m) = &adopt {
         journal.adopt(m);
     }
+    let job = ReadJob {
+        mosaic,
+        encoder,
+        px,
+        batch,
+        min_valid,
+    };
     // Recorded before any shard is written, so an interrupted first build is recognised as resumable.
     journal.store(db)?;
     let mut summary = BuildSummary::default();
@@ -361,6 +639,10 @@ pub fn build(
         let mut kept = 0;
         let mut dropped = lp.dropped_by_footprint;
         let lonlat = mosaic.to_lonlat(&candidates.iter().map(|t| t.window.centre()).collect::<Vec<_>>())?;
+        let old = match previous {
+            Some(p) => p.level(lp.level.centre_m.0)?,
+            None => OldLevel::default(),
+        };
         for (chunk_no, chunk) in candidates.chunks(SHARD_ROWS).enumerate() {
             let key = format!("place/{}/{chunk_no}", lp.level.index);
             if let Some(entry) = journal.reusable(db, &key) {
@@ -372,16 +654,11 @@ pub fn build(
                 continue;
             }
             let windows: Vec<GroundWindow> = chunk.iter().map(|t| t.window).collect();
-            let encoded = read_and_encode(
-                mosaic,
-                encoder,
-                &windows,
-                px,
-                batch,
-                min_valid,
-                &tiles_bar,
-                &mut timings,
-            )?;
+            let reuse = |i: usize, fp: &str| {
+                let (r, d) = old.tiles.get(&chunk[i].id)?;
+                (r.source_fingerprint == fp).then(|| (Vec::new(), d.clone()))
+            };
+            let encoded = read_and_encode(&job, &windows, &reuse, &tiles_bar, &mut timings)?;
             let base = chunk_no * SHARD_ROWS;
             let mut rows = Vec::with_capacity(encoded.len());
             let mut desc = Vec::with_capacity(encoded.len() * cfg.place_dim());
@@ -410,6 +687,15 @@ pub fn build(
             kept += rows.len();
             if rows.is_empty() {
                 continue;
+            }
+            if let Some((entry, old_rows)) = old.chunks.get(&chunk_no) {
+                if *old_rows == rows {
+                    summary.shards_reused += 1;
+                    journal.done.insert(key, entry.clone());
+                    journal.store(db)?;
+                    shard_entries.push(entry.clone());
+                    continue;
+                }
             }
             let w = Instant::now();
             let dir_rel = format!("place/level={}", lp.level.label());
@@ -453,6 +739,11 @@ pub fn build(
     }
 
     levels_bar.set_message("height database");
+    let old_height = match previous {
+        Some(p) => p.height()?,
+        None => None,
+    };
+    let mut height_changed = 0;
     let height_entry = match journal.reusable(db, "height") {
         Some(entry) => {
             summary.shards_reused += 1;
@@ -463,16 +754,15 @@ pub fn build(
             let mut desc = Vec::new();
             for lp in &plan.levels {
                 let windows = height_windows(recipe, mosaic, lp, &plan.area);
-                let encoded = read_and_encode(
-                    mosaic,
-                    encoder,
-                    &windows,
-                    px,
-                    batch,
-                    min_valid,
-                    &ProgressBar::hidden(),
-                    &mut timings,
-                )?;
+                let reuse = |i: usize, fp: &str| {
+                    let (_, _, by_centre) = old_height.as_ref()?;
+                    let (x, y) = windows[i].centre();
+                    let (f, d) = by_centre.get(&(lp.level.index as u32, x.0.to_bits(), y.0.to_bits()))?;
+                    (f == fp).then(|| (d.clone(), Vec::new()))
+                };
+                let before = timings.encoded;
+                let encoded = read_and_encode(&job, &windows, &reuse, &ProgressBar::hidden(), &mut timings)?;
+                height_changed += timings.encoded - before;
                 for (n, (i, p, h, _)) in encoded.iter().enumerate() {
                     let (x, y) = windows[*i].centre();
                     rows.push(HeightRecord {
@@ -483,22 +773,43 @@ pub fn build(
                         x: x.0,
                         y: y.0,
                         source: names_and_dates(mosaic, p).0,
+                        source_fingerprint: p.fingerprint.clone(),
                     });
                     desc.extend_from_slice(h);
                 }
             }
-            let w = Instant::now();
-            let kv = shards::shard_metadata("height", &identity_json, mosaic.epsg.0, cfg.height_dim);
-            let info = shards::write_height_shard(&db.join("height"), "part", &rows, &desc, cfg.height_dim, dtype, kv)?;
-            timings.write += w.elapsed();
-            summary.shards_written += 1;
-            let entry = ShardEntry {
-                kind: ShardKind::Height,
-                level: None,
-                path: format!("height/{}", info.path),
-                rows: info.rows,
-                bytes: info.bytes,
-                sha256: info.sha256,
+            let unchanged = old_height
+                .as_ref()
+                .filter(|(_, old_rows, _)| *old_rows == rows)
+                .map(|(e, _, _)| e.clone());
+            let entry = match unchanged {
+                Some(entry) => {
+                    summary.shards_reused += 1;
+                    entry
+                }
+                None => {
+                    let w = Instant::now();
+                    let kv = shards::shard_metadata("height", &identity_json, mosaic.epsg.0, cfg.height_dim);
+                    let info = shards::write_height_shard(
+                        &db.join("height"),
+                        "part",
+                        &rows,
+                        &desc,
+                        cfg.height_dim,
+                        dtype,
+                        kv,
+                    )?;
+                    timings.write += w.elapsed();
+                    summary.shards_written += 1;
+                    ShardEntry {
+                        kind: ShardKind::Height,
+                        level: None,
+                        path: format!("height/{}", info.path),
+                        rows: info.rows,
+                        bytes: info.bytes,
+                        sha256: info.sha256,
+                    }
+                }
             };
             journal.done.insert("height".into(), entry.clone());
             journal.store(db)?;
@@ -511,14 +822,15 @@ pub fn build(
 
     let mut all = vec![height_entry];
     all.extend(shard_entries);
-    let manifest = Manifest {
+    let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
-        snapshot: 1,
+        snapshot: 0,
         created_by: format!("hevpr {}", env!("CARGO_PKG_VERSION")),
         area: recipe.area.name.clone(),
         epsg: mosaic.epsg.0,
         recipe_sha256: recipe_sha,
         recipe: recipe.text.clone(),
+        recipe_path: std::path::absolute(&recipe.path).ok().map(|p| p.display().to_string()),
         camera: recipe.camera(),
         levels: level_entries,
         encoder: EncoderEntry {
@@ -531,12 +843,18 @@ pub fn build(
         },
         shards: all,
     };
-    manifest.store(db)?;
+    manifest.snapshot = snapshots::number_for(db, &manifest);
+    snapshots::publish(db, &manifest)?;
     let _ = std::fs::remove_dir_all(db.join(JOURNAL_DIR));
     summary.bytes = manifest.total_bytes();
     summary.read_s = timings.read.as_secs_f64();
     summary.encode_s = timings.encode.as_secs_f64();
     summary.write_s = timings.write.as_secs_f64();
     summary.total_s = start.elapsed().as_secs_f64();
-    Ok((manifest, summary))
+    let counts = RunCounts {
+        encoded: timings.encoded,
+        reused: timings.reused,
+        height_changed,
+    };
+    Ok((manifest, summary, counts))
 }

@@ -3,8 +3,9 @@
 //! recipe is [`build`]; `verify` checks every shard against the manifest.
 
 mod build;
+pub mod snapshots;
 
-pub use build::{build, BuildOptions, BuildSummary};
+pub use build::{build, update, BuildOptions, BuildSummary, LevelChange, UpdateSummary};
 
 use crate::camera::Camera;
 use crate::recipe::DescriptorDtype;
@@ -101,6 +102,9 @@ pub struct Manifest {
     pub recipe_sha256: String,
     /// The recipe's TOML text.
     pub recipe: String,
+    /// Where the recipe file was (absolute), so `hevpr update --imagery` can resolve its relative paths.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe_path: Option<String>,
     pub camera: Camera,
     pub levels: Vec<LevelEntry>,
     pub encoder: EncoderEntry,

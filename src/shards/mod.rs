@@ -6,7 +6,9 @@
 mod read;
 mod write;
 
-pub use read::{read_descriptors, read_descriptors_arrow, read_height_levels, read_place_rows, DescriptorMatrix};
+pub use read::{
+    read_descriptors, read_descriptors_arrow, read_height_levels, read_height_rows, read_place_rows, DescriptorMatrix,
+};
 pub use write::{
     shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, HeightRecord, PlaceRecord, ShardInfo,
 };
@@ -106,6 +108,7 @@ pub fn height_schema(dtype: DescriptorDtype, dims: usize) -> SchemaRef {
         Field::new(col::X, DataType::Float64, false),
         Field::new(col::Y, DataType::Float64, false),
         Field::new(col::SOURCE, DataType::Utf8, false),
+        Field::new(col::SOURCE_FINGERPRINT, DataType::Utf8, false),
         descriptor_field(dtype, dims),
     ]))
 }

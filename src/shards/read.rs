@@ -4,7 +4,7 @@
 //! whose value bytes are the little-endian floats themselves, so they are copied as they are. Files
 //! laid out otherwise (rewritten by another tool) go through arrow's reader instead.
 
-use super::{col, err, PlaceRecord, ShardError};
+use super::{col, err, HeightRecord, PlaceRecord, ShardError};
 use crate::recipe::DescriptorDtype;
 use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, Float64Array, StringArray, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -116,6 +116,45 @@ pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
                 lat: lat.value(i),
                 source: src.value(i).into(),
                 source_date: (!date.is_null(i)).then(|| date.value(i).to_string()),
+                source_fingerprint: fp.value(i).into(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The rows of a height shard, without descriptors.
+pub fn read_height_rows(path: &Path) -> Result<Vec<HeightRecord>, ShardError> {
+    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let names = [
+        col::SAMPLE_ID,
+        col::LEVEL,
+        col::HEIGHT_M,
+        col::FOOTPRINT_M,
+        col::X,
+        col::Y,
+        col::SOURCE,
+        col::SOURCE_FINGERPRINT,
+    ];
+    let mask = ProjectionMask::columns(builder.parquet_schema(), names);
+    let mut out = Vec::new();
+    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
+        let b = batch.map_err(|e| err(path, e))?;
+        let s = |n| column::<StringArray>(&b, n, path);
+        let f = |n| column::<Float64Array>(&b, n, path);
+        let (ids, src, fp) = (s(col::SAMPLE_ID)?, s(col::SOURCE)?, s(col::SOURCE_FINGERPRINT)?);
+        let level = column::<UInt32Array>(&b, col::LEVEL, path)?;
+        let (h, fpm, x, y) = (f(col::HEIGHT_M)?, f(col::FOOTPRINT_M)?, f(col::X)?, f(col::Y)?);
+        for i in 0..b.num_rows() {
+            out.push(HeightRecord {
+                sample_id: ids.value(i).into(),
+                level: level.value(i),
+                height_m: h.value(i),
+                footprint_m: fpm.value(i),
+                x: x.value(i),
+                y: y.value(i),
+                source: src.value(i).into(),
                 source_fingerprint: fp.value(i).into(),
             });
         }
@@ -251,7 +290,7 @@ pub fn read_descriptors_arrow(path: &Path) -> Result<DescriptorMatrix, ShardErro
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::shards::{shard_metadata, write_height_shard, HeightRecord};
+    use crate::shards::{shard_metadata, write_height_shard};
 
     #[test]
     fn hevpr_files_take_the_page_copy_path_and_agree_with_arrow() {
@@ -265,6 +304,7 @@ mod tests {
                 x: 0.0,
                 y: 0.0,
                 source: "s".into(),
+                source_fingerprint: format!("{i:032x}"),
             })
             .collect();
         let desc: Vec<f32> = (0..300 * 128)
@@ -285,6 +325,7 @@ mod tests {
             let fast = read_pages(&path).unwrap().expect("hevpr's own layout is page-copied");
             assert_eq!(fast, read_descriptors_arrow(&path).unwrap());
             assert_eq!((fast.rows(), fast.dims(), fast.dtype()), (300, 128, dtype));
+            assert_eq!(read_height_rows(&path).unwrap(), rows);
             let tol = if dtype == DescriptorDtype::F16 { 1e-3 } else { 0.0 };
             assert!(fast
                 .row_f32(17)

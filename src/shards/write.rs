@@ -34,7 +34,7 @@ pub struct PlaceRecord {
 }
 
 /// One sample of a height shard.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct HeightRecord {
     pub sample_id: String,
     pub level: u32,
@@ -43,6 +43,8 @@ pub struct HeightRecord {
     pub x: f64,
     pub y: f64,
     pub source: String,
+    /// Hash of the sample's pixels.
+    pub source_fingerprint: String,
 }
 
 /// A written shard.
@@ -223,6 +225,9 @@ pub fn write_height_shard(
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.x))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.y))),
             Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source.as_str()))),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.source_fingerprint.as_str()),
+            )),
             descriptor_column(descriptors, dims, dtype).map_err(|e| err(path, e))?,
         ],
     )

@@ -1,0 +1,178 @@
+//! Snapshot history: every published manifest is kept as `DB/snapshots/<n>.json`; `rollback` makes an
+//! earlier one live again while its files exist, and `gc` removes shard files no kept snapshot lists.
+
+use super::{db_err, DatabaseError, Manifest};
+use serde::Serialize;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+/// The history folder.
+pub const SNAPSHOTS_DIR: &str = "snapshots";
+
+fn snapshot_path(db: &Path, n: u64) -> PathBuf {
+    db.join(SNAPSHOTS_DIR).join(format!("{n:06}.json"))
+}
+
+fn write_aside(path: &Path, text: &str) -> Result<(), DatabaseError> {
+    let dir = path.parent().expect("inside the database");
+    std::fs::create_dir_all(dir).map_err(|e| db_err(dir, e))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("snapshot"),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, text).map_err(|e| db_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| db_err(path, e))
+}
+
+/// Records `m` in the history, then makes it the live manifest.
+pub fn publish(db: &Path, m: &Manifest) -> Result<(), DatabaseError> {
+    let text = serde_json::to_string_pretty(m).expect("manifest serialises");
+    write_aside(&snapshot_path(db, m.snapshot), &text)?;
+    m.store(db)
+}
+
+/// One entry of the history.
+#[derive(Debug, Clone, Serialize)]
+pub struct SnapshotInfo {
+    pub snapshot: u64,
+    pub tiles: usize,
+    pub shards: usize,
+    pub bytes: u64,
+    /// The recipe's sha256.
+    pub recipe_sha256: String,
+    /// Every shard file it lists is present.
+    pub complete: bool,
+    pub live: bool,
+}
+
+fn load_snapshot(db: &Path, n: u64) -> Result<Manifest, DatabaseError> {
+    let path = snapshot_path(db, n);
+    let text = std::fs::read_to_string(&path).map_err(|e| db_err(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| db_err(&path, format!("not a valid manifest: {e}")))
+}
+
+/// Snapshot numbers in the history, ascending.
+pub fn numbers(db: &Path) -> Vec<u64> {
+    let Ok(entries) = std::fs::read_dir(db.join(SNAPSHOTS_DIR)) else {
+        return Vec::new();
+    };
+    let mut v: Vec<u64> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().to_str()?.strip_suffix(".json")?.parse().ok())
+        .collect();
+    v.sort_unstable();
+    v
+}
+
+/// The number a new snapshot gets: one past every number in the history and the live manifest.
+pub fn next_number(db: &Path) -> u64 {
+    let live = Manifest::load(db).map(|m| m.snapshot).unwrap_or(0);
+    numbers(db).into_iter().chain([live]).max().unwrap_or(0) + 1
+}
+
+/// The number for a snapshot about to be published: the live number when nothing changed (a rerun), the
+/// newest recorded number when an interrupted publish already recorded this content, else the next one.
+pub fn number_for(db: &Path, m: &Manifest) -> u64 {
+    let same = |other: &Manifest| {
+        *other
+            == Manifest {
+                snapshot: other.snapshot,
+                ..m.clone()
+            }
+    };
+    let live = Manifest::load(db).ok();
+    if let Some(live) = &live {
+        if same(live) {
+            return live.snapshot;
+        }
+    }
+    let live_n = live.map_or(0, |l| l.snapshot);
+    if let Some(&newest) = numbers(db).last() {
+        if newest > live_n && load_snapshot(db, newest).is_ok_and(|h| same(&h)) {
+            return newest;
+        }
+    }
+    next_number(db)
+}
+
+/// The history, oldest first.
+pub fn history(db: &Path) -> Result<Vec<SnapshotInfo>, DatabaseError> {
+    let live = Manifest::load(db)?;
+    let mut out = Vec::new();
+    for n in numbers(db) {
+        let m = load_snapshot(db, n)?;
+        out.push(SnapshotInfo {
+            snapshot: n,
+            tiles: m.levels.iter().map(|l| l.tiles).sum(),
+            shards: m.shards.len(),
+            bytes: m.total_bytes(),
+            recipe_sha256: m.recipe_sha256.clone(),
+            complete: m.shards.iter().all(|s| db.join(&s.path).exists()),
+            live: m == live,
+        });
+    }
+    Ok(out)
+}
+
+/// Makes snapshot `n` live again, after checking every file it lists.
+pub fn rollback(db: &Path, n: u64) -> Result<Manifest, DatabaseError> {
+    if !numbers(db).contains(&n) {
+        return Err(db_err(
+            &db.join(SNAPSHOTS_DIR),
+            format!("holds no snapshot {n} (have {:?})", numbers(db)),
+        ));
+    }
+    let m = load_snapshot(db, n)?;
+    m.verify(db)
+        .map_err(|e| db_err(&snapshot_path(db, n), format!("cannot be restored: {e}")))?;
+    m.store(db)?;
+    Ok(m)
+}
+
+/// What `gc` removed.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct GcSummary {
+    pub snapshots_removed: Vec<u64>,
+    pub files_removed: usize,
+    pub bytes_removed: u64,
+}
+
+/// Drops all but the newest `keep` snapshots of the history (never the live one), then removes shard
+/// files that no remaining snapshot lists.
+pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
+    let live = Manifest::load(db)?;
+    let mut summary = GcSummary::default();
+    let mut kept = numbers(db);
+    if let Some(keep) = keep {
+        while kept.len() > keep {
+            let Some(pos) = kept.iter().position(|&n| n != live.snapshot) else {
+                break;
+            };
+            let n = kept.remove(pos);
+            let path = snapshot_path(db, n);
+            std::fs::remove_file(&path).map_err(|e| db_err(&path, e))?;
+            summary.snapshots_removed.push(n);
+        }
+    }
+    let mut referenced: BTreeSet<PathBuf> = live.shards.iter().map(|s| db.join(&s.path)).collect();
+    for n in kept {
+        referenced.extend(load_snapshot(db, n)?.shards.iter().map(|s| db.join(&s.path)));
+    }
+    let mut dirs = vec![db.join("height")];
+    if let Ok(levels) = std::fs::read_dir(db.join("place")) {
+        dirs.extend(levels.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()));
+    }
+    for dir in dirs {
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for e in entries.filter_map(|e| e.ok()) {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "parquet") && !referenced.contains(&p) {
+                summary.bytes_removed += e.metadata().map(|m| m.len()).unwrap_or(0);
+                std::fs::remove_file(&p).map_err(|err| db_err(&p, err))?;
+                summary.files_removed += 1;
+            }
+        }
+    }
+    Ok(summary)
+}
