@@ -290,11 +290,9 @@ fn full_disk_is_a_clear_error() {
 
 #[test]
 fn sample_builds_with_the_default_model() {
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors");
-    if !model.exists() {
-        eprintln!("models/default.safetensors is absent: run scripts/default-model.sh; skipping");
+    let Some(model) = default_model() else {
         return;
-    }
+    };
     // recipes/sample.toml on its two highest levels, so the real ViT-S encoder stays quick.
     let tmp = tempfile::tempdir().unwrap();
     let r = sample_recipe(

@@ -2,7 +2,10 @@
 //! every block output, both branch outputs and both descriptors; each weights importer on a file in its
 //! real container format; position-embedding interpolation; preprocessing; malformed weights.
 
+mod common;
+
 use candle_core::{Device, Tensor};
+use common::default_model;
 use hevpr::encoder::weights::{self, import_ckpt, import_hf, import_meta_pth, Weights};
 use hevpr::encoder::{onnx, preprocess, Config, Encoder};
 use std::collections::HashMap;
@@ -60,11 +63,9 @@ fn tiny_model_matches_pytorch() {
 #[test]
 fn default_model_matches_pytorch() {
     // The ViT-S default model (scripts/default-model.sh); CI makes it, elsewhere the test says so and ends.
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors");
-    if !model.exists() {
-        eprintln!("models/default.safetensors is absent: run scripts/default-model.sh; skipping");
+    let Some(model) = default_model() else {
         return;
-    }
+    };
     let enc = Encoder::load(&model).unwrap();
     assert_eq!(enc.config.architecture, "vits14");
     check_trace(&enc, &expected("vits_expected.safetensors"), 1e-4);

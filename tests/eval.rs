@@ -137,13 +137,7 @@ fn report_of_tiles_as_queries() {
             ("samples_per_level = 20", "samples_per_level = 3"),
         ],
     );
-    let db = tmp.path().join("db");
-    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
-    let tiles = tmp.path().join("tiles");
-    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q"]);
-    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
-        .unwrap()
-        .0;
+    let (db, tiles, index) = build_and_cut(tmp.path(), &r);
     // Every third tile at its own centre and height, and one of them 50 km away: no tile within reach.
     let mut csv = String::from("image,x,y,epsg,height_m\n");
     let picks: Vec<_> = index.iter().step_by(3).collect();

@@ -164,11 +164,9 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
 
 #[test]
 fn sample_tiles_find_themselves_with_the_default_model() {
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors");
-    if !model.exists() {
-        eprintln!("models/default.safetensors is absent: run scripts/default-model.sh; skipping");
+    let Some(model) = default_model() else {
         return;
-    }
+    };
     // recipes/sample.toml on its 400-600 m levels, f16 as shipped, with the real ViT-S encoder.
     let tmp = tempfile::tempdir().unwrap();
     let r = sample_recipe(
@@ -179,13 +177,7 @@ fn sample_tiles_find_themselves_with_the_default_model() {
             ("samples_per_level = 20", "samples_per_level = 4"),
         ],
     );
-    let db = tmp.path().join("db");
-    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
-    let tiles = tmp.path().join("tiles");
-    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q"]);
-    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
-        .unwrap()
-        .0;
+    let (db, tiles, index) = build_and_cut(tmp.path(), &r);
     let s = Searcher::open(&db).unwrap();
     let levels = s.manifest.levels.len();
     assert!(levels >= 4);

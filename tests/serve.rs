@@ -123,13 +123,7 @@ fn database(dir: &Path, max_height: &str) -> (PathBuf, PathBuf, PathBuf, Vec<hev
             ("samples_per_level = 20", "samples_per_level = 3"),
         ],
     );
-    let db = dir.join("db");
-    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
-    let tiles = dir.join("tiles");
-    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q"]);
-    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
-        .unwrap()
-        .0;
+    let (db, tiles, index) = build_and_cut(dir, &r);
     (w, db, tiles, index)
 }
 

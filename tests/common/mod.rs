@@ -126,3 +126,32 @@ pub fn encode_window(
     enc.encode_images(&[reader.read(window, 224).unwrap().to_rgb32f()], 1)
         .unwrap()
 }
+
+/// models/default.safetensors, or None (saying so) when scripts/default-model.sh has not made it.
+pub fn default_model() -> Option<PathBuf> {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors");
+    if model.exists() {
+        Some(model)
+    } else {
+        eprintln!("models/default.safetensors is absent: run scripts/default-model.sh; skipping");
+        None
+    }
+}
+
+/// Builds `recipe` into `dir/db` and cuts its tiles into `dir/tiles`; returns both and the tile index.
+pub fn build_and_cut(dir: &Path, recipe: &Path) -> (PathBuf, PathBuf, Vec<hevpr::tiles::TileRecord>) {
+    let db = dir.join("db");
+    hevpr_ok(&["build", recipe.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    let tiles = dir.join("tiles");
+    hevpr_ok(&[
+        "tiles",
+        recipe.to_str().unwrap(),
+        "--out",
+        tiles.to_str().unwrap(),
+        "-q",
+    ]);
+    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
+        .unwrap()
+        .0;
+    (db, tiles, index)
+}
