@@ -191,8 +191,16 @@ fn endpoints_limits_and_concurrency() {
         let msg = v["error"]["message"].as_str().unwrap();
         assert!(msg.contains(says), "{msg:?} should say {says:?}");
     };
-    let (s, v) = post(&base, "", &vec![7u8; 2 << 20]);
-    err(s, &v, 413, "size limit");
+    // The server answers 413 as soon as the length is known and closes; a client still sending may see
+    // the connection close before it reads that answer, so a transport error is accepted here and the
+    // 413 is checked in /metrics below.
+    match agent().post(format!("{base}/v1/locate")).send(&vec![7u8; 2 << 20][..]) {
+        Ok(res) => {
+            let (s, v) = json(Ok(res));
+            err(s, &v, 413, "size limit");
+        }
+        Err(e) => eprintln!("oversized body: the connection closed first ({e})"),
+    }
     let (s, v) = post(&base, "", b"these bytes are not an image at all");
     err(s, &v, 415, "not a JPEG, PNG or TIFF");
     let (s, v) = post(&base, "", &tile[..tile.len() / 2]);
