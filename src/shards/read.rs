@@ -66,10 +66,23 @@ fn column<'a, T: 'static>(b: &'a arrow::array::RecordBatch, name: &str, path: &P
         .ok_or_else(|| err(path, format!("column {name} is missing or has the wrong type")))
 }
 
-/// Reads every column of a place shard but the descriptor.
-pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
+/// Calls `each` on every record batch of the named columns of a shard.
+fn for_each_batch(
+    path: &Path,
+    names: &[&str],
+    mut each: impl FnMut(&arrow::array::RecordBatch) -> Result<(), ShardError>,
+) -> Result<(), ShardError> {
     let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let mask = ProjectionMask::columns(builder.parquet_schema(), names.iter().copied());
+    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
+        each(&batch.map_err(|e| err(path, e))?)?;
+    }
+    Ok(())
+}
+
+/// Reads every column of a place shard but the descriptor.
+pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
     let names = [
         col::TILE_ID,
         col::LEVEL,
@@ -83,19 +96,17 @@ pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
         col::SOURCE_DATE,
         col::SOURCE_FINGERPRINT,
     ];
-    let mask = ProjectionMask::columns(builder.parquet_schema(), names);
     let mut out = Vec::new();
-    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
-        let b = batch.map_err(|e| err(path, e))?;
-        let s = |n| column::<StringArray>(&b, n, path);
-        let f = |n| column::<Float64Array>(&b, n, path);
+    for_each_batch(path, &names, |b| {
+        let s = |n| column::<StringArray>(b, n, path);
+        let f = |n| column::<Float64Array>(b, n, path);
         let (ids, src, date, fp) = (
             s(col::TILE_ID)?,
             s(col::SOURCE)?,
             s(col::SOURCE_DATE)?,
             s(col::SOURCE_FINGERPRINT)?,
         );
-        let level = column::<UInt32Array>(&b, col::LEVEL, path)?;
+        let level = column::<UInt32Array>(b, col::LEVEL, path)?;
         let (h, fpm, x, y, lon, lat) = (
             f(col::HEIGHT_M)?,
             f(col::FOOTPRINT_M)?,
@@ -119,14 +130,13 @@ pub fn read_place_rows(path: &Path) -> Result<Vec<PlaceRecord>, ShardError> {
                 source_fingerprint: fp.value(i).into(),
             });
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
 /// The rows of a height shard, without descriptors.
 pub fn read_height_rows(path: &Path) -> Result<Vec<HeightRecord>, ShardError> {
-    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
     let names = [
         col::SAMPLE_ID,
         col::LEVEL,
@@ -137,14 +147,12 @@ pub fn read_height_rows(path: &Path) -> Result<Vec<HeightRecord>, ShardError> {
         col::SOURCE,
         col::SOURCE_FINGERPRINT,
     ];
-    let mask = ProjectionMask::columns(builder.parquet_schema(), names);
     let mut out = Vec::new();
-    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
-        let b = batch.map_err(|e| err(path, e))?;
-        let s = |n| column::<StringArray>(&b, n, path);
-        let f = |n| column::<Float64Array>(&b, n, path);
+    for_each_batch(path, &names, |b| {
+        let s = |n| column::<StringArray>(b, n, path);
+        let f = |n| column::<Float64Array>(b, n, path);
         let (ids, src, fp) = (s(col::SAMPLE_ID)?, s(col::SOURCE)?, s(col::SOURCE_FINGERPRINT)?);
-        let level = column::<UInt32Array>(&b, col::LEVEL, path)?;
+        let level = column::<UInt32Array>(b, col::LEVEL, path)?;
         let (h, fpm, x, y) = (f(col::HEIGHT_M)?, f(col::FOOTPRINT_M)?, f(col::X)?, f(col::Y)?);
         for i in 0..b.num_rows() {
             out.push(HeightRecord {
@@ -158,25 +166,23 @@ pub fn read_height_rows(path: &Path) -> Result<Vec<HeightRecord>, ShardError> {
                 source_fingerprint: fp.value(i).into(),
             });
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
 /// The level index of every row of a height shard.
 pub fn read_height_levels(path: &Path) -> Result<Vec<usize>, ShardError> {
-    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
-    let mask = ProjectionMask::columns(builder.parquet_schema(), [col::LEVEL]);
     let mut out = Vec::new();
-    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
-        let b = batch.map_err(|e| err(path, e))?;
+    for_each_batch(path, &[col::LEVEL], |b| {
         out.extend(
-            column::<UInt32Array>(&b, col::LEVEL, path)?
+            column::<UInt32Array>(b, col::LEVEL, path)?
                 .values()
                 .iter()
                 .map(|&l| l as usize),
         );
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
