@@ -8,6 +8,13 @@ use hevpr::eval::queries::{read, Position, QueryFormat};
 use hevpr::units::{Degrees, Epsg, Metres};
 use std::path::{Path, PathBuf};
 
+fn lonlat(lon: f64, lat: f64) -> Position {
+    Position::LonLat {
+        lon: Degrees(lon),
+        lat: Degrees(lat),
+    }
+}
+
 fn fixture(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/queries")
@@ -20,13 +27,7 @@ fn readers_take_each_format() {
     assert_eq!(s.format, QueryFormat::Csv);
     assert_eq!(s.queries.len(), 2);
     assert_eq!(s.queries[0].image, fixture("img/a.jpg"));
-    assert_eq!(
-        s.queries[0].position,
-        Position::LonLat {
-            lon: Degrees(-72.2116584),
-            lat: Degrees(18.5158806)
-        }
-    );
+    assert_eq!(s.queries[0].position, lonlat(-72.2116584, 18.5158806));
     assert_eq!(
         (s.queries[0].height, s.queries[0].yaw),
         (Some(Metres(300.0)), Some(Degrees(-110.5)))
@@ -47,13 +48,7 @@ fn readers_take_each_format() {
     assert_eq!(s.format, QueryFormat::Visloc);
     assert_eq!(s.queries[1].image, fixture("visloc/drone/01_0002.JPG"));
     assert_eq!(s.queries[1].height, Some(Metres(473.4)));
-    assert_eq!(
-        s.queries[0].position,
-        Position::LonLat {
-            lon: Degrees(115.970635),
-            lat: Degrees(29.774065)
-        }
-    );
+    assert_eq!(s.queries[0].position, lonlat(115.970635, 29.774065));
 
     let s = read(&fixture("vpr"), QueryFormat::Auto, None).unwrap();
     assert_eq!(s.format, QueryFormat::Vpr);
@@ -71,21 +66,9 @@ fn readers_take_each_format() {
     ));
 
     let g = read(&fixture("gestudio"), QueryFormat::Gestudio, None).unwrap();
-    assert_eq!(
-        g.queries[0].position,
-        Position::LonLat {
-            lon: Degrees(121.473701),
-            lat: Degrees(31.230416)
-        }
-    );
+    assert_eq!(g.queries[0].position, lonlat(121.473701, 31.230416));
     let m = read(&fixture("mhflight"), QueryFormat::Mhflight, None).unwrap();
-    assert_eq!(
-        m.queries[0].position,
-        Position::LonLat {
-            lon: Degrees(120.381620),
-            lat: Degrees(36.067082)
-        }
-    );
+    assert_eq!(m.queries[0].position, lonlat(120.381620, 36.067082));
     assert_eq!(m.queries[0].height, Some(Metres(412.5)));
 }
 

@@ -4,89 +4,8 @@
 mod common;
 
 use common::*;
-use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-struct Server {
-    child: Child,
-    base: String,
-    stderr: std::thread::JoinHandle<String>,
-}
-
-impl Server {
-    fn start(db: &Path, weights: &Path, extra: &[&str]) -> Server {
-        let mut child = Command::new(bin())
-            .args(["serve", db.to_str().unwrap(), "--weights", weights.to_str().unwrap()])
-            .args(["--addr", "127.0.0.1:0", "--poll-ms", "100"])
-            .args(extra)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        let base = line
-            .split_whitespace()
-            .find(|w| w.starts_with("http://"))
-            .unwrap_or_else(|| panic!("no address in {line:?}"))
-            .to_string();
-        let mut err = child.stderr.take().unwrap();
-        let stderr = std::thread::spawn(move || {
-            let mut s = String::new();
-            let _ = err.read_to_string(&mut s);
-            s
-        });
-        Server { child, base, stderr }
-    }
-
-    /// Sends SIGTERM and returns the exit status and stderr.
-    fn stop(mut self) -> (std::process::ExitStatus, String) {
-        let ok = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status()
-            .unwrap();
-        assert!(ok.success());
-        let status = self.child.wait().unwrap();
-        let err = self.stderr.join().unwrap();
-        assert!(!err.contains("panicked"), "server panicked: {err}");
-        (status, err)
-    }
-}
-
-fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder().http_status_as_error(false).build().into()
-}
-
-/// (status, JSON body) of a response.
-fn json(res: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, serde_json::Value) {
-    let mut res = res.unwrap();
-    let status = res.status().as_u16();
-    let text = res.body_mut().with_config().limit(64 << 20).read_to_string().unwrap();
-    let v = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{status}: not JSON ({e}): {text}"));
-    (status, v)
-}
-
-fn post(base: &str, query: &str, body: &[u8]) -> (u16, serde_json::Value) {
-    json(agent().post(format!("{base}/v1/locate{query}")).send(body))
-}
-
-fn get(base: &str, path: &str) -> (u16, serde_json::Value) {
-    json(agent().get(format!("{base}{path}")).call())
-}
-
-fn get_text(base: &str, path: &str) -> String {
-    agent()
-        .get(format!("{base}{path}"))
-        .call()
-        .unwrap()
-        .body_mut()
-        .read_to_string()
-        .unwrap()
-}
 
 /// Place descriptor bytes of every level (f16).
 fn full_bytes(m: &hevpr::database::Manifest) -> u64 {

@@ -70,9 +70,22 @@ fn setup(dir: &Path, levels: (&str, &str)) -> (PathBuf, PathBuf, PathBuf) {
     (w, r, db)
 }
 
+/// `hevpr update DB --imagery IMAGERY --replace haiti_rgbn_5m -q`.
+fn replace_with<'a>(db: &'a Path, imagery: &'a Path) -> [&'a str; 7] {
+    [
+        "update",
+        db.to_str().unwrap(),
+        "--imagery",
+        imagery.to_str().unwrap(),
+        "--replace",
+        "haiti_rgbn_5m",
+        "-q",
+    ]
+}
+
+/// The summary of an update run with `args` (from "update" on).
 fn update_json(args: &[&str]) -> serde_json::Value {
-    let mut a = vec!["update"];
-    a.extend_from_slice(args);
+    let mut a = args.to_vec();
     a.push("--json");
     let v: serde_json::Value = serde_json::from_str(&hevpr_ok(&a)).unwrap();
     v["summary"].clone()
@@ -86,7 +99,7 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     let before = tiles(&db);
 
     // The same recipe, and the same pixels under another file name.
-    let s = update_json(&[dbs, "--recipe", r.to_str().unwrap(), "-q"]);
+    let s = update_json(&["update", dbs, "--recipe", r.to_str().unwrap(), "-q"]);
     assert_eq!(
         (s["encoded"].as_u64(), s["shards_written"].as_u64()),
         (Some(0), Some(0)),
@@ -98,14 +111,7 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     );
     let same = tmp.path().join("copy.tif");
     std::fs::copy(sample("haiti_rgbn_5m.tif"), &same).unwrap();
-    let s = update_json(&[
-        dbs,
-        "--imagery",
-        same.to_str().unwrap(),
-        "--replace",
-        "haiti_rgbn_5m",
-        "-q",
-    ]);
+    let s = update_json(&replace_with(&db, &same));
     assert_eq!(s["encoded"], 0, "{s}");
     assert_eq!(s["shards_written"], 0, "{s}");
     assert_eq!(s["to_snapshot"], 2, "the recipe changed, so a new snapshot");
@@ -117,14 +123,7 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
 
     // A changed block: exactly the tiles over it are re-encoded.
     let (new, [bx0, by0, bx1, by1], px) = modified_copy(tmp.path());
-    let s = update_json(&[
-        dbs,
-        "--imagery",
-        new.to_str().unwrap(),
-        "--replace",
-        "haiti_rgbn_5m",
-        "-q",
-    ]);
+    let s = update_json(&replace_with(&db, &new));
     assert_eq!(s["to_snapshot"], 3);
     let after = tiles(&db);
     assert_eq!(after.keys().collect::<Vec<_>>(), before.keys().collect::<Vec<_>>());
@@ -241,15 +240,7 @@ fn killed_update_keeps_the_previous_snapshot_and_a_retry_completes() {
     let dbs = db.to_str().unwrap();
     let live = std::fs::read(db.join("manifest.json")).unwrap();
     let (new, _, _) = modified_copy(tmp.path());
-    let args = [
-        "update",
-        dbs,
-        "--imagery",
-        new.to_str().unwrap(),
-        "--replace",
-        "haiti_rgbn_5m",
-        "-q",
-    ];
+    let args = replace_with(&db, &new);
     for delay_ms in [100, 300, 600] {
         let mut child = std::process::Command::new(bin()).args(args).spawn().unwrap();
         std::thread::sleep(std::time::Duration::from_millis(delay_ms));
@@ -267,16 +258,7 @@ fn killed_update_keeps_the_previous_snapshot_and_a_retry_completes() {
     assert_eq!(m.snapshot, 2);
     let first = tempfile::tempdir().unwrap();
     let (_, _, db2) = setup(first.path(), ("min_height_m = 100", "max_height_m = 400"));
-    let args2 = [
-        "update",
-        db2.to_str().unwrap(),
-        "--imagery",
-        new.to_str().unwrap(),
-        "--replace",
-        "haiti_rgbn_5m",
-        "-q",
-    ];
-    hevpr_ok(&args2);
+    hevpr_ok(&replace_with(&db2, &new));
     let (a, b) = (tiles(&db), tiles(&db2));
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (id, (r, _)) in &a {
@@ -288,27 +270,8 @@ fn killed_update_keeps_the_previous_snapshot_and_a_retry_completes() {
 fn serve_moves_to_the_update_without_a_failed_request() {
     let tmp = tempfile::tempdir().unwrap();
     let (w, _, db) = setup(tmp.path(), ("min_height_m = 300", "max_height_m = 500"));
-    let mut child = std::process::Command::new(bin())
-        .args([
-            "serve",
-            db.to_str().unwrap(),
-            "--weights",
-            w.to_str().unwrap(),
-            "--addr",
-            "127.0.0.1:0",
-            "--poll-ms",
-            "50",
-        ])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
-    let base = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap()
-        .to_string();
+    let server = Server::start(&db, &w, &[]);
+    let base = server.base.clone();
     let body = {
         let img = image::RgbImage::from_fn(112, 112, |x, y| image::Rgb([(x * 2) as u8, (y * 2) as u8, 90]));
         let mut c = std::io::Cursor::new(Vec::new());
@@ -319,15 +282,9 @@ fn serve_moves_to_the_update_without_a_failed_request() {
     let stream = {
         let (base, body, stop) = (base.clone(), body.clone(), stop.clone());
         std::thread::spawn(move || {
-            let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
             let mut seen = Vec::new();
             while !stop.load(std::sync::atomic::Ordering::SeqCst) {
-                let mut res = agent
-                    .post(format!("{base}/v1/locate?full=true"))
-                    .send(&body[..])
-                    .unwrap();
-                let status = res.status().as_u16();
-                let v: serde_json::Value = serde_json::from_str(&res.body_mut().read_to_string().unwrap()).unwrap();
+                let (status, v) = post(&base, "?full=true", &body);
                 assert_eq!(status, 200, "{v}");
                 seen.push((v["snapshot"].as_u64().unwrap(), v["bytes_searched"].as_u64().unwrap()));
             }
@@ -336,29 +293,9 @@ fn serve_moves_to_the_update_without_a_failed_request() {
     };
     std::thread::sleep(std::time::Duration::from_millis(300));
     let (new, _, _) = modified_copy(tmp.path());
-    hevpr_ok(&[
-        "update",
-        db.to_str().unwrap(),
-        "--imagery",
-        new.to_str().unwrap(),
-        "--replace",
-        "haiti_rgbn_5m",
-        "-q",
-    ]);
+    hevpr_ok(&replace_with(&db, &new));
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
-    loop {
-        let v: serde_json::Value = serde_json::from_str(
-            &ureq::get(format!("{base}/v1/health"))
-                .call()
-                .unwrap()
-                .body_mut()
-                .read_to_string()
-                .unwrap(),
-        )
-        .unwrap();
-        if v["snapshot"] == 2 {
-            break;
-        }
+    while get(&base, "/v1/health").1["snapshot"] != 2 {
         assert!(
             std::time::Instant::now() < deadline,
             "the server did not move to snapshot 2"
@@ -373,9 +310,6 @@ fn serve_moves_to_the_update_without_a_failed_request() {
     assert!(seen.iter().any(|s| s.0 == 1) && seen.last().unwrap().0 == 2, "{seen:?}");
     // Every answer searched one whole snapshot (both hold the same tiles).
     assert!(seen.iter().all(|&(n, b)| (n == 1 || n == 2) && b == bytes), "{seen:?}");
-    std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(child.wait().unwrap().success());
+    let (status, _) = server.stop();
+    assert!(status.success());
 }
