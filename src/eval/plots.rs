@@ -6,6 +6,7 @@ use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::units::{Epsg, Metres};
 use image::{Rgb, RgbImage};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
@@ -41,8 +42,24 @@ fn font() -> Result<(), String> {
     .clone()
 }
 
-fn save(path: &Path, buf: &[u8], (w, h): (u32, u32)) -> Result<(), EvalError> {
-    image::save_buffer(path, buf, w, h, image::ExtendedColorType::Rgb8).map_err(|e| file_err(path, e))
+fn text(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
+/// Draws a white `size` picture with `draw` and saves it as the PNG `path`; errors name the file.
+fn draw_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
+) -> Result<(), EvalError> {
+    font().map_err(|m| file_err(path, m))?;
+    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+        draw(&root).map_err(|m| file_err(path, m))?;
+        root.present().map_err(|m| file_err(path, m))?;
+    }
+    image::save_buffer(path, &buf, size.0, size.1, image::ExtendedColorType::Rgb8).map_err(|e| file_err(path, e))
 }
 
 const SIZE: (u32, u32) = (1000, 480);
@@ -60,12 +77,7 @@ fn palette(i: usize) -> RGBColor {
 
 /// recall.png: place recall against N, one line per mode, a panel per threshold.
 pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
-    let path = dir.join("recall.png");
-    let e = |m: String| file_err(&path, m);
-    font().map_err(e)?;
-    let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+    draw_png(&dir.join("recall.png"), SIZE, |root| {
         let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
         for (panel, t) in panels.iter().zip(&r.thresholds_m) {
             let key = super::key(*t);
@@ -75,13 +87,8 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
                 .x_label_area_size(36)
                 .y_label_area_size(48)
                 .build_cartesian_2d(0f64..21f64, 0f64..1.02f64)
-                .map_err(|x| e(x.to_string()))?;
-            chart
-                .configure_mesh()
-                .x_desc("N")
-                .y_desc("R@N")
-                .draw()
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(text)?;
+            chart.configure_mesh().x_desc("N").y_desc("R@N").draw().map_err(text)?;
             for (i, m) in r.modes.iter().enumerate() {
                 let pts: Vec<(f64, f64)> = r
                     .recall_ns
@@ -92,12 +99,12 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
                 let c = palette(i);
                 chart
                     .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                    .map_err(|x| e(x.to_string()))?
+                    .map_err(text)?
                     .label(m.name.clone())
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
-                    .map_err(|x| e(x.to_string()))?;
+                    .map_err(text)?;
             }
             chart
                 .configure_series_labels()
@@ -106,21 +113,15 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
                 .background_style(WHITE.mix(0.8))
                 .label_font(("sans-serif", 15))
                 .draw()
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(text)?;
         }
-        root.present().map_err(|x| e(x.to_string()))?;
-    }
-    save(&path, &buf, SIZE)
+        Ok(())
+    })
 }
 
 /// memory.png: performance ratio against memory usage, a point per mode, a panel per threshold.
 pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
-    let path = dir.join("memory.png");
-    let e = |m: String| file_err(&path, m);
-    font().map_err(e)?;
-    let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+    draw_png(&dir.join("memory.png"), SIZE, |root| {
         let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
         for (panel, t) in panels.iter().zip(&r.thresholds_m) {
             let key = super::key(*t);
@@ -136,43 +137,35 @@ pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
                 .x_label_area_size(36)
                 .y_label_area_size(48)
                 .build_cartesian_2d(0f64..1.05f64, 0f64..top)
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(text)?;
             chart
                 .configure_mesh()
                 .x_desc("memory usage (bytes searched / full)")
                 .y_desc("performance ratio")
                 .draw()
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(text)?;
             for (i, m) in r.modes.iter().enumerate() {
                 let Some(ratio) = m.performance_ratio[&key] else {
                     continue;
                 };
                 let p = (m.memory_usage, ratio);
                 let c = palette(i);
-                chart
-                    .draw_series([Circle::new(p, 6, c.filled())])
-                    .map_err(|x| e(x.to_string()))?;
+                chart.draw_series([Circle::new(p, 6, c.filled())]).map_err(text)?;
                 chart
                     .draw_series([Text::new(m.name.clone(), p, ("sans-serif", 15))])
-                    .map_err(|x| e(x.to_string()))?;
+                    .map_err(text)?;
             }
         }
-        root.present().map_err(|x| e(x.to_string()))?;
-    }
-    save(&path, &buf, SIZE)
+        Ok(())
+    })
 }
 
 /// height_confusion.png: true level (rows) against the top-1 height hit's level (columns).
 pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
-    let path = dir.join("height_confusion.png");
-    let e = |m: String| file_err(&path, m);
-    font().map_err(e)?;
     let size = (640u32, 600u32);
     let n = r.height.levels_m.len();
     let most = r.height.confusion.iter().flatten().copied().max().unwrap_or(0).max(1);
-    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+    draw_png(&dir.join("height_confusion.png"), size, |root| {
         let labels = r.height.levels_m.clone();
         // Cells are centred on integer coordinates, so ticks fall on level indices.
         let fmt = move |v: &f64| {
@@ -182,13 +175,13 @@ pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
             }
             labels.get(near as usize).map(|h| format!("{h:.0}")).unwrap_or_default()
         };
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption("Height: true level (rows) and top-1 height hit", ("sans-serif", 20))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(56)
             .build_cartesian_2d(-0.5f64..n as f64 - 0.5, n as f64 - 0.5..-0.5f64)
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(text)?;
         chart
             .configure_mesh()
             .disable_mesh()
@@ -199,7 +192,7 @@ pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
             .x_desc("predicted level (m)")
             .y_desc("true level (m)")
             .draw()
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(text)?;
         for (t, row) in r.height.confusion.iter().enumerate() {
             for (p, &c) in row.iter().enumerate() {
                 let shade = 255 - (200 * c / most) as u8;
@@ -207,17 +200,16 @@ pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
                 let (x0, y0) = (p as f64 - 0.5, t as f64 - 0.5);
                 chart
                     .draw_series([Rectangle::new([(x0, y0), (x0 + 1.0, y0 + 1.0)], colour.filled())])
-                    .map_err(|x| e(x.to_string()))?;
+                    .map_err(text)?;
                 if c > 0 {
                     chart
                         .draw_series([Text::new(format!("{c}"), (x0 + 0.35, y0 + 0.4), ("sans-serif", 14))])
-                        .map_err(|x| e(x.to_string()))?;
+                        .map_err(text)?;
                 }
             }
         }
-        root.present().map_err(|x| e(x.to_string()))?;
-    }
-    save(&path, &buf, size)
+        Ok(())
+    })
 }
 
 /// What the picture grid shows.
