@@ -74,15 +74,14 @@ fn locate(encoder: &Encoder, snapshots: &Snapshots, batch: &[Job]) -> Result<Res
     let snapshot = snapshots.current();
     let mut out: Vec<Option<Answer>> = vec![None; batch.len()];
     // Queries with the same options are searched together.
-    let mut groups: Vec<LookupOptions> = batch.iter().map(|j| j.opts).collect();
-    groups.dedup();
-    for opts in groups {
-        let who: Vec<usize> = (0..batch.len())
-            .filter(|&i| batch[i].opts == opts && out[i].is_none())
-            .collect();
-        if who.is_empty() {
-            continue;
+    let mut groups: Vec<LookupOptions> = Vec::new();
+    for j in batch {
+        if !groups.contains(&j.opts) {
+            groups.push(j.opts);
         }
+    }
+    for opts in groups {
+        let who: Vec<usize> = (0..batch.len()).filter(|&i| batch[i].opts == opts).collect();
         let rows = |v: &[f32], dim: usize| -> Vec<f32> {
             who.iter().flat_map(|&i| v[i * dim..(i + 1) * dim].to_vec()).collect()
         };
