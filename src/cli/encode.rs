@@ -33,11 +33,7 @@ pub fn run(a: EncodeArgs) -> CliResult {
         return Err("encode: give --out FILE.parquet or --json".into());
     }
     let enc = Encoder::load(&a.weights)?;
-    let images = a
-        .images
-        .iter()
-        .map(|p| preprocess::open(p).map_err(|e| format!("{}: {e}", p.display())))
-        .collect::<Result<Vec<_>, _>>()?;
+    let images = preprocess::open_all(&a.images)?;
     let d = enc.encode_images(&images, a.batch_size)?;
     let names: Vec<String> = a.images.iter().map(|p| p.display().to_string()).collect();
     if a.json {

@@ -84,7 +84,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         command: std::env::args().collect(),
     };
     let r = evaluate(&searcher, &encoder, &set, &a.out, &opts)?;
-    let t0 = hevpr::eval::metrics_key(r.thresholds_m[0]);
+    let t0 = hevpr::eval::threshold_key(r.thresholds_m[0]);
     println!(
         "{} queries ({:?}) against {} in {:.1} s ({:.2} queries/s); report in {}",
         set.queries.len(),

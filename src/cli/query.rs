@@ -79,10 +79,7 @@ pub fn run(a: QueryArgs) -> CliResult {
     };
     let mut answers = Vec::new();
     for paths in a.images.chunks(a.batch_size) {
-        let images = paths
-            .iter()
-            .map(|p| preprocess::open(p).map_err(|e| format!("{}: {e}", p.display())))
-            .collect::<Result<Vec<_>, _>>()?;
+        let images = preprocess::open_all(paths)?;
         let t = Instant::now();
         let d = enc.encode_images(&images, a.batch_size)?;
         let encode_ms = t.elapsed().as_secs_f64() * 1e3 / images.len() as f64;

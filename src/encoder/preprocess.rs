@@ -21,6 +21,15 @@ pub fn open(path: &Path) -> Result<Rgb32FImage, String> {
     Ok(to_rgb32f(&img))
 }
 
+/// [`open`] of several images, decoded in parallel; an error names the file.
+pub fn open_all<P: AsRef<Path> + Sync>(paths: &[P]) -> Result<Vec<Rgb32FImage>, String> {
+    use rayon::prelude::*;
+    paths
+        .par_iter()
+        .map(|p| open(p.as_ref()).map_err(|e| format!("{}: {e}", p.as_ref().display())))
+        .collect()
+}
+
 /// RGB in [0, 1] from any decoded image.
 pub fn to_rgb32f(img: &DynamicImage) -> Rgb32FImage {
     img.to_rgb32f()

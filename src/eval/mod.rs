@@ -181,11 +181,9 @@ pub struct Report {
 }
 
 /// How report maps key a threshold in metres: `100`, `12.5`.
-pub fn metrics_key(m: f64) -> String {
+pub fn threshold_key(m: f64) -> String {
     format!("{m}")
 }
-
-use metrics_key as key;
 
 /// Ground truth of every query in `epsg`, metres.
 fn ground_truth(set: &QuerySet, epsg: Epsg) -> Result<Vec<(f64, f64)>, EvalError> {
@@ -261,10 +259,8 @@ pub fn evaluate(
     let batch = opts.batch_size.max(1);
     for (b, chunk) in set.queries.chunks(batch).enumerate() {
         let t = Instant::now();
-        let images = chunk
-            .par_iter()
-            .map(|q| preprocess::open(&q.image).map_err(|e| file_err(&q.image, e)))
-            .collect::<Result<Vec<_>, _>>()?;
+        let paths: Vec<&Path> = chunk.iter().map(|q| q.image.as_path()).collect();
+        let images = preprocess::open_all(&paths).map_err(|e| file_err(&set.source, e))?;
         read_s += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let d = encoder.encode_images(&images, batch)?;
@@ -366,10 +362,13 @@ pub fn evaluate(
             let pos: Vec<bool> = nearest.iter().map(|&d| d <= t).collect();
             let r = metrics::place_recall(&distances, &pos, &RECALL_NS, t);
             if k.is_none() {
-                full_recall.insert(key(t), r.clone());
+                full_recall.insert(threshold_key(t), r.clone());
             }
-            ratio.insert(key(t), metrics::performance_ratio(&r, &full_recall[&key(t)]));
-            place_recall.insert(key(t), r);
+            ratio.insert(
+                threshold_key(t),
+                metrics::performance_ratio(&r, &full_recall[&threshold_key(t)]),
+            );
+            place_recall.insert(threshold_key(t), r);
         }
         let latency_ms = stage
             .into_iter()
@@ -401,7 +400,10 @@ pub fn evaluate(
     let truth_h: Vec<Option<f64>> = outcomes.iter().map(|o| o.height_m).collect();
     let mut recall = BTreeMap::new();
     for t in HEIGHT_THRESHOLDS_M {
-        recall.insert(key(t), metrics::height_recall(&height_hits, &truth_h, &HEIGHT_NS, t));
+        recall.insert(
+            threshold_key(t),
+            metrics::height_recall(&height_hits, &truth_h, &HEIGHT_NS, t),
+        );
     }
     let levels_m: Vec<f64> = m.levels.iter().map(|l| l.centre_m).collect();
     let mut confusion = vec![vec![0usize; m.levels.len()]; m.levels.len()];
@@ -420,7 +422,7 @@ pub fn evaluate(
     let no_positive = opts
         .thresholds_m
         .iter()
-        .map(|&t| (key(t), nearest.iter().filter(|&&d| d > t).count()))
+        .map(|&t| (threshold_key(t), nearest.iter().filter(|&&d| d > t).count()))
         .collect();
 
     let manifest_sha256 = std::fs::read(searcher.db.join(MANIFEST))

@@ -80,7 +80,7 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
     draw_png(&dir.join("recall.png"), SIZE, |root| {
         let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
         for (panel, t) in panels.iter().zip(&r.thresholds_m) {
-            let key = super::key(*t);
+            let key = super::threshold_key(*t);
             let mut chart = ChartBuilder::on(panel)
                 .caption(format!("Place recall, positives within {t} m"), ("sans-serif", 20))
                 .margin(12)
@@ -124,7 +124,7 @@ pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
     draw_png(&dir.join("memory.png"), SIZE, |root| {
         let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
         for (panel, t) in panels.iter().zip(&r.thresholds_m) {
-            let key = super::key(*t);
+            let key = super::threshold_key(*t);
             let top = r
                 .modes
                 .iter()

@@ -150,7 +150,7 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
     let _ = writeln!(s, "{head} E_avg (m) |\n{rule}---|");
     let mut row = String::from("| HE branch |");
     for t in &r.height_thresholds_m {
-        for v in &r.height.recall[&super::key(*t)] {
+        for v in &r.height.recall[&super::threshold_key(*t)] {
             let _ = write!(row, " {} |", pct(*v));
         }
     }
@@ -177,12 +177,12 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
     for m in &r.modes {
         let mut row = format!("| {} |", m.name);
         for t in &r.thresholds_m {
-            for v in &m.place_recall[&super::key(*t)] {
+            for v in &m.place_recall[&super::threshold_key(*t)] {
                 let _ = write!(row, " {} |", pct(*v));
             }
         }
         for t in &r.thresholds_m {
-            let v = m.performance_ratio[&super::key(*t)];
+            let v = m.performance_ratio[&super::threshold_key(*t)];
             let _ = write!(row, " {} |", v.map_or("-".into(), |v| format!("{v:.3}")));
         }
         let _ = writeln!(
@@ -199,7 +199,7 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
         let _ = writeln!(
             s,
             "Queries with no tile within {t} m (left out of place recall at {t} m): {}.",
-            r.no_positive[&super::key(*t)]
+            r.no_positive[&super::threshold_key(*t)]
         );
     }
 
