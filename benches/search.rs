@@ -12,7 +12,7 @@
 use hevpr::encoder::Encoder;
 use hevpr::imagery::Mosaic;
 use hevpr::recipe::Recipe;
-use hevpr::search::{dot, scores_batch, top_n, LookupOptions, Queries, Searcher};
+use hevpr::search::{dot, scores_batch, top_n, LookupOptions, Searcher};
 use hevpr::shards::DescriptorMatrix;
 use rayon::prelude::*;
 use std::io::Write;
@@ -210,7 +210,7 @@ fn main() {
     if weights.exists() {
         let recipe = Recipe::load(&recipe_path).unwrap_or_else(|e| panic!("{e}"));
         let mosaic = Mosaic::open(&recipe).unwrap();
-        let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
+        let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
         let enc = Encoder::load(&weights).unwrap();
         let mut reader = mosaic.reader().unwrap();
         let mut images = Vec::new();
@@ -223,11 +223,6 @@ fn main() {
             }
         }
         let d = enc.encode_images(&images, 16).unwrap();
-        let q = Queries {
-            height: &d.height,
-            place: &d.place,
-            count: images.len(),
-        };
         let full_bytes = s.full_bytes() as f64;
         let mut rows = Vec::new();
         for (label, k, full) in [
@@ -241,7 +236,7 @@ fn main() {
                 top: 5,
                 full,
             };
-            let a = s.locate_batch(q, opts).unwrap();
+            let a = s.locate_batch(&d, opts).unwrap();
             let frac = a.iter().map(|a| a.bytes_searched as f64 / full_bytes).sum::<f64>() / a.len() as f64;
             let levels = a.iter().map(|a| a.levels_searched.len() as f64).sum::<f64>() / a.len() as f64;
             let r1 = a

@@ -2,7 +2,7 @@
 //! decoding of the same file, for a 2,600-tile level of 8448-D descriptors in f16 and f32, and the bytes
 //! per tile on disk. Run with `cargo bench --bench shards`.
 
-use hevpr::recipe::DescriptorDtype;
+use hevpr::shards::DescriptorDtype;
 use hevpr::shards::{read_descriptors, read_descriptors_arrow, shard_metadata, write_place_shard, PlaceRecord};
 use std::time::Instant;
 

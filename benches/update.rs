@@ -4,7 +4,7 @@
 //! (HEVPR_BENCH_WEIGHTS picks other weights; the default is models/default.safetensors).
 
 use gdal::raster::Buffer;
-use hevpr::database::{build, update, BuildOptions};
+use hevpr::build::{build, update, BuildOptions};
 use hevpr::encoder::Encoder;
 use hevpr::recipe::Recipe;
 use std::path::Path;
@@ -23,11 +23,7 @@ fn main() {
             &format!("weights = \"{}\"", root.join(&weights).display()),
         );
     let recipe = Recipe::parse(&work.path().join("sample.toml"), &text).unwrap();
-    let opts = |out: &str| BuildOptions {
-        out: work.path().join(out),
-        force: false,
-        progress: false,
-    };
+    let opts = |out: &str| BuildOptions::new(&work.path().join(out));
     let t = Instant::now();
     let (m0, _) = build(&recipe, &encoder, &opts("db")).unwrap();
     let first_s = t.elapsed().as_secs_f64();

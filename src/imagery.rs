@@ -252,6 +252,12 @@ fn transform(
         })
 }
 
+/// The position in the raster's CRS of pixel coordinates (column, row; 0, 0 is the top-left corner of
+/// the top-left pixel), through its geotransform.
+pub fn pixel_to_world(gt: &GeoTransform, col: f64, row: f64) -> (f64, f64) {
+    (gt[0] + col * gt[1] + row * gt[2], gt[3] + col * gt[4] + row * gt[5])
+}
+
 /// The raster's outline in its own CRS, densified.
 fn outline(gt: &GeoTransform, width: usize, height: usize) -> (Vec<f64>, Vec<f64>) {
     let (w, h) = (width as f64, height as f64);
@@ -270,7 +276,7 @@ fn outline(gt: &GeoTransform, width: usize, height: usize) -> (Vec<f64>, Vec<f64
     }
     pts.push((0.0, 0.0));
     pts.iter()
-        .map(|&(c, r)| (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5]))
+        .map(|&(c, r)| pixel_to_world(gt, c, r))
         .unzip()
 }
 
@@ -390,7 +396,7 @@ impl Mosaic {
             );
 
             let (cc, cr) = (o.width as f64 / 2.0, o.height as f64 / 2.0);
-            let at = |c: f64, r: f64| (o.gt[0] + c * o.gt[1] + r * o.gt[2], o.gt[3] + c * o.gt[4] + r * o.gt[5]);
+            let at = |c: f64, r: f64| pixel_to_world(&o.gt, c, r);
             let pts = [at(cc, cr), at(cc + 1.0, cr), at(cc, cr + 1.0)];
             let (mut xs, mut ys): (Vec<f64>, Vec<f64>) = pts.iter().copied().unzip();
             transform(&ct, &mut xs, &mut ys, &path, &from, &epsg.to_string())?;
@@ -571,32 +577,58 @@ fn initial_stretch(spec: Option<&ScalingSpec>, data_type: GdalDataType, bands: u
     }
 }
 
+/// Values and validity (mask > 0) of a bounded sample of a band: a decimated read of the band, or of
+/// an overview, when that reads at most a few times [`STATS_MAX_PX`] squared pixels; else a grid of
+/// small full-resolution windows spread over the raster, so a huge raster is never read whole.
+fn sample_band(band: &gdal::raster::RasterBand, size: (usize, usize)) -> gdal::errors::Result<(Vec<f64>, Vec<u8>)> {
+    const WHOLE_MAX_PX: usize = STATS_MAX_PX * 8;
+    const GRID: usize = 32;
+    const WINDOW_PX: usize = 32;
+    let decimated = |b: &gdal::raster::RasterBand, (w, h): (usize, usize)| -> gdal::errors::Result<(Vec<f64>, Vec<u8>)> {
+        let scale = (w.max(h) as f64 / STATS_MAX_PX as f64).max(1.0);
+        let shape = (((w as f64 / scale).round() as usize).max(1), ((h as f64 / scale).round() as usize).max(1));
+        let values = b.read_as::<f64>((0, 0), (w, h), shape, None)?.data().to_vec();
+        let valid = b.open_mask_band()?.read_as::<u8>((0, 0), (w, h), shape, None)?.data().to_vec();
+        Ok((values, valid))
+    };
+    if size.0.max(size.1) <= WHOLE_MAX_PX {
+        return decimated(band, size);
+    }
+    for i in 0..band.overview_count()?.max(0) as usize {
+        let ov = band.overview(i)?;
+        let ov_size = ov.size();
+        if ov_size.0.max(ov_size.1) <= WHOLE_MAX_PX && ov_size.0.max(ov_size.1) >= STATS_MAX_PX {
+            return decimated(&ov, ov_size);
+        }
+    }
+    let mask = band.open_mask_band()?;
+    let (mut values, mut valid) = (Vec::new(), Vec::new());
+    let (ww, wh) = (WINDOW_PX.min(size.0), WINDOW_PX.min(size.1));
+    for gy in 0..GRID {
+        for gx in 0..GRID {
+            let x = ((size.0 - ww) * (2 * gx + 1) / (2 * GRID)) as isize;
+            let y = ((size.1 - wh) * (2 * gy + 1) / (2 * GRID)) as isize;
+            values.extend_from_slice(band.read_as::<f64>((x, y), (ww, wh), (ww, wh), None)?.data());
+            valid.extend_from_slice(mask.read_as::<u8>((x, y), (ww, wh), (ww, wh), None)?.data());
+        }
+    }
+    Ok((values, valid))
+}
+
 fn percentile_stretch(s: &Source, low_pct: f64, high_pct: f64) -> Result<Stretch, ImageryError> {
     let ds = open_dataset(&s.path)?;
     let read_err = |e: gdal::errors::GdalError| ImageryError::Read {
         path: s.path.clone(),
         message: gdal_message(e),
     };
-    let scale = (s.width_px.max(s.height_px) as f64 / STATS_MAX_PX as f64).max(1.0);
-    let shape = (
-        ((s.width_px as f64 / scale).round() as usize).max(1),
-        ((s.height_px as f64 / scale).round() as usize).max(1),
-    );
     let (mut low, mut high) = (Vec::new(), Vec::new());
     for &b in &s.bands {
         let band = ds.rasterband(b).map_err(read_err)?;
-        let values = band
-            .read_as::<f64>((0, 0), (s.width_px, s.height_px), shape, None)
-            .map_err(read_err)?;
-        let mask = band.open_mask_band().map_err(read_err)?;
-        let valid = mask
-            .read_as::<u8>((0, 0), (s.width_px, s.height_px), shape, None)
-            .map_err(read_err)?;
+        let (values, valid) = sample_band(&band, (s.width_px, s.height_px)).map_err(read_err)?;
         let nodata = band.no_data_value();
         let mut v: Vec<f64> = values
-            .data()
             .iter()
-            .zip(valid.data())
+            .zip(&valid)
             .filter(|(x, m)| **m > 0 && x.is_finite() && nodata.is_none_or(|nd| **x != nd))
             .map(|(x, _)| *x)
             .collect();

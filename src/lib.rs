@@ -1,14 +1,20 @@
 //! hevpr: height-aware map databases for aerial visual place recognition (HE-VPR).
 //!
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
-//! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] -> [`search`].
+//! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] (the format on disk) ->
+//! [`build`] (the pipeline that writes it) -> [`search`] (lookups, images in and answers out) ->
+//! [`serve`] and [`eval`]. [`error`], [`staging`], [`checksum`], [`names`] and [`units`] serve them all.
 
+pub mod build;
 pub mod camera;
+pub mod checksum;
 pub mod database;
 pub mod encoder;
+pub mod error;
 pub mod eval;
 pub mod imagery;
 pub mod levels;
+pub mod names;
 pub mod recipe;
 pub mod search;
 pub mod serve;

@@ -4,6 +4,7 @@
 
 use crate::camera::Camera;
 use crate::levels::{plan_levels, Level};
+use crate::shards::DescriptorDtype;
 use crate::units::{Degrees, Epsg, Metres, Pixels};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -182,6 +183,10 @@ pub struct CameraSpec {
     pub hfov_deg: Option<f64>,
 }
 
+/// The most height levels a recipe may make: each level is a sub-database, and the height stage
+/// searches them all.
+pub const MAX_LEVELS: usize = 1000;
+
 /// `[levels]`: the flight-height range.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -285,25 +290,6 @@ fn default_weights() -> String {
 
 fn default_batch() -> usize {
     16
-}
-
-/// Storage type of descriptors in shards.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum DescriptorDtype {
-    #[default]
-    F16,
-    F32,
-}
-
-impl DescriptorDtype {
-    /// Bytes per stored value.
-    pub fn bytes(self) -> u64 {
-        match self {
-            DescriptorDtype::F16 => 2,
-            DescriptorDtype::F32 => 4,
-        }
-    }
 }
 
 /// `[output]`: where the database is written.
@@ -463,6 +449,16 @@ impl Recipe {
                 ),
             ));
         }
+        let count = ((lv.max_height_m - lv.min_height_m) / lv.interval_m).ceil();
+        if count > MAX_LEVELS as f64 {
+            return Err(self.invalid(
+                "levels.interval_m",
+                format!(
+                    "{} m over {}..{} m makes {count} levels, more than the {MAX_LEVELS} a database holds",
+                    lv.interval_m, lv.min_height_m, lv.max_height_m
+                ),
+            ));
+        }
         let t = &self.tiles;
         match (t.stride_m, t.stride_fraction) {
             (Some(_), Some(_)) => {
@@ -584,6 +580,94 @@ fn is_iso_date(s: &str) -> bool {
     }
     let num = |r: std::ops::Range<usize>| s[r].parse::<u32>().ok();
     matches!((num(0..4), num(5..7), num(8..10)), (Some(_), Some(m), Some(d)) if (1..=12).contains(&m) && (1..=31).contains(&d))
+}
+
+/// A new raster for [`edit_imagery`]: added on top of the recipe's imagery, or replacing one source.
+#[derive(Debug, Clone)]
+pub struct ImageryEdit {
+    /// The raster, absolute.
+    pub path: PathBuf,
+    /// The source (its name, or its file's stem) it replaces; `None` adds it on top.
+    pub replace: Option<String>,
+    /// Its acquisition date, YYYY-MM-DD.
+    pub date: Option<String>,
+}
+
+/// The recipe `text` (read from `origin`, its relative paths resolving against `base_dir`) with `edit`
+/// applied, every path made absolute and `[output]` dropped, as TOML text.
+pub fn edit_imagery(text: &str, origin: &Path, base_dir: &Path, edit: &ImageryEdit) -> Result<String, RecipeError> {
+    let syntax = |message: String| RecipeError::Syntax {
+        path: origin.to_path_buf(),
+        message,
+    };
+    let mut t: toml::Table = text.parse().map_err(|e| syntax(format!("{e}")))?;
+    let absolute = |v: &mut toml::Value| {
+        if let Some(s) = v.as_str() {
+            let p = Path::new(s);
+            if p.is_relative() {
+                *v = toml::Value::String(base_dir.join(p).display().to_string());
+            }
+        }
+    };
+    if let Some(p) = t.get_mut("area").and_then(|a| a.get_mut("polygon")) {
+        absolute(p);
+    }
+    if let Some(w) = t.get_mut("encoder").and_then(|e| e.get_mut("weights")) {
+        if w.as_str() != Some("default") {
+            absolute(w);
+        }
+    }
+    t.remove("output");
+    let list = t
+        .get_mut("imagery")
+        .and_then(|v| v.as_array_mut())
+        .ok_or_else(|| syntax("no [[imagery]]".into()))?;
+    for e in list.iter_mut() {
+        if let Some(p) = e.get_mut("path") {
+            absolute(p);
+        }
+    }
+    let stem = |p: &str| {
+        Path::new(p)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let new_path = toml::Value::String(edit.path.display().to_string());
+    match &edit.replace {
+        Some(name) => {
+            let names: Vec<String> = list
+                .iter()
+                .map(|e| {
+                    e.get("name")
+                        .and_then(|n| n.as_str())
+                        .map(String::from)
+                        .unwrap_or_else(|| stem(e.get("path").and_then(|p| p.as_str()).unwrap_or("")))
+                })
+                .collect();
+            let i = names.iter().position(|n| n == name).ok_or_else(|| RecipeError::Invalid {
+                path: origin.to_path_buf(),
+                key: "imagery".into(),
+                problem: format!("has no source named {name:?} to replace (it has {})", names.join(", ")),
+            })?;
+            let old = list[i].as_table_mut().ok_or_else(|| syntax(format!("imagery[{i}] is not a table")))?;
+            old.insert("path".into(), new_path);
+            old.remove("date");
+            if let Some(d) = &edit.date {
+                old.insert("date".into(), toml::Value::String(d.clone()));
+            }
+        }
+        None => {
+            let mut entry = toml::Table::new();
+            entry.insert("path".into(), new_path);
+            if let Some(d) = &edit.date {
+                entry.insert("date".into(), toml::Value::String(d.clone()));
+            }
+            entry.insert("name".into(), toml::Value::String(stem(&edit.path.display().to_string())));
+            list.push(toml::Value::Table(entry));
+        }
+    }
+    toml::to_string(&t).map_err(|e| syntax(e.to_string()))
 }
 
 #[cfg(test)]

@@ -81,7 +81,7 @@ fn built_shards_match_the_plan_and_the_encoder() {
         m.verify(&db).unwrap();
         let recipe = Recipe::load(&r).unwrap();
         let mosaic = Mosaic::open(&recipe).unwrap();
-        let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
+        let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
         assert_eq!(m.levels.len(), 2);
         assert_eq!(summary["summary"]["height_samples"], 8);
         let enc = Encoder::load(&w).unwrap();
@@ -127,9 +127,7 @@ fn built_shards_match_the_plan_and_the_encoder() {
             }
         }
         let h = m
-            .shards
-            .iter()
-            .find(|s| s.kind == hevpr::database::ShardKind::Height)
+            .height_shard()
             .unwrap();
         assert_eq!(read_descriptors(&db.join(&h.path)).unwrap().dims(), 128);
         let info: serde_json::Value =
@@ -313,7 +311,7 @@ fn sample_builds_with_the_default_model() {
     );
     let recipe = Recipe::load(&r).unwrap();
     let mosaic = Mosaic::open(&recipe).unwrap();
-    let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
+    let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
     let enc = Encoder::load(&model).unwrap();
     let mut reader = mosaic.reader().unwrap();
     for lp in &plan.levels {

@@ -7,7 +7,8 @@ use common::*;
 use hevpr::encoder::Encoder;
 use hevpr::imagery::Mosaic;
 use hevpr::recipe::Recipe;
-use hevpr::search::{LookupOptions, Queries, Searcher};
+use hevpr::encoder::Descriptors;
+use hevpr::search::{LookupOptions, Searcher};
 use std::path::Path;
 
 #[test]
@@ -30,13 +31,11 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
     let enc = Encoder::load(&w).unwrap();
     let recipe = Recipe::load(&r).unwrap();
     let mosaic = Mosaic::open(&recipe).unwrap();
-    let plan = hevpr::tiles::plan(&recipe, &mosaic).unwrap();
+    let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
     let mut reader = mosaic.reader().unwrap();
     let all_samples = s
         .manifest
-        .shards
-        .iter()
-        .find(|x| x.kind == hevpr::database::ShardKind::Height)
+        .height_shard()
         .unwrap()
         .rows;
     let full_bytes: u64 = (0..s.manifest.levels.len())
@@ -71,10 +70,11 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
     }
 
     // A batch gives each query the answer it gets alone.
-    let q = Queries {
-        height: &heights,
-        place: &places,
-        count: singles.len(),
+    let q = &Descriptors {
+        height: heights.clone(),
+        place: places.clone(),
+        height_dim: s.manifest.encoder.height_dims,
+        place_dim: s.manifest.encoder.place_dims,
     };
     let batch_one = s.locate_batch(q, opts(1, false)).unwrap();
     let batch_all = s.locate_batch(q, opts(all_samples, false)).unwrap();

@@ -1,7 +1,7 @@
 //! The published shard and manifest schemas (schemas/) agree with the code that writes them.
 
 use arrow::datatypes::{DataType, SchemaRef};
-use hevpr::recipe::DescriptorDtype;
+use hevpr::shards::DescriptorDtype;
 use hevpr::shards::{height_schema, place_schema};
 use serde_json::Value;
 use std::path::Path;
@@ -66,6 +66,7 @@ fn manifest_schema_matches_a_built_manifest() {
         recipe_sha256: "0".repeat(64),
         recipe: String::new(),
         recipe_path: Some("/r.toml".into()),
+        weights_path: Some("/w.safetensors".into()),
         camera: hevpr::camera::Camera::new(
             hevpr::units::Pixels(1.0),
             hevpr::units::Pixels(1.0),

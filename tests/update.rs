@@ -194,9 +194,7 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     assert_eq!(um.levels, cm.levels);
     let height = |m: &Manifest, db: &Path| {
         let h = m
-            .shards
-            .iter()
-            .find(|s| s.kind == hevpr::database::ShardKind::Height)
+            .height_shard()
             .unwrap();
         hevpr::shards::read_height_rows(&db.join(&h.path)).unwrap()
     };

@@ -1,11 +1,13 @@
 //! `hevpr build` and `hevpr info`.
 
-use super::plan::human_bytes;
+use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
-use hevpr::database::{self, BuildOptions, Manifest};
-use hevpr::encoder::Encoder;
+use hevpr::build::{self, BuildOptions};
+use hevpr::database::{self, Manifest};
+use hevpr::encoder::{weights, Encoder};
 use hevpr::recipe::Recipe;
+use hevpr::tiles;
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -30,6 +32,9 @@ pub struct BuildArgs {
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Grid tiles a level may have.
+    #[arg(long, default_value_t = tiles::DEFAULT_MAX_TILES)]
+    pub max_tiles: usize,
 }
 
 /// Show a database's snapshot, levels, counts, bytes, encoder and recipe.
@@ -47,26 +52,6 @@ pub struct InfoArgs {
     pub verify: bool,
 }
 
-/// The weights a recipe names: a file, or `default` for models/default.safetensors (or
-/// $HEVPR_DEFAULT_WEIGHTS).
-pub fn weights_path(recipe: &Recipe) -> Result<PathBuf, Box<dyn std::error::Error>> {
-    if recipe.encoder.weights != "default" {
-        return Ok(PathBuf::from(&recipe.encoder.weights));
-    }
-    let p = std::env::var_os("HEVPR_DEFAULT_WEIGHTS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("models/default.safetensors"));
-    if !p.exists() {
-        return Err(format!(
-            "{}: encoder.weights: the default model {} is absent; make it with scripts/default-model.sh",
-            recipe.path.display(),
-            p.display()
-        )
-        .into());
-    }
-    Ok(p)
-}
-
 pub fn run_build(a: BuildArgs) -> CliResult {
     let recipe = Recipe::load(&a.recipe)?;
     let out = match (&a.out, &recipe.output) {
@@ -80,17 +65,17 @@ pub fn run_build(a: BuildArgs) -> CliResult {
             .into())
         }
     };
-    let encoder = Encoder::load(&weights_path(&recipe)?)?;
-    let progress = !a.quiet && std::io::stderr().is_terminal();
-    let (manifest, s) = database::build(
-        &recipe,
-        &encoder,
-        &BuildOptions {
-            out: out.clone(),
-            force: a.force,
-            progress,
-        },
-    )?;
+    let weights = weights::resolve(&recipe.encoder.weights)
+        .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?;
+    let encoder = Encoder::load(&weights)?;
+    let opts = BuildOptions {
+        force: a.force,
+        progress: !a.quiet && std::io::stderr().is_terminal(),
+        max_tiles: a.max_tiles,
+        weights_path: Some(weights),
+        ..BuildOptions::new(&out)
+    };
+    let (manifest, s) = build::build(&recipe, &encoder, &opts)?;
     if a.json {
         println!(
             "{}",
@@ -145,17 +130,15 @@ pub fn run_info(a: InfoArgs) -> CliResult {
         m.encoder.architecture, m.encoder.place_dims, m.encoder.height_dims, m.encoder.dtype, m.encoder.weights_sha256
     );
     println!("         {}", m.encoder.source);
+    if let Some(w) = &m.weights_path {
+        println!("         weights file {w}");
+    }
     println!(
         "{:>5} {:>9} {:>11} {:>6} {:>7} {:>10}",
         "level", "height_m", "footprint_m", "tiles", "dropped", "bytes"
     );
     for l in &m.levels {
-        let bytes: u64 = m
-            .shards
-            .iter()
-            .filter(|s| s.level == Some(l.index))
-            .map(|s| s.bytes)
-            .sum();
+        let bytes: u64 = m.place_shards(l.index).map(|s| s.bytes).sum();
         println!(
             "{:>5} {:>9.0} {:>11.1} {:>6} {:>7} {:>10}",
             l.index,
@@ -166,7 +149,7 @@ pub fn run_info(a: InfoArgs) -> CliResult {
             human_bytes(bytes)
         );
     }
-    let h = m.shards.iter().find(|s| s.kind == database::ShardKind::Height);
+    let h = m.height_shard();
     if let Some(h) = h {
         println!("height database: {} samples, {}", h.rows, human_bytes(h.bytes));
     }

@@ -1,10 +1,10 @@
 //! `hevpr encode`: height and place descriptors of any images, to Parquet or JSON.
 
+use super::common::Failures;
 use super::CliResult;
 use clap::Args;
 use hevpr::encoder::{preprocess, Encoder};
 use std::path::PathBuf;
-use std::process::ExitCode;
 
 /// Encode images (JPEG, PNG, TIFF; 8 or 16 bit) into height and place descriptors.
 ///
@@ -26,6 +26,9 @@ pub struct EncodeArgs {
     /// Images per forward pass.
     #[arg(long, default_value_t = 16)]
     pub batch_size: usize,
+    /// Stop at the first image that cannot be read (by default it is reported and the rest go on).
+    #[arg(long)]
+    pub fail_fast: bool,
 }
 
 pub fn run(a: EncodeArgs) -> CliResult {
@@ -33,9 +36,23 @@ pub fn run(a: EncodeArgs) -> CliResult {
         return Err("encode: give --out FILE.parquet or --json".into());
     }
     let enc = Encoder::load(&a.weights)?;
-    let images = preprocess::open_all(&a.images)?;
+    let mut failures = Failures::default();
+    let mut images = Vec::new();
+    let mut names = Vec::new();
+    for (path, r) in a.images.iter().zip(preprocess::open_each(&a.images)) {
+        match r {
+            Ok(img) => {
+                images.push(img);
+                names.push(path.display().to_string());
+            }
+            Err(e) if a.fail_fast => return Err(e.into()),
+            Err(e) => failures.add(path, e),
+        }
+    }
+    if images.is_empty() {
+        return Err("encode: no image could be read".into());
+    }
     let d = enc.encode_images(&images, a.batch_size)?;
-    let names: Vec<String> = a.images.iter().map(|p| p.display().to_string()).collect();
     if a.json {
         let rows: Vec<_> = names
             .iter()
@@ -43,18 +60,21 @@ pub fn run(a: EncodeArgs) -> CliResult {
             .map(|(i, n)| {
                 serde_json::json!({
                     "image": n,
-                    "height": &d.height[i * d.height_dim..(i + 1) * d.height_dim],
-                    "place": &d.place[i * d.place_dim..(i + 1) * d.place_dim],
+                    "height": d.height_row(i),
+                    "place": d.place_row(i),
                 })
             })
             .collect();
         println!(
             "{}",
-            serde_json::to_string(&serde_json::json!({"encoder": enc.identity, "descriptors": rows}))?
+            serde_json::to_string(
+                &serde_json::json!({"encoder": enc.identity, "descriptors": rows, "failed": failures.to_json()})
+            )?
         );
-        return Ok(ExitCode::SUCCESS);
+        return Ok(failures.exit_code());
     }
     let out = a.out.expect("checked above");
+    let count = names.len();
     hevpr::shards::write_descriptor_table(
         &out,
         names,
@@ -63,6 +83,6 @@ pub fn run(a: EncodeArgs) -> CliResult {
         (&d.place, d.place_dim),
         &serde_json::to_string(&enc.identity)?,
     )?;
-    println!("wrote {} descriptors to {}", a.images.len(), out.display());
-    Ok(ExitCode::SUCCESS)
+    println!("wrote {count} descriptors to {}", out.display());
+    Ok(failures.exit_code())
 }

@@ -1,6 +1,6 @@
 //! `hevpr eval`: offline evaluation of a labelled query set.
 
-use super::query::SearchArgs;
+use super::common::SearchArgs;
 use super::CliResult;
 use clap::Args;
 use hevpr::eval::{evaluate, queries, EvalOptions, QueryFormat};
@@ -47,6 +47,9 @@ pub struct EvalArgs {
     /// No progress bar.
     #[arg(short, long)]
     pub quiet: bool,
+    /// Stop at the first query image that cannot be read (by default it is reported and left out).
+    #[arg(long)]
+    pub fail_fast: bool,
 }
 
 /// A UTM zone as `18N`/`18S` or an EPSG code.
@@ -73,7 +76,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         return Err("--batch-size and --ks must be at least 1, --thresholds positive metres".into());
     }
     let set = queries::read(&a.queries, a.format, a.zone)?;
-    let (searcher, encoder) = a.search.open(&a.db)?;
+    let locator = a.search.open(&a.db)?;
     let opts = EvalOptions {
         thresholds_m: a.thresholds.clone(),
         ks: a.ks.clone(),
@@ -82,12 +85,16 @@ pub fn run(a: EvalArgs) -> CliResult {
         examples: a.examples,
         recipe: a.recipe.clone(),
         command: std::env::args().collect(),
+        fail_fast: a.fail_fast,
     };
-    let r = evaluate(&searcher, &encoder, &set, &a.out, &opts)?;
+    let r = evaluate(&locator, &set, &a.out, &opts)?;
+    for s in &r.skipped {
+        eprintln!("hevpr: {}", s.error);
+    }
     let t0 = hevpr::eval::threshold_key(r.thresholds_m[0]);
     println!(
         "{} queries ({:?}) against {} in {:.1} s ({:.2} queries/s); report in {}",
-        set.queries.len(),
+        set.queries.len() - r.skipped.len(),
         set.format,
         a.db.display(),
         r.timing.total_s,
@@ -124,7 +131,15 @@ pub fn run(a: EvalArgs) -> CliResult {
         100.0 * h.recall["100"][0],
         h.mean_abs_error_m.map_or("-".into(), |e| format!("{e:.1} m"))
     );
-    Ok(ExitCode::SUCCESS)
+    if r.skipped.is_empty() {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!(
+            "hevpr: {} query image(s) could not be read and were left out of the report",
+            r.skipped.len()
+        );
+        Ok(ExitCode::from(1))
+    }
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! Command-line parsing and dispatch; each subcommand module only parses, calls the library and prints.
 
 mod build;
+mod common;
 mod encode;
 mod eval;
 mod plan;
@@ -47,7 +48,26 @@ pub enum Command {
 
 /// Runs the command line of this process.
 pub fn run() -> CliResult {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    if !matches!(cli.command, Command::Serve(_)) {
+        default_sigpipe();
+    }
+    dispatch(cli.command).map_err(common::with_flag_hint)
+}
+
+/// A command whose reader went away (`hevpr info DB | head -1`) ends quietly, as other Unix tools do,
+/// instead of failing to print. The server keeps ignoring the signal: a client that hangs up must not
+/// stop it.
+fn default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: setting a signal's disposition to its default has no preconditions.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+fn dispatch(command: Command) -> CliResult {
+    match command {
         Command::Plan(a) => plan::run(a),
         Command::Tiles(a) => tiles::run(a),
         Command::Build(a) => build::run_build(a),

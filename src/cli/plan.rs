@@ -1,7 +1,9 @@
 //! `hevpr plan`: levels, footprints, tile counts and storage estimates, from imagery metadata only.
 
+use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
+use hevpr::encoder::{weights, Config};
 use hevpr::imagery::{Mosaic, Source};
 use hevpr::recipe::Recipe;
 use hevpr::tiles::{self, TilePlan};
@@ -9,11 +11,6 @@ use hevpr::units::Metres;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::process::ExitCode;
-
-/// Dimensions of the place descriptor (SALAD: 64 clusters x 128 + 256 token).
-pub const PLACE_DIMS: u64 = 8448;
-/// Dimensions of the height descriptor (GeM head).
-pub const HEIGHT_DIMS: u64 = 128;
 
 /// Plan the height levels and tile grids of a recipe without reading pixels.
 ///
@@ -25,6 +22,9 @@ pub struct PlanArgs {
     /// Print the plan as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Grid tiles a level may have.
+    #[arg(long, default_value_t = tiles::DEFAULT_MAX_TILES)]
+    pub max_tiles: usize,
 }
 
 #[derive(Serialize)]
@@ -55,13 +55,28 @@ struct PlanReport<'a> {
     sources: &'a [Source],
     place_dims: u64,
     height_dims: u64,
+    /// Where the descriptor sizes come from: the recipe's weights file, or the preset it would have.
+    dims_from: String,
     levels: Vec<LevelReport>,
     total_kept_estimate: usize,
     total_bytes_f16: u64,
     total_bytes_f32: u64,
 }
 
+/// Descriptor sizes (height, place) of the recipe's encoder, from its weights file's header; the
+/// presets' sizes when the file is not there yet.
+fn descriptor_dims(recipe: &Recipe) -> (u64, u64, String) {
+    match weights::resolve(&recipe.encoder.weights).and_then(|p| weights::read_config(&p).map(|c| (c, p))) {
+        Ok((c, p)) => (c.height_dim as u64, c.place_dim() as u64, p.display().to_string()),
+        Err(e) => {
+            let c = Config::vits14();
+            (c.height_dim as u64, c.place_dim() as u64, format!("the {} preset ({e})", c.architecture))
+        }
+    }
+}
+
 fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanReport<'a> {
+    let (height_dims, place_dims, dims_from) = descriptor_dims(recipe);
     let samples = recipe.height_database.samples_per_level as u64;
     let min_valid = recipe.tiles.min_valid_fraction;
     let levels: Vec<LevelReport> = plan
@@ -79,10 +94,10 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
                 grid_tiles: lp.tiles.len(),
                 kept_estimate: kept,
                 dropped_estimate: lp.dropped_by_footprint,
-                place_bytes_f16: kept as u64 * PLACE_DIMS * 2,
-                place_bytes_f32: kept as u64 * PLACE_DIMS * 4,
-                height_bytes_f16: samples * HEIGHT_DIMS * 2,
-                height_bytes_f32: samples * HEIGHT_DIMS * 4,
+                place_bytes_f16: kept as u64 * place_dims * 2,
+                place_bytes_f32: kept as u64 * place_dims * 4,
+                height_bytes_f16: samples * height_dims * 2,
+                height_bytes_f32: samples * height_dims * 4,
             }
         })
         .collect();
@@ -95,8 +110,9 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
         camera: recipe.camera(),
         hfov_deg: recipe.camera().hfov().0,
         sources: &mosaic.sources,
-        place_dims: PLACE_DIMS,
-        height_dims: HEIGHT_DIMS,
+        place_dims,
+        height_dims,
+        dims_from,
         total_kept_estimate: levels.iter().map(|l| l.kept_estimate).sum(),
         total_bytes_f16: levels.iter().map(|l| l.place_bytes_f16 + l.height_bytes_f16).sum(),
         total_bytes_f32: levels.iter().map(|l| l.place_bytes_f32 + l.height_bytes_f32).sum(),
@@ -104,26 +120,11 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
     }
 }
 
-/// Bytes in binary units, for people.
-pub fn human_bytes(b: u64) -> String {
-    let units = ["B", "KiB", "MiB", "GiB", "TiB"];
-    let mut v = b as f64;
-    let mut u = 0;
-    while v >= 1024.0 && u + 1 < units.len() {
-        v /= 1024.0;
-        u += 1;
-    }
-    if u == 0 {
-        format!("{b} B")
-    } else {
-        format!("{v:.1} {}", units[u])
-    }
-}
 
 pub fn run(args: PlanArgs) -> CliResult {
     let recipe = Recipe::load(&args.recipe)?;
     let mosaic = Mosaic::open(&recipe)?;
-    let plan = tiles::plan(&recipe, &mosaic)?;
+    let plan = tiles::plan(&recipe, &mosaic, args.max_tiles)?;
     let rep = report(&recipe, &mosaic, &plan);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
@@ -189,8 +190,8 @@ pub fn run(args: PlanArgs) -> CliResult {
         human_bytes(rep.total_bytes_f32)
     );
     println!(
-        "storage counts {} place dims per tile and {} height dims x {} height samples per level",
-        PLACE_DIMS, HEIGHT_DIMS, recipe.height_database.samples_per_level
+        "storage counts {} place dims per tile and {} height dims x {} height samples per level (sizes from {})",
+        rep.place_dims, rep.height_dims, recipe.height_database.samples_per_level, rep.dims_from
     );
     Ok(ExitCode::SUCCESS)
 }

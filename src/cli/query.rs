@@ -1,42 +1,11 @@
 //! `hevpr query`: two-stage lookups of images in a database.
 
+use super::common::{human_bytes, Failures, SearchArgs};
 use super::CliResult;
 use clap::Args;
-use hevpr::encoder::{preprocess, Encoder};
-use hevpr::search::{LookupOptions, Queries, Searcher};
+use hevpr::encoder::preprocess;
+use hevpr::search::{LookupOptions, QueryBatch, Searcher};
 use std::path::PathBuf;
-use std::process::ExitCode;
-use std::time::Instant;
-
-/// Options shared by the commands that search a database.
-#[derive(Args, Debug, Clone)]
-pub struct SearchArgs {
-    /// The encoder weights the database was built with (checked against its manifest).
-    #[arg(long, default_value = "models/default.safetensors")]
-    pub weights: PathBuf,
-    /// Level matrices held in memory at once (least recently used evicted), e.g. 512MiB or 4GiB.
-    #[arg(long, default_value = "4GiB", value_name = "BYTES")]
-    pub memory_budget: bytesize::ByteSize,
-}
-
-impl SearchArgs {
-    /// Opens the database and the encoder, refusing weights other than the ones it was built with.
-    pub fn open(&self, db: &std::path::Path) -> Result<(Searcher, Encoder), Box<dyn std::error::Error>> {
-        let searcher = Searcher::open_with_budget(db, self.memory_budget.as_u64())?;
-        let enc = Encoder::load(&self.weights)?;
-        if enc.identity.weights_sha256 != searcher.manifest.encoder.weights_sha256 {
-            return Err(format!(
-                "{}: --weights: sha256 {} is not the encoder {} was built with ({})",
-                self.weights.display(),
-                enc.identity.weights_sha256,
-                db.display(),
-                searcher.manifest.encoder.weights_sha256
-            )
-            .into());
-        }
-        Ok((searcher, enc))
-    }
-}
 
 /// Find where photos were taken: the height stage picks levels, the place stage searches them.
 ///
@@ -65,33 +34,41 @@ pub struct QueryArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    /// Stop at the first image that cannot be read (by default it is reported and the rest go on).
+    #[arg(long)]
+    pub fail_fast: bool,
 }
 
 pub fn run(a: QueryArgs) -> CliResult {
     if a.batch_size == 0 || a.top == 0 || a.heights_top == 0 {
         return Err("--batch-size, --top and --heights-top must be at least 1".into());
     }
-    let (searcher, enc) = a.search.open(&a.db)?;
+    let locator = a.search.open(&a.db)?;
+    let searcher = locator.searcher();
     let opts = LookupOptions {
         heights_top: a.heights_top,
         top: a.top,
         full: a.full,
     };
     let mut answers = Vec::new();
+    let mut failures = Failures::default();
     for paths in a.images.chunks(a.batch_size) {
-        let images = preprocess::open_all(paths)?;
-        let t = Instant::now();
-        let d = enc.encode_images(&images, a.batch_size)?;
-        let encode_ms = t.elapsed().as_secs_f64() * 1e3 / images.len() as f64;
-        let q = Queries {
-            height: &d.height,
-            place: &d.place,
-            count: images.len(),
-        };
-        for (path, mut ans) in paths.iter().zip(searcher.locate_batch(q, opts)?) {
-            ans.times.encode_ms = encode_ms;
+        let mut images = Vec::new();
+        let mut good = Vec::new();
+        for (path, r) in paths.iter().zip(preprocess::open_each(paths)) {
+            match r {
+                Ok(img) => {
+                    images.push(img);
+                    good.push(path);
+                }
+                Err(e) if a.fail_fast => return Err(e.into()),
+                Err(e) => failures.add(path, e),
+            }
+        }
+        let q = QueryBatch::encode(locator.encoder(), &images, a.batch_size)?;
+        for (path, ans) in good.into_iter().zip(q.answer(searcher, &vec![opts; q.len()])?) {
             if !a.json {
-                print_table(&searcher, path, &ans);
+                print_table(searcher, path, &ans);
             }
             let mut v = ans.to_json(&searcher.manifest);
             v["image"] = serde_json::json!(path);
@@ -101,11 +78,11 @@ pub fn run(a: QueryArgs) -> CliResult {
     if a.json {
         let out = serde_json::json!({
             "db": a.db, "snapshot": searcher.manifest.snapshot, "epsg": searcher.manifest.epsg,
-            "answers": answers,
+            "answers": answers, "failed": failures.to_json(),
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(failures.exit_code())
 }
 
 fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search::Answer) {
@@ -124,7 +101,7 @@ fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search:
         } else {
             ""
         },
-        super::plan::human_bytes(ans.bytes_searched),
+        human_bytes(ans.bytes_searched),
         t.encode_ms,
         t.height_ms,
         t.place_ms

@@ -1,6 +1,6 @@
 //! `hevpr serve`: the HTTP API.
 
-use super::query::SearchArgs;
+use super::common::SearchArgs;
 use super::CliResult;
 use clap::Args;
 use hevpr::serve::{self, Limits, ServeOptions};
@@ -44,7 +44,7 @@ pub fn run(a: ServeArgs) -> CliResult {
     if a.max_batch == 0 || a.queue == 0 || a.poll_ms == 0 {
         return Err("--max-batch, --queue and --poll-ms must be at least 1".into());
     }
-    let (searcher, encoder) = a.search.open(&a.db)?;
+    let locator = a.search.open(&a.db)?;
     let opts = ServeOptions {
         limits: Limits {
             max_body_bytes: usize::try_from(a.max_body.as_u64()).unwrap_or(usize::MAX),
@@ -56,9 +56,9 @@ pub fn run(a: ServeArgs) -> CliResult {
         poll: Duration::from_millis(a.poll_ms),
         memory_budget_bytes: a.search.memory_budget.as_u64(),
     };
-    let snapshot = searcher.manifest.snapshot;
+    let snapshot = locator.searcher().manifest.snapshot;
     let db = a.db.display().to_string();
-    serve::run(searcher, encoder, a.addr, opts, |addr| {
+    serve::run(locator, a.addr, opts, |addr| {
         println!("hevpr serve: listening on http://{addr} (snapshot {snapshot} of {db})");
         let _ = std::io::stdout().flush();
     })?;

@@ -28,14 +28,17 @@ pub struct TilesArgs {
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Grid tiles a level may have.
+    #[arg(long, default_value_t = tiles::DEFAULT_MAX_TILES)]
+    pub max_tiles: usize,
 }
 
 pub fn run(args: TilesArgs) -> CliResult {
     let recipe = Recipe::load(&args.recipe)?;
     let mut mosaic = Mosaic::open(&recipe)?;
-    let mut plan = tiles::plan(&recipe, &mosaic)?;
+    let mut plan = tiles::plan(&recipe, &mosaic, args.max_tiles)?;
     if !args.levels.is_empty() {
-        plan.select_levels(&args.levels)?;
+        plan.select_levels(&args.levels).map_err(|e| format!("--levels: {e}"))?;
     }
     let progress = !args.quiet && std::io::stderr().is_terminal();
     let summary = tiles::cut_tiles(&recipe, &mut mosaic, &plan, &args.out, progress)?;

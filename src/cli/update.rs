@@ -1,12 +1,14 @@
 //! `hevpr update`, `hevpr rollback` and `hevpr gc`: snapshots after imagery changes.
 
-use super::build::weights_path;
-use super::plan::human_bytes;
+use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
-use hevpr::database::{self, snapshots, BuildOptions, Manifest};
-use hevpr::encoder::Encoder;
-use hevpr::recipe::Recipe;
+use hevpr::build::{self, BuildOptions};
+use hevpr::checksum::sha256_hex;
+use hevpr::database::{self, layout, snapshots, Manifest};
+use hevpr::encoder::{weights, Encoder};
+use hevpr::recipe::{edit_imagery, ImageryEdit, Recipe, RecipeError};
+use hevpr::staging::write_atomic;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -61,17 +63,8 @@ pub struct GcArgs {
     pub keep: Option<usize>,
 }
 
-fn absolute(base: &Path, p: &str) -> String {
-    let path = Path::new(p);
-    if path.is_absolute() {
-        p.to_string()
-    } else {
-        base.join(path).display().to_string()
-    }
-}
-
-/// The live recipe with `imagery` added on top or replacing a source, every path made absolute; written
-/// into `DB/recipes/` so the manifest can point at it.
+/// The live recipe with `--imagery` added on top or replacing a source, every path made absolute;
+/// written into `DB/recipes/` so the manifest can point at it.
 fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<Recipe, Box<dyn std::error::Error>> {
     let imagery = a.imagery.as_ref().expect("clap requires it");
     let manifest = a.db.join(database::MANIFEST);
@@ -81,83 +74,20 @@ fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<Recipe, Box<dyn std::er
             manifest.display()
         )
     })?;
-    let base_dir = Path::new(base).parent().unwrap_or(Path::new("/")).to_path_buf();
-    let new_path = std::fs::canonicalize(imagery).map_err(|e| format!("{}: {e}", imagery.display()))?;
-    let mut t: toml::Table = m
-        .recipe
-        .parse()
-        .map_err(|e| format!("{}: recipe: {e}", manifest.display()))?;
-    let fix = |v: &mut toml::Value| {
-        if let Some(s) = v.as_str() {
-            *v = toml::Value::String(absolute(&base_dir, s));
-        }
+    let base_dir = Path::new(base).parent().unwrap_or(Path::new("/"));
+    let edit = ImageryEdit {
+        path: std::fs::canonicalize(imagery).map_err(|e| format!("{}: {e}", imagery.display()))?,
+        replace: a.replace.clone(),
+        date: a.date.clone(),
     };
-    if let Some(p) = t.get_mut("area").and_then(|a| a.get_mut("polygon")) {
-        fix(p);
-    }
-    if let Some(w) = t.get_mut("encoder").and_then(|e| e.get_mut("weights")) {
-        if w.as_str() != Some("default") {
-            fix(w);
-        }
-    }
-    t.remove("output");
-    let list = t
-        .get_mut("imagery")
-        .and_then(|v| v.as_array_mut())
-        .ok_or_else(|| format!("{}: recipe: no [[imagery]]", manifest.display()))?;
-    for e in list.iter_mut() {
-        if let Some(p) = e.get_mut("path") {
-            fix(p);
-        }
-    }
-    let stem = |p: &str| {
-        Path::new(p)
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default()
-    };
-    let mut entry = toml::Table::new();
-    entry.insert("path".into(), toml::Value::String(new_path.display().to_string()));
-    if let Some(d) = &a.date {
-        entry.insert("date".into(), toml::Value::String(d.clone()));
-    }
-    match &a.replace {
-        Some(name) => {
-            let names: Vec<String> = list
-                .iter()
-                .map(|e| {
-                    e.get("name")
-                        .and_then(|n| n.as_str())
-                        .map(String::from)
-                        .unwrap_or_else(|| stem(e.get("path").and_then(|p| p.as_str()).unwrap_or("")))
-                })
-                .collect();
-            let i = names.iter().position(|n| n == name).ok_or_else(|| {
-                format!(
-                    "--replace: the recipe has no imagery named {name:?} (it has {})",
-                    names.join(", ")
-                )
-            })?;
-            let old = list[i].as_table_mut().expect("imagery entries are tables");
-            old.insert("path".into(), entry["path"].clone());
-            old.remove("date");
-            if let Some(d) = entry.get("date") {
-                old.insert("date".into(), d.clone());
-            }
-        }
-        None => {
-            entry.insert(
-                "name".into(),
-                toml::Value::String(stem(&new_path.display().to_string())),
-            );
-            list.push(toml::Value::Table(entry));
-        }
-    }
-    let text = toml::to_string(&t)?;
-    let dir = a.db.join("recipes");
+    let text = edit_imagery(&m.recipe, &manifest, base_dir, &edit).map_err(|e| match e {
+        RecipeError::Invalid { .. } => format!("--replace: {e}"),
+        other => other.to_string(),
+    })?;
+    let dir = a.db.join(layout::RECIPES_DIR);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let path = dir.join(format!("{}.toml", &database::sha256_hex(text.as_bytes())[..16]));
-    std::fs::write(&path, &text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let path = dir.join(format!("{}.toml", &sha256_hex(text.as_bytes())[..16]));
+    write_atomic(&path, text.as_bytes())?;
     Ok(Recipe::parse(&path, &text)?)
 }
 
@@ -167,13 +97,18 @@ pub fn run_update(a: UpdateArgs) -> CliResult {
         Some(r) => Recipe::load(r)?,
         None => edited_recipe(&a, &live)?,
     };
-    let encoder = Encoder::load(&weights_path(&recipe)?)?;
-    let opts = BuildOptions {
-        out: a.db.clone(),
-        force: false,
-        progress: !a.quiet && std::io::stderr().is_terminal(),
+    let weights = match (&live.weights_path, recipe.encoder.weights.as_str()) {
+        (Some(p), "default") if Path::new(p).is_file() => PathBuf::from(p),
+        _ => weights::resolve(&recipe.encoder.weights)
+            .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?,
     };
-    let (m, s) = database::update(&recipe, &encoder, &opts)?;
+    let encoder = Encoder::load(&weights)?;
+    let opts = BuildOptions {
+        progress: !a.quiet && std::io::stderr().is_terminal(),
+        weights_path: Some(weights),
+        ..BuildOptions::new(&a.db)
+    };
+    let (m, s) = build::update(&recipe, &encoder, &opts)?;
     if a.json {
         println!(
             "{}",

@@ -2,10 +2,9 @@
 
 use super::CliResult;
 use clap::{Args, Subcommand, ValueEnum};
-use hevpr::encoder::weights::{self, Format, Identity, Weights};
-use hevpr::encoder::{onnx, Config};
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use hevpr::encoder::import::{config_of, read_any, ImportOptions};
+use hevpr::encoder::weights::{self, Format};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// Import, convert and inspect encoder weights.
@@ -83,29 +82,6 @@ pub struct InspectArgs {
     pub json: bool,
 }
 
-fn file_label(path: &Path) -> Result<String, weights::WeightsError> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    Ok(format!("{name} (sha256 {})", weights::sha256_file(path)?))
-}
-
-/// Tensors of any supported file, in the project's names.
-fn read_any(
-    path: &Path,
-    format: Format,
-    branch: &str,
-) -> Result<HashMap<String, candle_core::Tensor>, Box<dyn std::error::Error>> {
-    Ok(match format {
-        Format::Native => weights::load(path, &candle_core::Device::Cpu)?.tensors,
-        Format::Pth => weights::import_meta_pth(path)?,
-        Format::Hf => weights::import_hf(path)?,
-        Format::Onnx => onnx::import_onnx(path)?,
-        Format::Ckpt => weights::import_ckpt(path, branch)?,
-    })
-}
-
 pub fn run(args: WeightsArgs) -> CliResult {
     match args.command {
         WeightsCommand::Import(a) => import(a),
@@ -114,52 +90,18 @@ pub fn run(args: WeightsArgs) -> CliResult {
 }
 
 fn import(a: ImportArgs) -> CliResult {
-    let format = match a.format {
-        Some(f) => f,
-        None => Format::detect(&a.backbone)?,
-    };
-    let mut tensors = read_any(&a.backbone, format, "he")?;
-    tensors.retain(|k, _| format == Format::Native || k.starts_with("backbone.") || format == Format::Ckpt);
-    let mut cfg = match format {
-        Format::Native => weights::read_header(&a.backbone)?.0.config,
-        _ => weights::infer_config(&a.backbone, &tensors, a.heads)?,
-    };
-    cfg.image_size = a.image_size;
-    let mut source = vec![format!("backbone: {} [{format:?}]", file_label(&a.backbone)?)];
-    for (branch, ckpt) in [("he", &a.he_ckpt), ("vpr", &a.vpr_ckpt)] {
-        if let Some(path) = ckpt {
-            let t = weights::import_ckpt(path, branch)?;
-            tensors.retain(|k, _| !k.starts_with(&format!("branches.{branch}.")));
-            tensors.extend(t.into_iter().filter(|(k, _)| k.starts_with("branches.")));
-            source.push(format!("{branch}: {}", file_label(path)?));
-        }
-    }
-    cfg.he_centre_mask = match a.he_centre_mask {
-        Some(s) => s == Switch::On,
-        None => a.he_ckpt.is_some() || (format == Format::Native && cfg.he_centre_mask),
-    };
-    cfg.vpr_centre_mask = a.vpr_centre_mask.is_none_or(|s| s == Switch::On);
-    let made = weights::init_missing(&cfg, &mut tensors, a.seed)?;
-    if made > 0 {
-        source.push(format!(
-            "{made} branch and head tensors initialised as the authors do (seed {})",
-            a.seed
-        ));
-    }
-    let identity = Identity {
-        architecture: cfg.architecture.clone(),
-        source: source.join("; "),
-        seed: (made > 0).then_some(a.seed),
-        weights_sha256: String::new(),
-    };
-    let sha = weights::save(
-        &a.out,
-        &Weights {
-            config: cfg,
-            identity,
-            tensors,
-        },
-    )?;
+    let w = hevpr::encoder::import::import(&ImportOptions {
+        backbone: a.backbone.clone(),
+        format: a.format,
+        he_ckpt: a.he_ckpt.clone(),
+        vpr_ckpt: a.vpr_ckpt.clone(),
+        seed: a.seed,
+        image_size: a.image_size,
+        heads: a.heads,
+        he_centre_mask: a.he_centre_mask.map(|s| s == Switch::On),
+        vpr_centre_mask: a.vpr_centre_mask.map(|s| s == Switch::On),
+    })?;
+    let sha = weights::save(&a.out, &w)?;
     println!(
         "wrote {} (sha256 {sha}) and {}",
         a.out.display(),
@@ -174,10 +116,7 @@ fn inspect(a: InspectArgs) -> CliResult {
         None => Format::detect(&a.file)?,
     };
     let tensors = read_any(&a.file, format, "he")?;
-    let cfg: Config = match format {
-        Format::Native => weights::read_header(&a.file)?.0.config,
-        _ => weights::infer_config(&a.file, &tensors, a.heads)?,
-    };
+    let cfg = config_of(&a.file, format, &tensors, a.heads)?;
     let expected = weights::expected_tensors(&cfg);
     let mut rows = Vec::new();
     let mut problems = 0;

@@ -1,44 +1,32 @@
-//! The database on disk: `manifest.json` (the current snapshot, replaced atomically), the height shard
-//! under `height/` and one sub-database per level under `place/level=<centre m>/`. Building it from a
-//! recipe is [`build`]; `verify` checks every shard against the manifest.
+//! The database on disk: `manifest.json` (the live snapshot, replaced atomically), its history, the
+//! height shard under `height/` and one sub-database per level under `place/level=<centre m>/`
+//! ([`layout`]); the build [`journal`]. This module is the format only: building is `crate::build`.
+//! Opening checks the manifest against itself ([`Manifest::load`]), and each shard's footer against the
+//! manifest ([`Manifest::check_shard`]); `verify` checks every byte.
 
-mod build;
+pub mod journal;
+pub mod layout;
 pub mod snapshots;
 
-pub use build::{build, update, BuildOptions, BuildSummary, LevelChange, UpdateSummary};
+pub use layout::MANIFEST;
 
 use crate::camera::Camera;
-use crate::recipe::DescriptorDtype;
-use crate::shards::{self, col};
+use crate::checksum::sha256_hex;
+use crate::error::{AtPath, FileError, FileProblem};
+use crate::shards::{self, col, DescriptorDtype};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
-use std::path::{Component, Path, PathBuf};
+use std::path::{Component, Path};
 
 /// Version of the database layout.
 pub const FORMAT_VERSION: u32 = 1;
-/// The snapshot manifest's file name.
-pub const MANIFEST: &str = "manifest.json";
 
 /// A database problem, naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum DatabaseError {
-    #[error("{}: {message}", path.display())]
-    File { path: PathBuf, message: String },
     #[error(transparent)]
-    Tiles(#[from] crate::tiles::TilesError),
-    #[error(transparent)]
-    Imagery(#[from] crate::imagery::ImageryError),
+    File(#[from] FileError),
     #[error(transparent)]
     Shard(#[from] shards::ShardError),
-    #[error(transparent)]
-    Encoder(#[from] crate::encoder::EncoderError),
-}
-
-pub(crate) fn db_err(path: &Path, message: impl std::fmt::Display) -> DatabaseError {
-    DatabaseError::File {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
 }
 
 /// One level as built.
@@ -105,46 +93,59 @@ pub struct Manifest {
     /// Where the recipe file was (absolute), so `hevpr update --imagery` can resolve its relative paths.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recipe_path: Option<String>,
+    /// Where the encoder's weights file was (absolute), so lookups find it from any directory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_path: Option<String>,
     pub camera: Camera,
     pub levels: Vec<LevelEntry>,
     pub encoder: EncoderEntry,
     pub shards: Vec<ShardEntry>,
 }
 
-/// sha256 of bytes, hex.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    format!("{:x}", Sha256::digest(bytes))
-}
-
 impl Manifest {
     /// Reads and checks `DB/manifest.json`.
     pub fn load(db: &Path) -> Result<Manifest, DatabaseError> {
         let path = db.join(MANIFEST);
-        let text = std::fs::read_to_string(&path).map_err(|e| db_err(&path, e))?;
+        let text = std::fs::read_to_string(&path).at(&path)?;
         let m: Manifest =
-            serde_json::from_str(&text).map_err(|e| db_err(&path, format!("not a valid manifest: {e}")))?;
+            serde_json::from_str(&text).map_err(|e| DatabaseError::file(&path, format!("not a valid manifest: {e}")))?;
         if m.format_version != FORMAT_VERSION {
-            return Err(db_err(
+            return Err(DatabaseError::file(
                 &path,
                 format!("format_version {} is not {FORMAT_VERSION}", m.format_version),
             ));
         }
+        if m.encoder.place_dims == 0 || m.encoder.height_dims == 0 {
+            return Err(DatabaseError::file(
+                &path,
+                format!(
+                    "encoder: place_dims {} and height_dims {} must both be at least 1",
+                    m.encoder.place_dims, m.encoder.height_dims
+                ),
+            ));
+        }
+        if let Some((i, l)) = m.levels.iter().enumerate().find(|(i, l)| l.index != *i) {
+            return Err(DatabaseError::file(&path, format!("levels[{i}]: index is {}, not {i}", l.index)));
+        }
+        if m.shards.iter().filter(|s| s.kind == ShardKind::Height).count() != 1 {
+            return Err(DatabaseError::file(&path, "shards: must list exactly one height shard"));
+        }
         for s in &m.shards {
             let p = Path::new(&s.path);
             if p.is_absolute() || p.components().any(|c| matches!(c, Component::ParentDir)) {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!("shard path {:?} leaves the database directory", s.path),
                 ));
             }
             if s.kind == ShardKind::Place && s.level.is_none_or(|l| l >= m.levels.len()) {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!("shard {} names no level of the manifest", s.path),
                 ));
             }
             if s.sha256.len() != 64 || !s.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!("shard {}: sha256 {:?} is not 64 hex digits", s.path, s.sha256),
                 ));
@@ -158,7 +159,7 @@ impl Manifest {
                 .map(|s| s.rows)
                 .sum();
             if rows != l.tiles {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!(
                         "level {} lists {} tiles but its shards hold {rows} rows",
@@ -172,18 +173,57 @@ impl Manifest {
 
     /// Writes the manifest aside and renames it over `DB/manifest.json`.
     pub fn store(&self, db: &Path) -> Result<(), DatabaseError> {
-        let path = db.join(MANIFEST);
-        let tmp = db.join(format!(".{MANIFEST}.tmp-{}", std::process::id()));
         let text = serde_json::to_string_pretty(self).expect("manifest serialises");
-        std::fs::write(&tmp, text.as_bytes()).map_err(|e| db_err(&tmp, e))?;
-        std::fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| db_err(&tmp, e))?;
-        std::fs::rename(&tmp, &path).map_err(|e| db_err(&path, e))?;
-        if let Ok(d) = std::fs::File::open(db) {
-            let _ = d.sync_all();
-        }
+        crate::staging::write_atomic(&db.join(MANIFEST), text.as_bytes())?;
         Ok(())
+    }
+
+    /// The place shards of level `index`.
+    pub fn place_shards(&self, index: usize) -> impl Iterator<Item = &ShardEntry> {
+        self.shards
+            .iter()
+            .filter(move |s| s.kind == ShardKind::Place && s.level == Some(index))
+    }
+
+    /// The height database's shard.
+    pub fn height_shard(&self) -> Option<&ShardEntry> {
+        self.shards.iter().find(|s| s.kind == ShardKind::Height)
+    }
+
+    /// Tiles in every level.
+    pub fn tiles(&self) -> usize {
+        self.levels.iter().map(|l| l.tiles).sum()
+    }
+
+    /// Checks the cheap facts of a shard against this manifest, from its footer alone: row count, kind,
+    /// descriptor width and the encoder that wrote it. Run each time a shard is opened; the checksum
+    /// of every byte is [`Manifest::verify`]'s.
+    pub fn check_shard(&self, db: &Path, s: &ShardEntry) -> Result<(), DatabaseError> {
+        let path = db.join(&s.path);
+        let facts = shards::read_facts(&path)?;
+        let (kind, dims) = match s.kind {
+            ShardKind::Place => ("place", self.encoder.place_dims),
+            ShardKind::Height => ("height", self.encoder.height_dims),
+        };
+        let problem = if facts.rows != s.rows {
+            Some(format!("holds {} rows, the manifest says {}", facts.rows, s.rows))
+        } else if facts.kind.as_deref() != Some(kind) {
+            Some(format!("is a {:?} shard where the manifest lists a {kind} shard", facts.kind.unwrap_or_default()))
+        } else if facts.dims != Some(dims) {
+            Some(format!("holds {:?}-D descriptors, the manifest says {dims}", facts.dims))
+        } else if facts.weights_sha256.as_deref() != Some(self.encoder.weights_sha256.as_str()) {
+            Some(format!(
+                "was written by encoder {}, the manifest's is {}",
+                facts.weights_sha256.unwrap_or_else(|| "(none)".into()),
+                self.encoder.weights_sha256
+            ))
+        } else {
+            None
+        };
+        match problem {
+            Some(p) => Err(DatabaseError::file(&path, format!("{p}: the database is damaged"))),
+            None => Ok(()),
+        }
     }
 
     /// Bytes of all shards.
@@ -195,26 +235,26 @@ impl Manifest {
     pub fn verify(&self, db: &Path) -> Result<(), DatabaseError> {
         for s in &self.shards {
             let path = db.join(&s.path);
-            let bytes = std::fs::read(&path).map_err(|e| db_err(&path, e))?;
+            let bytes = std::fs::read(&path).at(&path)?;
             let sha = sha256_hex(&bytes);
             if sha != s.sha256 {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!("sha256 is {sha}, the manifest says {}", s.sha256),
                 ));
             }
             let reader = parquet::file::serialized_reader::SerializedFileReader::new(bytes::Bytes::from(bytes))
-                .map_err(|e| db_err(&path, format!("not a Parquet file: {e}")))?;
+                .map_err(|e| DatabaseError::file(&path, format!("not a Parquet file: {e}")))?;
             use parquet::file::reader::FileReader;
             let meta = reader.metadata().file_metadata();
             if meta.num_rows() as usize != s.rows {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!("holds {} rows, the manifest says {}", meta.num_rows(), s.rows),
                 ));
             }
             let arrow_schema = parquet::arrow::parquet_to_arrow_schema(meta.schema_descr(), meta.key_value_metadata())
-                .map_err(|e| db_err(&path, e))?;
+                .map_err(|e| DatabaseError::file(&path, e))?;
             let (dims, want) = match s.kind {
                 ShardKind::Place => (
                     self.encoder.place_dims,
@@ -232,7 +272,7 @@ impl Manifest {
                     .collect::<Vec<_>>()
             };
             if names(&arrow_schema) != names(&want) {
-                return Err(db_err(
+                return Err(DatabaseError::file(
                     &path,
                     format!(
                         "schema differs from the {:?} shard schema with {dims}-D {} descriptors",
@@ -241,6 +281,7 @@ impl Manifest {
                     ),
                 ));
             }
+            self.check_shard(db, s)?;
         }
         Ok(())
     }

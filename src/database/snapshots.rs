@@ -1,34 +1,25 @@
 //! Snapshot history: every published manifest is kept as `DB/snapshots/<n>.json`; `rollback` makes an
 //! earlier one live again while its files exist, and `gc` removes shard files no kept snapshot lists.
 
-use super::{db_err, DatabaseError, Manifest};
+use super::layout::SNAPSHOTS_DIR;
+use super::{DatabaseError, Manifest};
+use crate::error::{AtPath, FileProblem};
+use crate::staging::write_atomic;
 use serde::Serialize;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-
-/// The history folder.
-pub const SNAPSHOTS_DIR: &str = "snapshots";
 
 fn snapshot_path(db: &Path, n: u64) -> PathBuf {
     db.join(SNAPSHOTS_DIR).join(format!("{n:06}.json"))
 }
 
-fn write_aside(path: &Path, text: &str) -> Result<(), DatabaseError> {
-    let dir = path.parent().expect("inside the database");
-    std::fs::create_dir_all(dir).map_err(|e| db_err(dir, e))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("snapshot"),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, text).map_err(|e| db_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| db_err(path, e))
-}
-
 /// Records `m` in the history, then makes it the live manifest.
 pub fn publish(db: &Path, m: &Manifest) -> Result<(), DatabaseError> {
     let text = serde_json::to_string_pretty(m).expect("manifest serialises");
-    write_aside(&snapshot_path(db, m.snapshot), &text)?;
+    let path = snapshot_path(db, m.snapshot);
+    let dir = db.join(SNAPSHOTS_DIR);
+    std::fs::create_dir_all(&dir).at(&dir)?;
+    write_atomic(&path, text.as_bytes())?;
     m.store(db)
 }
 
@@ -48,8 +39,8 @@ pub struct SnapshotInfo {
 
 fn load_snapshot(db: &Path, n: u64) -> Result<Manifest, DatabaseError> {
     let path = snapshot_path(db, n);
-    let text = std::fs::read_to_string(&path).map_err(|e| db_err(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| db_err(&path, format!("not a valid manifest: {e}")))
+    let text = std::fs::read_to_string(&path).at(&path)?;
+    serde_json::from_str(&text).map_err(|e| DatabaseError::file(&path, format!("not a valid manifest: {e}")))
 }
 
 /// Snapshot numbers in the history, ascending.
@@ -104,7 +95,7 @@ pub fn history(db: &Path) -> Result<Vec<SnapshotInfo>, DatabaseError> {
         let m = load_snapshot(db, n)?;
         out.push(SnapshotInfo {
             snapshot: n,
-            tiles: m.levels.iter().map(|l| l.tiles).sum(),
+            tiles: m.tiles(),
             shards: m.shards.len(),
             bytes: m.total_bytes(),
             recipe_sha256: m.recipe_sha256.clone(),
@@ -118,14 +109,14 @@ pub fn history(db: &Path) -> Result<Vec<SnapshotInfo>, DatabaseError> {
 /// Makes snapshot `n` live again, after checking every file it lists.
 pub fn rollback(db: &Path, n: u64) -> Result<Manifest, DatabaseError> {
     if !numbers(db).contains(&n) {
-        return Err(db_err(
+        return Err(DatabaseError::file(
             &db.join(SNAPSHOTS_DIR),
             format!("holds no snapshot {n} (have {:?})", numbers(db)),
         ));
     }
     let m = load_snapshot(db, n)?;
     m.verify(db)
-        .map_err(|e| db_err(&snapshot_path(db, n), format!("cannot be restored: {e}")))?;
+        .map_err(|e| DatabaseError::file(&snapshot_path(db, n), format!("cannot be restored: {e}")))?;
     m.store(db)?;
     Ok(m)
 }
@@ -151,7 +142,7 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
             };
             let n = kept.remove(pos);
             let path = snapshot_path(db, n);
-            std::fs::remove_file(&path).map_err(|e| db_err(&path, e))?;
+            std::fs::remove_file(&path).at(&path)?;
             summary.snapshots_removed.push(n);
         }
     }
@@ -159,17 +150,13 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
     for n in kept {
         referenced.extend(load_snapshot(db, n)?.shards.iter().map(|s| db.join(&s.path)));
     }
-    let mut dirs = vec![db.join("height")];
-    if let Ok(levels) = std::fs::read_dir(db.join("place")) {
-        dirs.extend(levels.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()));
-    }
-    for dir in dirs {
+    for dir in super::layout::shard_dirs(db) {
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         for e in entries.filter_map(|e| e.ok()) {
             let p = e.path();
             if p.extension().is_some_and(|x| x == "parquet") && !referenced.contains(&p) {
                 summary.bytes_removed += e.metadata().map(|m| m.len()).unwrap_or(0);
-                std::fs::remove_file(&p).map_err(|err| db_err(&p, err))?;
+                std::fs::remove_file(&p).at(&p)?;
                 summary.files_removed += 1;
             }
         }

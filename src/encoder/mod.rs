@@ -4,6 +4,7 @@
 //! Make the default model, then encode: `bash scripts/default-model.sh && hevpr encode --weights
 //! models/default.safetensors tile.png --json`.
 
+pub mod import;
 mod model;
 pub mod onnx;
 pub mod pos_embed;
@@ -156,8 +157,8 @@ impl Config {
 pub enum EncoderError {
     #[error(transparent)]
     Weights(#[from] WeightsError),
-    #[error("{}: {message}", path.display())]
-    Image { path: std::path::PathBuf, message: String },
+    #[error(transparent)]
+    File(#[from] crate::error::FileError),
     #[error("encoder: {0}")]
     Model(#[from] candle_core::Error),
 }
@@ -177,6 +178,54 @@ pub struct Descriptors {
     pub place: Vec<f32>,
     pub height_dim: usize,
     pub place_dim: usize,
+}
+
+impl Descriptors {
+    /// No descriptors of these sizes.
+    pub fn empty(height_dim: usize, place_dim: usize) -> Descriptors {
+        Descriptors {
+            height: Vec::new(),
+            place: Vec::new(),
+            height_dim,
+            place_dim,
+        }
+    }
+
+    /// How many images they describe.
+    pub fn count(&self) -> usize {
+        self.height.len() / self.height_dim.max(1)
+    }
+
+    /// Image `i`'s height descriptor.
+    pub fn height_row(&self, i: usize) -> &[f32] {
+        &self.height[i * self.height_dim..(i + 1) * self.height_dim]
+    }
+
+    /// Image `i`'s place descriptor.
+    pub fn place_row(&self, i: usize) -> &[f32] {
+        &self.place[i * self.place_dim..(i + 1) * self.place_dim]
+    }
+
+    /// The descriptors of the images at `rows`, in that order.
+    pub fn select(&self, rows: impl IntoIterator<Item = usize>) -> Descriptors {
+        let mut out = Descriptors::empty(self.height_dim, self.place_dim);
+        for i in rows {
+            out.push(self.height_row(i), self.place_row(i));
+        }
+        out
+    }
+
+    /// Appends one image's descriptors.
+    pub fn push(&mut self, height: &[f32], place: &[f32]) {
+        self.height.extend_from_slice(height);
+        self.place.extend_from_slice(place);
+    }
+
+    /// Appends all of `other`.
+    pub fn append(&mut self, other: Descriptors) {
+        self.height.extend(other.height);
+        self.place.extend(other.place);
+    }
 }
 
 impl Encoder {
@@ -223,17 +272,10 @@ impl Encoder {
 
     /// Encodes RGB images in batches of `batch_size`.
     pub fn encode_images(&self, images: &[image::Rgb32FImage], batch_size: usize) -> Result<Descriptors, EncoderError> {
-        let mut all = Descriptors {
-            height: Vec::new(),
-            place: Vec::new(),
-            height_dim: self.config.height_dim,
-            place_dim: self.config.place_dim(),
-        };
+        let mut all = Descriptors::empty(self.config.height_dim, self.config.place_dim());
         for chunk in images.chunks(batch_size.max(1)) {
             let t = preprocess::batch(chunk, self.config.image_size, &Device::Cpu)?;
-            let d = self.encode_tensor(&t)?;
-            all.height.extend(d.height);
-            all.place.extend(d.place);
+            all.append(self.encode_tensor(&t)?);
         }
         Ok(all)
     }

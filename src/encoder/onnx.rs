@@ -5,6 +5,7 @@
 //! into a class row and a patch grid, found by the embedding nodes that consume them.
 
 use super::weights::{from_hf_names, WeightsError};
+use crate::error::{AtPath, FileProblem};
 use candle_core::{Device, Tensor};
 use prost::Message;
 use std::collections::HashMap;
@@ -52,12 +53,6 @@ struct TensorProto {
 
 const FLOAT: i32 = 1;
 
-fn err(path: &Path, message: impl std::fmt::Display) -> WeightsError {
-    WeightsError::File {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
-}
 
 fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
     if t.data_type != FLOAT {
@@ -68,7 +63,7 @@ fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
         });
     }
     if t.data_location == 1 {
-        return Err(err(
+        return Err(WeightsError::file(
             path,
             format!(
                 "initializer {} is stored in an external file, which is not supported",
@@ -87,7 +82,7 @@ fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
         t.float_data.clone()
     };
     if values.len() != n {
-        return Err(err(
+        return Err(WeightsError::file(
             path,
             format!(
                 "initializer {} holds {} values for shape {dims:?}",
@@ -96,14 +91,14 @@ fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
             ),
         ));
     }
-    Tensor::from_vec(values, dims, &Device::Cpu).map_err(|e| err(path, e))
+    Ok(Tensor::from_vec(values, dims, &Device::Cpu).at(path)?)
 }
 
 /// The backbone tensors of a Dinov2 ONNX export, in the project's layout.
 pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError> {
-    let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
-    let model = ModelProto::decode(bytes.as_slice()).map_err(|e| err(path, format!("not an ONNX model: {e}")))?;
-    let graph = model.graph.ok_or_else(|| err(path, "ONNX model has no graph"))?;
+    let bytes = std::fs::read(path).at(path)?;
+    let model = ModelProto::decode(bytes.as_slice()).map_err(|e| WeightsError::file(path, format!("not an ONNX model: {e}")))?;
+    let graph = model.graph.ok_or_else(|| WeightsError::file(path, "ONNX model has no graph"))?;
     let inits: HashMap<&str, &TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
     let mut named = HashMap::new();
     for t in &graph.initializer {
@@ -126,7 +121,7 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
                 let w = to_tensor(path, t)?
                     .t()
                     .and_then(|w| w.contiguous())
-                    .map_err(|e| err(path, e))?;
+                    .at(path)?;
                 hidden.get_or_insert(w.dims()[1]);
                 named.insert(format!("{module}.weight"), w);
             } else if module.contains("embeddings/") {
@@ -139,7 +134,7 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
                         let g = g
                             .reshape((1, *d, m * m2))
                             .and_then(|g| g.transpose(1, 2))
-                            .map_err(|e| err(path, e))?;
+                            .at(path)?;
                         grid_pos = Some(g);
                     }
                     _ => {}
@@ -150,16 +145,16 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
     let has_table = named.keys().any(|k| k.ends_with("embeddings.position_embeddings"));
     if !has_table {
         let (Some(c), Some(g)) = (cls_pos, grid_pos) else {
-            return Err(err(
+            return Err(WeightsError::file(
                 path,
                 "found no position embeddings (embeddings.position_embeddings, or its class and grid parts)",
             ));
         };
-        let table = Tensor::cat(&[c, g], 1).map_err(|e| err(path, e))?;
+        let table = Tensor::cat(&[c, g], 1).at(path)?;
         named.insert("embeddings.position_embeddings".into(), table);
     }
     if hidden.is_none() {
-        return Err(err(path, "found no MatMul weights of a Dinov2 encoder"));
+        return Err(WeightsError::file(path, "found no MatMul weights of a Dinov2 encoder"));
     }
     from_hf_names(path, named)
 }

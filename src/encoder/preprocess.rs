@@ -1,6 +1,7 @@
 //! Image preprocessing for the encoder: centre square crop, bilinear resize (antialiased when shrinking,
 //! like torchvision's Resize on PIL images), scaling to [0, 1] and ImageNet normalisation.
 
+use crate::error::FileError;
 use candle_core::{Device, Tensor};
 use image::{imageops, DynamicImage, Rgb32FImage};
 use std::path::Path;
@@ -21,13 +22,18 @@ pub fn open(path: &Path) -> Result<Rgb32FImage, String> {
     Ok(to_rgb32f(&img))
 }
 
-/// [`open`] of several images, decoded in parallel; an error names the file.
-pub fn open_all<P: AsRef<Path> + Sync>(paths: &[P]) -> Result<Vec<Rgb32FImage>, String> {
+/// [`open`] of several images, decoded in parallel; each error names its file.
+pub fn open_each<P: AsRef<Path> + Sync>(paths: &[P]) -> Vec<Result<Rgb32FImage, FileError>> {
     use rayon::prelude::*;
     paths
         .par_iter()
-        .map(|p| open(p.as_ref()).map_err(|e| format!("{}: {e}", p.as_ref().display())))
+        .map(|p| open(p.as_ref()).map_err(|e| FileError::new(p.as_ref(), format!("not a readable image: {e}"))))
         .collect()
+}
+
+/// [`open_each`], stopping at the first file that fails.
+pub fn open_all<P: AsRef<Path> + Sync>(paths: &[P]) -> Result<Vec<Rgb32FImage>, FileError> {
+    open_each(paths).into_iter().collect()
 }
 
 /// RGB in [0, 1] from any decoded image.

@@ -8,7 +8,8 @@ use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
+use crate::checksum::sha256_hex;
+use crate::error::{AtPath, FileError, FileProblem};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -20,8 +21,11 @@ pub const HEADER_KEY: &str = "hevpr";
 /// A weights problem, naming the file and the tensor.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
-    #[error("{}: {message}", path.display())]
-    File { path: PathBuf, message: String },
+    #[error(transparent)]
+    File(#[from] FileError),
+    /// `default` names a model that is in none of the places it may be.
+    #[error("the default model is absent: looked at {}; make it with scripts/default-model.sh or point at a weights file", looked.join(", "))]
+    NoDefault { looked: Vec<String> },
     #[error("{}: missing tensor {name} (expected shape {expected:?})", path.display())]
     Missing {
         path: PathBuf,
@@ -39,10 +43,42 @@ pub enum WeightsError {
     Dtype { path: PathBuf, name: String, found: String },
 }
 
-fn file_err(path: &Path, message: impl std::fmt::Display) -> WeightsError {
-    WeightsError::File {
-        path: path.to_path_buf(),
-        message: message.to_string(),
+/// The environment variable that names the default model's file.
+pub const DEFAULT_WEIGHTS_ENV: &str = "HEVPR_DEFAULT_WEIGHTS";
+
+/// Where `default` may be, in order: `$HEVPR_DEFAULT_WEIGHTS`, the checkout's models/ (where
+/// scripts/default-model.sh writes it), then the per-user data folder
+/// (`$XDG_DATA_HOME/hevpr/` or `~/.local/share/hevpr/`).
+pub fn default_candidates() -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Some(p) = std::env::var_os(DEFAULT_WEIGHTS_ENV).filter(|p| !p.is_empty()) {
+        out.push(PathBuf::from(p));
+    }
+    out.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors"));
+    let data = std::env::var_os("XDG_DATA_HOME")
+        .filter(|p| !p.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/share")));
+    if let Some(d) = data {
+        out.push(d.join("hevpr/default.safetensors"));
+    }
+    out
+}
+
+/// The file `default` names: the first of [`default_candidates`] that exists.
+pub fn default_weights() -> Result<PathBuf, WeightsError> {
+    let candidates = default_candidates();
+    candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| WeightsError::NoDefault {
+        looked: candidates.iter().map(|p| p.display().to_string()).collect(),
+    })
+}
+
+/// The weights file a recipe's `encoder.weights` value names (already resolved against the recipe).
+pub fn resolve(name: &str) -> Result<PathBuf, WeightsError> {
+    if name == "default" {
+        default_weights()
+    } else {
+        Ok(PathBuf::from(name))
     }
 }
 
@@ -178,7 +214,7 @@ pub fn check(
                 expected: shape,
             });
         }
-        let t = t.to_dtype(DType::F32).map_err(|e| file_err(path, e))?;
+        let t = t.to_dtype(DType::F32).at(path)?;
         out.insert(name, t);
     }
     Ok(out)
@@ -186,31 +222,28 @@ pub fn check(
 
 /// sha256 of a file, hex.
 pub fn sha256_file(path: &Path) -> Result<String, WeightsError> {
-    let mut f = std::fs::File::open(path).map_err(|e| file_err(path, e))?;
-    let mut h = Sha256::new();
-    std::io::copy(&mut f, &mut h).map_err(|e| file_err(path, e))?;
-    Ok(format!("{:x}", h.finalize()))
+    Ok(crate::checksum::sha256_file(path).at(path)?)
 }
 
 /// Reads the header of a project weights file.
 pub fn read_header(path: &Path) -> Result<(Header, Vec<u8>), WeightsError> {
-    let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+    let bytes = std::fs::read(path).at(path)?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
-        .map_err(|e| file_err(path, format!("not a safetensors file: {e}")))?;
+        .map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
     let json = meta
         .metadata()
         .as_ref()
         .and_then(|m| m.get(HEADER_KEY))
         .ok_or_else(|| {
-            file_err(
+            WeightsError::file(
                 path,
                 format!("no `{HEADER_KEY}` header: not an hevpr weights file (use `hevpr weights import`)"),
             )
         })?;
     let header: Header =
-        serde_json::from_str(json).map_err(|e| file_err(path, format!("header `{HEADER_KEY}`: {e}")))?;
+        serde_json::from_str(json).map_err(|e| WeightsError::file(path, format!("header `{HEADER_KEY}`: {e}")))?;
     if header.format_version != FORMAT_VERSION {
-        return Err(file_err(
+        return Err(WeightsError::file(
             path,
             format!("weights format {} is not {FORMAT_VERSION}", header.format_version),
         ));
@@ -218,13 +251,37 @@ pub fn read_header(path: &Path) -> Result<(Header, Vec<u8>), WeightsError> {
     Ok((header, bytes))
 }
 
+/// The configuration in a project weights file, read from its header alone (the tensors are not read).
+pub fn read_config(path: &Path) -> Result<Config, WeightsError> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).at(path)?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
+    let len = u64::from_le_bytes(len);
+    if len > 100 << 20 {
+        return Err(WeightsError::file(path, format!("not a safetensors file: a {len}-byte header")));
+    }
+    let mut header = vec![0u8; len as usize];
+    f.read_exact(&mut header).map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
+    let json: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
+    let text = json
+        .get("__metadata__")
+        .and_then(|m| m.get(HEADER_KEY))
+        .and_then(|h| h.as_str())
+        .ok_or_else(|| WeightsError::file(path, format!("no `{HEADER_KEY}` header: not an hevpr weights file")))?;
+    let header: Header =
+        serde_json::from_str(text).map_err(|e| WeightsError::file(path, format!("header `{HEADER_KEY}`: {e}")))?;
+    Ok(header.config)
+}
+
 /// Loads a project weights file onto `device`, checking every tensor.
 pub fn load(path: &Path, device: &Device) -> Result<Weights, WeightsError> {
     let (header, bytes) = read_header(path)?;
-    let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| file_err(path, e))?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, device).at(path)?;
     let tensors = check(path, &header.config, tensors)?;
     let mut identity = header.identity;
-    identity.weights_sha256 = format!("{:x}", Sha256::digest(&bytes));
+    identity.weights_sha256 = sha256_hex(&bytes);
     Ok(Weights {
         config: header.config,
         identity,
@@ -253,7 +310,7 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
             let v: Vec<f32> = t
                 .flatten_all()
                 .and_then(|t| t.to_vec1())
-                .map_err(|e| file_err(path, e))?;
+                .at(path)?;
             Ok((k, v.iter().flat_map(|x| x.to_le_bytes()).collect(), t.dims().to_vec()))
         })
         .collect::<Result<_, WeightsError>>()?;
@@ -261,12 +318,12 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
         .iter()
         .map(|(k, b, s)| {
             let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                .map_err(|e| file_err(path, e))?;
+                .at(path)?;
             Ok((k.clone(), view))
         })
         .collect::<Result<_, WeightsError>>()?;
-    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| file_err(path, e))?;
-    let sha = format!("{:x}", Sha256::digest(&bytes));
+    let bytes = safetensors::serialize(views, Some(meta)).at(path)?;
+    let sha = sha256_hex(&bytes);
     write_atomic(path, &bytes)?;
     let sidecar = serde_json::json!({
         "format_version": FORMAT_VERSION,
@@ -291,11 +348,9 @@ pub fn sidecar_path(path: &Path) -> PathBuf {
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WeightsError> {
     if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        std::fs::create_dir_all(dir).at(dir)?;
     }
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| file_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
+    Ok(crate::staging::write_atomic(path, bytes)?)
 }
 
 /// The authors' initialisation of whatever `tensors` lack among the branch and head tensors: trunc-normal
@@ -389,7 +444,7 @@ impl Format {
                 }
             }
             _ => {
-                return Err(file_err(
+                return Err(WeightsError::file(
                     path,
                     "cannot tell the weights format from the extension; pass --format",
                 ))
@@ -400,9 +455,9 @@ impl Format {
 
 fn load_pickle(path: &Path, key: Option<&str>) -> Result<HashMap<String, Tensor>, WeightsError> {
     let list = candle_core::pickle::read_all_with_key(path, key)
-        .map_err(|e| file_err(path, format!("not a readable PyTorch checkpoint: {e}")))?;
+        .map_err(|e| WeightsError::file(path, format!("not a readable PyTorch checkpoint: {e}")))?;
     if list.is_empty() {
-        return Err(file_err(path, "holds no tensors"));
+        return Err(WeightsError::file(path, "holds no tensors"));
     }
     Ok(list.into_iter().collect())
 }
@@ -487,13 +542,13 @@ pub fn from_hf_names(path: &Path, raw: HashMap<String, Tensor>) -> Result<HashMa
     }
     for (k, parts) in qkv {
         let [Some(q), Some(kk), Some(v)] = parts else {
-            return Err(file_err(path, format!("{k}: query, key and value are not all present")));
+            return Err(WeightsError::file(path, format!("{k}: query, key and value are not all present")));
         };
-        let t = Tensor::cat(&[q, kk, v], 0).map_err(|e| file_err(path, format!("{k}: {e}")))?;
+        let t = Tensor::cat(&[q, kk, v], 0).map_err(|e| WeightsError::file(path, format!("{k}: {e}")))?;
         out.insert(format!("backbone.{k}"), t);
     }
     if out.is_empty() {
-        return Err(file_err(
+        return Err(WeightsError::file(
             path,
             "holds no Hugging Face Dinov2 tensors (embeddings.*, encoder.layer.*)",
         ));
@@ -503,7 +558,7 @@ pub fn from_hf_names(path: &Path, raw: HashMap<String, Tensor>) -> Result<HashMa
 
 /// Hugging Face Dinov2Model safetensors.
 pub fn import_hf(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError> {
-    let raw = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| file_err(path, e))?;
+    let raw = candle_core::safetensors::load(path, &Device::Cpu).at(path)?;
     from_hf_names(path, raw)
 }
 
@@ -527,7 +582,7 @@ pub fn import_ckpt(path: &Path, branch: &str) -> Result<HashMap<String, Tensor>,
         }
     }
     if !out.keys().any(|k| k.starts_with("branches.")) {
-        return Err(file_err(
+        return Err(WeightsError::file(
             path,
             "state_dict holds no adapter (backbone.blocks.N.mona_adapter_ffn.*) or head (aggregator.*) tensors",
         ));
@@ -546,7 +601,7 @@ pub fn infer_config(
 ) -> Result<Config, WeightsError> {
     let cls = tensors
         .get("backbone.cls_token")
-        .ok_or_else(|| file_err(path, "missing tensor backbone.cls_token: cannot tell the backbone size"))?;
+        .ok_or_else(|| WeightsError::file(path, "missing tensor backbone.cls_token: cannot tell the backbone size"))?;
     let hidden = *cls.dims().last().unwrap_or(&0);
     let mut cfg = match (Config::preset_for_hidden(hidden), heads) {
         (Some(mut preset), heads) => {
@@ -561,7 +616,7 @@ pub fn infer_config(
             c
         }
         (None, _) => {
-            return Err(file_err(
+            return Err(WeightsError::file(
                 path,
                 format!("backbone width {hidden} matches no preset (384 = ViT-S/14, 768 = ViT-B/14); give the number of attention heads"),
             ))

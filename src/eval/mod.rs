@@ -10,10 +10,12 @@ pub mod synth;
 
 pub use queries::{QueryFormat, QueryRecord, QuerySet};
 
-use crate::database::{sha256_hex, DatabaseError, EncoderEntry, MANIFEST};
-use crate::encoder::{preprocess, Encoder};
+use crate::checksum::sha256_hex;
+use crate::database::{DatabaseError, EncoderEntry, MANIFEST};
+use crate::encoder::preprocess;
+use crate::error::FileError;
 use crate::imagery::transform_points;
-use crate::search::{LookupOptions, Queries, Searcher};
+use crate::search::{Locator, LookupOptions, QueryBatch};
 use crate::units::Epsg;
 use indicatif::{ProgressBar, ProgressStyle};
 use queries::Position;
@@ -42,16 +44,9 @@ pub enum EvalError {
     #[error(transparent)]
     Encoder(#[from] crate::encoder::EncoderError),
     #[error(transparent)]
-    Staging(#[from] crate::staging::StagingError),
-    #[error("{}: {message}", path.display())]
-    File { path: PathBuf, message: String },
-}
-
-pub(crate) fn file_err(path: &Path, message: impl std::fmt::Display) -> EvalError {
-    EvalError::File {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
+    Shard(#[from] crate::shards::ShardError),
+    #[error(transparent)]
+    File(#[from] FileError),
 }
 
 /// What to evaluate and how.
@@ -69,6 +64,8 @@ pub struct EvalOptions {
     pub recipe: Option<PathBuf>,
     /// The command line, recorded in the report.
     pub command: Vec<String>,
+    /// Stop at the first query image that cannot be read, instead of leaving it out.
+    pub fail_fast: bool,
 }
 
 impl Default for EvalOptions {
@@ -81,6 +78,7 @@ impl Default for EvalOptions {
             examples: 8,
             recipe: None,
             command: Vec::new(),
+            fail_fast: false,
         }
     }
 }
@@ -177,7 +175,16 @@ pub struct Report {
     pub height: HeightReport,
     pub modes: Vec<ModeReport>,
     pub timing: Timing,
+    /// Query images that could not be read, left out of every figure.
+    pub skipped: Vec<SkippedQuery>,
     pub per_query: Vec<QueryOutcome>,
+}
+
+/// A query left out: its image and why.
+#[derive(Debug, Clone, Serialize)]
+pub struct SkippedQuery {
+    pub image: PathBuf,
+    pub error: String,
 }
 
 /// How report maps key a threshold in metres: `100`, `12.5`.
@@ -211,17 +218,75 @@ fn ground_truth(set: &QuerySet, epsg: Epsg) -> Result<Vec<(f64, f64)>, EvalError
     Ok(out)
 }
 
-/// Runs the query set through every mode and writes the report folder `out`.
-pub fn evaluate(
-    searcher: &Searcher,
-    encoder: &Encoder,
-    set: &QuerySet,
-    out: &Path,
-    opts: &EvalOptions,
-) -> Result<Report, EvalError> {
+/// Runs the query set through every mode and writes the report folder `out`. Query images that cannot
+/// be read are left out and listed in the report (or stop the run, with `fail_fast`).
+pub fn evaluate(locator: &Locator, set: &QuerySet, out: &Path, opts: &EvalOptions) -> Result<Report, EvalError> {
     let t_all = Instant::now();
-    let m = &searcher.manifest;
     let staged = crate::staging::Staged::begin(out, "report.json", "an evaluation report")?;
+    let result = run(locator, set, &staged.dir, opts, t_all);
+    match result {
+        Ok(report) => {
+            staged.publish()?;
+            Ok(report)
+        }
+        Err(e) => {
+            staged.abandon();
+            Err(e)
+        }
+    }
+}
+
+fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all: Instant) -> Result<Report, EvalError> {
+    let (searcher, encoder) = (locator.searcher(), locator.encoder());
+    let m = &searcher.manifest;
+    // Encode in batches; decoding runs in parallel. Unreadable images are left out.
+    let bar = if opts.progress {
+        let b = ProgressBar::new(set.queries.len() as u64);
+        b.set_style(
+            ProgressStyle::with_template("encoding queries {bar:40} {pos}/{len} {per_sec} eta {eta}")
+                .expect("template"),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let batch = opts.batch_size.max(1);
+    let mut encoded = QueryBatch::encode(encoder, &[], batch)?;
+    let (mut read_s, mut encode_s) = (0.0, 0.0);
+    let mut kept = Vec::new();
+    let mut skipped = Vec::new();
+    for chunk in set.queries.chunks(batch) {
+        let t = Instant::now();
+        let paths: Vec<&Path> = chunk.iter().map(|q| q.image.as_path()).collect();
+        let mut images = Vec::new();
+        for (q, r) in chunk.iter().zip(preprocess::open_each(&paths)) {
+            match r {
+                Ok(img) => {
+                    images.push(img);
+                    kept.push(q.clone());
+                }
+                Err(e) if opts.fail_fast => return Err(e.into()),
+                Err(e) => skipped.push(SkippedQuery {
+                    image: q.image.clone(),
+                    error: e.what,
+                }),
+            }
+        }
+        read_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        encoded.append(QueryBatch::encode(encoder, &images, batch)?);
+        encode_s += t.elapsed().as_secs_f64();
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+    if kept.is_empty() {
+        return Err(FileError::new(&set.source, "no query image could be read").into());
+    }
+    let set = &QuerySet {
+        queries: kept,
+        ..set.clone()
+    };
+    let n = set.queries.len();
     let truth = ground_truth(set, Epsg(m.epsg))?;
 
     // Every tile centre, for positives and distances.
@@ -241,46 +306,12 @@ pub fn evaluate(
         })
         .collect();
 
-    // Encode in batches; decoding runs in parallel.
-    let n = set.queries.len();
-    let bar = if opts.progress {
-        let b = ProgressBar::new(n as u64);
-        b.set_style(
-            ProgressStyle::with_template("encoding queries {bar:40} {pos}/{len} {per_sec} eta {eta}")
-                .expect("template"),
-        );
-        b
-    } else {
-        ProgressBar::hidden()
-    };
-    let (mut height, mut place) = (Vec::new(), Vec::new());
-    let mut encode_ms = vec![0.0; n];
-    let (mut read_s, mut encode_s) = (0.0, 0.0);
-    let batch = opts.batch_size.max(1);
-    for (b, chunk) in set.queries.chunks(batch).enumerate() {
-        let t = Instant::now();
-        let paths: Vec<&Path> = chunk.iter().map(|q| q.image.as_path()).collect();
-        let images = preprocess::open_all(&paths).map_err(|e| file_err(&set.source, e))?;
-        read_s += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let d = encoder.encode_images(&images, batch)?;
-        let s = t.elapsed().as_secs_f64();
-        encode_s += s;
-        for i in 0..chunk.len() {
-            encode_ms[b * batch + i] = s * 1e3 / chunk.len() as f64;
-        }
-        height.extend_from_slice(&d.height);
-        place.extend_from_slice(&d.place);
-        bar.inc(chunk.len() as u64);
-    }
-    bar.finish_and_clear();
-
     let t_search = Instant::now();
     let label = |l: usize| m.levels[l].centre_m;
     let max_n = *RECALL_NS.iter().max().expect("non-empty");
     let max_h = *HEIGHT_NS.iter().max().expect("non-empty");
     let height_hits: Vec<Vec<f64>> = searcher
-        .height_hits(&height, n, max_h)
+        .height_hits(&encoded.descriptors.height, n, max_h)
         .into_iter()
         .map(|hs| hs.into_iter().map(|h| label(h.level)).collect())
         .collect();
@@ -304,7 +335,6 @@ pub fn evaluate(
             },
         ));
     }
-    let (hd, pd) = (m.encoder.height_dims, m.encoder.place_dims);
     let full_bytes = searcher.full_bytes() as f64;
     let mut outcomes: Vec<QueryOutcome> = (0..n)
         .map(|i| QueryOutcome {
@@ -322,20 +352,13 @@ pub fn evaluate(
     for (name, k, lookup) in &modes {
         let mut stage: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
         let (mut usage, mut levels_n, mut fallbacks) = (0.0, 0.0, 0);
-        for start in (0..n).step_by(batch) {
-            let end = (start + batch).min(n);
-            let q = Queries {
-                height: &height[start * hd..end * hd],
-                place: &place[start * pd..end * pd],
-                count: end - start,
-            };
-            for (j, a) in searcher.locate_batch(q, *lookup)?.into_iter().enumerate() {
-                let i = start + j;
+        {
+            for (i, a) in encoded.answer_in_batches(searcher, *lookup, batch)?.into_iter().enumerate() {
                 let (x, y) = truth[i];
                 usage += a.bytes_searched as f64 / full_bytes;
                 levels_n += a.levels_searched.len() as f64;
                 fallbacks += a.fallback as usize;
-                let e = encode_ms[i];
+                let e = a.times.encode_ms;
                 for (s, v) in [
                     ("encode", e),
                     ("height", a.times.height_ms),
@@ -455,6 +478,7 @@ pub fn evaluate(
             outside_levels,
         },
         modes: mode_reports,
+        skipped,
         timing: Timing {
             read_s,
             encode_s,
@@ -464,11 +488,6 @@ pub fn evaluate(
         },
         per_query: outcomes,
     };
-    let encoded = report::Encoded {
-        height: &height,
-        place: &place,
-    };
-    report::write(&staged.dir, &report, searcher, encoder, set, encoded, opts)?;
-    staged.publish()?;
+    report::write(dir, &report, searcher, encoder, set, &encoded.descriptors, opts)?;
     Ok(report)
 }

@@ -1,7 +1,8 @@
 //! The report's pictures: recall@N per mode, memory usage against performance ratio, the height confusion
 //! matrix (plotters, labelled in DejaVu Sans), and a grid of example queries with their top tiles.
 
-use super::{file_err, EvalError, Report};
+use crate::error::AtPath;
+use super::{EvalError, Report};
 use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::units::{Epsg, Metres};
@@ -52,14 +53,14 @@ fn draw_png(
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
 ) -> Result<(), EvalError> {
-    font().map_err(|m| file_err(path, m))?;
+    font().at(path)?;
     let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
-        draw(&root).map_err(|m| file_err(path, m))?;
-        root.present().map_err(|m| file_err(path, m))?;
+        draw(&root).at(path)?;
+        root.present().at(path)?;
     }
-    image::save_buffer(path, &buf, size.0, size.1, image::ExtendedColorType::Rgb8).map_err(|e| file_err(path, e))
+    Ok(image::save_buffer(path, &buf, size.0, size.1, image::ExtendedColorType::Rgb8).at(path)?)
 }
 
 const SIZE: (u32, u32) = (1000, 480);
@@ -242,7 +243,7 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     } = grid;
     let (count, threshold_m) = (*count, *threshold_m);
     let path = dir.join("examples.png");
-    let recipe = Recipe::load(recipe_path).map_err(|x| file_err(recipe_path, x))?;
+    let recipe = Recipe::load(recipe_path).at(recipe_path)?;
     let mosaic = Mosaic::open(&recipe)?;
     let mut reader = mosaic.reader()?;
     let n = r.per_query.len();
@@ -260,7 +261,7 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     for (row, &i) in picks.iter().enumerate() {
         let q = &r.per_query[i];
         let y0 = GAP + row as u32 * cell;
-        let query = crate::encoder::preprocess::open(&q.image).map_err(|x| file_err(&q.image, x))?;
+        let query = crate::encoder::preprocess::open(&q.image).at(&q.image)?;
         let mut place = |col: u32, thumb: &RgbImage, frame: Rgb<u8>| {
             let x0 = GAP + col * cell;
             for y in 0..THUMB + 2 * BORDER {
@@ -297,6 +298,6 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
             place(k as u32 + 1, &to_rgb8(&tile), frame);
         }
     }
-    canvas.save(&path).map_err(|x| file_err(&path, x))?;
+    canvas.save(&path).at(&path)?;
     Ok(picks)
 }

@@ -3,6 +3,7 @@
 //! (GEStudio, MHFlight) and UAV-VisLoc's CSV.
 
 use crate::units::{Degrees, Epsg, Metres};
+use crate::error::{FileError, FileProblem};
 use std::path::{Path, PathBuf};
 
 /// A query set's layout.
@@ -50,17 +51,9 @@ pub struct QuerySet {
 
 /// A problem with a query set, naming the file (and line or field).
 #[derive(Debug, thiserror::Error)]
-#[error("{}: {message}", path.display())]
-pub struct QueryError {
-    pub path: PathBuf,
-    pub message: String,
-}
-
-fn qerr(path: &Path, message: impl std::fmt::Display) -> QueryError {
-    QueryError {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
+pub enum QueryError {
+    #[error(transparent)]
+    File(#[from] FileError),
 }
 
 const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
@@ -74,7 +67,7 @@ fn is_image(p: &Path) -> bool {
 /// Reads a query set. `zone` gives the UTM zone of VPR names that lack one (or overrides theirs).
 pub fn read(path: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<QuerySet, QueryError> {
     if !path.exists() {
-        return Err(qerr(path, "no such file or folder"));
+        return Err(QueryError::file(path, "no such file or folder"));
     }
     let format = match format {
         QueryFormat::Auto if path.is_dir() => QueryFormat::Vpr,
@@ -95,7 +88,7 @@ pub fn read(path: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Quer
         QueryFormat::Auto => unreachable!("resolved above"),
     };
     if queries.is_empty() {
-        return Err(qerr(path, "holds no queries"));
+        return Err(QueryError::file(path, "holds no queries"));
     }
     Ok(QuerySet {
         source: path.to_path_buf(),
@@ -108,12 +101,12 @@ fn csv_reader(path: &Path) -> Result<csv::Reader<std::fs::File>, QueryError> {
     csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_path(path)
-        .map_err(|e| qerr(path, e))
+        .map_err(|e| QueryError::file(path, e))
 }
 
 fn csv_header(path: &Path) -> Result<Vec<String>, QueryError> {
     let mut r = csv_reader(path)?;
-    let h = r.headers().map_err(|e| qerr(path, e))?;
+    let h = r.headers().map_err(|e| QueryError::file(path, e))?;
     Ok(h.iter().map(|s| s.to_ascii_lowercase()).collect())
 }
 
@@ -129,7 +122,7 @@ impl Rows {
         let columns = csv_header(path)?;
         let mut records = Vec::new();
         for r in csv_reader(path)?.records() {
-            let r = r.map_err(|e| qerr(path, e))?;
+            let r = r.map_err(|e| QueryError::file(path, e))?;
             let line = r.position().map_or(0, |p| p.line());
             records.push((line, r));
         }
@@ -147,7 +140,7 @@ impl Rows {
     fn need(&self, names: &[&str]) -> Result<(), QueryError> {
         for n in names {
             if !self.has(n) {
-                return Err(qerr(
+                return Err(QueryError::file(
                     &self.path,
                     format!("header: no `{n}` column (the columns are {})", self.columns.join(", ")),
                 ));
@@ -160,7 +153,7 @@ impl Rows {
         let i = self.columns.iter().position(|c| c == name).expect("checked by need");
         match row.1.get(i) {
             Some(v) if !v.is_empty() => Ok(v),
-            _ => Err(qerr(&self.path, format!("line {}: {name}: empty", row.0))),
+            _ => Err(QueryError::file(&self.path, format!("line {}: {name}: empty", row.0))),
         }
     }
 
@@ -177,9 +170,9 @@ impl Rows {
     fn parse(&self, line: u64, name: &str, t: &str, range: (f64, f64)) -> Result<f64, QueryError> {
         let v: f64 = t
             .parse()
-            .map_err(|_| qerr(&self.path, format!("line {line}: {name}: {t:?} is not a number")))?;
+            .map_err(|_| QueryError::file(&self.path, format!("line {line}: {name}: {t:?} is not a number")))?;
         if !v.is_finite() || v < range.0 || v > range.1 {
-            return Err(qerr(
+            return Err(QueryError::file(
                 &self.path,
                 format!("line {line}: {name}: {v} is outside [{}, {}]", range.0, range.1),
             ));
@@ -200,7 +193,7 @@ fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     let lonlat = !(rows.has("x") && rows.has("y") && rows.has("epsg"));
     if lonlat {
         rows.need(&["lat", "lon"]).map_err(|_| {
-            qerr(
+            QueryError::file(
                 path,
                 "header: needs `lat` and `lon`, or `x`, `y` and `epsg`, besides `image` and `height_m`",
             )
@@ -219,7 +212,7 @@ fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
             let code = e.trim_start_matches("EPSG:").trim_start_matches("epsg:");
             let epsg = code
                 .parse::<u32>()
-                .map_err(|_| qerr(path, format!("line {}: epsg: {e:?} is not an EPSG code", row.0)))?;
+                .map_err(|_| QueryError::file(path, format!("line {}: epsg: {e:?} is not an EPSG code", row.0)))?;
             Position::Projected {
                 x: Metres(rows.number(row, "x", ANY)?),
                 y: Metres(rows.number(row, "y", ANY)?),
@@ -268,10 +261,10 @@ fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
 
 fn read_folder(dir: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Vec<QueryRecord>, QueryError> {
     if !dir.is_dir() {
-        return Err(qerr(dir, format!("{format:?} query sets are folders of images")));
+        return Err(QueryError::file(dir, format!("{format:?} query sets are folders of images")));
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| qerr(dir, e))?
+        .map_err(|e| QueryError::file(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.is_file() && is_image(p))
         .collect();
@@ -286,13 +279,13 @@ pub fn parse_name(file: &Path, format: QueryFormat, zone: Option<Epsg>) -> Resul
     let num = |i: usize, what: &str, range: (f64, f64)| -> Result<f64, QueryError> {
         let t = fields.get(i).copied().unwrap_or_default();
         let v: f64 = t.parse().map_err(|_| {
-            qerr(
+            QueryError::file(
                 file,
                 format!("file name: field {i} ({what}): {t:?} is not a number (the {format:?} naming is expected)"),
             )
         })?;
         if !(range.0..=range.1).contains(&v) {
-            return Err(qerr(
+            return Err(QueryError::file(
                 file,
                 format!(
                     "file name: field {i} ({what}): {v} is outside [{}, {}]",
@@ -303,7 +296,7 @@ pub fn parse_name(file: &Path, format: QueryFormat, zone: Option<Epsg>) -> Resul
         Ok(v)
     };
     if fields.len() < 5 || !fields[0].is_empty() {
-        return Err(qerr(
+        return Err(QueryError::file(
             file,
             format!("file name: not @-separated fields starting with @ (the {format:?} naming is expected)"),
         ));
@@ -316,7 +309,7 @@ pub fn parse_name(file: &Path, format: QueryFormat, zone: Option<Epsg>) -> Resul
                     let number = num(3, "UTM zone number", (1.0, 60.0))?;
                     let letter = fields[4].chars().next().unwrap_or(' ').to_ascii_uppercase();
                     if !letter.is_ascii_alphabetic() {
-                        return Err(qerr(
+                        return Err(QueryError::file(
                             file,
                             format!(
                                 "file name: field 4 (UTM zone letter): {:?} is not a letter; pass --zone",

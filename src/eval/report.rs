@@ -1,7 +1,9 @@
 //! Writing the report folder: report.json, report.md, descriptors.parquet and the pictures.
 
-use super::{file_err, plots, EvalError, EvalOptions, QuerySet, Report};
-use crate::encoder::Encoder;
+use super::{plots, EvalError, EvalOptions, QuerySet, Report};
+use crate::encoder::{Descriptors, Encoder};
+use crate::error::AtPath;
+use crate::names::col as names;
 use crate::search::Searcher;
 use crate::units::Epsg;
 use arrow::array::{ArrayRef, Float64Array};
@@ -15,12 +17,6 @@ fn pct(v: f64) -> String {
     format!("{:.1}", 100.0 * v)
 }
 
-/// The query descriptors, row-major.
-pub struct Encoded<'a> {
-    pub height: &'a [f32],
-    pub place: &'a [f32],
-}
-
 /// Writes every file of the report into `dir`.
 pub fn write(
     dir: &Path,
@@ -28,13 +24,12 @@ pub fn write(
     searcher: &Searcher,
     encoder: &Encoder,
     set: &QuerySet,
-    encoded: Encoded,
+    encoded: &Descriptors,
     opts: &EvalOptions,
 ) -> Result<(), EvalError> {
-    let Encoded { height, place } = encoded;
     let json = dir.join("report.json");
-    let text = serde_json::to_string_pretty(r).map_err(|e| file_err(&json, e))?;
-    std::fs::write(&json, text).map_err(|e| file_err(&json, e))?;
+    let text = serde_json::to_string_pretty(r).at(&json)?;
+    std::fs::write(&json, text).at(&json)?;
 
     let col = |name: &str, v: Vec<Option<f64>>| -> (Field, ArrayRef) {
         (
@@ -47,15 +42,15 @@ pub fn write(
         &dir.join("descriptors.parquet"),
         set.queries.iter().map(|q| q.image.display().to_string()).collect(),
         vec![
-            col("x", q.iter().map(|o| Some(o.x)).collect()),
-            col("y", q.iter().map(|o| Some(o.y)).collect()),
-            col("height_m", q.iter().map(|o| o.height_m).collect()),
+            col(names::X, q.iter().map(|o| Some(o.x)).collect()),
+            col(names::Y, q.iter().map(|o| Some(o.y)).collect()),
+            col(names::HEIGHT_M, q.iter().map(|o| o.height_m).collect()),
         ],
-        (height, searcher.manifest.encoder.height_dims),
-        (place, searcher.manifest.encoder.place_dims),
-        &serde_json::to_string(&encoder.identity).map_err(|e| file_err(&json, e))?,
+        (&encoded.height, encoded.height_dim),
+        (&encoded.place, encoded.place_dim),
+        &serde_json::to_string(&encoder.identity).at(&json)?,
     )
-    .map_err(|e| file_err(dir, e))?;
+    ?;
 
     let mut notes = Vec::new();
     for f in [plots::recall, plots::memory, plots::confusion] {
@@ -89,11 +84,11 @@ pub fn write(
             };
             examples = plots::examples(dir, r, &grid)?;
         }
-        _ => notes.push("No picture grid: pass --recipe (the database's recipe) to draw example tiles.".into()),
+        _ => notes.push("No picture grid: no recipe was given (the database's recipe) to draw example tiles from.".into()),
     }
     let md = markdown(r, &grid_mode, &examples, &notes);
     let path = dir.join("report.md");
-    std::fs::write(&path, md).map_err(|e| file_err(&path, e))
+    Ok(std::fs::write(&path, md).at(&path)?)
 }
 
 fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -> String {

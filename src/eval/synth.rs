@@ -2,7 +2,8 @@
 //! random centre in the mission area, a random yaw, the camera's frame (width x height footprint at that
 //! height) and photometric jitter, written with the CSV `hevpr eval` reads.
 
-use super::{file_err, EvalError};
+use crate::error::{AtPath, FileProblem};
+use super::{EvalError};
 use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::staging::Staged;
@@ -72,12 +73,12 @@ pub fn synth_queries(
     opts: &SynthOptions,
 ) -> Result<Vec<SynthQuery>, EvalError> {
     if opts.heights.is_empty() || opts.count == 0 || opts.width_px < 16 {
-        return Err(file_err(
+        return Err(EvalError::file(
             out,
             "needs at least one height, one query and an image width of 16 px or more",
         ));
     }
-    let area = crate::tiles::mission_area(recipe, &Mosaic::open(recipe)?).map_err(|e| file_err(&recipe.path, e))?;
+    let area = crate::tiles::mission_area(recipe, &Mosaic::open(recipe)?).at(&recipe.path)?;
     let mut source = recipe.clone();
     if let Some(path) = imagery {
         source.imagery = vec![crate::recipe::ImagerySpec {
@@ -92,7 +93,7 @@ pub fn synth_queries(
     mosaic.resolve_stretches()?;
     let planned = Mosaic::open(recipe)?.epsg;
     if mosaic.epsg != planned {
-        return Err(file_err(
+        return Err(EvalError::file(
             imagery.unwrap_or(&recipe.path),
             format!(
                 "plans in {} where the recipe plans in {planned}; set [area] crs in the recipe",
@@ -121,7 +122,7 @@ pub fn synth_queries(
         let frame_h = frame_w * aspect;
         let diag = frame_w.hypot(frame_h);
         if diag >= (x1 - x0).min(y1 - y0) {
-            return Err(file_err(
+            return Err(EvalError::file(
                 &recipe.path,
                 format!(
                     "heights: a frame at {} m ({diag:.0} m across) does not fit in the mission area",
@@ -148,7 +149,7 @@ pub fn synth_queries(
                 break (cx, cy, yaw, px.to_rgb32f());
             }
             if tries >= 200 {
-                return Err(file_err(
+                return Err(EvalError::file(
                     &recipe.path,
                     format!(
                         "no frame at {} m with {} valid pixels in 200 tries",
@@ -188,10 +189,10 @@ pub fn synth_queries(
         });
         let name = format!("q{i:04}.jpg");
         let path = staged.dir.join(&name);
-        let mut jpeg = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| file_err(&path, e))?);
+        let mut jpeg = std::io::BufWriter::new(std::fs::File::create(&path).at(&path)?);
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
             .encode_image(&photo)
-            .map_err(|e| file_err(&path, e))?;
+            .at(&path)?;
         let (lon, lat) = mosaic.to_lonlat(&[(Metres(cx), Metres(cy))])?[0];
         let _ = writeln!(
             csv,
@@ -209,7 +210,7 @@ pub fn synth_queries(
         });
     }
     let path = staged.dir.join(QUERIES_CSV);
-    std::fs::write(&path, csv).map_err(|e| file_err(&path, e))?;
+    std::fs::write(&path, csv).at(&path)?;
     staged.publish()?;
     Ok(made)
 }

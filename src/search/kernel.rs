@@ -107,6 +107,9 @@ unsafe fn dot_f16_avx2(a: &[half::f16], b: &[f32]) -> f32 {
 /// are widened to f32 first.
 pub fn scores_batch(m: &DescriptorMatrix, queries: &[f32], q: usize) -> Vec<f32> {
     let (rows, dims) = (m.rows(), m.dims());
+    if rows == 0 {
+        return Vec::new();
+    }
     assert_eq!(
         queries.len(),
         q * dims,

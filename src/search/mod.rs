@@ -1,17 +1,21 @@
 //! Search: exact inner-product retrieval over a database's descriptor matrices. The height stage picks
 //! the distinct levels among the top-K height hits; the place stage searches only those levels (or all of
 //! them when none of the picked levels exists, or when asked), as DESIGN.md's two-stage lookup. Level
-//! matrices load on first use into an LRU cache under a byte budget.
+//! matrices load on first use into an LRU cache under a byte budget; every shard opened is checked
+//! against the manifest first. [`lookup`] is the one path from images to answers.
 
 mod cache;
 mod kernel;
+pub mod lookup;
 
 pub use cache::{CacheStats, LevelCache};
 pub use kernel::{dot, scores, scores_batch, top_n};
+pub use lookup::{Locator, LookupError, QueryBatch};
 
-use crate::database::{db_err, DatabaseError, Manifest, ShardKind};
-use crate::recipe::DescriptorDtype;
-use crate::shards::{self, DescriptorMatrix, PlaceRecord};
+use crate::database::{DatabaseError, Manifest, MANIFEST};
+use crate::encoder::Descriptors;
+use crate::error::FileProblem;
+use crate::shards::{self, DescriptorDtype, DescriptorMatrix, PlaceRecord};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -98,14 +102,6 @@ pub struct Answer {
     pub times: StageTimes,
 }
 
-/// Queries for a batch lookup: `count` height descriptors and `count` place descriptors, row-major.
-#[derive(Debug, Clone, Copy)]
-pub struct Queries<'a> {
-    pub height: &'a [f32],
-    pub place: &'a [f32],
-    pub count: usize,
-}
-
 /// An opened database snapshot: its manifest and height matrix, with level matrices loaded on first use.
 pub struct Searcher {
     pub db: PathBuf,
@@ -121,20 +117,20 @@ impl Searcher {
         Searcher::open_with_budget(db, DEFAULT_BUDGET_BYTES)
     }
 
-    /// Opens `db`: reads the manifest and the height database; level matrices are held under
-    /// `budget_bytes` of descriptors.
+    /// Opens `db`: reads the manifest and the height database, checked against each other; level
+    /// matrices are held under `budget_bytes` of descriptors.
     pub fn open_with_budget(db: &Path, budget_bytes: u64) -> Result<Searcher, DatabaseError> {
         let manifest = Manifest::load(db)?;
         let h = manifest
-            .shards
-            .iter()
-            .find(|s| s.kind == ShardKind::Height)
-            .ok_or_else(|| db_err(&db.join("manifest.json"), "lists no height shard"))?;
+            .height_shard()
+            .ok_or_else(|| DatabaseError::file(&db.join(MANIFEST), "lists no height shard"))?;
+        manifest.check_shard(db, h)?;
         let path = db.join(&h.path);
         let height = shards::read_descriptors(&path)?;
         let height_levels = shards::read_height_levels(&path)?;
+        check_matrix(&path, &height, h.rows, manifest.encoder.height_dims)?;
         if let Some(&bad) = height_levels.iter().find(|&&l| l >= manifest.levels.len()) {
-            return Err(db_err(
+            return Err(DatabaseError::file(
                 &path,
                 format!(
                     "level: {bad} is not one of the manifest's {} levels",
@@ -176,15 +172,23 @@ impl Searcher {
         self.cache.get_or_load(index, || {
             let mut rows = Vec::new();
             let mut parts = Vec::new();
-            for s in self
-                .manifest
-                .shards
-                .iter()
-                .filter(|s| s.kind == ShardKind::Place && s.level == Some(index))
-            {
+            for s in self.manifest.place_shards(index) {
+                self.manifest.check_shard(&self.db, s)?;
                 let path = self.db.join(&s.path);
-                rows.extend(shards::read_place_rows(&path)?);
-                parts.push(shards::read_descriptors(&path)?);
+                let shard_rows = shards::read_place_rows(&path)?;
+                if let Some(r) = shard_rows.iter().find(|r| r.level as usize != index) {
+                    return Err(DatabaseError::file(
+                        &path,
+                        format!(
+                            "tile {} is of level {}, but the manifest lists this shard under level {index}: the database is damaged",
+                            r.tile_id, r.level
+                        ),
+                    ));
+                }
+                let m = shards::read_descriptors(&path)?;
+                check_matrix(&path, &m, s.rows, self.manifest.encoder.place_dims)?;
+                rows.extend(shard_rows);
+                parts.push(m);
             }
             let descriptors = concat(parts, self.manifest.encoder.place_dims, self.manifest.encoder.dtype);
             let m = LevelMatrix { rows, descriptors };
@@ -196,6 +200,9 @@ impl Searcher {
     /// The top `n` height hits of each of `count` queries (row-major descriptors), best first.
     pub fn height_hits(&self, height: &[f32], count: usize, n: usize) -> Vec<Vec<HeightHit>> {
         let rows = self.height.rows();
+        if rows == 0 {
+            return vec![Vec::new(); count];
+        }
         let all = scores_batch(&self.height, height, count);
         (0..count)
             .map(|i| {
@@ -229,30 +236,35 @@ impl Searcher {
 
     /// Two-stage lookup (or a full search) of one query.
     pub fn locate(&self, height: &[f32], place: &[f32], opts: LookupOptions) -> Result<Answer, DatabaseError> {
-        let q = Queries {
-            height,
-            place,
-            count: 1,
-        };
-        Ok(self.locate_batch(q, opts)?.pop().expect("one answer"))
+        let mut q = Descriptors::empty(height.len(), place.len());
+        q.push(height, place);
+        Ok(self.locate_batch(&q, opts)?.pop().expect("one answer"))
     }
 
     /// Two-stage lookups of a batch: the height stage is one matrix product for the batch, and each level
     /// is scored once against every query that picked it.
-    pub fn locate_batch(&self, q: Queries, opts: LookupOptions) -> Result<Vec<Answer>, DatabaseError> {
+    pub fn locate_batch(&self, q: &Descriptors, opts: LookupOptions) -> Result<Vec<Answer>, DatabaseError> {
         let (hd, pd) = (self.manifest.encoder.height_dims, self.manifest.encoder.place_dims);
-        assert_eq!(q.height.len(), q.count * hd, "height queries");
-        assert_eq!(q.place.len(), q.count * pd, "place queries");
+        if q.height_dim != hd || q.place_dim != pd {
+            return Err(DatabaseError::file(
+                &self.db.join(MANIFEST),
+                format!(
+                    "holds {hd}-D height and {pd}-D place descriptors; the queries are {}-D and {}-D",
+                    q.height_dim, q.place_dim
+                ),
+            ));
+        }
+        let count = q.count();
         let existing = self.existing_levels();
         let t = Instant::now();
         let mut answers: Vec<Answer> = if opts.full {
-            (0..q.count).map(|_| empty_answer(existing.clone(), false)).collect()
+            (0..count).map(|_| empty_answer(existing.clone(), false)).collect()
         } else {
-            self.height_levels(q.height, q.count, opts.heights_top)
+            self.height_levels(&q.height, count, opts.heights_top)
                 .into_iter()
                 .map(|picked| {
                     let mut levels: Vec<usize> = picked.into_iter().filter(|l| existing.contains(l)).collect();
-                    let fallback = levels.is_empty();
+                    let fallback = levels.is_empty() && !existing.is_empty();
                     if fallback {
                         levels = existing.clone();
                     }
@@ -261,21 +273,18 @@ impl Searcher {
                 })
                 .collect()
         };
-        let height_ms = if opts.full { 0.0 } else { per_query_ms(t, q.count) };
+        let height_ms = if opts.full { 0.0 } else { per_query_ms(t, count) };
 
         let t = Instant::now();
         let mut wanted: Vec<usize> = answers.iter().flat_map(|a| a.levels_searched.clone()).collect();
         wanted.sort_unstable();
         wanted.dedup();
         for l in wanted {
-            let who: Vec<usize> = (0..q.count)
+            let who: Vec<usize> = (0..count)
                 .filter(|&i| answers[i].levels_searched.contains(&l))
                 .collect();
             let (m, loaded) = self.level(l)?;
-            let place: Vec<f32> = who
-                .iter()
-                .flat_map(|&i| q.place[i * pd..(i + 1) * pd].to_vec())
-                .collect();
+            let place = q.select(who.iter().copied()).place;
             let rows = m.descriptors.rows();
             let all = scores_batch(&m.descriptors, &place, who.len());
             for (j, &i) in who.iter().enumerate() {
@@ -292,7 +301,7 @@ impl Searcher {
                 }
             }
         }
-        let place_ms = per_query_ms(t, q.count);
+        let place_ms = per_query_ms(t, count);
         for a in &mut answers {
             a.hits.sort_by(|x, y| {
                 y.score
@@ -341,6 +350,21 @@ impl Answer {
             },
         })
     }
+}
+
+/// Checks a shard's descriptor matrix against what the manifest says of it.
+fn check_matrix(path: &Path, m: &DescriptorMatrix, rows: usize, dims: usize) -> Result<(), DatabaseError> {
+    if m.rows() != rows || (rows > 0 && m.dims() != dims) {
+        return Err(DatabaseError::file(
+            path,
+            format!(
+                "descriptor: {} rows of {} values where the manifest says {rows} of {dims}: the database is damaged",
+                m.rows(),
+                m.dims()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 fn empty_answer(levels_searched: Vec<usize>, fallback: bool) -> Answer {

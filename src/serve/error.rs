@@ -22,8 +22,14 @@ impl ApiError {
         ApiError::new(StatusCode::BAD_REQUEST, message)
     }
 
+    /// A failure inside the server: what went wrong goes to the log, never to the client, whose answer
+    /// says only that it failed (internal paths and messages stay on the server).
     pub fn internal(message: impl std::fmt::Display) -> ApiError {
-        ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, message.to_string())
+        eprintln!("hevpr serve: internal error: {message}");
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal error: the lookup failed on the server (see its log)",
+        )
     }
 }
 
@@ -38,7 +44,7 @@ impl From<axum::extract::rejection::BytesRejection> for ApiError {
     fn from(r: axum::extract::rejection::BytesRejection) -> ApiError {
         let status = r.status();
         let message = if status == StatusCode::PAYLOAD_TOO_LARGE {
-            "request body: over the size limit (--max-body)".to_string()
+            "request body: over the server's size limit".to_string()
         } else {
             format!("request body: {}", r.body_text())
         };

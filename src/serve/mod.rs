@@ -12,8 +12,8 @@ mod worker;
 pub use error::ApiError;
 pub use snapshot::{Refresh, Snapshots};
 
-use crate::encoder::{preprocess, Encoder};
-use crate::search::{LookupOptions, Searcher};
+use crate::encoder::preprocess;
+use crate::search::{Locator, LookupOptions};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
 use axum::http::{header, StatusCode};
@@ -81,7 +81,7 @@ impl Default for ServeOptions {
 /// A server problem before it serves.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
-    #[error("--addr {addr}: {source}")]
+    #[error("cannot listen on {addr}: {source}")]
     Bind { addr: SocketAddr, source: std::io::Error },
     #[error("{0}")]
     Io(#[from] std::io::Error),
@@ -99,15 +99,15 @@ struct AppState {
 
 type Shared = Arc<AppState>;
 
-/// Serves `searcher` with `encoder` (the one it was built with) on `addr` until SIGTERM or Ctrl-C;
+/// Serves a database with the encoder it was built with on `addr` until SIGTERM or Ctrl-C;
 /// `on_listen` gets the bound address (port 0 picks a free one).
 pub fn run(
-    searcher: Searcher,
-    encoder: Encoder,
+    locator: Locator,
     addr: SocketAddr,
     opts: ServeOptions,
     on_listen: impl FnOnce(SocketAddr),
 ) -> Result<(), ServeError> {
+    let (searcher, encoder) = locator.into_parts();
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let snapshots = Arc::new(Snapshots::new(
         searcher,
@@ -318,7 +318,7 @@ fn decode_square(body: &[u8], size: u32, max_pixels: u64) -> Result<Rgb32FImage,
     if pixels > max_pixels {
         return Err(ApiError::new(
             StatusCode::PAYLOAD_TOO_LARGE,
-            format!("image: {w} x {h} = {pixels} pixels is over the limit of {max_pixels} (--max-pixels)"),
+            format!("image: {w} x {h} = {pixels} pixels is over the server's limit of {max_pixels}"),
         ));
     }
     if w == 0 || h == 0 {

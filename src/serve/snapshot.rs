@@ -1,7 +1,8 @@
 //! The snapshot being served. A poll of `manifest.json` notices a new snapshot, opens it aside and swaps
 //! it in; lookups hold an `Arc` of the one they started on, so they finish on it.
 
-use crate::database::{sha256_hex, MANIFEST};
+use crate::checksum::sha256_hex;
+use crate::database::MANIFEST;
 use crate::search::Searcher;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, RwLock};
@@ -60,7 +61,7 @@ impl Snapshots {
         match Searcher::open_with_budget(&self.db, self.budget_bytes) {
             Err(e) => Refresh::Refused(e.to_string()),
             Ok(s) if s.manifest.encoder.weights_sha256 != self.encoder_sha256 => Refresh::Refused(format!(
-                "{}: snapshot {} was built with encoder {}, not the loaded {}; restart serve with its weights",
+                "{}: snapshot {} was built with encoder {}, not the loaded {}; restart the server with its weights",
                 path.display(),
                 s.manifest.snapshot,
                 s.manifest.encoder.weights_sha256,

@@ -4,7 +4,7 @@
 use super::error::ApiError;
 use super::snapshot::Snapshots;
 use crate::encoder::Encoder;
-use crate::search::{Answer, LookupOptions, Queries, Searcher};
+use crate::search::{Answer, LookupOptions, QueryBatch, Searcher};
 use image::Rgb32FImage;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc::Receiver;
@@ -66,39 +66,9 @@ type Results = Vec<(Answer, Arc<Searcher>)>;
 
 fn locate(encoder: &Encoder, snapshots: &Snapshots, batch: &[Job]) -> Result<Results, ApiError> {
     let images: Vec<Rgb32FImage> = batch.iter().map(|j| j.image.clone()).collect();
-    let t = Instant::now();
-    let d = encoder
-        .encode_images(&images, images.len())
-        .map_err(ApiError::internal)?;
-    let encode_ms = t.elapsed().as_secs_f64() * 1e3 / images.len() as f64;
+    let opts: Vec<LookupOptions> = batch.iter().map(|j| j.opts).collect();
+    let q = QueryBatch::encode(encoder, &images, images.len()).map_err(ApiError::internal)?;
     let snapshot = snapshots.current();
-    let mut out: Vec<Option<Answer>> = vec![None; batch.len()];
-    // Queries with the same options are searched together.
-    let mut groups: Vec<LookupOptions> = Vec::new();
-    for j in batch {
-        if !groups.contains(&j.opts) {
-            groups.push(j.opts);
-        }
-    }
-    for opts in groups {
-        let who: Vec<usize> = (0..batch.len()).filter(|&i| batch[i].opts == opts).collect();
-        let rows = |v: &[f32], dim: usize| -> Vec<f32> {
-            who.iter().flat_map(|&i| v[i * dim..(i + 1) * dim].to_vec()).collect()
-        };
-        let (height, place) = (rows(&d.height, d.height_dim), rows(&d.place, d.place_dim));
-        let q = Queries {
-            height: &height,
-            place: &place,
-            count: who.len(),
-        };
-        let answers = snapshot.locate_batch(q, opts).map_err(ApiError::internal)?;
-        for (&i, mut a) in who.iter().zip(answers) {
-            a.times.encode_ms = encode_ms;
-            out[i] = Some(a);
-        }
-    }
-    Ok(out
-        .into_iter()
-        .map(|a| (a.expect("every query answered"), snapshot.clone()))
-        .collect())
+    let answers = q.answer(&snapshot, &opts).map_err(ApiError::internal)?;
+    Ok(answers.into_iter().map(|a| (a, snapshot.clone())).collect())
 }

@@ -7,64 +7,47 @@ mod read;
 mod write;
 
 pub use read::{
+    read_facts, ShardFacts,
     read_descriptors, read_descriptors_arrow, read_height_levels, read_height_rows, read_place_rows, DescriptorMatrix,
 };
 pub use write::{
     shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, HeightRecord, PlaceRecord, ShardInfo,
 };
 
-use crate::recipe::DescriptorDtype;
+use serde::{Deserialize, Serialize};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use std::path::PathBuf;
 use std::sync::Arc;
 
 /// Rows per row group and per shard file: whole-level reads stay sequential, memory per shard bounded.
 pub const SHARD_ROWS: usize = 2048;
 
-/// Column names.
-pub mod col {
-    pub const TILE_ID: &str = "tile_id";
-    pub const SAMPLE_ID: &str = "sample_id";
-    pub const LEVEL: &str = "level";
-    pub const HEIGHT_M: &str = "height_m";
-    pub const FOOTPRINT_M: &str = "footprint_m";
-    pub const X: &str = "x";
-    pub const Y: &str = "y";
-    pub const LON: &str = "lon";
-    pub const LAT: &str = "lat";
-    pub const GEOMETRY: &str = "geometry";
-    pub const SOURCE: &str = "source";
-    pub const SOURCE_DATE: &str = "source_date";
-    pub const SOURCE_FINGERPRINT: &str = "source_fingerprint";
-    pub const DESCRIPTOR: &str = "descriptor";
+pub use crate::names::{col, meta};
+
+/// Storage type of descriptors in shards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DescriptorDtype {
+    #[default]
+    F16,
+    F32,
 }
 
-/// Parquet key-value metadata keys.
-pub mod meta {
-    /// Encoder identity (JSON).
-    pub const ENCODER: &str = "hevpr.encoder";
-    /// `place` or `height`.
-    pub const KIND: &str = "hevpr.kind";
-    /// EPSG code of x, y and geometry.
-    pub const EPSG: &str = "hevpr.epsg";
-    /// Descriptor dimensions.
-    pub const DIMS: &str = "hevpr.dims";
-    /// GeoParquet metadata.
-    pub const GEO: &str = "geo";
+impl DescriptorDtype {
+    /// Bytes per stored value.
+    pub fn bytes(self) -> u64 {
+        match self {
+            DescriptorDtype::F16 => 2,
+            DescriptorDtype::F32 => 4,
+        }
+    }
 }
+
 
 /// A shard problem, naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ShardError {
-    #[error("{}: {message}", path.display())]
-    File { path: PathBuf, message: String },
-}
-
-pub(crate) fn err(path: &std::path::Path, message: impl std::fmt::Display) -> ShardError {
-    ShardError::File {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
+    #[error(transparent)]
+    File(#[from] crate::error::FileError),
 }
 
 fn descriptor_field(dtype: DescriptorDtype, dims: usize) -> Field {

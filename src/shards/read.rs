@@ -4,14 +4,15 @@
 //! whose value bytes are the little-endian floats themselves, so they are copied as they are. Files
 //! laid out otherwise (rewritten by another tool) go through arrow's reader instead.
 
-use super::{col, err, HeightRecord, PlaceRecord, ShardError};
-use crate::recipe::DescriptorDtype;
+use super::{col, HeightRecord, PlaceRecord, ShardError};
+use crate::shards::DescriptorDtype;
 use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, Float64Array, StringArray, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use parquet::basic::{Encoding, Type as PhysicalType};
 use parquet::column::page::Page;
 use parquet::file::reader::{FileReader, SerializedFileReader};
+use crate::error::{AtPath, FileProblem};
 use std::path::Path;
 
 /// A shard's descriptors as one contiguous row-major matrix, in their stored type.
@@ -63,7 +64,7 @@ impl DescriptorMatrix {
 fn column<'a, T: 'static>(b: &'a arrow::array::RecordBatch, name: &str, path: &Path) -> Result<&'a T, ShardError> {
     b.column_by_name(name)
         .and_then(|c| c.as_any().downcast_ref::<T>())
-        .ok_or_else(|| err(path, format!("column {name} is missing or has the wrong type")))
+        .ok_or_else(|| ShardError::file(path, format!("column {name} is missing or has the wrong type")))
 }
 
 /// Calls `each` on every record batch of the named columns of a shard.
@@ -72,11 +73,11 @@ fn for_each_batch(
     names: &[&str],
     mut each: impl FnMut(&arrow::array::RecordBatch) -> Result<(), ShardError>,
 ) -> Result<(), ShardError> {
-    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ShardError::file(path, e))?;
     let mask = ProjectionMask::columns(builder.parquet_schema(), names.iter().copied());
-    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
-        each(&batch.map_err(|e| err(path, e))?)?;
+    for batch in builder.with_projection(mask).build().map_err(|e| ShardError::file(path, e))? {
+        each(&batch.map_err(|e| ShardError::file(path, e))?)?;
     }
     Ok(())
 }
@@ -196,28 +197,28 @@ pub fn read_descriptors(path: &Path) -> Result<DescriptorMatrix, ShardError> {
 
 /// The page-copy path; `None` when the file is not laid out as hevpr writes it.
 fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
-    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
-    let reader = SerializedFileReader::new(file).map_err(|e| err(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
+    let reader = SerializedFileReader::new(file).map_err(|e| ShardError::file(path, e))?;
     let meta = reader.metadata();
     let schema = meta.file_metadata().schema_descr();
     let Some(ci) = (0..schema.num_columns())
         .find(|&i| schema.column(i).path().parts().first().map(String::as_str) == Some(col::DESCRIPTOR))
     else {
-        return Err(err(path, format!("has no {} column", col::DESCRIPTOR)));
+        return Err(ShardError::file(path, format!("has no {} column", col::DESCRIPTOR)));
     };
     let descr = schema.column(ci);
     let dtype = match (descr.physical_type(), descr.type_length()) {
         (PhysicalType::FLOAT, _) => DescriptorDtype::F32,
         (PhysicalType::FIXED_LEN_BYTE_ARRAY, 2) => DescriptorDtype::F16,
-        _ => return Err(err(path, "descriptor values are neither f32 nor f16")),
+        _ => return Err(ShardError::file(path, "descriptor values are neither f32 nor f16")),
     };
     let rows = meta.file_metadata().num_rows() as usize;
     let width = dtype.bytes() as usize;
     let mut bytes: Vec<u8> = Vec::new();
     for rg in 0..reader.num_row_groups() {
-        let group = reader.get_row_group(rg).map_err(|e| err(path, e))?;
-        let mut pages = group.get_column_page_reader(ci).map_err(|e| err(path, e))?;
-        while let Some(page) = pages.get_next_page().map_err(|e| err(path, e))? {
+        let group = reader.get_row_group(rg).map_err(|e| ShardError::file(path, e))?;
+        let mut pages = group.get_column_page_reader(ci).map_err(|e| ShardError::file(path, e))?;
+        while let Some(page) = pages.get_next_page().map_err(|e| ShardError::file(path, e))? {
             match page {
                 // The page reader has already decompressed a v2 page's values; its levels never are.
                 Page::DataPageV2 {
@@ -260,12 +261,12 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
 
 /// Reads the descriptor column through arrow's list decoding: the general path for any writer's files.
 pub fn read_descriptors_arrow(path: &Path) -> Result<DescriptorMatrix, ShardError> {
-    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ShardError::file(path, e))?;
     let mask = ProjectionMask::columns(builder.parquet_schema(), [col::DESCRIPTOR]);
     let (mut f16s, mut f32s, mut rows, mut dims) = (Vec::new(), Vec::new(), 0, 0);
-    for batch in builder.with_projection(mask).build().map_err(|e| err(path, e))? {
-        let b = batch.map_err(|e| err(path, e))?;
+    for batch in builder.with_projection(mask).build().map_err(|e| ShardError::file(path, e))? {
+        let b = batch.map_err(|e| ShardError::file(path, e))?;
         let list = column::<FixedSizeListArray>(&b, col::DESCRIPTOR, path)?;
         dims = list.value_length() as usize;
         rows += list.len();
@@ -275,7 +276,7 @@ pub fn read_descriptors_arrow(path: &Path) -> Result<DescriptorMatrix, ShardErro
         } else if let Some(v) = values.as_any().downcast_ref::<Float32Array>() {
             f32s.extend_from_slice(v.values());
         } else {
-            return Err(err(path, "descriptor values are neither f32 nor f16"));
+            return Err(ShardError::file(path, "descriptor values are neither f32 nor f16"));
         }
     }
     Ok(if f32s.is_empty() && !f16s.is_empty() {
@@ -340,4 +341,39 @@ mod tests {
                 .all(|(a, b)| (a - b).abs() <= tol));
         }
     }
+}
+
+/// What a shard's footer says of it: row count and the `hevpr.*` provenance keys.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShardFacts {
+    pub rows: usize,
+    /// `place` or `height`.
+    pub kind: Option<String>,
+    /// Descriptor dimensions.
+    pub dims: Option<usize>,
+    /// The `weights_sha256` of the encoder identity.
+    pub weights_sha256: Option<String>,
+}
+
+/// Reads only the footer of a shard: cheap enough to run each time a shard is opened.
+pub fn read_facts(path: &Path) -> Result<ShardFacts, ShardError> {
+    let file = std::fs::File::open(path).at(path)?;
+    let reader = SerializedFileReader::new(file).map_err(|e| ShardError::file(path, format!("not a Parquet file: {e}")))?;
+    let meta = reader.metadata().file_metadata();
+    let kv = |key: &str| {
+        meta.key_value_metadata()?
+            .iter()
+            .find(|k| k.key == key)
+            .and_then(|k| k.value.clone())
+    };
+    let weights_sha256 = kv(super::meta::ENCODER).and_then(|j| {
+        let v: serde_json::Value = serde_json::from_str(&j).ok()?;
+        v.get("weights_sha256")?.as_str().map(String::from)
+    });
+    Ok(ShardFacts {
+        rows: usize::try_from(meta.num_rows()).unwrap_or(0),
+        kind: kv(super::meta::KIND),
+        dims: kv(super::meta::DIMS).and_then(|d| d.parse().ok()),
+        weights_sha256,
+    })
 }

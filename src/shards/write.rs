@@ -1,7 +1,7 @@
 //! Writing shards: one RecordBatch per file against the schema, written aside and renamed.
 
-use super::{col, err, height_schema, meta, place_schema, square_wkb, ShardError, SHARD_ROWS};
-use crate::recipe::DescriptorDtype;
+use super::{col, height_schema, meta, place_schema, square_wkb, ShardError, SHARD_ROWS};
+use crate::shards::DescriptorDtype;
 use arrow::array::{
     Array, ArrayRef, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, Float64Array, RecordBatch,
     StringArray, UInt32Array,
@@ -13,7 +13,9 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterVersion};
 use parquet::schema::types::ColumnPath;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
+use crate::checksum::sha256_hex;
+use crate::error::{AtPath, FileProblem};
+use crate::staging::write_atomic;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -95,8 +97,15 @@ fn properties(kv: Vec<(String, String)>) -> WriterProperties {
         .build()
 }
 
-/// Writes `batch` into `dir` as `<stem>-<sha256 prefix>.parquet` via a temporary file, fsynced and
-/// renamed: the name changes with the content, so a file an existing manifest lists is never replaced.
+/// Encodes `batch` as a Parquet file in memory; `path` names the file in errors.
+fn encode(path: &Path, schema: SchemaRef, batch: &RecordBatch, props: WriterProperties) -> Result<Vec<u8>, ShardError> {
+    let mut w = ArrowWriter::try_new(Vec::new(), schema, Some(props)).at(path)?;
+    w.write(batch).at(path)?;
+    Ok(w.into_inner().at(path)?)
+}
+
+/// Writes `batch` into `dir` as `<stem>-<sha256 prefix>.parquet`, aside then renamed: the name changes
+/// with the content, so a file an existing manifest lists is never replaced.
 fn write_file(
     dir: &Path,
     stem: &str,
@@ -104,31 +113,14 @@ fn write_file(
     batch: RecordBatch,
     kv: Vec<(String, String)>,
 ) -> Result<ShardInfo, ShardError> {
-    std::fs::create_dir_all(dir).map_err(|e| err(dir, e))?;
-    let tmp = dir.join(format!(".{stem}.tmp-{}", std::process::id()));
-    let batch_rows = batch.num_rows();
-    let file = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
-    let result = (|| {
-        let mut w = ArrowWriter::try_new(file, schema, Some(properties(kv))).map_err(|e| err(&tmp, e))?;
-        w.write(&batch).map_err(|e| err(&tmp, e))?;
-        let file = w.into_inner().map_err(|e| err(&tmp, e))?;
-        file.sync_all().map_err(|e| err(&tmp, e))
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    let bytes = std::fs::read(&tmp).map_err(|e| err(&tmp, e))?;
-    let sha = format!("{:x}", Sha256::digest(&bytes));
+    std::fs::create_dir_all(dir).at(dir)?;
+    let bytes = encode(&dir.join(format!("{stem}.parquet")), schema, &batch, properties(kv))?;
+    let sha = sha256_hex(&bytes);
     let name = format!("{stem}-{}.parquet", &sha[..16]);
-    let path = dir.join(&name);
-    std::fs::rename(&tmp, &path).map_err(|e| err(&path, e))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
+    write_atomic(&dir.join(&name), &bytes)?;
     Ok(ShardInfo {
         path: name,
-        rows: batch_rows,
+        rows: batch.num_rows(),
         bytes: bytes.len() as u64,
         sha256: sha,
     })
@@ -172,7 +164,7 @@ pub fn write_place_shard(
             ]
         },
     );
-    let crs: serde_json::Value = serde_json::from_str(projjson).map_err(|e| err(path, format!("PROJJSON: {e}")))?;
+    let crs: serde_json::Value = serde_json::from_str(projjson).map_err(|e| ShardError::file(path, format!("PROJJSON: {e}")))?;
     let geo = serde_json::json!({
         "version": "1.1.0",
         "primary_column": col::GEOMETRY,
@@ -196,10 +188,10 @@ pub fn write_place_shard(
             Arc::new(StringArray::from_iter_values(
                 rows.iter().map(|r| r.source_fingerprint.as_str()),
             )),
-            descriptor_column(descriptors, dims, dtype).map_err(|e| err(path, e))?,
+            descriptor_column(descriptors, dims, dtype).at(path)?,
         ],
     )
-    .map_err(|e| err(path, e))?;
+    .at(path)?;
     write_file(dir, stem, schema, batch, kv)
 }
 
@@ -228,10 +220,10 @@ pub fn write_height_shard(
             Arc::new(StringArray::from_iter_values(
                 rows.iter().map(|r| r.source_fingerprint.as_str()),
             )),
-            descriptor_column(descriptors, dims, dtype).map_err(|e| err(path, e))?,
+            descriptor_column(descriptors, dims, dtype).at(path)?,
         ],
     )
-    .map_err(|e| err(path, e))?;
+    .at(path)?;
     write_file(dir, stem, schema, batch, kv)
 }
 
@@ -249,31 +241,27 @@ pub fn write_descriptor_table(
     let vectors = |(values, dim): (&[f32], usize)| {
         let item = Arc::new(Field::new("item", DataType::Float32, false));
         FixedSizeListArray::try_new(item, dim as i32, Arc::new(Float32Array::from(values.to_vec())), None)
-            .map_err(|e| err(path, e))
+            .at(path)
     };
     let (h, p) = (vectors(height)?, vectors(place)?);
-    let mut fields = vec![Field::new("image", DataType::Utf8, false)];
+    let mut fields = vec![Field::new(col::IMAGE, DataType::Utf8, false)];
     let mut columns: Vec<ArrayRef> = vec![Arc::new(StringArray::from(images))];
     for (f, c) in extra {
         fields.push(f);
         columns.push(c);
     }
-    fields.push(Field::new("height", h.data_type().clone(), false));
-    fields.push(Field::new("place", p.data_type().clone(), false));
+    fields.push(Field::new(col::HEIGHT, h.data_type().clone(), false));
+    fields.push(Field::new(col::PLACE, p.data_type().clone(), false));
     columns.push(Arc::new(h));
     columns.push(Arc::new(p));
     let schema = Arc::new(arrow::datatypes::Schema::new(fields));
-    let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| err(path, e))?;
+    let batch = RecordBatch::try_new(schema.clone(), columns).at(path)?;
     let props = WriterProperties::builder()
         .set_key_value_metadata(Some(vec![KeyValue::new(
-            "hevpr.encoder".to_string(),
+            meta::ENCODER.to_string(),
             encoder_json.to_string(),
         )]))
         .build();
-    let tmp = path.with_extension("parquet.partial");
-    let file = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
-    let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| err(&tmp, e))?;
-    w.write(&batch).map_err(|e| err(&tmp, e))?;
-    w.close().map_err(|e| err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| err(path, e))
+    let bytes = encode(path, schema, &batch, props)?;
+    Ok(write_atomic(path, &bytes)?)
 }

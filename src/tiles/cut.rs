@@ -5,6 +5,8 @@ use super::index::{write_tile_index, TILE_INDEX_FILE};
 use super::{TilePlan, TilesError};
 use crate::imagery::{Mosaic, TileReader};
 use crate::recipe::Recipe;
+use crate::error::{AtPath, FileProblem};
+use crate::names::meta;
 use crate::staging::Staged;
 use crate::units::{Degrees, Epsg, Metres};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -52,20 +54,6 @@ pub struct CutSummary {
     pub elapsed: Duration,
 }
 
-fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TilesError + '_ {
-    move |source| TilesError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-fn staging_err(e: crate::staging::StagingError) -> TilesError {
-    TilesError::Output {
-        path: e.path,
-        message: e.message,
-    }
-}
-
 fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
     image::save_buffer_with_format(
         path,
@@ -75,10 +63,8 @@ fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
         image::ColorType::Rgb8,
         image::ImageFormat::Png,
     )
-    .map_err(|e| TilesError::Output {
-        path: path.into(),
-        message: e.to_string(),
-    })
+    .at(path)?;
+    Ok(())
 }
 
 /// Reads every candidate tile of `plan` and writes the tile set to `out`: `level=<centre m>/<id>.png`
@@ -91,7 +77,7 @@ pub fn cut_tiles(
     progress: bool,
 ) -> Result<CutSummary, TilesError> {
     let start = Instant::now();
-    let staged = Staged::begin(out, TILE_INDEX_FILE, "a tile set").map_err(staging_err)?;
+    let staged = Staged::begin(out, TILE_INDEX_FILE, "a tile set")?;
     let staging = staged.dir.clone();
     mosaic.resolve_stretches()?;
     let mosaic: &Mosaic = mosaic;
@@ -105,7 +91,7 @@ pub fn cut_tiles(
         .collect();
     for lp in &plan.levels {
         let dir = staging.join(format!("level={}", lp.level.label()));
-        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        std::fs::create_dir_all(&dir).at(&dir)?;
     }
     let centres = mosaic.to_lonlat(&jobs.iter().map(|(_, t)| t.window.centre()).collect::<Vec<_>>())?;
 
@@ -124,10 +110,9 @@ pub fn cut_tiles(
         .map_init(
             || mosaic.reader(),
             |reader: &mut Result<TileReader, _>, ((lp, tile), (lon, lat))| {
-                let reader = reader.as_mut().map_err(|e| TilesError::Output {
-                    path: PathBuf::from("(imagery)"),
-                    message: e.to_string(),
-                })?;
+                let reader = reader
+                    .as_mut()
+                    .map_err(|e| TilesError::file(&recipe.path, format!("imagery: cannot open for reading: {e}")))?;
                 let pixels = reader.read(&tile.window, px)?;
                 bar.inc(1);
                 if pixels.valid_fraction < min_valid {
@@ -177,13 +162,13 @@ pub fn cut_tiles(
         .collect();
     let sources = serde_json::to_string(&mosaic.sources).expect("sources serialise");
     let metadata = vec![
-        ("hevpr.version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
-        ("hevpr.recipe".to_string(), recipe.text.clone()),
-        ("hevpr.epsg".to_string(), mosaic.epsg.0.to_string()),
-        ("hevpr.sources".to_string(), sources),
+        (meta::VERSION.to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        (meta::RECIPE.to_string(), recipe.text.clone()),
+        (meta::EPSG.to_string(), mosaic.epsg.0.to_string()),
+        (meta::SOURCES.to_string(), sources),
     ];
     write_tile_index(&staging.join(TILE_INDEX_FILE), &records, metadata)?;
-    staged.publish().map_err(staging_err)?;
+    staged.publish()?;
     Ok(CutSummary {
         out: out.to_path_buf(),
         levels,

@@ -1,6 +1,8 @@
 //! The tile index: one Parquet file listing every written tile with its ground position and provenance.
 
 use super::{TileRecord, TilesError};
+use crate::error::{AtPath, FileProblem};
+use crate::names::col;
 use crate::units::{Degrees, Epsg, Metres};
 use arrow::array::{Array, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
@@ -15,21 +17,6 @@ use std::sync::{Arc, LazyLock};
 /// File name of the tile index inside a tile set.
 pub const TILE_INDEX_FILE: &str = "tiles.parquet";
 
-/// Column names of the tile index.
-pub mod col {
-    pub const TILE_ID: &str = "tile_id";
-    pub const LEVEL: &str = "level";
-    pub const HEIGHT_M: &str = "height_m";
-    pub const FOOTPRINT_M: &str = "footprint_m";
-    pub const X: &str = "x";
-    pub const Y: &str = "y";
-    pub const EPSG: &str = "epsg";
-    pub const LON: &str = "lon";
-    pub const LAT: &str = "lat";
-    pub const SOURCE: &str = "source";
-    pub const VALID_FRACTION: &str = "valid_fraction";
-    pub const PATH: &str = "path";
-}
 
 static SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
     let f = |name: &str, dt: DataType, doc: &str| {
@@ -64,19 +51,6 @@ pub fn tile_index_schema() -> SchemaRef {
     SCHEMA.clone()
 }
 
-fn pq(path: &Path) -> impl Fn(parquet::errors::ParquetError) -> TilesError + '_ {
-    move |source| TilesError::Parquet {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> TilesError + '_ {
-    move |e| TilesError::Parquet {
-        path: path.to_path_buf(),
-        source: e.into(),
-    }
-}
 
 /// Writes the tile index to `path` with `metadata` as Parquet key-value metadata.
 pub(super) fn write_tile_index(
@@ -101,39 +75,27 @@ pub(super) fn write_tile_index(
             Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.path.as_str()))),
         ],
     )
-    .map_err(arrow_err(path))?;
+    .at(path)?;
     let kv = metadata.into_iter().map(|(k, v)| KeyValue::new(k, v)).collect();
     let props = WriterProperties::builder().set_key_value_metadata(Some(kv)).build();
-    let file = std::fs::File::create(path).map_err(|source| TilesError::Io {
-        path: path.into(),
-        source,
-    })?;
-    let mut writer = ArrowWriter::try_new(file, tile_index_schema(), Some(props)).map_err(pq(path))?;
-    writer.write(&batch).map_err(pq(path))?;
-    let file = writer.into_inner().map_err(pq(path))?;
-    file.sync_all().map_err(|source| TilesError::Io {
-        path: path.into(),
-        source,
-    })
+    let file = std::fs::File::create(path).at(path)?;
+    let mut writer = ArrowWriter::try_new(file, tile_index_schema(), Some(props)).at(path)?;
+    writer.write(&batch).at(path)?;
+    let file = writer.into_inner().at(path)?;
+    Ok(file.sync_all().at(path)?)
 }
 
 fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T, TilesError> {
     batch
         .column_by_name(name)
         .and_then(|c| c.as_any().downcast_ref::<T>())
-        .ok_or_else(|| TilesError::Output {
-            path: path.to_path_buf(),
-            message: format!("column {name} is missing or has the wrong type"),
-        })
+        .ok_or_else(|| TilesError::file(path, format!("column {name} is missing or has the wrong type")))
 }
 
 /// Reads a tile index back: its rows and its key-value metadata.
 pub fn read_tile_index(path: &Path) -> Result<(Vec<TileRecord>, HashMap<String, String>), TilesError> {
-    let file = std::fs::File::open(path).map_err(|source| TilesError::Io {
-        path: path.into(),
-        source,
-    })?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq(path))?;
+    let file = std::fs::File::open(path).at(path)?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).at(path)?;
     let metadata = builder
         .metadata()
         .file_metadata()
@@ -145,8 +107,8 @@ pub fn read_tile_index(path: &Path) -> Result<(Vec<TileRecord>, HashMap<String, 
         })
         .unwrap_or_default();
     let mut rows = Vec::new();
-    for batch in builder.build().map_err(pq(path))? {
-        let b = batch.map_err(arrow_err(path))?;
+    for batch in builder.build().at(path)? {
+        let b = batch.at(path)?;
         let ids = column::<StringArray>(&b, col::TILE_ID, path)?;
         let level = column::<UInt32Array>(&b, col::LEVEL, path)?;
         let h = column::<Float64Array>(&b, col::HEIGHT_M, path)?;

@@ -7,6 +7,7 @@ mod index;
 pub use cut::{cut_tiles, CutSummary, LevelCut, TileRecord};
 pub use index::{read_tile_index, tile_index_schema, TILE_INDEX_FILE};
 
+use crate::error::FileProblem;
 use crate::imagery::{GroundWindow, ImageryError, Mosaic};
 use crate::levels::Level;
 use crate::recipe::Recipe;
@@ -20,8 +21,8 @@ use std::path::{Path, PathBuf};
 pub enum TilesError {
     #[error(transparent)]
     Imagery(#[from] ImageryError),
-    #[error("{}: {message}", path.display())]
-    Polygon { path: PathBuf, message: String },
+    #[error(transparent)]
+    File(#[from] crate::error::FileError),
     #[error("{}: area: the mission area ({area}) lies outside the imagery ({imagery}), in {epsg}", recipe.display())]
     OutsideImagery {
         recipe: PathBuf,
@@ -29,22 +30,19 @@ pub enum TilesError {
         imagery: String,
         epsg: Epsg,
     },
-    #[error("--levels: {0}")]
+    #[error("{0}")]
     UnknownLevel(String),
-    #[error("{}: {message}", path.display())]
-    Output { path: PathBuf, message: String },
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
+    /// A level's grid would be larger than the limit: planned before anything is allocated.
+    #[error("{}: tiles: level {centre_m} m would have {count} grid tiles ({cols} x {rows}), over the limit of {max} per level; coarsen tiles.stride_m or shrink the area, or raise the limit", recipe.display())]
+    TooManyTiles {
+        recipe: PathBuf,
+        centre_m: u32,
+        count: u128,
+        cols: u64,
+        rows: u64,
+        max: usize,
     },
-    #[error("{}: {source}", path.display())]
-    Parquet {
-        path: PathBuf,
-        #[source]
-        source: parquet::errors::ParquetError,
-    },
+
 }
 
 /// One planned tile: a square ground window in one level, with a stable id.
@@ -93,10 +91,7 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
             .map(|p| mosaic.from_lonlat(p, path))
             .collect::<Result<Vec<Polygon>, _>>()?;
         let mp = MultiPolygon::new(polys);
-        let r = mp.bounding_rect().ok_or_else(|| TilesError::Polygon {
-            path: path.clone(),
-            message: "the polygon is empty".into(),
-        })?;
+        let r = mp.bounding_rect().ok_or_else(|| TilesError::file(path, "the polygon is empty"))?;
         (r, Some(mp))
     } else {
         (extent, None)
@@ -121,10 +116,7 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
 
 /// Polygons of a GeoJSON file (geometry, feature or feature collection), in longitude/latitude.
 pub fn read_polygons(path: &Path) -> Result<MultiPolygon, TilesError> {
-    let err = |message: String| TilesError::Polygon {
-        path: path.to_path_buf(),
-        message,
-    };
+    let err = |message: String| TilesError::file(path, message);
     let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
     let gj: geojson::GeoJson = text
         .parse()
@@ -162,6 +154,24 @@ fn geometry_name(g: &geo::Geometry) -> &'static str {
         geo::Geometry::MultiLineString(_) => "MultiLineString",
         geo::Geometry::GeometryCollection(_) => "GeometryCollection",
         _ => "non-polygon geometry",
+    }
+}
+
+/// Grid tiles a level may have unless the caller raises the limit: a million tiles of 8448-D f16
+/// descriptors is 17 GB.
+pub const DEFAULT_MAX_TILES: usize = 1_000_000;
+
+/// How many starts [`grid_starts`] gives, without making them.
+pub fn grid_count(min: Metres, max: Metres, side: Metres, stride: Metres) -> u64 {
+    let span = max.0 - min.0;
+    if span <= side.0 {
+        return 1;
+    }
+    let steps = ((span - side.0) / stride.0 - 1e-9).ceil();
+    if steps.is_finite() && steps < u64::MAX as f64 {
+        steps as u64 + 1
+    } else {
+        u64::MAX
     }
 }
 
@@ -243,11 +253,29 @@ pub struct TilePlan {
     pub levels: Vec<LevelPlan>,
 }
 
-/// Plans every level of a recipe from imagery metadata.
-pub fn plan(recipe: &Recipe, mosaic: &Mosaic) -> Result<TilePlan, TilesError> {
+/// Plans every level of a recipe from imagery metadata; a level whose grid would exceed `max_tiles`
+/// is refused before any tile is made.
+pub fn plan(recipe: &Recipe, mosaic: &Mosaic, max_tiles: usize) -> Result<TilePlan, TilesError> {
     let area = mission_area(recipe, mosaic)?;
     let min_valid = recipe.tiles.min_valid_fraction;
     let finest = mosaic.finest_pixel();
+    let r = area.rect;
+    for level in recipe.levels() {
+        let (side, stride) = (level.footprint_m, recipe.stride(level.footprint_m));
+        let cols = grid_count(Metres(r.min().x), Metres(r.max().x), side, stride);
+        let rows = grid_count(Metres(r.min().y), Metres(r.max().y), side, stride);
+        let count = cols as u128 * rows as u128;
+        if count > max_tiles as u128 {
+            return Err(TilesError::TooManyTiles {
+                recipe: recipe.path.clone(),
+                centre_m: level.label(),
+                count,
+                cols,
+                rows,
+                max: max_tiles,
+            });
+        }
+    }
     let levels = recipe
         .levels()
         .iter()
@@ -288,6 +316,15 @@ mod tests {
 
     fn m(v: &[Metres]) -> Vec<f64> {
         v.iter().map(|x| x.0).collect()
+    }
+
+    #[test]
+    fn grid_count_matches_starts() {
+        for (a, b, side, stride) in [(0.0, 1000.0, 300.0, 150.0), (0.0, 900.0, 300.0, 150.0), (10.0, 110.0, 300.0, 150.0), (0.0, 301.0, 300.0, 400.0)] {
+            let (a, b, side, stride) = (Metres(a), Metres(b), Metres(side), Metres(stride));
+            assert_eq!(grid_count(a, b, side, stride), grid_starts(a, b, side, stride).len() as u64);
+        }
+        assert_eq!(grid_count(Metres(0.0), Metres(1e6), Metres(10.0), Metres(0.001)), 999_990_001);
     }
 
     #[test]

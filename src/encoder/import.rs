@@ -1,0 +1,108 @@
+//! The weights-import pipeline behind `hevpr weights import`: a backbone from any supported layout,
+//! optionally the authors' branch checkpoints, the configuration inferred or read, every tensor the
+//! project's file needs initialised as the authors do when no input provides it.
+
+use super::weights::{self, Format, Identity, Weights, WeightsError};
+use super::{onnx, Config};
+use crate::error::AtPath;
+use candle_core::Tensor;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// What to import.
+#[derive(Debug, Clone)]
+pub struct ImportOptions {
+    /// Backbone weights in any [`Format`].
+    pub backbone: PathBuf,
+    /// Its format; detected from the file when `None`.
+    pub format: Option<Format>,
+    /// The authors' Lightning checkpoint of the height branch.
+    pub he_ckpt: Option<PathBuf>,
+    /// The authors' Lightning checkpoint of the place branch.
+    pub vpr_ckpt: Option<PathBuf>,
+    /// Seed of the initialised tensors.
+    pub seed: u64,
+    /// Input side in pixels the model runs at.
+    pub image_size: usize,
+    /// Attention heads, for a backbone width that matches no preset.
+    pub heads: Option<usize>,
+    /// Centre mask in the height branch; by default on when `he_ckpt` is given (as the authors trained).
+    pub he_centre_mask: Option<bool>,
+    /// Centre mask in the place branch; on by default.
+    pub vpr_centre_mask: Option<bool>,
+}
+
+/// Tensors of any supported file, in the project's names (`branch` picks a checkpoint's branch).
+pub fn read_any(path: &Path, format: Format, branch: &str) -> Result<HashMap<String, Tensor>, WeightsError> {
+    Ok(match format {
+        Format::Native => weights::load(path, &candle_core::Device::Cpu)?.tensors,
+        Format::Pth => weights::import_meta_pth(path)?,
+        Format::Hf => weights::import_hf(path)?,
+        Format::Onnx => onnx::import_onnx(path)?,
+        Format::Ckpt => weights::import_ckpt(path, branch)?,
+    })
+}
+
+/// The configuration of a file's tensors: from the header of a project file, else inferred.
+pub fn config_of(
+    path: &Path,
+    format: Format,
+    tensors: &HashMap<String, Tensor>,
+    heads: Option<usize>,
+) -> Result<Config, WeightsError> {
+    match format {
+        Format::Native => Ok(weights::read_header(path)?.0.config),
+        _ => weights::infer_config(path, tensors, heads),
+    }
+}
+
+fn file_label(path: &Path) -> Result<String, WeightsError> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok(format!("{name} (sha256 {})", weights::sha256_file(path)?))
+}
+
+/// Runs the import: the weights to save, with their provenance.
+pub fn import(o: &ImportOptions) -> Result<Weights, WeightsError> {
+    let format = match o.format {
+        Some(f) => f,
+        None => Format::detect(&o.backbone)?,
+    };
+    let mut tensors = read_any(&o.backbone, format, "he")?;
+    tensors.retain(|k, _| format == Format::Native || k.starts_with("backbone.") || format == Format::Ckpt);
+    let mut cfg = config_of(&o.backbone, format, &tensors, o.heads)?;
+    cfg.image_size = o.image_size;
+    let mut source = vec![format!("backbone: {} [{format:?}]", file_label(&o.backbone)?)];
+    for (branch, ckpt) in [("he", &o.he_ckpt), ("vpr", &o.vpr_ckpt)] {
+        if let Some(path) = ckpt {
+            let t = weights::import_ckpt(path, branch)?;
+            tensors.retain(|k, _| !k.starts_with(&format!("branches.{branch}.")));
+            tensors.extend(t.into_iter().filter(|(k, _)| k.starts_with("branches.")));
+            source.push(format!("{branch}: {}", file_label(path)?));
+        }
+    }
+    cfg.he_centre_mask = o
+        .he_centre_mask
+        .unwrap_or(o.he_ckpt.is_some() || (format == Format::Native && cfg.he_centre_mask));
+    cfg.vpr_centre_mask = o.vpr_centre_mask.unwrap_or(true);
+    let made = weights::init_missing(&cfg, &mut tensors, o.seed).at(&o.backbone)?;
+    if made > 0 {
+        source.push(format!(
+            "{made} branch and head tensors initialised as the authors do (seed {})",
+            o.seed
+        ));
+    }
+    let identity = Identity {
+        architecture: cfg.architecture.clone(),
+        source: source.join("; "),
+        seed: (made > 0).then_some(o.seed),
+        weights_sha256: String::new(),
+    };
+    Ok(Weights {
+        config: cfg,
+        identity,
+        tensors,
+    })
+}

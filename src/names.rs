@@ -1,0 +1,47 @@
+//! Column and metadata key names of every Parquet file hevpr writes: the tile index, the place and
+//! height shards, descriptor tables (`hevpr encode`, eval reports). Defined once; schemas/ documents them.
+
+/// Column names.
+pub mod col {
+    pub const TILE_ID: &str = "tile_id";
+    pub const SAMPLE_ID: &str = "sample_id";
+    pub const LEVEL: &str = "level";
+    pub const HEIGHT_M: &str = "height_m";
+    pub const FOOTPRINT_M: &str = "footprint_m";
+    pub const X: &str = "x";
+    pub const Y: &str = "y";
+    pub const EPSG: &str = "epsg";
+    pub const LON: &str = "lon";
+    pub const LAT: &str = "lat";
+    pub const GEOMETRY: &str = "geometry";
+    pub const SOURCE: &str = "source";
+    pub const SOURCE_DATE: &str = "source_date";
+    pub const SOURCE_FINGERPRINT: &str = "source_fingerprint";
+    pub const VALID_FRACTION: &str = "valid_fraction";
+    pub const PATH: &str = "path";
+    pub const DESCRIPTOR: &str = "descriptor";
+    /// Descriptor tables: the image a row describes, and its two descriptors.
+    pub const IMAGE: &str = "image";
+    pub const HEIGHT: &str = "height";
+    pub const PLACE: &str = "place";
+}
+
+/// Parquet key-value metadata keys.
+pub mod meta {
+    /// Encoder identity (JSON).
+    pub const ENCODER: &str = "hevpr.encoder";
+    /// `place` or `height`.
+    pub const KIND: &str = "hevpr.kind";
+    /// EPSG code of x, y and geometry.
+    pub const EPSG: &str = "hevpr.epsg";
+    /// Descriptor dimensions.
+    pub const DIMS: &str = "hevpr.dims";
+    /// hevpr's version.
+    pub const VERSION: &str = "hevpr.version";
+    /// The recipe's TOML text.
+    pub const RECIPE: &str = "hevpr.recipe";
+    /// The imagery sources (JSON).
+    pub const SOURCES: &str = "hevpr.sources";
+    /// GeoParquet metadata.
+    pub const GEO: &str = "geo";
+}
