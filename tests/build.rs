@@ -188,7 +188,7 @@ fn refusals_and_bad_input() {
     let before = std::fs::read(db.join("manifest.json")).unwrap();
     let err = hevpr_err(&["build", r2.to_str().unwrap(), "--out", dbs, "-q"]);
     assert!(
-        err.contains("holds a database of another recipe or encoder; pass --force"),
+        err.contains("holds a database of another recipe or encoder") && err.contains("; pass --force to build over it"),
         "{err}"
     );
     assert_eq!(std::fs::read(db.join("manifest.json")).unwrap(), before);

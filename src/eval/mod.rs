@@ -140,6 +140,8 @@ pub struct QueryOutcome {
     pub x: f64,
     pub y: f64,
     pub height_m: Option<f64>,
+    /// Heading of the photo's top edge, degrees clockwise from north, when the set records it.
+    pub yaw_deg: Option<f64>,
     /// Distance to the nearest tile centre of any level, metres.
     pub nearest_tile_m: f64,
     /// Labels (level centre heights, m) of the top height hits.
@@ -239,6 +241,13 @@ pub fn evaluate(locator: &Locator, set: &QuerySet, out: &Path, opts: &EvalOption
 fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all: Instant) -> Result<Report, EvalError> {
     let (searcher, encoder) = (locator.searcher(), locator.encoder());
     let m = &searcher.manifest;
+    if m.tiles() == 0 {
+        return Err(FileError::new(
+            &searcher.db.join(MANIFEST),
+            "holds no tiles: there is nothing to evaluate against",
+        )
+        .into());
+    }
     // Encode in batches; decoding runs in parallel. Unreadable images are left out.
     let bar = if opts.progress {
         let b = ProgressBar::new(set.queries.len() as u64);
@@ -342,6 +351,7 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
             x: truth[i].0,
             y: truth[i].1,
             height_m: set.queries[i].height.map(|h| h.0),
+            yaw_deg: set.queries[i].yaw.map(|y| y.0),
             nearest_tile_m: nearest[i],
             height_hits_m: height_hits[i].clone(),
             modes: BTreeMap::new(),

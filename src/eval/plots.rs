@@ -229,9 +229,24 @@ pub struct ExampleGrid<'a> {
 const THUMB: u32 = 128;
 const GAP: u32 = 8;
 const BORDER: u32 = 5;
+/// Height of the caption line under each row of the example grid.
+const CAPTION: u32 = 22;
+
+/// The caption of a query row: its image, height, heading and the top-1 tile's distance.
+fn caption(q: &super::QueryOutcome, top1_m: Option<f64>) -> String {
+    let name = q.image.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let or_dash = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.0} {unit}"));
+    format!(
+        "{name}: height {}, heading {}, top-1 at {}",
+        or_dash(q.height_m, "m"),
+        or_dash(q.yaw_deg, "deg"),
+        or_dash(top1_m, "m")
+    )
+}
 
 /// examples.png: a row per example query, its picture then its top tiles, framed green when the tile lies
-/// within the threshold of the query and red otherwise. Returns the examples' indices.
+/// within the threshold of the query and red otherwise, each tile captioned with its distance and each
+/// row with the query's height, heading and top-1 distance. Returns the examples' indices.
 pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>, EvalError> {
     let ExampleGrid {
         mode,
@@ -250,7 +265,9 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     let picks: Vec<usize> = (0..count.min(n)).map(|i| i * n / count.min(n)).collect();
     let cols = 6u32;
     let cell = THUMB + 2 * BORDER + GAP;
-    let mut canvas = RgbImage::from_pixel(cols * cell + GAP, picks.len() as u32 * cell + GAP, Rgb([255, 255, 255]));
+    let row_h = cell + 2 * CAPTION;
+    let mut canvas = RgbImage::from_pixel(cols * cell + GAP, picks.len() as u32 * row_h + GAP, Rgb([255, 255, 255]));
+    let mut captions: Vec<(i32, i32, String)> = Vec::new();
     let to_rgb8 = |img: &image::Rgb32FImage| -> RgbImage {
         let sq = crate::encoder::preprocess::square(img, THUMB);
         RgbImage::from_fn(THUMB, THUMB, |x, y| {
@@ -260,7 +277,7 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     };
     for (row, &i) in picks.iter().enumerate() {
         let q = &r.per_query[i];
-        let y0 = GAP + row as u32 * cell;
+        let y0 = GAP + row as u32 * row_h;
         let query = crate::encoder::preprocess::open(&q.image).at(&q.image)?;
         let mut place = |col: u32, thumb: &RgbImage, frame: Rgb<u8>| {
             let x0 = GAP + col * cell;
@@ -273,6 +290,8 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
         };
         place(0, &to_rgb8(&query), Rgb([90, 90, 90]));
         let hits = &q.modes[*mode];
+        let below = (y0 + THUMB + 2 * BORDER + 4) as i32;
+        captions.push((GAP as i32, below + CAPTION as i32, caption(q, hits.distances_m.first().copied())));
         for (k, (id, d)) in hits
             .tile_ids
             .iter()
@@ -296,7 +315,18 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
                 Rgb([210, 40, 40])
             };
             place(k as u32 + 1, &to_rgb8(&tile), frame);
+            captions.push(((GAP + (k as u32 + 1) * cell) as i32, below, format!("#{} {d:.0} m", k + 1)));
         }
+    }
+    font().at(&path)?;
+    let (w, h) = canvas.dimensions();
+    {
+        let root = BitMapBackend::with_buffer(canvas.as_mut(), (w, h)).into_drawing_area();
+        let style = ("sans-serif", 15).into_font().color(&BLACK);
+        for (x, y, t) in &captions {
+            root.draw_text(t, &style, (*x, *y)).map_err(text).at(&path)?;
+        }
+        root.present().map_err(text).at(&path)?;
     }
     canvas.save(&path).at(&path)?;
     Ok(picks)

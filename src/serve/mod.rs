@@ -318,7 +318,7 @@ fn decode_square(body: &[u8], size: u32, max_pixels: u64) -> Result<Rgb32FImage,
     if pixels > max_pixels {
         return Err(ApiError::new(
             StatusCode::PAYLOAD_TOO_LARGE,
-            format!("image: {w} x {h} = {pixels} pixels is over the server's limit of {max_pixels}"),
+            format!("image: {w} x {h} = {pixels} pixels is over the limit of {max_pixels} pixels"),
         ));
     }
     if w == 0 || h == 0 {

@@ -1,0 +1,384 @@
+//! Hostile and careless input, next to the refusal tests of tests/build.rs: every case is a clear error
+//! naming what is wrong (exit 2, no panic) or a documented partial result, and leaves nothing
+//! half-written.
+
+mod common;
+
+use common::*;
+use gdal::raster::Buffer;
+use gdal::{Dataset, DriverManager};
+use hevpr::database::{Manifest, ShardKind};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+/// A small database of the tiny encoder over the sample's 500-600 m levels: (db, recipe, weights).
+fn tiny_db(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let w = tiny_weights(dir);
+    let r = sample_recipe(
+        dir,
+        &w,
+        &[
+            ("min_height_m = 100", "min_height_m = 500"),
+            ("samples_per_level = 20", "samples_per_level = 3"),
+        ],
+    );
+    let db = dir.join("db");
+    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    (db, r, w)
+}
+
+/// The sample raster's georeferencing over all-zero pixels declared nodata.
+fn all_nodata(path: &Path) {
+    let src = Dataset::open(sample("haiti_rgbn_5m.tif")).unwrap();
+    let (w, h) = src.raster_size();
+    let drv = DriverManager::get_driver_by_name("GTiff").unwrap();
+    let mut ds = drv.create_with_band_type::<u8, _>(path, w, h, 3).unwrap();
+    ds.set_geo_transform(&src.geo_transform().unwrap()).unwrap();
+    ds.set_projection(&src.projection()).unwrap();
+    for b in 1..=3 {
+        let mut band = ds.rasterband(b).unwrap();
+        band.set_no_data_value(Some(0.0)).unwrap();
+        let mut buf = Buffer::new((w, h), vec![0u8; w * h]);
+        band.write((0, 0), (w, h), &mut buf).unwrap();
+    }
+}
+
+/// A tile image of the sample's 525 m level, for queries, and its centre (lon, lat).
+fn a_tile_at(dir: &Path, r: &Path) -> (PathBuf, f64, f64) {
+    let tiles = dir.join("tiles");
+    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q", "--levels", "525"]);
+    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE)).unwrap().0;
+    (tiles.join(&index[0].path), index[0].lon.0, index[0].lat.0)
+}
+
+fn a_tile(dir: &Path, r: &Path) -> PathBuf {
+    a_tile_at(dir, r).0
+}
+
+#[test]
+fn an_all_nodata_raster_publishes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let w = tiny_weights(d);
+    let blank = d.join("blank.tif");
+    all_nodata(&blank);
+    let r = sample_recipe(
+        d,
+        &w,
+        &[
+            ("min_height_m = 100", "min_height_m = 500"),
+            ("path = \"", "path = \"__"),
+            ("bands = [1, 2, 3]\n", "bands = [1, 2, 3]\n[imagery.scaling]\nmethod = \"none\"\n"),
+        ],
+    );
+    let text = std::fs::read_to_string(&r).unwrap();
+    let text = text.replace(
+        &format!("path = \"__{}", sample("haiti_rgbn_5m.tif").display()),
+        &format!("path = \"{}", blank.display()),
+    );
+    std::fs::write(&r, text).unwrap();
+    let db = d.join("empty-db");
+    let err = hevpr_err(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    assert!(err.contains("no tile of any level has at least 0.9 valid pixels"), "{err}");
+    assert!(err.contains("nothing was published"), "{err}");
+    assert!(!db.exists(), "a refused first build leaves no folder");
+}
+
+#[test]
+fn an_empty_database_answers_with_no_hits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let (db, r, w) = tiny_db(d);
+    let img = a_tile(d, &r);
+    // What an older hevpr published for an all-nodata raster: levels without tiles, an empty height shard.
+    let mut m = Manifest::load(&db).unwrap();
+    let h = m.height_shard().unwrap().clone();
+    let kv = hevpr::shards::shard_metadata(
+        "height",
+        &serde_json::to_string(&hevpr::encoder::Encoder::load(&w).unwrap().identity).unwrap(),
+        m.epsg,
+        m.encoder.height_dims,
+    );
+    let info = hevpr::shards::write_height_shard(
+        &db.join("height"),
+        "empty",
+        &[],
+        &[],
+        m.encoder.height_dims,
+        m.encoder.dtype,
+        kv,
+    )
+    .unwrap();
+    m.shards = vec![hevpr::database::ShardEntry {
+        path: format!("height/{}", info.path),
+        rows: 0,
+        bytes: info.bytes,
+        sha256: info.sha256,
+        ..h
+    }];
+    for l in &mut m.levels {
+        l.tiles = 0;
+    }
+    m.store(&db).unwrap();
+    let out = hevpr_ok(&["query", db.to_str().unwrap(), img.to_str().unwrap(), "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["answers"][0]["hits"].as_array().unwrap().len(), 0, "{v}");
+    assert_eq!(v["answers"][0]["levels_searched"].as_array().unwrap().len(), 0, "{v}");
+    let out = hevpr_ok(&["query", db.to_str().unwrap(), img.to_str().unwrap(), "--full", "--json"]);
+    assert!(out.contains("\"hits\": []"), "{out}");
+    let csv = write_recipe(d, "q.csv", &format!("image,lat,lon,height_m\n{},18.5,-72.3,525\n", img.display()));
+    let err = hevpr_err(&["eval", db.to_str().unwrap(), csv.to_str().unwrap(), "--out", d.join("rep").to_str().unwrap(), "-q"]);
+    assert!(err.contains("holds no tiles"), "{err}");
+    assert!(!d.join("rep").exists() && !d.join(".rep.partial").exists());
+}
+
+#[test]
+fn damaged_databases_are_refused_on_open() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let (db, r, _) = tiny_db(d);
+    let img = a_tile(d, &r);
+    let (dbs, imgs) = (db.to_str().unwrap(), img.to_str().unwrap());
+    let good = std::fs::read_to_string(db.join("manifest.json")).unwrap();
+    let m = Manifest::load(&db).unwrap();
+
+    // place_dims that disagree with the shards and the encoder.
+    let dims = m.encoder.place_dims;
+    std::fs::write(
+        db.join("manifest.json"),
+        good.replace(&format!("\"place_dims\": {dims}"), &format!("\"place_dims\": {}", dims - 1)),
+    )
+    .unwrap();
+    let err = hevpr_err(&["query", dbs, imgs]);
+    assert!(err.contains(&format!("holds (16, {})-D", dims - 1)), "{err}");
+    assert!(err.contains("--weights"), "the CLI names the flag: {err}");
+    std::fs::write(
+        db.join("manifest.json"),
+        good.replace("\"place_dims\": ", "\"place_dims\": 0, \"x\": "),
+    )
+    .unwrap();
+    assert!(hevpr_err(&["info", dbs]).contains("not a valid manifest"));
+    std::fs::write(db.join("manifest.json"), &good).unwrap();
+
+    // One level's shard copied over another's: served without complaint before, refused now.
+    let place: Vec<_> = m.shards.iter().filter(|s| s.kind == ShardKind::Place).collect();
+    let (a, b) = (place.first().unwrap(), place.last().unwrap());
+    assert_ne!(a.level, b.level);
+    let saved = std::fs::read(db.join(&b.path)).unwrap();
+    std::fs::copy(db.join(&a.path), db.join(&b.path)).unwrap();
+    let err = hevpr_err(&["query", dbs, imgs, "--full", "--top", "1000"]);
+    assert!(err.contains(&b.path) && err.contains("the database is damaged"), "{err}");
+    std::fs::write(db.join(&b.path), saved).unwrap();
+
+    // A shard of another encoder with the same sizes is refused by its provenance.
+    let other_dir = d.join("other").tap_mkdir();
+    let other = other_dir.join("other.safetensors");
+    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
+    hevpr_ok(&[
+        "weights", "import", "--backbone", pth.to_str().unwrap(), "--heads", "4", "--image-size", "112",
+        "--seed", "1", "--out", other.to_str().unwrap(),
+    ]);
+    let r2 = sample_recipe(
+        &other_dir,
+        &other,
+        &[
+            ("min_height_m = 100", "min_height_m = 500"),
+            ("samples_per_level = 20", "samples_per_level = 3"),
+        ],
+    );
+    let db2 = other_dir.join("db");
+    hevpr_ok(&["build", r2.to_str().unwrap(), "--out", db2.to_str().unwrap(), "-q"]);
+    let m2 = Manifest::load(&db2).unwrap();
+    let a2 = m2.place_shards(a.level.unwrap()).next().unwrap();
+    assert_eq!(a2.rows, a.rows);
+    std::fs::copy(db2.join(&a2.path), db.join(&a.path)).unwrap();
+    let err = hevpr_err(&["query", dbs, imgs, "--full"]);
+    assert!(err.contains(&a.path) && err.contains("was written by encoder"), "{err}");
+    assert!(hevpr_err(&["info", dbs, "--verify"]).contains(&a.path));
+}
+
+/// Makes the folder and returns it.
+trait TapMkdir {
+    fn tap_mkdir(self) -> PathBuf;
+}
+
+impl TapMkdir for PathBuf {
+    fn tap_mkdir(self) -> PathBuf {
+        std::fs::create_dir_all(&self).unwrap();
+        self
+    }
+}
+
+#[test]
+fn recipe_sizes_are_checked_before_anything_is_allocated() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let w = tiny_weights(d);
+    let levels = sample_recipe(
+        d,
+        &w,
+        &[("max_height_m = 600", "max_height_m = 1000100"), ("interval_m = 50", "interval_m = 0.05")],
+    );
+    let err = hevpr_err(&["plan", levels.to_str().unwrap()]);
+    assert!(err.contains("levels.interval_m") && err.contains("more than the 1000"), "{err}");
+
+    let stride = sample_recipe(d, &w, &[("stride_fraction = 1.0", "stride_m = 0.001")]);
+    for cmd in ["plan", "build"] {
+        let t = std::time::Instant::now();
+        let err = hevpr_err(&[cmd, stride.to_str().unwrap(), "--out", d.join("x").to_str().unwrap()][..if cmd == "plan" { 2 } else { 4 }]);
+        assert!(err.contains("over the limit of 1000000 per level"), "{err}");
+        assert!(err.contains("--max-tiles N raises the limit"), "{err}");
+        assert!(t.elapsed().as_secs() < 30, "refused before planning");
+    }
+    assert!(!d.join("x").exists());
+    // The limit is the user's to raise.
+    let coarse = sample_recipe(d, &w, &[("stride_fraction = 1.0", "stride_m = 20")]);
+    let err = hevpr_err(&["plan", coarse.to_str().unwrap(), "--max-tiles", "10"]);
+    assert!(err.contains("over the limit of 10 per level"), "{err}");
+    hevpr_ok(&["plan", coarse.to_str().unwrap(), "--max-tiles", "100000"]);
+
+    // A VRT that declares 10^6 x 10^6 pixels over the sample.
+    let src = Dataset::open(sample("haiti_rgbn_5m.tif")).unwrap();
+    let gt = src.geo_transform().unwrap();
+    let vrt = d.join("huge.vrt");
+    let band = |b: u32| {
+        format!(
+            r#"<VRTRasterBand dataType="UInt16" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">{}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"#,
+            sample("haiti_rgbn_5m.tif").display()
+        )
+    };
+    std::fs::write(
+        &vrt,
+        format!(
+            r#"<VRTDataset rasterXSize="1000000" rasterYSize="1000000"><SRS>EPSG:32618</SRS><GeoTransform>{}, {}, 0, {}, 0, {}</GeoTransform>{}{}{}</VRTDataset>"#,
+            gt[0],
+            gt[1],
+            gt[3],
+            gt[5],
+            band(1),
+            band(2),
+            band(3)
+        ),
+    )
+    .unwrap();
+    let huge = sample_recipe(d, &w, &[]);
+    let text = std::fs::read_to_string(&huge)
+        .unwrap()
+        .replace(sample("haiti_rgbn_5m.tif").to_str().unwrap(), vrt.to_str().unwrap());
+    std::fs::write(&huge, text).unwrap();
+    let t = std::time::Instant::now();
+    let err = hevpr_err(&["plan", huge.to_str().unwrap()]);
+    assert!(err.contains("over the limit of 1000000 per level"), "{err}");
+    let err = hevpr_err(&["build", huge.to_str().unwrap(), "--out", d.join("h").to_str().unwrap(), "-q"]);
+    assert!(err.contains("over the limit"), "{err}");
+    assert!(t.elapsed().as_secs() < 30, "refused from metadata");
+}
+
+#[test]
+fn weights_resolve_from_any_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let (db, r, w) = tiny_db(d);
+    let img = a_tile(d, &r);
+    let elsewhere = d.join("elsewhere").tap_mkdir();
+    let run = |envs: &[(&str, &Path)]| {
+        let mut c = Command::new(bin());
+        c.args(["query", db.to_str().unwrap(), img.to_str().unwrap(), "--json"])
+            .current_dir(&elsewhere)
+            .env_remove("HEVPR_DEFAULT_WEIGHTS")
+            .env("HOME", &elsewhere)
+            .env_remove("XDG_DATA_HOME");
+        for (k, v) in envs {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    };
+    // The manifest remembers the weights file.
+    let m = Manifest::load(&db).unwrap();
+    assert_eq!(m.weights_path.as_deref(), Some(std::fs::canonicalize(&w).unwrap().to_str().unwrap()));
+    let out = run(&[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Moved away: the error says where it looked and how to point at the file.
+    let moved = d.join("moved.safetensors");
+    std::fs::rename(&w, &moved).unwrap();
+    let out = run(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("(recorded in its manifest)") && err.contains("give it with --weights"), "{err}");
+    assert!(err.contains("hevpr/default.safetensors"), "the per-user folder is searched: {err}");
+    // $HEVPR_DEFAULT_WEIGHTS is honoured by lookups too, and the per-user data folder.
+    assert!(run(&[("HEVPR_DEFAULT_WEIGHTS", &moved)]).status.success());
+    let user = elsewhere.join(".local/share/hevpr").tap_mkdir();
+    std::fs::copy(&moved, user.join("default.safetensors")).unwrap();
+    assert!(run(&[]).status.success());
+}
+
+#[test]
+fn a_closed_pipe_ends_quietly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (db, _, _) = tiny_db(tmp.path());
+    let mut child = Command::new(bin())
+        .args(["info", db.to_str().unwrap(), "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_ne!(out.status.code(), Some(101), "no panic exit: {err}");
+}
+
+#[test]
+fn one_bad_image_in_a_batch_is_reported_and_the_rest_go_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let (db, r, w) = tiny_db(d);
+    let img = a_tile(d, &r);
+    let bad = write_recipe(d, "bad.png", "not a picture");
+    let (dbs, imgs, bads) = (db.to_str().unwrap(), img.to_str().unwrap(), bad.to_str().unwrap());
+
+    let out = hevpr(&["query", dbs, imgs, bads, imgs, "--json"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains(&format!("hevpr: {bads}: not a readable image")), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["answers"].as_array().unwrap().len(), 2);
+    assert_eq!(v["failed"][0]["image"], bads);
+    let err = hevpr_err(&["query", dbs, imgs, bads, "--fail-fast"]);
+    assert!(err.contains(bads), "{err}");
+
+    let out = hevpr(&["encode", "--weights", w.to_str().unwrap(), bads, imgs, "--json"]);
+    assert_eq!(out.status.code(), Some(1));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["descriptors"].as_array().unwrap().len(), 1);
+    let err = hevpr_err(&["encode", "--weights", w.to_str().unwrap(), bads, imgs, "--json", "--fail-fast"]);
+    assert!(err.contains(bads), "{err}");
+
+    let (_, lon, lat) = a_tile_at(d, &r);
+    let csv = write_recipe(
+        d,
+        "q.csv",
+        &format!("image,lat,lon,height_m\n{imgs},{lat},{lon},525\n{bads},{lat},{lon},525\n"),
+    );
+    let rep = d.join("rep");
+    let out = hevpr(&["eval", dbs, csv.to_str().unwrap(), "--out", rep.to_str().unwrap(), "-q", "--recipe", r.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains(bads), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    assert_eq!(v["queries"]["count"], 1);
+    assert_eq!(v["skipped"][0]["image"], bads);
+    // The example grid is captioned: dark text pixels in the band under the first row.
+    let grid = image::open(rep.join("examples.png")).unwrap().to_rgb8();
+    let band_rows = 8 + 128 + 10 + 4..8 + 128 + 10 + 44;
+    let dark = band_rows
+        .flat_map(|y| (0..grid.width()).map(move |x| (x, y)))
+        .filter(|&(x, y)| grid.get_pixel(x, y).0.iter().all(|&c| c < 80))
+        .count();
+    assert!(dark > 50, "captions drawn under the first row: {dark} dark pixels");
+    let err = hevpr_err(&["eval", dbs, csv.to_str().unwrap(), "--out", d.join("rep2").to_str().unwrap(), "-q", "--fail-fast"]);
+    assert!(err.contains(bads), "{err}");
+    assert!(!d.join("rep2").exists() && !d.join(".rep2.partial").exists(), "a failed eval leaves nothing");
+}
