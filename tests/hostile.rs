@@ -27,6 +27,22 @@ fn tiny_db(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     (db, r, w)
 }
 
+/// The recipe with its imagery path replaced by `raster`.
+fn point_at(recipe: &Path, raster: &Path) {
+    let text: String = std::fs::read_to_string(recipe)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            if l.starts_with("path = ") && l.contains("haiti_rgbn_5m.tif") {
+                format!("path = \"{}\"\n", raster.display())
+            } else {
+                format!("{l}\n")
+            }
+        })
+        .collect();
+    std::fs::write(recipe, text).unwrap();
+}
+
 /// The sample raster's georeferencing over all-zero pixels declared nodata.
 fn all_nodata(path: &Path) {
     let src = Dataset::open(sample("haiti_rgbn_5m.tif")).unwrap();
@@ -62,21 +78,8 @@ fn an_all_nodata_raster_publishes_nothing() {
     let w = tiny_weights(d);
     let blank = d.join("blank.tif");
     all_nodata(&blank);
-    let r = sample_recipe(
-        d,
-        &w,
-        &[
-            ("min_height_m = 100", "min_height_m = 500"),
-            ("path = \"", "path = \"__"),
-            ("bands = [1, 2, 3]\n", "bands = [1, 2, 3]\n[imagery.scaling]\nmethod = \"none\"\n"),
-        ],
-    );
-    let text = std::fs::read_to_string(&r).unwrap();
-    let text = text.replace(
-        &format!("path = \"__{}", sample("haiti_rgbn_5m.tif").display()),
-        &format!("path = \"{}", blank.display()),
-    );
-    std::fs::write(&r, text).unwrap();
+    let r = sample_recipe(d, &w, &[("min_height_m = 100", "min_height_m = 500")]);
+    point_at(&r, &blank);
     let db = d.join("empty-db");
     let err = hevpr_err(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
     assert!(err.contains("no tile of any level has at least 0.9 valid pixels"), "{err}");
@@ -150,7 +153,7 @@ fn damaged_databases_are_refused_on_open() {
     )
     .unwrap();
     let err = hevpr_err(&["query", dbs, imgs]);
-    assert!(err.contains(&format!("holds (16, {})-D", dims - 1)), "{err}");
+    assert!(err.contains(&format!("holds ({}, {})-D", m.encoder.height_dims, dims - 1)), "{err}");
     assert!(err.contains("--weights"), "the CLI names the flag: {err}");
     std::fs::write(
         db.join("manifest.json"),
@@ -262,10 +265,7 @@ fn recipe_sizes_are_checked_before_anything_is_allocated() {
     )
     .unwrap();
     let huge = sample_recipe(d, &w, &[]);
-    let text = std::fs::read_to_string(&huge)
-        .unwrap()
-        .replace(sample("haiti_rgbn_5m.tif").to_str().unwrap(), vrt.to_str().unwrap());
-    std::fs::write(&huge, text).unwrap();
+    point_at(&huge, &vrt);
     let t = std::time::Instant::now();
     let err = hevpr_err(&["plan", huge.to_str().unwrap()]);
     assert!(err.contains("over the limit of 1000000 per level"), "{err}");
@@ -304,7 +304,7 @@ fn weights_resolve_from_any_directory() {
     let out = run(&[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("(recorded in its manifest)") && err.contains("give it with --weights"), "{err}");
+    assert!(err.contains("(recorded in its manifest, absent)") && err.contains("give it with --weights"), "{err}");
     assert!(err.contains("hevpr/default.safetensors"), "the per-user folder is searched: {err}");
     // $HEVPR_DEFAULT_WEIGHTS is honoured by lookups too, and the per-user data folder.
     assert!(run(&[("HEVPR_DEFAULT_WEIGHTS", &moved)]).status.success());

@@ -89,7 +89,7 @@ pub fn run(a: EvalArgs) -> CliResult {
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;
     for s in &r.skipped {
-        eprintln!("hevpr: {}", s.error);
+        eprintln!("hevpr: {}: {}", s.image.display(), s.error);
     }
     let t0 = hevpr::eval::threshold_key(r.thresholds_m[0]);
     println!(

@@ -5,7 +5,7 @@
 
 use super::{Answer, LookupOptions, Searcher};
 use crate::database::{DatabaseError, Manifest};
-use crate::encoder::weights::{self, WeightsError};
+use crate::encoder::weights;
 use crate::encoder::{Descriptors, Encoder, EncoderError};
 use image::Rgb32FImage;
 use std::path::{Path, PathBuf};
@@ -43,29 +43,32 @@ pub enum LookupError {
     Encoder(#[from] EncoderError),
 }
 
-/// The weights file of a database: `explicit` when given; else the file its manifest recorded, if it is
-/// still there; else the default model.
+/// The weights file of a database: `explicit` when given; else the first of the file its manifest
+/// recorded and the places the default model may be ([`weights::default_candidates`]) that holds the
+/// encoder it was built with (by sha256).
 pub fn weights_for(db: &Path, manifest: &Manifest, explicit: Option<&Path>) -> Result<PathBuf, LookupError> {
     if let Some(p) = explicit {
         return Ok(p.to_path_buf());
     }
+    let want = &manifest.encoder.weights_sha256;
     let recorded = manifest.weights_path.as_ref().map(PathBuf::from);
-    if let Some(p) = recorded.as_ref().filter(|p| p.is_file()) {
-        return Ok(p.clone());
+    let mut looked = Vec::new();
+    for (p, what) in recorded
+        .into_iter()
+        .map(|p| (p, "recorded in its manifest"))
+        .chain(weights::default_candidates().into_iter().map(|p| (p, "default")))
+    {
+        match crate::checksum::sha256_file(&p) {
+            Ok(sha) if sha == *want => return Ok(p),
+            Ok(_) => looked.push(format!("{} ({what}, another encoder)", p.display())),
+            Err(_) => looked.push(format!("{} ({what}, absent)", p.display())),
+        }
     }
-    match weights::default_weights() {
-        Ok(p) => Ok(p),
-        Err(WeightsError::NoDefault { looked }) => Err(LookupError::NoWeights {
-            db: db.to_path_buf(),
-            want: manifest.encoder.weights_sha256.clone(),
-            looked: recorded
-                .map(|p| format!("{} (recorded in its manifest)", p.display()))
-                .into_iter()
-                .chain(looked)
-                .collect(),
-        }),
-        Err(e) => Err(EncoderError::from(e).into()),
-    }
+    Err(LookupError::NoWeights {
+        db: db.to_path_buf(),
+        want: want.clone(),
+        looked,
+    })
 }
 
 /// Checks that `encoder`, loaded from `weights`, is the one the database was built with.
