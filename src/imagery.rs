@@ -275,9 +275,7 @@ fn outline(gt: &GeoTransform, width: usize, height: usize) -> (Vec<f64>, Vec<f64
         pts.push((0.0, h - h * i as f64 / EDGE_POINTS as f64));
     }
     pts.push((0.0, 0.0));
-    pts.iter()
-        .map(|&(c, r)| pixel_to_world(gt, c, r))
-        .unzip()
+    pts.iter().map(|&(c, r)| pixel_to_world(gt, c, r)).unzip()
 }
 
 struct Opened {
@@ -584,13 +582,21 @@ fn sample_band(band: &gdal::raster::RasterBand, size: (usize, usize)) -> gdal::e
     const WHOLE_MAX_PX: usize = STATS_MAX_PX * 8;
     const GRID: usize = 32;
     const WINDOW_PX: usize = 32;
-    let decimated = |b: &gdal::raster::RasterBand, (w, h): (usize, usize)| -> gdal::errors::Result<(Vec<f64>, Vec<u8>)> {
-        let scale = (w.max(h) as f64 / STATS_MAX_PX as f64).max(1.0);
-        let shape = (((w as f64 / scale).round() as usize).max(1), ((h as f64 / scale).round() as usize).max(1));
-        let values = b.read_as::<f64>((0, 0), (w, h), shape, None)?.data().to_vec();
-        let valid = b.open_mask_band()?.read_as::<u8>((0, 0), (w, h), shape, None)?.data().to_vec();
-        Ok((values, valid))
-    };
+    let decimated =
+        |b: &gdal::raster::RasterBand, (w, h): (usize, usize)| -> gdal::errors::Result<(Vec<f64>, Vec<u8>)> {
+            let scale = (w.max(h) as f64 / STATS_MAX_PX as f64).max(1.0);
+            let shape = (
+                ((w as f64 / scale).round() as usize).max(1),
+                ((h as f64 / scale).round() as usize).max(1),
+            );
+            let values = b.read_as::<f64>((0, 0), (w, h), shape, None)?.data().to_vec();
+            let valid = b
+                .open_mask_band()?
+                .read_as::<u8>((0, 0), (w, h), shape, None)?
+                .data()
+                .to_vec();
+            Ok((values, valid))
+        };
     if size.0.max(size.1) <= WHOLE_MAX_PX {
         return decimated(band, size);
     }

@@ -645,12 +645,17 @@ pub fn edit_imagery(text: &str, origin: &Path, base_dir: &Path, edit: &ImageryEd
                         .unwrap_or_else(|| stem(e.get("path").and_then(|p| p.as_str()).unwrap_or("")))
                 })
                 .collect();
-            let i = names.iter().position(|n| n == name).ok_or_else(|| RecipeError::Invalid {
-                path: origin.to_path_buf(),
-                key: "imagery".into(),
-                problem: format!("has no source named {name:?} to replace (it has {})", names.join(", ")),
-            })?;
-            let old = list[i].as_table_mut().ok_or_else(|| syntax(format!("imagery[{i}] is not a table")))?;
+            let i = names
+                .iter()
+                .position(|n| n == name)
+                .ok_or_else(|| RecipeError::Invalid {
+                    path: origin.to_path_buf(),
+                    key: "imagery".into(),
+                    problem: format!("has no source named {name:?} to replace (it has {})", names.join(", ")),
+                })?;
+            let old = list[i]
+                .as_table_mut()
+                .ok_or_else(|| syntax(format!("imagery[{i}] is not a table")))?;
             old.insert("path".into(), new_path);
             old.remove("date");
             if let Some(d) = &edit.date {
@@ -663,7 +668,10 @@ pub fn edit_imagery(text: &str, origin: &Path, base_dir: &Path, edit: &ImageryEd
             if let Some(d) = &edit.date {
                 entry.insert("date".into(), toml::Value::String(d.clone()));
             }
-            entry.insert("name".into(), toml::Value::String(stem(&edit.path.display().to_string())));
+            entry.insert(
+                "name".into(),
+                toml::Value::String(stem(&edit.path.display().to_string())),
+            );
             list.push(toml::Value::Table(entry));
         }
     }

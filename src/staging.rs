@@ -37,7 +37,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
     let tmp = partial_path(path)?;
     let dir = parent_of(path);
     if !dir.is_dir() {
-        return Err(FileError::new(path, format!("cannot write: {} is not a directory", dir.display())));
+        return Err(FileError::new(
+            path,
+            format!("cannot write: {} is not a directory", dir.display()),
+        ));
     }
     let written = std::fs::File::create(&tmp).and_then(|mut f| {
         f.write_all(bytes)?;

@@ -126,9 +126,7 @@ fn built_shards_match_the_plan_and_the_encoder() {
                 assert!((norm - 1.0).abs() < 1e-2);
             }
         }
-        let h = m
-            .height_shard()
-            .unwrap();
+        let h = m.height_shard().unwrap();
         assert_eq!(read_descriptors(&db.join(&h.path)).unwrap().dims(), 128);
         let info: serde_json::Value =
             serde_json::from_str(&hevpr_ok(&["info", db.to_str().unwrap(), "--json", "--verify"])).unwrap();
@@ -188,7 +186,8 @@ fn refusals_and_bad_input() {
     let before = std::fs::read(db.join("manifest.json")).unwrap();
     let err = hevpr_err(&["build", r2.to_str().unwrap(), "--out", dbs, "-q"]);
     assert!(
-        err.contains("holds a database of another recipe or encoder") && err.contains("; pass --force to build over it"),
+        err.contains("holds a database of another recipe or encoder")
+            && err.contains("; pass --force to build over it"),
         "{err}"
     );
     assert_eq!(std::fs::read(db.join("manifest.json")).unwrap(), before);

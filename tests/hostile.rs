@@ -62,8 +62,18 @@ fn all_nodata(path: &Path) {
 /// A tile image of the sample's 525 m level, for queries, and its centre (lon, lat).
 fn a_tile_at(dir: &Path, r: &Path) -> (PathBuf, f64, f64) {
     let tiles = dir.join("tiles");
-    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q", "--levels", "525"]);
-    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE)).unwrap().0;
+    hevpr_ok(&[
+        "tiles",
+        r.to_str().unwrap(),
+        "--out",
+        tiles.to_str().unwrap(),
+        "-q",
+        "--levels",
+        "525",
+    ]);
+    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
+        .unwrap()
+        .0;
     (tiles.join(&index[0].path), index[0].lon.0, index[0].lat.0)
 }
 
@@ -82,7 +92,10 @@ fn an_all_nodata_raster_publishes_nothing() {
     point_at(&r, &blank);
     let db = d.join("empty-db");
     let err = hevpr_err(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
-    assert!(err.contains("no tile of any level has at least 0.9 valid pixels"), "{err}");
+    assert!(
+        err.contains("no tile of any level has at least 0.9 valid pixels"),
+        "{err}"
+    );
     assert!(err.contains("nothing was published"), "{err}");
     assert!(!db.exists(), "a refused first build leaves no folder");
 }
@@ -129,8 +142,19 @@ fn an_empty_database_answers_with_no_hits() {
     assert_eq!(v["answers"][0]["levels_searched"].as_array().unwrap().len(), 0, "{v}");
     let out = hevpr_ok(&["query", db.to_str().unwrap(), img.to_str().unwrap(), "--full", "--json"]);
     assert!(out.contains("\"hits\": []"), "{out}");
-    let csv = write_recipe(d, "q.csv", &format!("image,lat,lon,height_m\n{},18.5,-72.3,525\n", img.display()));
-    let err = hevpr_err(&["eval", db.to_str().unwrap(), csv.to_str().unwrap(), "--out", d.join("rep").to_str().unwrap(), "-q"]);
+    let csv = write_recipe(
+        d,
+        "q.csv",
+        &format!("image,lat,lon,height_m\n{},18.5,-72.3,525\n", img.display()),
+    );
+    let err = hevpr_err(&[
+        "eval",
+        db.to_str().unwrap(),
+        csv.to_str().unwrap(),
+        "--out",
+        d.join("rep").to_str().unwrap(),
+        "-q",
+    ]);
     assert!(err.contains("holds no tiles"), "{err}");
     assert!(!d.join("rep").exists() && !d.join(".rep.partial").exists());
 }
@@ -149,11 +173,17 @@ fn damaged_databases_are_refused_on_open() {
     let dims = m.encoder.place_dims;
     std::fs::write(
         db.join("manifest.json"),
-        good.replace(&format!("\"place_dims\": {dims}"), &format!("\"place_dims\": {}", dims - 1)),
+        good.replace(
+            &format!("\"place_dims\": {dims}"),
+            &format!("\"place_dims\": {}", dims - 1),
+        ),
     )
     .unwrap();
     let err = hevpr_err(&["query", dbs, imgs]);
-    assert!(err.contains(&format!("holds ({}, {})-D", m.encoder.height_dims, dims - 1)), "{err}");
+    assert!(
+        err.contains(&format!("holds ({}, {})-D", m.encoder.height_dims, dims - 1)),
+        "{err}"
+    );
     assert!(err.contains("--weights"), "the CLI names the flag: {err}");
     std::fs::write(
         db.join("manifest.json"),
@@ -170,7 +200,10 @@ fn damaged_databases_are_refused_on_open() {
     let saved = std::fs::read(db.join(&b.path)).unwrap();
     std::fs::copy(db.join(&a.path), db.join(&b.path)).unwrap();
     let err = hevpr_err(&["query", dbs, imgs, "--full", "--top", "1000"]);
-    assert!(err.contains(&b.path) && err.contains("the database is damaged"), "{err}");
+    assert!(
+        err.contains(&b.path) && err.contains("the database is damaged"),
+        "{err}"
+    );
     std::fs::write(db.join(&b.path), saved).unwrap();
 
     // A shard of another encoder with the same sizes is refused by its provenance.
@@ -178,8 +211,18 @@ fn damaged_databases_are_refused_on_open() {
     let other = other_dir.join("other.safetensors");
     let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
     hevpr_ok(&[
-        "weights", "import", "--backbone", pth.to_str().unwrap(), "--heads", "4", "--image-size", "112",
-        "--seed", "1", "--out", other.to_str().unwrap(),
+        "weights",
+        "import",
+        "--backbone",
+        pth.to_str().unwrap(),
+        "--heads",
+        "4",
+        "--image-size",
+        "112",
+        "--seed",
+        "1",
+        "--out",
+        other.to_str().unwrap(),
     ]);
     let r2 = sample_recipe(
         &other_dir,
@@ -220,15 +263,24 @@ fn recipe_sizes_are_checked_before_anything_is_allocated() {
     let levels = sample_recipe(
         d,
         &w,
-        &[("max_height_m = 600", "max_height_m = 1000100"), ("interval_m = 50", "interval_m = 0.05")],
+        &[
+            ("max_height_m = 600", "max_height_m = 1000100"),
+            ("interval_m = 50", "interval_m = 0.05"),
+        ],
     );
     let err = hevpr_err(&["plan", levels.to_str().unwrap()]);
-    assert!(err.contains("levels.interval_m") && err.contains("more than the 1000"), "{err}");
+    assert!(
+        err.contains("levels.interval_m") && err.contains("more than the 1000"),
+        "{err}"
+    );
 
     let stride = sample_recipe(d, &w, &[("stride_fraction = 1.0", "stride_m = 0.001")]);
     for cmd in ["plan", "build"] {
         let t = std::time::Instant::now();
-        let err = hevpr_err(&[cmd, stride.to_str().unwrap(), "--out", d.join("x").to_str().unwrap()][..if cmd == "plan" { 2 } else { 4 }]);
+        let err = hevpr_err(
+            &[cmd, stride.to_str().unwrap(), "--out", d.join("x").to_str().unwrap()]
+                [..if cmd == "plan" { 2 } else { 4 }],
+        );
         assert!(err.contains("over the limit of 1000000 per level"), "{err}");
         assert!(err.contains("--max-tiles N raises the limit"), "{err}");
         assert!(t.elapsed().as_secs() < 30, "refused before planning");
@@ -269,9 +321,39 @@ fn recipe_sizes_are_checked_before_anything_is_allocated() {
     let t = std::time::Instant::now();
     let err = hevpr_err(&["plan", huge.to_str().unwrap()]);
     assert!(err.contains("over the limit of 1000000 per level"), "{err}");
-    let err = hevpr_err(&["build", huge.to_str().unwrap(), "--out", d.join("h").to_str().unwrap(), "-q"]);
+    let err = hevpr_err(&[
+        "build",
+        huge.to_str().unwrap(),
+        "--out",
+        d.join("h").to_str().unwrap(),
+        "-q",
+    ]);
     assert!(err.contains("over the limit"), "{err}");
     assert!(t.elapsed().as_secs() < 30, "refused from metadata");
+    // Over a small area of it the build goes through: the 16-bit percentile stretch reads a bounded
+    // sample of the 10^12-pixel raster, never the raster.
+    let (w, h) = src.raster_size();
+    let bbox = [gt[0], gt[3] + gt[5] * h as f64, gt[0] + gt[1] * w as f64, gt[3]];
+    let text = std::fs::read_to_string(&huge)
+        .unwrap()
+        .replace(
+            "crs = \"auto\"",
+            &format!(
+                "crs = \"EPSG:32618\"\nbbox = [{}, {}, {}, {}]",
+                bbox[0], bbox[1], bbox[2], bbox[3]
+            ),
+        )
+        .replace("min_height_m = 100", "min_height_m = 500");
+    std::fs::write(&huge, text).unwrap();
+    let t = std::time::Instant::now();
+    hevpr_ok(&[
+        "build",
+        huge.to_str().unwrap(),
+        "--out",
+        d.join("h").to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(t.elapsed().as_secs() < 120, "built in {:?}", t.elapsed());
 }
 
 #[test]
@@ -295,7 +377,10 @@ fn weights_resolve_from_any_directory() {
     };
     // The manifest remembers the weights file.
     let m = Manifest::load(&db).unwrap();
-    assert_eq!(m.weights_path.as_deref(), Some(std::fs::canonicalize(&w).unwrap().to_str().unwrap()));
+    assert_eq!(
+        m.weights_path.as_deref(),
+        Some(std::fs::canonicalize(&w).unwrap().to_str().unwrap())
+    );
     let out = run(&[]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // Moved away: the error says where it looked and how to point at the file.
@@ -304,8 +389,14 @@ fn weights_resolve_from_any_directory() {
     let out = run(&[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("(recorded in its manifest, absent)") && err.contains("give it with --weights"), "{err}");
-    assert!(err.contains("hevpr/default.safetensors"), "the per-user folder is searched: {err}");
+    assert!(
+        err.contains("(recorded in its manifest, absent)") && err.contains("give it with --weights"),
+        "{err}"
+    );
+    assert!(
+        err.contains("hevpr/default.safetensors"),
+        "the per-user folder is searched: {err}"
+    );
     // $HEVPR_DEFAULT_WEIGHTS is honoured by lookups too, and the per-user data folder.
     assert!(run(&[("HEVPR_DEFAULT_WEIGHTS", &moved)]).status.success());
     let user = elsewhere.join(".local/share/hevpr").tap_mkdir();
@@ -353,7 +444,15 @@ fn one_bad_image_in_a_batch_is_reported_and_the_rest_go_on() {
     assert_eq!(out.status.code(), Some(1));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["descriptors"].as_array().unwrap().len(), 1);
-    let err = hevpr_err(&["encode", "--weights", w.to_str().unwrap(), bads, imgs, "--json", "--fail-fast"]);
+    let err = hevpr_err(&[
+        "encode",
+        "--weights",
+        w.to_str().unwrap(),
+        bads,
+        imgs,
+        "--json",
+        "--fail-fast",
+    ]);
     assert!(err.contains(bads), "{err}");
 
     let (_, lon, lat) = a_tile_at(d, &r);
@@ -363,11 +462,21 @@ fn one_bad_image_in_a_batch_is_reported_and_the_rest_go_on() {
         &format!("image,lat,lon,height_m\n{imgs},{lat},{lon},525\n{bads},{lat},{lon},525\n"),
     );
     let rep = d.join("rep");
-    let out = hevpr(&["eval", dbs, csv.to_str().unwrap(), "--out", rep.to_str().unwrap(), "-q", "--recipe", r.to_str().unwrap()]);
+    let out = hevpr(&[
+        "eval",
+        dbs,
+        csv.to_str().unwrap(),
+        "--out",
+        rep.to_str().unwrap(),
+        "-q",
+        "--recipe",
+        r.to_str().unwrap(),
+    ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains(bads), "{err}");
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
     assert_eq!(v["queries"]["count"], 1);
     assert_eq!(v["skipped"][0]["image"], bads);
     // The example grid is captioned: dark text pixels in the band under the first row.
@@ -378,7 +487,18 @@ fn one_bad_image_in_a_batch_is_reported_and_the_rest_go_on() {
         .filter(|&(x, y)| grid.get_pixel(x, y).0.iter().all(|&c| c < 80))
         .count();
     assert!(dark > 50, "captions drawn under the first row: {dark} dark pixels");
-    let err = hevpr_err(&["eval", dbs, csv.to_str().unwrap(), "--out", d.join("rep2").to_str().unwrap(), "-q", "--fail-fast"]);
+    let err = hevpr_err(&[
+        "eval",
+        dbs,
+        csv.to_str().unwrap(),
+        "--out",
+        d.join("rep2").to_str().unwrap(),
+        "-q",
+        "--fail-fast",
+    ]);
     assert!(err.contains(bads), "{err}");
-    assert!(!d.join("rep2").exists() && !d.join(".rep2.partial").exists(), "a failed eval leaves nothing");
+    assert!(
+        !d.join("rep2").exists() && !d.join(".rep2.partial").exists(),
+        "a failed eval leaves nothing"
+    );
 }

@@ -4,10 +4,10 @@
 mod common;
 
 use common::*;
+use hevpr::encoder::Descriptors;
 use hevpr::encoder::Encoder;
 use hevpr::imagery::Mosaic;
 use hevpr::recipe::Recipe;
-use hevpr::encoder::Descriptors;
 use hevpr::search::{LookupOptions, Searcher};
 use std::path::Path;
 
@@ -33,11 +33,7 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
     let mosaic = Mosaic::open(&recipe).unwrap();
     let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
     let mut reader = mosaic.reader().unwrap();
-    let all_samples = s
-        .manifest
-        .height_shard()
-        .unwrap()
-        .rows;
+    let all_samples = s.manifest.height_shard().unwrap().rows;
     let full_bytes: u64 = (0..s.manifest.levels.len())
         .map(|l| s.level(l).unwrap().0.bytes())
         .sum();

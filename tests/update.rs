@@ -193,9 +193,7 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     let (um, cm) = (Manifest::load(&db).unwrap(), Manifest::load(&clean).unwrap());
     assert_eq!(um.levels, cm.levels);
     let height = |m: &Manifest, db: &Path| {
-        let h = m
-            .height_shard()
-            .unwrap();
+        let h = m.height_shard().unwrap();
         hevpr::shards::read_height_rows(&db.join(&h.path)).unwrap()
     };
     assert_eq!(

@@ -33,7 +33,9 @@ impl Pipeline<'_> {
             let reuse = |i: usize, fp: &str| {
                 let old = old.as_ref()?;
                 let (x, y) = windows[i].centre();
-                let (f, d) = old.by_centre.get(&(lp.level.index as u32, x.0.to_bits(), y.0.to_bits()))?;
+                let (f, d) = old
+                    .by_centre
+                    .get(&(lp.level.index as u32, x.0.to_bits(), y.0.to_bits()))?;
                 (f == fp).then(|| (d.clone(), Vec::new()))
             };
             let before = self.timings.encoded;
@@ -62,7 +64,8 @@ impl Pipeline<'_> {
             }
             None => self.write_height(&rows, &desc)?,
         };
-        self.journal.record(self.db, Journal::HEIGHT_KEY.into(), entry.clone())?;
+        self.journal
+            .record(self.db, Journal::HEIGHT_KEY.into(), entry.clone())?;
         Ok((entry, changed))
     }
 
@@ -127,4 +130,3 @@ fn height_windows(recipe: &Recipe, mosaic: &Mosaic, lp: &LevelPlan, area: &tiles
     }
     out
 }
-

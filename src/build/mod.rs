@@ -138,8 +138,9 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
 fn is_only_journal(db: &Path) -> bool {
     layout::shard_dirs(db).iter().all(|d| !d.exists())
         && std::fs::read_dir(db).is_ok_and(|e| {
-            e.filter_map(|e| e.ok())
-                .all(|e| e.file_name() == layout::JOURNAL_DIR || crate::staging::is_partial(&e.file_name().to_string_lossy()))
+            e.filter_map(|e| e.ok()).all(|e| {
+                e.file_name() == layout::JOURNAL_DIR || crate::staging::is_partial(&e.file_name().to_string_lossy())
+            })
         })
 }
 
@@ -271,7 +272,7 @@ impl<'a> Pipeline<'a> {
         let bars = Bars::new(self.opts.progress, self.plan.levels.len(), candidates);
         let mut shard_entries = Vec::new();
         let mut level_entries = Vec::new();
-        let plan = std::mem::replace(&mut self.plan.levels, Vec::new());
+        let plan = std::mem::take(&mut self.plan.levels);
         for lp in &plan {
             bars.levels.set_message(format!("level {:.0} m", lp.level.centre_m.0));
             let old = match previous {

@@ -150,7 +150,11 @@ fn level_changes(old: &Manifest, new: &Manifest, db: &Path) -> Result<Vec<LevelC
 /// Brings the database in `opts.out` up to `recipe` (edited imagery, areas or dates) with the encoder it
 /// was built with. A changed encoder, camera or descriptor type changes every descriptor or footprint,
 /// so it is refused: rebuild instead.
-pub fn update(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<(Manifest, UpdateSummary), BuildError> {
+pub fn update(
+    recipe: &Recipe,
+    encoder: &Encoder,
+    opts: &BuildOptions,
+) -> Result<(Manifest, UpdateSummary), BuildError> {
     let start = Instant::now();
     let db = &opts.out;
     let old = Manifest::load(db)?;

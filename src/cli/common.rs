@@ -3,6 +3,8 @@
 
 use clap::Args;
 use hevpr::build::BuildError;
+use hevpr::encoder::weights::WeightsError;
+use hevpr::eval::queries::QueryError;
 use hevpr::search::{Locator, LookupError};
 use hevpr::tiles::TilesError;
 use std::error::Error;
@@ -56,6 +58,16 @@ pub fn with_flag_hint(e: Box<dyn Error>) -> Box<dyn Error> {
     } else if let Some(t) = e.downcast_ref::<TilesError>() {
         match t {
             TilesError::TooManyTiles { .. } => Some("--max-tiles N raises the limit"),
+            _ => None,
+        }
+    } else if let Some(w) = e.downcast_ref::<WeightsError>() {
+        match w {
+            WeightsError::UnknownFormat { .. } => Some("with --format"),
+            _ => None,
+        }
+    } else if let Some(q) = e.downcast_ref::<QueryError>() {
+        match q {
+            QueryError::NoZone { .. } => Some("with --zone (e.g. 18N)"),
             _ => None,
         }
     } else if let Some(l) = e.downcast_ref::<LookupError>() {

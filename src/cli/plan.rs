@@ -70,7 +70,11 @@ fn descriptor_dims(recipe: &Recipe) -> (u64, u64, String) {
         Ok((c, p)) => (c.height_dim as u64, c.place_dim() as u64, p.display().to_string()),
         Err(e) => {
             let c = Config::vits14();
-            (c.height_dim as u64, c.place_dim() as u64, format!("the {} preset ({e})", c.architecture))
+            (
+                c.height_dim as u64,
+                c.place_dim() as u64,
+                format!("the {} preset ({e})", c.architecture),
+            )
         }
     }
 }
@@ -119,7 +123,6 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
         levels,
     }
 }
-
 
 pub fn run(args: PlanArgs) -> CliResult {
     let recipe = Recipe::load(&args.recipe)?;

@@ -4,11 +4,9 @@ use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
 use hevpr::build::{self, BuildOptions};
-use hevpr::checksum::sha256_hex;
 use hevpr::database::{self, layout, snapshots, Manifest};
 use hevpr::encoder::{weights, Encoder};
 use hevpr::recipe::{edit_imagery, ImageryEdit, Recipe, RecipeError};
-use hevpr::staging::write_atomic;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -84,10 +82,7 @@ fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<Recipe, Box<dyn std::er
         RecipeError::Invalid { .. } => format!("--replace: {e}"),
         other => other.to_string(),
     })?;
-    let dir = a.db.join(layout::RECIPES_DIR);
-    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let path = dir.join(format!("{}.toml", &sha256_hex(text.as_bytes())[..16]));
-    write_atomic(&path, text.as_bytes())?;
+    let path = layout::store_recipe(&a.db, &text)?;
     Ok(Recipe::parse(&path, &text)?)
 }
 

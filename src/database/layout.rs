@@ -47,18 +47,36 @@ pub fn chunk_of(path: &str) -> Option<usize> {
 pub fn shard_dirs(db: &Path) -> Vec<PathBuf> {
     let mut dirs = vec![db.join(HEIGHT_DIR)];
     if let Ok(levels) = std::fs::read_dir(db.join(PLACE_DIR)) {
-        let mut l: Vec<PathBuf> = levels.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
+        let mut l: Vec<PathBuf> = levels
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| p.is_dir())
+            .collect();
         l.sort();
         dirs.extend(l);
     }
     dirs
 }
 
+/// Stores a recipe text in the database's recipes folder, named by its content; returns its path.
+pub fn store_recipe(db: &Path, text: &str) -> Result<PathBuf, FileError> {
+    let dir = db.join(RECIPES_DIR);
+    std::fs::create_dir_all(&dir).map_err(|e| FileError::new(&dir, e))?;
+    let path = dir.join(format!("{}.toml", &crate::checksum::sha256_hex(text.as_bytes())[..16]));
+    crate::staging::write_atomic(&path, text.as_bytes())?;
+    Ok(path)
+}
+
 /// Removes the temporaries an interrupted run left anywhere in the database.
 pub fn remove_partials(db: &Path) -> Result<(), FileError> {
-    for dir in [db.to_path_buf(), db.join(SNAPSHOTS_DIR), db.join(RECIPES_DIR), db.join(JOURNAL_DIR)]
-        .into_iter()
-        .chain(shard_dirs(db))
+    for dir in [
+        db.to_path_buf(),
+        db.join(SNAPSHOTS_DIR),
+        db.join(RECIPES_DIR),
+        db.join(JOURNAL_DIR),
+    ]
+    .into_iter()
+    .chain(shard_dirs(db))
     {
         crate::staging::remove_partials(&dir)?;
     }
@@ -73,7 +91,8 @@ pub fn is_resumable(db: &Path) -> bool {
     };
     entries.filter_map(|e| e.ok()).all(|e| {
         let name = e.file_name().to_string_lossy().into_owned();
-        crate::staging::is_partial(&name) || [JOURNAL_DIR, HEIGHT_DIR, PLACE_DIR, SNAPSHOTS_DIR].contains(&name.as_str())
+        crate::staging::is_partial(&name)
+            || [JOURNAL_DIR, HEIGHT_DIR, PLACE_DIR, SNAPSHOTS_DIR].contains(&name.as_str())
     }) && db.join(JOURNAL_DIR).exists()
 }
 
@@ -84,7 +103,10 @@ mod tests {
     #[test]
     fn chunk_numbers() {
         assert_eq!(chunk_of("place/level=125/part-00003-0123456789abcdef.parquet"), Some(3));
-        assert_eq!(chunk_of(&format!("{}/{}-ab.parquet", place_dir(575), place_stem(12))), Some(12));
+        assert_eq!(
+            chunk_of(&format!("{}/{}-ab.parquet", place_dir(575), place_stem(12))),
+            Some(12)
+        );
         assert_eq!(chunk_of("height/part-0123.parquet"), None);
     }
 }

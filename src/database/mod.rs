@@ -107,8 +107,8 @@ impl Manifest {
     pub fn load(db: &Path) -> Result<Manifest, DatabaseError> {
         let path = db.join(MANIFEST);
         let text = std::fs::read_to_string(&path).at(&path)?;
-        let m: Manifest =
-            serde_json::from_str(&text).map_err(|e| DatabaseError::file(&path, format!("not a valid manifest: {e}")))?;
+        let m: Manifest = serde_json::from_str(&text)
+            .map_err(|e| DatabaseError::file(&path, format!("not a valid manifest: {e}")))?;
         if m.format_version != FORMAT_VERSION {
             return Err(DatabaseError::file(
                 &path,
@@ -125,7 +125,10 @@ impl Manifest {
             ));
         }
         if let Some((i, l)) = m.levels.iter().enumerate().find(|(i, l)| l.index != *i) {
-            return Err(DatabaseError::file(&path, format!("levels[{i}]: index is {}, not {i}", l.index)));
+            return Err(DatabaseError::file(
+                &path,
+                format!("levels[{i}]: index is {}, not {i}", l.index),
+            ));
         }
         if m.shards.iter().filter(|s| s.kind == ShardKind::Height).count() != 1 {
             return Err(DatabaseError::file(&path, "shards: must list exactly one height shard"));
@@ -208,9 +211,15 @@ impl Manifest {
         let problem = if facts.rows != s.rows {
             Some(format!("holds {} rows, the manifest says {}", facts.rows, s.rows))
         } else if facts.kind.as_deref() != Some(kind) {
-            Some(format!("is a {:?} shard where the manifest lists a {kind} shard", facts.kind.unwrap_or_default()))
+            Some(format!(
+                "is a {:?} shard where the manifest lists a {kind} shard",
+                facts.kind.unwrap_or_default()
+            ))
         } else if facts.dims != Some(dims) {
-            Some(format!("holds {:?}-D descriptors, the manifest says {dims}", facts.dims))
+            Some(format!(
+                "holds {:?}-D descriptors, the manifest says {dims}",
+                facts.dims
+            ))
         } else if facts.weights_sha256.as_deref() != Some(self.encoder.weights_sha256.as_str()) {
             Some(format!(
                 "was written by encoder {}, the manifest's is {}",

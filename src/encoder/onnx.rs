@@ -53,7 +53,6 @@ struct TensorProto {
 
 const FLOAT: i32 = 1;
 
-
 fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
     if t.data_type != FLOAT {
         return Err(WeightsError::Dtype {
@@ -97,8 +96,11 @@ fn to_tensor(path: &Path, t: &TensorProto) -> Result<Tensor, WeightsError> {
 /// The backbone tensors of a Dinov2 ONNX export, in the project's layout.
 pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError> {
     let bytes = std::fs::read(path).at(path)?;
-    let model = ModelProto::decode(bytes.as_slice()).map_err(|e| WeightsError::file(path, format!("not an ONNX model: {e}")))?;
-    let graph = model.graph.ok_or_else(|| WeightsError::file(path, "ONNX model has no graph"))?;
+    let model = ModelProto::decode(bytes.as_slice())
+        .map_err(|e| WeightsError::file(path, format!("not an ONNX model: {e}")))?;
+    let graph = model
+        .graph
+        .ok_or_else(|| WeightsError::file(path, "ONNX model has no graph"))?;
     let inits: HashMap<&str, &TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
     let mut named = HashMap::new();
     for t in &graph.initializer {
@@ -118,10 +120,7 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
             }
             if node.op_type == "MatMul" && module.ends_with("/MatMul") {
                 let module = module.trim_end_matches("/MatMul").replace('/', ".");
-                let w = to_tensor(path, t)?
-                    .t()
-                    .and_then(|w| w.contiguous())
-                    .at(path)?;
+                let w = to_tensor(path, t)?.t().and_then(|w| w.contiguous()).at(path)?;
                 hidden.get_or_insert(w.dims()[1]);
                 named.insert(format!("{module}.weight"), w);
             } else if module.contains("embeddings/") {
@@ -131,10 +130,7 @@ pub fn import_onnx(path: &Path) -> Result<HashMap<String, Tensor>, WeightsError>
                     [1, n, _] if is_square(*n) => grid_pos = Some(to_tensor(path, t)?),
                     [1, d, m, m2] if m == m2 => {
                         let g = to_tensor(path, t)?;
-                        let g = g
-                            .reshape((1, *d, m * m2))
-                            .and_then(|g| g.transpose(1, 2))
-                            .at(path)?;
+                        let g = g.reshape((1, *d, m * m2)).and_then(|g| g.transpose(1, 2)).at(path)?;
                         grid_pos = Some(g);
                     }
                     _ => {}

@@ -4,12 +4,12 @@
 //! Hugging Face ONNX export and the authors' Lightning .ckpt. Everything is read by Rust code.
 
 use super::Config;
+use crate::checksum::sha256_hex;
+use crate::error::{AtPath, FileError, FileProblem};
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use crate::checksum::sha256_hex;
-use crate::error::{AtPath, FileError, FileProblem};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -23,6 +23,9 @@ pub const HEADER_KEY: &str = "hevpr";
 pub enum WeightsError {
     #[error(transparent)]
     File(#[from] FileError),
+    /// The file's extension names no format hevpr reads.
+    #[error("{}: cannot tell the weights format from the extension; name it (native, pth, hf, onnx or ckpt)", path.display())]
+    UnknownFormat { path: PathBuf },
     /// `default` names a model that is in none of the places it may be.
     #[error("the default model is absent: looked at {}; make it with scripts/default-model.sh or point at a weights file", looked.join(", "))]
     NoDefault { looked: Vec<String> },
@@ -68,9 +71,13 @@ pub fn default_candidates() -> Vec<PathBuf> {
 /// The file `default` names: the first of [`default_candidates`] that exists.
 pub fn default_weights() -> Result<PathBuf, WeightsError> {
     let candidates = default_candidates();
-    candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| WeightsError::NoDefault {
-        looked: candidates.iter().map(|p| p.display().to_string()).collect(),
-    })
+    candidates
+        .iter()
+        .find(|p| p.is_file())
+        .cloned()
+        .ok_or_else(|| WeightsError::NoDefault {
+            looked: candidates.iter().map(|p| p.display().to_string()).collect(),
+        })
 }
 
 /// The weights file a recipe's `encoder.weights` value names (already resolved against the recipe).
@@ -256,15 +263,20 @@ pub fn read_config(path: &Path) -> Result<Config, WeightsError> {
     use std::io::Read;
     let mut f = std::fs::File::open(path).at(path)?;
     let mut len = [0u8; 8];
-    f.read_exact(&mut len).map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
+    f.read_exact(&mut len)
+        .map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
     let len = u64::from_le_bytes(len);
     if len > 100 << 20 {
-        return Err(WeightsError::file(path, format!("not a safetensors file: a {len}-byte header")));
+        return Err(WeightsError::file(
+            path,
+            format!("not a safetensors file: a {len}-byte header"),
+        ));
     }
     let mut header = vec![0u8; len as usize];
-    f.read_exact(&mut header).map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
-    let json: serde_json::Value =
-        serde_json::from_slice(&header).map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
+    f.read_exact(&mut header)
+        .map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
+    let json: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
     let text = json
         .get("__metadata__")
         .and_then(|m| m.get(HEADER_KEY))
@@ -307,18 +319,14 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
         .into_keys()
         .map(|k| {
             let t = &tensors[&k];
-            let v: Vec<f32> = t
-                .flatten_all()
-                .and_then(|t| t.to_vec1())
-                .at(path)?;
+            let v: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).at(path)?;
             Ok((k, v.iter().flat_map(|x| x.to_le_bytes()).collect(), t.dims().to_vec()))
         })
         .collect::<Result<_, WeightsError>>()?;
     let views: Vec<(String, safetensors::tensor::TensorView)> = data
         .iter()
         .map(|(k, b, s)| {
-            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                .at(path)?;
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).at(path)?;
             Ok((k.clone(), view))
         })
         .collect::<Result<_, WeightsError>>()?;
@@ -444,10 +452,9 @@ impl Format {
                 }
             }
             _ => {
-                return Err(WeightsError::file(
-                    path,
-                    "cannot tell the weights format from the extension; pass --format",
-                ))
+                return Err(WeightsError::UnknownFormat {
+                    path: path.to_path_buf(),
+                })
             }
         })
     }
@@ -542,7 +549,10 @@ pub fn from_hf_names(path: &Path, raw: HashMap<String, Tensor>) -> Result<HashMa
     }
     for (k, parts) in qkv {
         let [Some(q), Some(kk), Some(v)] = parts else {
-            return Err(WeightsError::file(path, format!("{k}: query, key and value are not all present")));
+            return Err(WeightsError::file(
+                path,
+                format!("{k}: query, key and value are not all present"),
+            ));
         };
         let t = Tensor::cat(&[q, kk, v], 0).map_err(|e| WeightsError::file(path, format!("{k}: {e}")))?;
         out.insert(format!("backbone.{k}"), t);

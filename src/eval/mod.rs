@@ -363,7 +363,11 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         let mut stage: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
         let (mut usage, mut levels_n, mut fallbacks) = (0.0, 0.0, 0);
         {
-            for (i, a) in encoded.answer_in_batches(searcher, *lookup, batch)?.into_iter().enumerate() {
+            for (i, a) in encoded
+                .answer_in_batches(searcher, *lookup, batch)?
+                .into_iter()
+                .enumerate()
+            {
                 let (x, y) = truth[i];
                 usage += a.bytes_searched as f64 / full_bytes;
                 levels_n += a.levels_searched.len() as f64;

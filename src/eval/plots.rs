@@ -1,8 +1,8 @@
 //! The report's pictures: recall@N per mode, memory usage against performance ratio, the height confusion
 //! matrix (plotters, labelled in DejaVu Sans), and a grid of example queries with their top tiles.
 
-use crate::error::AtPath;
 use super::{EvalError, Report};
+use crate::error::AtPath;
 use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::units::{Epsg, Metres};
@@ -234,7 +234,11 @@ const CAPTION: u32 = 22;
 
 /// The caption of a query row: its image, height, heading and the top-1 tile's distance.
 fn caption(q: &super::QueryOutcome, top1_m: Option<f64>) -> String {
-    let name = q.image.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = q
+        .image
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let or_dash = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.0} {unit}"));
     format!(
         "{name}: height {}, heading {}, top-1 at {}",
@@ -266,7 +270,11 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     let cols = 6u32;
     let cell = THUMB + 2 * BORDER + GAP;
     let row_h = cell + 2 * CAPTION;
-    let mut canvas = RgbImage::from_pixel(cols * cell + GAP, picks.len() as u32 * row_h + GAP, Rgb([255, 255, 255]));
+    let mut canvas = RgbImage::from_pixel(
+        cols * cell + GAP,
+        picks.len() as u32 * row_h + GAP,
+        Rgb([255, 255, 255]),
+    );
     let mut captions: Vec<(i32, i32, String)> = Vec::new();
     let to_rgb8 = |img: &image::Rgb32FImage| -> RgbImage {
         let sq = crate::encoder::preprocess::square(img, THUMB);
@@ -291,7 +299,11 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
         place(0, &to_rgb8(&query), Rgb([90, 90, 90]));
         let hits = &q.modes[*mode];
         let below = (y0 + THUMB + 2 * BORDER + 4) as i32;
-        captions.push((GAP as i32, below + CAPTION as i32, caption(q, hits.distances_m.first().copied())));
+        captions.push((
+            GAP as i32,
+            below + CAPTION as i32,
+            caption(q, hits.distances_m.first().copied()),
+        ));
         for (k, (id, d)) in hits
             .tile_ids
             .iter()
@@ -315,7 +327,11 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
                 Rgb([210, 40, 40])
             };
             place(k as u32 + 1, &to_rgb8(&tile), frame);
-            captions.push(((GAP + (k as u32 + 1) * cell) as i32, below, format!("#{} {d:.0} m", k + 1)));
+            captions.push((
+                (GAP + (k as u32 + 1) * cell) as i32,
+                below,
+                format!("#{} {d:.0} m", k + 1),
+            ));
         }
     }
     font().at(&path)?;

@@ -2,8 +2,8 @@
 //! (what `hevpr synth-queries` writes), VPR-methods-evaluation folders, the HE-VPR datasets' file names
 //! (GEStudio, MHFlight) and UAV-VisLoc's CSV.
 
-use crate::units::{Degrees, Epsg, Metres};
 use crate::error::{FileError, FileProblem};
+use crate::units::{Degrees, Epsg, Metres};
 use std::path::{Path, PathBuf};
 
 /// A query set's layout.
@@ -54,6 +54,9 @@ pub struct QuerySet {
 pub enum QueryError {
     #[error(transparent)]
     File(#[from] FileError),
+    /// A VPR-methods-evaluation name whose UTM zone letter is not a letter, and no zone was given.
+    #[error("{}: file name: field 4 (UTM zone letter): {field:?} is not a letter; give the zone", path.display())]
+    NoZone { path: PathBuf, field: String },
 }
 
 const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
@@ -261,7 +264,10 @@ fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
 
 fn read_folder(dir: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Vec<QueryRecord>, QueryError> {
     if !dir.is_dir() {
-        return Err(QueryError::file(dir, format!("{format:?} query sets are folders of images")));
+        return Err(QueryError::file(
+            dir,
+            format!("{format:?} query sets are folders of images"),
+        ));
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| QueryError::file(dir, e))?
@@ -309,13 +315,10 @@ pub fn parse_name(file: &Path, format: QueryFormat, zone: Option<Epsg>) -> Resul
                     let number = num(3, "UTM zone number", (1.0, 60.0))?;
                     let letter = fields[4].chars().next().unwrap_or(' ').to_ascii_uppercase();
                     if !letter.is_ascii_alphabetic() {
-                        return Err(QueryError::file(
-                            file,
-                            format!(
-                                "file name: field 4 (UTM zone letter): {:?} is not a letter; pass --zone",
-                                fields[4]
-                            ),
-                        ));
+                        return Err(QueryError::NoZone {
+                            path: file.to_path_buf(),
+                            field: fields[4].to_string(),
+                        });
                     }
                     Epsg(if letter >= 'N' { 32600 } else { 32700 } + number as u32)
                 }

@@ -49,8 +49,7 @@ pub fn write(
         (&encoded.height, encoded.height_dim),
         (&encoded.place, encoded.place_dim),
         &serde_json::to_string(&encoder.identity).at(&json)?,
-    )
-    ?;
+    )?;
 
     let mut notes = Vec::new();
     for f in [plots::recall, plots::memory, plots::confusion] {
@@ -84,7 +83,8 @@ pub fn write(
             };
             examples = plots::examples(dir, r, &grid)?;
         }
-        _ => notes.push("No picture grid: no recipe was given (the database's recipe) to draw example tiles from.".into()),
+        _ => notes
+            .push("No picture grid: no recipe was given (the database's recipe) to draw example tiles from.".into()),
     }
     let md = markdown(r, &grid_mode, &examples, &notes);
     let path = dir.join("report.md");

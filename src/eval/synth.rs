@@ -2,8 +2,8 @@
 //! random centre in the mission area, a random yaw, the camera's frame (width x height footprint at that
 //! height) and photometric jitter, written with the CSV `hevpr eval` reads.
 
+use super::EvalError;
 use crate::error::{AtPath, FileProblem};
-use super::{EvalError};
 use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::staging::Staged;

@@ -16,7 +16,7 @@ const BATCH_ROWS_PER_TASK: usize = 256;
 /// may not reorder, which bounds a scan by add latency instead of memory bandwidth.
 const LANES: usize = 32;
 
-/// The inner product of two equal-length slices, in [`LANES`] partial sums the compiler vectorises.
+/// The inner product of two equal-length slices, in `LANES` partial sums the compiler vectorises.
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
@@ -30,7 +30,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Inner products of `query` with every row of `m`. One query is a matrix-vector product bound by memory
-/// bandwidth, so rows stream through [`dot`] or [`dot_f16`]: no kernel crate in the tree offers a mixed
+/// bandwidth, so rows stream through [`dot`] or `dot_f16`: no kernel crate in the tree offers a mixed
 /// f16 x f32 dot, and a gemm call per row costs more than the row.
 pub fn scores(m: &DescriptorMatrix, query: &[f32]) -> Vec<f32> {
     let dims = m.dims();

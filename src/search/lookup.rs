@@ -140,7 +140,12 @@ impl Locator {
     }
 
     /// Encodes `images` and answers each with `opts`.
-    pub fn locate(&self, images: &[Rgb32FImage], opts: LookupOptions, batch: usize) -> Result<Vec<Answer>, LookupError> {
+    pub fn locate(
+        &self,
+        images: &[Rgb32FImage],
+        opts: LookupOptions,
+        batch: usize,
+    ) -> Result<Vec<Answer>, LookupError> {
         let q = QueryBatch::encode(&self.encoder, images, batch)?;
         Ok(q.answer(&self.searcher, &vec![opts; q.len()])?)
     }

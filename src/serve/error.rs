@@ -57,3 +57,19 @@ impl From<axum::extract::rejection::QueryRejection> for ApiError {
         ApiError::bad_request(format!("query string: {}", r.body_text()))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_errors_keep_their_details_on_the_server() {
+        let e = ApiError::internal("/srv/db/place/level=125/part-00000.parquet: holds 3 rows");
+        assert_eq!(e.status, StatusCode::INTERNAL_SERVER_ERROR);
+        assert!(
+            !e.message.contains("/srv") && !e.message.contains("rows"),
+            "{}",
+            e.message
+        );
+    }
+}

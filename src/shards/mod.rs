@@ -7,15 +7,15 @@ mod read;
 mod write;
 
 pub use read::{
-    read_facts, ShardFacts,
-    read_descriptors, read_descriptors_arrow, read_height_levels, read_height_rows, read_place_rows, DescriptorMatrix,
+    read_descriptors, read_descriptors_arrow, read_facts, read_height_levels, read_height_rows, read_place_rows,
+    DescriptorMatrix, ShardFacts,
 };
 pub use write::{
     shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, HeightRecord, PlaceRecord, ShardInfo,
 };
 
-use serde::{Deserialize, Serialize};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// Rows per row group and per shard file: whole-level reads stay sequential, memory per shard bounded.
@@ -41,7 +41,6 @@ impl DescriptorDtype {
         }
     }
 }
-
 
 /// A shard problem, naming the file.
 #[derive(Debug, thiserror::Error)]

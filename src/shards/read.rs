@@ -1,10 +1,11 @@
 //! Reading shards: scalar columns through arrow with a projection, and the descriptor column straight
-//! from its pages. arrow-rs decodes FixedSizeList<Float16> at about 6 s per 100k x 8448 values
+//! from its pages. arrow-rs decodes `FixedSizeList<Float16>` at about 6 s per 100k x 8448 values
 //! (shared/DEPENDENCIES.md); the shards hevpr writes hold that column as uncompressed PLAIN v2 pages,
 //! whose value bytes are the little-endian floats themselves, so they are copied as they are. Files
 //! laid out otherwise (rewritten by another tool) go through arrow's reader instead.
 
 use super::{col, HeightRecord, PlaceRecord, ShardError};
+use crate::error::{AtPath, FileProblem};
 use crate::shards::DescriptorDtype;
 use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, Float64Array, StringArray, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -12,7 +13,6 @@ use parquet::arrow::ProjectionMask;
 use parquet::basic::{Encoding, Type as PhysicalType};
 use parquet::column::page::Page;
 use parquet::file::reader::{FileReader, SerializedFileReader};
-use crate::error::{AtPath, FileProblem};
 use std::path::Path;
 
 /// A shard's descriptors as one contiguous row-major matrix, in their stored type.
@@ -76,7 +76,11 @@ fn for_each_batch(
     let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ShardError::file(path, e))?;
     let mask = ProjectionMask::columns(builder.parquet_schema(), names.iter().copied());
-    for batch in builder.with_projection(mask).build().map_err(|e| ShardError::file(path, e))? {
+    for batch in builder
+        .with_projection(mask)
+        .build()
+        .map_err(|e| ShardError::file(path, e))?
+    {
         each(&batch.map_err(|e| ShardError::file(path, e))?)?;
     }
     Ok(())
@@ -217,7 +221,9 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
     let mut bytes: Vec<u8> = Vec::new();
     for rg in 0..reader.num_row_groups() {
         let group = reader.get_row_group(rg).map_err(|e| ShardError::file(path, e))?;
-        let mut pages = group.get_column_page_reader(ci).map_err(|e| ShardError::file(path, e))?;
+        let mut pages = group
+            .get_column_page_reader(ci)
+            .map_err(|e| ShardError::file(path, e))?;
         while let Some(page) = pages.get_next_page().map_err(|e| ShardError::file(path, e))? {
             match page {
                 // The page reader has already decompressed a v2 page's values; its levels never are.
@@ -265,7 +271,11 @@ pub fn read_descriptors_arrow(path: &Path) -> Result<DescriptorMatrix, ShardErro
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ShardError::file(path, e))?;
     let mask = ProjectionMask::columns(builder.parquet_schema(), [col::DESCRIPTOR]);
     let (mut f16s, mut f32s, mut rows, mut dims) = (Vec::new(), Vec::new(), 0, 0);
-    for batch in builder.with_projection(mask).build().map_err(|e| ShardError::file(path, e))? {
+    for batch in builder
+        .with_projection(mask)
+        .build()
+        .map_err(|e| ShardError::file(path, e))?
+    {
         let b = batch.map_err(|e| ShardError::file(path, e))?;
         let list = column::<FixedSizeListArray>(&b, col::DESCRIPTOR, path)?;
         dims = list.value_length() as usize;
@@ -358,7 +368,8 @@ pub struct ShardFacts {
 /// Reads only the footer of a shard: cheap enough to run each time a shard is opened.
 pub fn read_facts(path: &Path) -> Result<ShardFacts, ShardError> {
     let file = std::fs::File::open(path).at(path)?;
-    let reader = SerializedFileReader::new(file).map_err(|e| ShardError::file(path, format!("not a Parquet file: {e}")))?;
+    let reader =
+        SerializedFileReader::new(file).map_err(|e| ShardError::file(path, format!("not a Parquet file: {e}")))?;
     let meta = reader.metadata().file_metadata();
     let kv = |key: &str| {
         meta.key_value_metadata()?

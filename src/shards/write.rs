@@ -1,7 +1,10 @@
 //! Writing shards: one RecordBatch per file against the schema, written aside and renamed.
 
 use super::{col, height_schema, meta, place_schema, square_wkb, ShardError, SHARD_ROWS};
+use crate::checksum::sha256_hex;
+use crate::error::{AtPath, FileProblem};
 use crate::shards::DescriptorDtype;
+use crate::staging::write_atomic;
 use arrow::array::{
     Array, ArrayRef, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, Float64Array, RecordBatch,
     StringArray, UInt32Array,
@@ -13,9 +16,6 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterVersion};
 use parquet::schema::types::ColumnPath;
 use serde::{Deserialize, Serialize};
-use crate::checksum::sha256_hex;
-use crate::error::{AtPath, FileProblem};
-use crate::staging::write_atomic;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -164,7 +164,8 @@ pub fn write_place_shard(
             ]
         },
     );
-    let crs: serde_json::Value = serde_json::from_str(projjson).map_err(|e| ShardError::file(path, format!("PROJJSON: {e}")))?;
+    let crs: serde_json::Value =
+        serde_json::from_str(projjson).map_err(|e| ShardError::file(path, format!("PROJJSON: {e}")))?;
     let geo = serde_json::json!({
         "version": "1.1.0",
         "primary_column": col::GEOMETRY,
@@ -240,8 +241,7 @@ pub fn write_descriptor_table(
 ) -> Result<(), ShardError> {
     let vectors = |(values, dim): (&[f32], usize)| {
         let item = Arc::new(Field::new("item", DataType::Float32, false));
-        FixedSizeListArray::try_new(item, dim as i32, Arc::new(Float32Array::from(values.to_vec())), None)
-            .at(path)
+        FixedSizeListArray::try_new(item, dim as i32, Arc::new(Float32Array::from(values.to_vec())), None).at(path)
     };
     let (h, p) = (vectors(height)?, vectors(place)?);
     let mut fields = vec![Field::new(col::IMAGE, DataType::Utf8, false)];

@@ -3,10 +3,10 @@
 
 use super::index::{write_tile_index, TILE_INDEX_FILE};
 use super::{TilePlan, TilesError};
-use crate::imagery::{Mosaic, TileReader};
-use crate::recipe::Recipe;
 use crate::error::{AtPath, FileProblem};
+use crate::imagery::{Mosaic, TileReader};
 use crate::names::meta;
+use crate::recipe::Recipe;
 use crate::staging::Staged;
 use crate::units::{Degrees, Epsg, Metres};
 use indicatif::{ProgressBar, ProgressStyle};

@@ -17,7 +17,6 @@ use std::sync::{Arc, LazyLock};
 /// File name of the tile index inside a tile set.
 pub const TILE_INDEX_FILE: &str = "tiles.parquet";
 
-
 static SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
     let f = |name: &str, dt: DataType, doc: &str| {
         Field::new(name, dt, false).with_metadata(HashMap::from([("description".to_string(), doc.to_string())]))
@@ -50,7 +49,6 @@ static SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
 pub fn tile_index_schema() -> SchemaRef {
     SCHEMA.clone()
 }
-
 
 /// Writes the tile index to `path` with `metadata` as Parquet key-value metadata.
 pub(super) fn write_tile_index(

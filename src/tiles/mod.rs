@@ -42,7 +42,6 @@ pub enum TilesError {
         rows: u64,
         max: usize,
     },
-
 }
 
 /// One planned tile: a square ground window in one level, with a stable id.
@@ -91,7 +90,9 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
             .map(|p| mosaic.from_lonlat(p, path))
             .collect::<Result<Vec<Polygon>, _>>()?;
         let mp = MultiPolygon::new(polys);
-        let r = mp.bounding_rect().ok_or_else(|| TilesError::file(path, "the polygon is empty"))?;
+        let r = mp
+            .bounding_rect()
+            .ok_or_else(|| TilesError::file(path, "the polygon is empty"))?;
         (r, Some(mp))
     } else {
         (extent, None)
@@ -320,11 +321,22 @@ mod tests {
 
     #[test]
     fn grid_count_matches_starts() {
-        for (a, b, side, stride) in [(0.0, 1000.0, 300.0, 150.0), (0.0, 900.0, 300.0, 150.0), (10.0, 110.0, 300.0, 150.0), (0.0, 301.0, 300.0, 400.0)] {
+        for (a, b, side, stride) in [
+            (0.0, 1000.0, 300.0, 150.0),
+            (0.0, 900.0, 300.0, 150.0),
+            (10.0, 110.0, 300.0, 150.0),
+            (0.0, 301.0, 300.0, 400.0),
+        ] {
             let (a, b, side, stride) = (Metres(a), Metres(b), Metres(side), Metres(stride));
-            assert_eq!(grid_count(a, b, side, stride), grid_starts(a, b, side, stride).len() as u64);
+            assert_eq!(
+                grid_count(a, b, side, stride),
+                grid_starts(a, b, side, stride).len() as u64
+            );
         }
-        assert_eq!(grid_count(Metres(0.0), Metres(1e6), Metres(10.0), Metres(0.001)), 999_990_001);
+        assert_eq!(
+            grid_count(Metres(0.0), Metres(1e6), Metres(10.0), Metres(0.001)),
+            999_990_001
+        );
     }
 
     #[test]
