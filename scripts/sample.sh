@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job on the bundled sample: system packages, the default encoder, the plan, the database of
-# recipes/sample.toml (837 tiles in 10 levels; 4 to 5 minutes on 2 cores), its summary, and one lookup
+# recipes/sample.toml (837 tiles in 10 levels; about 3 minutes on 2 cores), its summary, and one lookup
 # of a tile of the 275 m level used as a query photo, from the command line and over HTTP (hevpr serve),
 # and an evaluation of the bundled simulated queries (build/sample-eval).
 set -euo pipefail

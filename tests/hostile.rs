@@ -208,22 +208,7 @@ fn damaged_databases_are_refused_on_open() {
 
     // A shard of another encoder with the same sizes is refused by its provenance.
     let other_dir = d.join("other").tap_mkdir();
-    let other = other_dir.join("other.safetensors");
-    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
-    hevpr_ok(&[
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
-        "--image-size",
-        "112",
-        "--seed",
-        "1",
-        "--out",
-        other.to_str().unwrap(),
-    ]);
+    let other = tiny_weights_seeded(&other_dir, 1);
     let r2 = sample_recipe(
         &other_dir,
         &other,

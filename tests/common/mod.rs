@@ -88,7 +88,17 @@ pub fn png_rgb(path: &Path) -> (u32, Vec<u8>) {
 
 /// A tiny encoder made from the committed fixture by `hevpr weights import` (48 wide, 112 px input).
 pub fn tiny_weights(dir: &Path) -> PathBuf {
-    let out = dir.join("tiny.safetensors");
+    tiny_weights_seeded(dir, 0)
+}
+
+/// [`tiny_weights`] with its branches and heads initialised from `seed`: another encoder of the same
+/// sizes for every seed, written as `tiny-<seed>.safetensors` (`tiny.safetensors` for seed 0).
+pub fn tiny_weights_seeded(dir: &Path, seed: u64) -> PathBuf {
+    let out = dir.join(if seed == 0 {
+        "tiny.safetensors".to_string()
+    } else {
+        format!("tiny-{seed}.safetensors")
+    });
     let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
     hevpr_ok(&[
         "weights",
@@ -99,6 +109,8 @@ pub fn tiny_weights(dir: &Path) -> PathBuf {
         "4",
         "--image-size",
         "112",
+        "--seed",
+        &seed.to_string(),
         "--out",
         out.to_str().unwrap(),
     ]);
