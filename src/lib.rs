@@ -12,6 +12,7 @@ pub mod database;
 pub mod encoder;
 pub mod error;
 pub mod eval;
+pub mod heading;
 pub mod imagery;
 pub mod levels;
 pub mod names;

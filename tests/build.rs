@@ -160,6 +160,24 @@ fn killed_build_resumes_to_the_clean_database() {
             );
         }
     }
+    // One more kill once the journal records a finished shard, however slow the machine is today.
+    if !db.join("manifest.json").exists() {
+        let mut child = Command::new(bin())
+            .args(["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"])
+            .spawn()
+            .unwrap();
+        let journal = db.join(".build/journal.json");
+        let start = std::time::Instant::now();
+        while start.elapsed().as_secs() < 120 {
+            let text = std::fs::read_to_string(&journal).unwrap_or_default();
+            if text.contains("\"sha256\"") {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
     let out = hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "--json"]);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let reused = v["summary"]["shards_reused"].as_u64().unwrap();

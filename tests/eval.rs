@@ -157,6 +157,9 @@ fn report_of_tiles_as_queries() {
         "1,2,1000",
         "--examples",
         "3",
+        // Tiles are north-up and the set gives no heading: search them as taken.
+        "--rotations",
+        "1",
         "--out",
         out.to_str().unwrap(),
         "-q",

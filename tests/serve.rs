@@ -73,7 +73,7 @@ fn endpoints_limits_and_concurrency() {
     let mut searched_two_stage = 0;
     for pick in &picks {
         let body = std::fs::read(tiles.join(&pick.path)).unwrap();
-        let (s, v) = post(&base, "?full=true&top=3", &body);
+        let (s, v) = post(&base, "?full=true&top=3&rotations=1", &body);
         assert_eq!(s, 200, "{v}");
         assert_eq!(v["hits"][0]["tile_id"], pick.tile_id.as_str());
         assert_eq!(v["hits"].as_array().unwrap().len(), 3);
@@ -88,14 +88,18 @@ fn endpoints_limits_and_concurrency() {
         for stage in ["encode", "height", "place", "decode", "queue", "total"] {
             assert!(v["time_ms"][stage].as_f64().unwrap() >= 0.0, "{stage}");
         }
-        let (s, two) = post(&base, &format!("?heights_top={}", manifest.levels.len() * 3), &body);
+        let (s, two) = post(
+            &base,
+            &format!("?heights_top={}&rotations=1", manifest.levels.len() * 3),
+            &body,
+        );
         assert_eq!(s, 200);
         assert_eq!(
             two["hits"][0]["tile_id"],
             pick.tile_id.as_str(),
             "K covering every level"
         );
-        let (_, one) = post(&base, "?heights_top=1", &body);
+        let (_, one) = post(&base, "?heights_top=1&rotations=1", &body);
         searched_two_stage += two["bytes_searched"].as_u64().unwrap() + one["bytes_searched"].as_u64().unwrap();
         assert_eq!(v["bytes_searched"].as_u64().unwrap(), full_bytes(&manifest));
         assert_eq!(one["levels_searched"].as_array().unwrap().len(), 1);
@@ -158,7 +162,7 @@ fn endpoints_limits_and_concurrency() {
         .map(|k| {
             let pick = index[k * (index.len() - 1) / 31].clone();
             let (base, body) = (base.clone(), std::fs::read(tiles.join(&pick.path)).unwrap());
-            std::thread::spawn(move || (pick.tile_id, post(&base, "?full=true", &body)))
+            std::thread::spawn(move || (pick.tile_id, post(&base, "?full=true&rotations=1", &body)))
         })
         .collect();
     for h in handles {

@@ -3,7 +3,7 @@
 use super::common::SearchArgs;
 use super::CliResult;
 use clap::Args;
-use hevpr::eval::{evaluate, queries, EvalOptions, QueryFormat};
+use hevpr::eval::{evaluate, queries, EvalOptions, HeadingMode, QueryFormat};
 use hevpr::units::Epsg;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -50,6 +50,14 @@ pub struct EvalArgs {
     /// Stop at the first query image that cannot be read (by default it is reported and left out).
     #[arg(long)]
     pub fail_fast: bool,
+    /// How the set's headings are used, each its own rows of the report: known (the photo turned
+    /// north-up by its heading) and unknown (a rotation search). Default: both when the set has
+    /// headings, else unknown.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub heading: Vec<HeadingMode>,
+    /// Rotations searched for a photo whose heading is unknown (1: as taken).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u16).range(1..=36))]
+    pub rotations: u16,
 }
 
 /// A UTM zone as `18N`/`18S` or an EPSG code.
@@ -86,6 +94,8 @@ pub fn run(a: EvalArgs) -> CliResult {
         recipe: a.recipe.clone(),
         command: std::env::args().collect(),
         fail_fast: a.fail_fast,
+        headings: a.heading.clone(),
+        rotations: a.rotations as usize,
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;
     for s in &r.skipped {
@@ -102,26 +112,29 @@ pub fn run(a: EvalArgs) -> CliResult {
         a.out.display()
     );
     println!(
-        "{:<12} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8}",
+        "{:<36} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8} {:>9}",
         "mode",
         format!("R@1 {t0}m"),
         "R@5",
         "R@10",
         "R@20",
         "memory",
-        "ratio"
+        "ratio",
+        "heading"
     );
     for m in &r.modes {
         let rec = &m.place_recall[&t0];
         println!(
-            "{:<12} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}% {:>8}",
+            "{:<36} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}% {:>8} {:>9}",
             m.name,
             100.0 * rec[0],
             100.0 * rec[1],
             100.0 * rec[2],
             100.0 * rec[3],
             100.0 * m.memory_usage,
-            m.performance_ratio[&t0].map_or("-".into(), |v| format!("{v:.3}"))
+            m.performance_ratio[&t0].map_or("-".into(), |v| format!("{v:.3}")),
+            m.heading_error_deg_mean
+                .map_or("-".into(), |e| format!("{e:.0} deg off"))
         );
     }
     let h = &r.height;

@@ -4,7 +4,9 @@ use super::common::{human_bytes, Failures, SearchArgs};
 use super::CliResult;
 use clap::Args;
 use hevpr::encoder::preprocess;
-use hevpr::search::{LookupOptions, QueryBatch, Searcher};
+use hevpr::heading::{self, Heading, HeadingSource};
+use hevpr::search::{LookupOptions, QueryBatch, QueryPhoto, Searcher};
+use hevpr::units::Degrees;
 use std::path::PathBuf;
 
 /// Find where photos were taken: the height stage picks levels, the place stage searches them.
@@ -37,12 +39,28 @@ pub struct QueryArgs {
     /// Stop at the first image that cannot be read (by default it is reported and the rest go on).
     #[arg(long)]
     pub fail_fast: bool,
+    /// The photo's heading: degrees clockwise from north to its top edge (one image only). Without it the
+    /// photo's XMP heading (DJI GimbalYawDegree, else FlightYawDegree) is used, else a rotation search.
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true, value_parser = parse_heading)]
+    pub yaw_deg: Option<Degrees>,
+    /// Rotations searched when a photo's heading is unknown (1: search it as it is).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u16).range(1..=36))]
+    pub rotations: u16,
+}
+
+fn parse_heading(s: &str) -> Result<Degrees, String> {
+    let v: f64 = s.parse().map_err(|_| format!("{s:?} is not a number of degrees"))?;
+    heading::check(v)
 }
 
 pub fn run(a: QueryArgs) -> CliResult {
     if a.batch_size == 0 || a.top == 0 || a.heights_top == 0 {
         return Err("--batch-size, --top and --heights-top must be at least 1".into());
     }
+    if a.yaw_deg.is_some() && a.images.len() != 1 {
+        return Err("--yaw-deg: gives the heading of one image; query the others separately".into());
+    }
+    let explicit = a.yaw_deg.map(|d| Heading::new(d, HeadingSource::Explicit));
     let locator = a.search.open(&a.db)?;
     let searcher = locator.searcher();
     let opts = LookupOptions {
@@ -53,20 +71,23 @@ pub fn run(a: QueryArgs) -> CliResult {
     let mut answers = Vec::new();
     let mut failures = Failures::default();
     for paths in a.images.chunks(a.batch_size) {
-        let mut images = Vec::new();
+        let mut photos = Vec::new();
         let mut good = Vec::new();
-        for (path, r) in paths.iter().zip(preprocess::open_each(paths)) {
+        for (path, r) in paths.iter().zip(preprocess::open_photos(paths)) {
             match r {
-                Ok(img) => {
-                    images.push(img);
+                Ok(p) => {
+                    photos.push(QueryPhoto::new(p, explicit, a.rotations as usize));
                     good.push(path);
                 }
                 Err(e) if a.fail_fast => return Err(e.into()),
                 Err(e) => failures.add(path, e),
             }
         }
-        let q = QueryBatch::encode(locator.encoder(), &images, a.batch_size)?;
+        let q = QueryBatch::encode(locator.encoder(), &photos, a.batch_size)?;
         for (path, ans) in good.into_iter().zip(q.answer(searcher, &vec![opts; q.len()])?) {
+            if let Some(note) = &ans.heading_note {
+                eprintln!("hevpr: {}: {note}", path.display());
+            }
             if !a.json {
                 print_table(searcher, path, &ans);
             }
@@ -92,8 +113,12 @@ fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search:
         .map(|&l| format!("{:.0}", searcher.manifest.levels[l].centre_m))
         .collect();
     let t = ans.times;
+    let heading = match ans.heading.deg {
+        Some(d) => format!("heading {d:.1} deg ({})", ans.heading.source.name()),
+        None => "heading none (searched as taken)".to_string(),
+    };
     println!(
-        "{}: searched levels {} m{} ({}), encode {:.0} ms, height {:.1} ms, place {:.1} ms",
+        "{}: {heading}, searched levels {} m{} ({}), encode {:.0} ms, height {:.1} ms, place {:.1} ms",
         path.display(),
         levels.join(", "),
         if ans.fallback {

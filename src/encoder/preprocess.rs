@@ -2,6 +2,8 @@
 //! like torchvision's Resize on PIL images), scaling to [0, 1] and ImageNet normalisation.
 
 use crate::error::FileError;
+use crate::heading::{from_xmp, XmpHeading};
+use crate::units::Degrees;
 use candle_core::{Device, Tensor};
 use image::{imageops, DynamicImage, Rgb32FImage};
 use std::path::Path;
@@ -10,6 +12,109 @@ use std::path::Path;
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations.
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// A photo as read: its pixels and what its XMP packet says of its heading.
+pub struct Photo {
+    pub image: Rgb32FImage,
+    pub xmp: XmpHeading,
+}
+
+/// Decodes image bytes (JPEG, PNG or TIFF) as RGB in [0, 1], with the heading of their XMP packet.
+pub fn decode_photo(bytes: &[u8]) -> Result<Photo, String> {
+    let img = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| e.to_string())?
+        .decode()
+        .map_err(|e| e.to_string())?;
+    Ok(Photo {
+        image: to_rgb32f(&img),
+        xmp: from_xmp(bytes),
+    })
+}
+
+/// [`decode_photo`] of several files, decoded in parallel; each error names its file.
+pub fn open_photos<P: AsRef<Path> + Sync>(paths: &[P]) -> Vec<Result<Photo, FileError>> {
+    use rayon::prelude::*;
+    paths
+        .par_iter()
+        .map(|p| {
+            let p = p.as_ref();
+            let bytes = std::fs::read(p).map_err(|e| FileError::new(p, e))?;
+            decode_photo(&bytes).map_err(|e| FileError::new(p, format!("not a readable image: {e}")))
+        })
+        .collect()
+}
+
+/// Bilinear sample of `img` at pixel-centre coordinates (col, row), clamped at the edges.
+pub fn bilinear(img: &Rgb32FImage, col: f64, row: f64) -> [f32; 3] {
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    let (c, r) = ((col - 0.5).clamp(0.0, w - 1.0), (row - 0.5).clamp(0.0, h - 1.0));
+    let (c0, r0) = (c.floor(), r.floor());
+    let (c1, r1) = ((c0 + 1.0).min(w - 1.0), (r0 + 1.0).min(h - 1.0));
+    let (fc, fr) = ((c - c0) as f32, (r - r0) as f32);
+    let p = |cc: f64, rr: f64| img.get_pixel(cc as u32, rr as u32).0;
+    let (a, b, cq, d) = (p(c0, r0), p(c1, r0), p(c0, r1), p(c1, r1));
+    std::array::from_fn(|k| {
+        let top = a[k] + (b[k] - a[k]) * fc;
+        let bottom = cq[k] + (d[k] - cq[k]) * fc;
+        top + (bottom - top) * fr
+    })
+}
+
+/// The photo turned north-up: the centred square of side = its shorter side, whose top edge faces north,
+/// given the photo's heading (degrees clockwise from north to its top edge). The result is the square
+/// the centre crop would take from a north-up photo, so it covers the ground a tile of the photo's level
+/// covers. A photo whose shorter side exceeds `2 * size` pixels is first shrunk (antialiased) to that,
+/// so the rotation's bilinear samples do not alias.
+///
+/// Corners: unless the heading is a multiple of 90 degrees, the turned square reaches outside the
+/// photo near its corners (at 45 degrees a 4:3 photo covers 91% of it, a square one 83%; the parts beyond the frame are
+/// triangles). They are filled with the ImageNet mean, which normalisation maps to zero, so they add
+/// no signal; benches/README.md compares this with the alternative of a smaller square that stays inside
+/// the frame (and so covers less ground than the tile).
+pub fn north_up(img: &Rgb32FImage, heading: Degrees, size: u32) -> Rgb32FImage {
+    let short = img.width().min(img.height());
+    let img = if short > 2 * size {
+        let s = (2 * size) as f64 / short as f64;
+        let (w, h) = (
+            ((img.width() as f64 * s).round() as u32).max(1),
+            ((img.height() as f64 * s).round() as u32).max(1),
+        );
+        imageops::resize(img, w, h, imageops::FilterType::Triangle)
+    } else {
+        img.clone()
+    };
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    let side = img.width().min(img.height());
+    let t = heading.0.to_radians();
+    let (cos, sin) = (t.cos(), t.sin());
+    Rgb32FImage::from_fn(side, side, |u, v| {
+        let du = u as f64 + 0.5 - side as f64 / 2.0;
+        let dv = v as f64 + 0.5 - side as f64 / 2.0;
+        let col = w / 2.0 + du * cos + dv * sin;
+        let row = h / 2.0 - du * sin + dv * cos;
+        if (0.0..w).contains(&col) && (0.0..h).contains(&row) {
+            image::Rgb(bilinear(&img, col, row))
+        } else {
+            image::Rgb(MEAN)
+        }
+    })
+}
+
+/// A decoded photo as RGB in [0, 1], shrunk (antialiased) first when its shorter side exceeds
+/// `2 * size`, so a large photo is never widened to f32 whole before it is turned.
+pub fn shrunk(img: &DynamicImage, size: u32) -> Rgb32FImage {
+    let short = img.width().min(img.height());
+    if short <= 2 * size {
+        return img.to_rgb32f();
+    }
+    let s = (2 * size) as f64 / short as f64;
+    let (w, h) = (
+        ((img.width() as f64 * s).round() as u32).max(1),
+        ((img.height() as f64 * s).round() as u32).max(1),
+    );
+    img.resize_exact(w, h, imageops::FilterType::Triangle).to_rgb32f()
+}
 
 /// Opens a JPEG, PNG or TIFF (8 or 16 bit, grey or colour) as RGB in [0, 1].
 pub fn open(path: &Path) -> Result<Rgb32FImage, String> {

@@ -14,8 +14,9 @@ use crate::checksum::sha256_hex;
 use crate::database::{DatabaseError, EncoderEntry, MANIFEST};
 use crate::encoder::preprocess;
 use crate::error::FileError;
+use crate::heading::{Heading, HeadingSource};
 use crate::imagery::transform_points;
-use crate::search::{Locator, LookupOptions, QueryBatch};
+use crate::search::{Locator, LookupOptions, Orientation, QueryBatch, QueryPhoto};
 use crate::units::Epsg;
 use indicatif::{ProgressBar, ProgressStyle};
 use queries::Position;
@@ -66,6 +67,21 @@ pub struct EvalOptions {
     pub command: Vec<String>,
     /// Stop at the first query image that cannot be read, instead of leaving it out.
     pub fail_fast: bool,
+    /// How headings are used, each a set of modes in the report; empty: `known` and `unknown` when the
+    /// set carries headings, else `unknown`.
+    pub headings: Vec<HeadingMode>,
+    /// Rotations searched for a photo whose heading is unknown (1: as it is).
+    pub rotations: usize,
+}
+
+/// How an evaluation uses the query set's headings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum HeadingMode {
+    /// The set's heading turns each photo north-up (a photo without one is searched as it is).
+    Known,
+    /// Headings are ignored: each photo is searched at `rotations` rotations.
+    Unknown,
 }
 
 impl Default for EvalOptions {
@@ -79,6 +95,8 @@ impl Default for EvalOptions {
             recipe: None,
             command: Vec::new(),
             fail_fast: false,
+            headings: Vec::new(),
+            rotations: 4,
         }
     }
 }
@@ -93,10 +111,16 @@ pub struct Percentiles {
 /// One search mode's results.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModeReport {
-    /// `full` or `HE-VPR(K)`.
+    /// `full` or `HE-VPR(K)`, with `, heading unknown (R=N)` when both heading modes are reported.
     pub name: String,
     /// K of the height stage; None for full search.
     pub k: Option<usize>,
+    /// How the headings were used.
+    pub heading: HeadingMode,
+    /// Rotations searched per photo whose heading was not used.
+    pub rotations: usize,
+    /// Mean angle between the estimated and the true heading, degrees, over queries with both.
+    pub heading_error_deg_mean: Option<f64>,
     /// Recall at each of RECALL_NS, by threshold in metres.
     pub place_recall: BTreeMap<String, Vec<f64>>,
     /// Mean over queries of descriptor bytes searched over the full database's.
@@ -130,6 +154,8 @@ pub struct ModeHits {
     pub distances_m: Vec<f64>,
     pub levels_searched: Vec<usize>,
     pub bytes_searched: u64,
+    /// The heading searched with and its source.
+    pub heading: Heading,
 }
 
 /// One query's outcome.
@@ -179,6 +205,9 @@ pub struct Report {
     pub timing: Timing,
     /// Query images that could not be read, left out of every figure.
     pub skipped: Vec<SkippedQuery>,
+    /// The heading mode whose descriptors descriptors.parquet holds (each query's first row: its only one
+    /// unless that mode searched rotations, then rotation 0) and whose height hits the height figures count.
+    pub descriptors_heading: HeadingMode,
     pub per_query: Vec<QueryOutcome>,
 }
 
@@ -187,6 +216,12 @@ pub struct Report {
 pub struct SkippedQuery {
     pub image: PathBuf,
     pub error: String,
+}
+
+/// The angle between two headings, degrees in [0, 180].
+fn angle_between(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(360.0);
+    d.min(360.0 - d)
 }
 
 /// How report maps key a threshold in metres: `100`, `12.5`.
@@ -260,18 +295,34 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         ProgressBar::hidden()
     };
     let batch = opts.batch_size.max(1);
-    let mut encoded = QueryBatch::encode(encoder, &[], batch)?;
+    let headings = if !opts.headings.is_empty() {
+        opts.headings.clone()
+    } else if set.queries.iter().any(|q| q.yaw.is_some()) {
+        vec![HeadingMode::Known, HeadingMode::Unknown]
+    } else {
+        vec![HeadingMode::Unknown]
+    };
+    let rotations = opts.rotations.max(1);
+    let orient = |mode: HeadingMode, q: &QueryRecord| match (mode, q.yaw) {
+        (HeadingMode::Known, Some(y)) => Orientation::Known(Heading::new(y, HeadingSource::Csv)),
+        (HeadingMode::Known, None) => Orientation::Unknown { rotations: 1 },
+        (HeadingMode::Unknown, _) => Orientation::Unknown { rotations },
+    };
+    let mut encoded: Vec<QueryBatch> = headings
+        .iter()
+        .map(|_| QueryBatch::encode(encoder, &[], batch))
+        .collect::<Result<_, _>>()?;
     let (mut read_s, mut encode_s) = (0.0, 0.0);
     let mut kept = Vec::new();
     let mut skipped = Vec::new();
     for chunk in set.queries.chunks(batch) {
         let t = Instant::now();
         let paths: Vec<&Path> = chunk.iter().map(|q| q.image.as_path()).collect();
-        let mut images = Vec::new();
-        for (q, r) in chunk.iter().zip(preprocess::open_each(&paths)) {
+        let mut photos = Vec::new();
+        for (q, r) in chunk.iter().zip(preprocess::open_photos(&paths)) {
             match r {
-                Ok(img) => {
-                    images.push(img);
+                Ok(p) => {
+                    photos.push((q, p.image));
                     kept.push(q.clone());
                 }
                 Err(e) if opts.fail_fast => return Err(e.into()),
@@ -283,7 +334,17 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         }
         read_s += t.elapsed().as_secs_f64();
         let t = Instant::now();
-        encoded.append(QueryBatch::encode(encoder, &images, batch)?);
+        for (mode, enc) in headings.iter().zip(&mut encoded) {
+            let oriented: Vec<QueryPhoto> = photos
+                .iter()
+                .map(|(q, image)| QueryPhoto {
+                    image: image.clone(),
+                    orientation: orient(*mode, q),
+                    note: None,
+                })
+                .collect();
+            enc.append(QueryBatch::encode(encoder, &oriented, batch)?);
+        }
         encode_s += t.elapsed().as_secs_f64();
         bar.inc(chunk.len() as u64);
     }
@@ -291,6 +352,9 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
     if kept.is_empty() {
         return Err(FileError::new(&set.source, "no query image could be read").into());
     }
+    // The descriptors written and the height figures: each query's first row in the first heading mode
+    // (with a known heading, or as taken, that is its only row).
+    let first = 0;
     let set = &QuerySet {
         queries: kept,
         ..set.clone()
@@ -319,30 +383,40 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
     let label = |l: usize| m.levels[l].centre_m;
     let max_n = *RECALL_NS.iter().max().expect("non-empty");
     let max_h = *HEIGHT_NS.iter().max().expect("non-empty");
+    let first_rows = encoded[first].first_rows();
     let height_hits: Vec<Vec<f64>> = searcher
-        .height_hits(&encoded.descriptors.height, n, max_h)
+        .height_hits(&first_rows.height, n, max_h)
         .into_iter()
         .map(|hs| hs.into_iter().map(|h| label(h.level)).collect())
         .collect();
-    let mut modes: Vec<(String, Option<usize>, LookupOptions)> = vec![(
-        "full".into(),
-        None,
-        LookupOptions {
-            heights_top: 1,
-            top: max_n,
-            full: true,
-        },
-    )];
-    for &k in &opts.ks {
+    let mut modes: Vec<(String, Option<usize>, LookupOptions, usize)> = Vec::new();
+    for (hi, &mode) in headings.iter().enumerate() {
+        let suffix = match mode {
+            HeadingMode::Unknown if headings.len() > 1 => format!(", heading unknown (R={rotations})"),
+            _ => String::new(),
+        };
         modes.push((
-            format!("HE-VPR({k})"),
-            Some(k),
+            format!("full{suffix}"),
+            None,
             LookupOptions {
-                heights_top: k,
+                heights_top: 1,
                 top: max_n,
-                full: false,
+                full: true,
             },
+            hi,
         ));
+        for &k in &opts.ks {
+            modes.push((
+                format!("HE-VPR({k}){suffix}"),
+                Some(k),
+                LookupOptions {
+                    heights_top: k,
+                    top: max_n,
+                    full: false,
+                },
+                hi,
+            ));
+        }
     }
     let full_bytes = searcher.full_bytes() as f64;
     let mut outcomes: Vec<QueryOutcome> = (0..n)
@@ -359,11 +433,12 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         .collect();
     let mut mode_reports = Vec::new();
     let mut full_recall: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    for (name, k, lookup) in &modes {
+    for (name, k, lookup, hi) in &modes {
         let mut stage: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
         let (mut usage, mut levels_n, mut fallbacks) = (0.0, 0.0, 0);
+        let mut heading_errors = Vec::new();
         {
-            for (i, a) in encoded
+            for (i, a) in encoded[*hi]
                 .answer_in_batches(searcher, *lookup, batch)?
                 .into_iter()
                 .enumerate()
@@ -388,8 +463,14 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
                         distances_m: a.hits.iter().map(|h| (h.record.x - x).hypot(h.record.y - y)).collect(),
                         levels_searched: a.levels_searched.clone(),
                         bytes_searched: a.bytes_searched,
+                        heading: a.heading,
                     },
                 );
+                if let (HeadingSource::Estimated, Some(est), Some(truth)) =
+                    (a.heading.source, a.heading.deg, set.queries[i].yaw)
+                {
+                    heading_errors.push(angle_between(est, truth.0));
+                }
             }
         }
         let distances: Vec<Vec<f64>> = outcomes.iter().map(|o| o.modes[name].distances_m.clone()).collect();
@@ -398,13 +479,11 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         for &t in &opts.thresholds_m {
             let pos: Vec<bool> = nearest.iter().map(|&d| d <= t).collect();
             let r = metrics::place_recall(&distances, &pos, &RECALL_NS, t);
+            let key = format!("{hi}/{}", threshold_key(t));
             if k.is_none() {
-                full_recall.insert(threshold_key(t), r.clone());
+                full_recall.insert(key.clone(), r.clone());
             }
-            ratio.insert(
-                threshold_key(t),
-                metrics::performance_ratio(&r, &full_recall[&threshold_key(t)]),
-            );
+            ratio.insert(threshold_key(t), metrics::performance_ratio(&r, &full_recall[&key]));
             place_recall.insert(threshold_key(t), r);
         }
         let latency_ms = stage
@@ -423,6 +502,13 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         mode_reports.push(ModeReport {
             name: name.clone(),
             k: *k,
+            heading: headings[*hi],
+            rotations: match headings[*hi] {
+                HeadingMode::Known => 1,
+                HeadingMode::Unknown => rotations,
+            },
+            heading_error_deg_mean: (!heading_errors.is_empty())
+                .then(|| heading_errors.iter().sum::<f64>() / heading_errors.len() as f64),
             place_recall,
             memory_usage: usage / n as f64,
             performance_ratio: ratio,
@@ -493,6 +579,7 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         },
         modes: mode_reports,
         skipped,
+        descriptors_heading: headings[first],
         timing: Timing {
             read_s,
             encode_s,
@@ -502,6 +589,6 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         },
         per_query: outcomes,
     };
-    report::write(dir, &report, searcher, encoder, set, &encoded.descriptors, opts)?;
+    report::write(dir, &report, searcher, encoder, set, &first_rows, opts)?;
     Ok(report)
 }

@@ -3,6 +3,7 @@
 //! height) and photometric jitter, written with the CSV `hevpr eval` reads.
 
 use super::EvalError;
+use crate::encoder::preprocess::bilinear;
 use crate::error::{AtPath, FileProblem};
 use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
@@ -46,22 +47,6 @@ pub struct SynthQuery {
     pub lat: Degrees,
     pub height: Metres,
     pub yaw: Degrees,
-}
-
-/// Bilinear sample of `img` at pixel-centre coordinates (col, row), clamped at the edges.
-fn bilinear(img: &Rgb32FImage, col: f64, row: f64) -> [f32; 3] {
-    let (w, h) = (img.width() as f64, img.height() as f64);
-    let (c, r) = ((col - 0.5).clamp(0.0, w - 1.0), (row - 0.5).clamp(0.0, h - 1.0));
-    let (c0, r0) = (c.floor(), r.floor());
-    let (c1, r1) = ((c0 + 1.0).min(w - 1.0), (r0 + 1.0).min(h - 1.0));
-    let (fc, fr) = ((c - c0) as f32, (r - r0) as f32);
-    let p = |cc: f64, rr: f64| img.get_pixel(cc as u32, rr as u32).0;
-    let (a, b, cq, d) = (p(c0, r0), p(c1, r0), p(c0, r1), p(c1, r1));
-    std::array::from_fn(|k| {
-        let top = a[k] + (b[k] - a[k]) * fc;
-        let bottom = cq[k] + (d[k] - cq[k]) * fc;
-        top + (bottom - top) * fr
-    })
 }
 
 /// Simulates queries from `recipe`'s imagery (or `imagery`, another source or date over the same area,

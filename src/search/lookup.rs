@@ -3,10 +3,12 @@
 //! encoded in batches ([`QueryBatch`]) and each query is searched with its own options, queries that
 //! share options as one batch.
 
-use super::{Answer, LookupOptions, Searcher};
+use super::{Answer, LookupOptions, PlaceHit, Searcher};
 use crate::database::{DatabaseError, Manifest};
-use crate::encoder::weights;
+use crate::encoder::{preprocess, weights};
 use crate::encoder::{Descriptors, Encoder, EncoderError};
+use crate::heading::{Heading, HeadingSource, XmpHeading};
+use crate::units::Degrees;
 use image::Rgb32FImage;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -139,76 +141,242 @@ impl Locator {
         (self.searcher, self.encoder)
     }
 
-    /// Encodes `images` and answers each with `opts`.
-    pub fn locate(
-        &self,
-        images: &[Rgb32FImage],
-        opts: LookupOptions,
-        batch: usize,
-    ) -> Result<Vec<Answer>, LookupError> {
-        let q = QueryBatch::encode(&self.encoder, images, batch)?;
+    /// Encodes `photos` and answers each with `opts`.
+    pub fn locate(&self, photos: &[QueryPhoto], opts: LookupOptions, batch: usize) -> Result<Vec<Answer>, LookupError> {
+        let q = QueryBatch::encode(&self.encoder, photos, batch)?;
         Ok(q.answer(&self.searcher, &vec![opts; q.len()])?)
     }
 }
 
-/// Encoded query images: their descriptors and each one's share of its encoder batch's time.
+/// How a query photo's heading is used.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Orientation {
+    /// Turned north-up with this heading (its `deg` is set) before it is encoded.
+    Known(Heading),
+    /// Encoded at `rotations` evenly spaced headings (0, 360 / R, ...), each tile scored by the best of
+    /// them, whose heading is reported as the estimate; one rotation searches the photo as it is.
+    Unknown { rotations: usize },
+}
+
+/// A query photo and how to orient it.
+#[derive(Debug, Clone)]
+pub struct QueryPhoto {
+    pub image: Rgb32FImage,
+    pub orientation: Orientation,
+    /// Why a heading the photo carries was not used (a malformed XMP value), said in its answer.
+    pub note: Option<String>,
+}
+
+impl QueryPhoto {
+    /// The photo with a heading from `explicit`, else its XMP packet, else a search of `rotations`
+    /// rotations; a malformed XMP heading is noted in the answer and otherwise ignored.
+    pub fn new(photo: preprocess::Photo, explicit: Option<Heading>, rotations: usize) -> QueryPhoto {
+        let (orientation, note) = Orientation::of(explicit, photo.xmp, rotations);
+        QueryPhoto {
+            image: photo.image,
+            orientation,
+            note,
+        }
+    }
+
+    /// The photo turned and squared for the encoder, `size` pixels a side.
+    pub fn prepare(&self, size: u32) -> PreparedPhoto {
+        let turn = |deg: f64| preprocess::square(&preprocess::north_up(&self.image, Degrees(deg), size), size);
+        let (images, headings, heading) = match &self.orientation {
+            Orientation::Known(h) => {
+                let deg = h.deg.expect("a known heading has degrees");
+                (vec![turn(deg)], vec![Some(deg)], *h)
+            }
+            Orientation::Unknown { rotations } if *rotations > 1 => {
+                let r = *rotations;
+                let hs: Vec<f64> = (0..r).map(|k| k as f64 * 360.0 / r as f64).collect();
+                (
+                    hs.iter().map(|&d| turn(d)).collect(),
+                    hs.into_iter().map(Some).collect(),
+                    Heading::NONE,
+                )
+            }
+            Orientation::Unknown { .. } => (vec![preprocess::square(&self.image, size)], vec![None], Heading::NONE),
+        };
+        PreparedPhoto {
+            images,
+            headings,
+            heading,
+            note: self.note.clone(),
+        }
+    }
+}
+
+impl Orientation {
+    /// The orientation of a photo with an `explicit` heading, else its XMP heading, else a search of
+    /// `rotations` rotations; and why an XMP heading it carries was not used.
+    pub fn of(explicit: Option<Heading>, xmp: XmpHeading, rotations: usize) -> (Orientation, Option<String>) {
+        match (explicit, xmp) {
+            (Some(h), _) if h.deg.is_some() => (Orientation::Known(h), None),
+            (_, XmpHeading::Found(d)) => (Orientation::Known(Heading::new(d, HeadingSource::Xmp)), None),
+            (_, XmpHeading::Malformed(why)) => (
+                Orientation::Unknown { rotations },
+                Some(format!("{why}; searched without it")),
+            ),
+            _ => (Orientation::Unknown { rotations }, None),
+        }
+    }
+}
+
+/// A photo ready for the encoder: one square per rotation searched, each one's heading (`None`: as
+/// taken), the heading the lookup reports, and why one the photo carried was not used.
+#[derive(Debug, Clone)]
+pub struct PreparedPhoto {
+    pub images: Vec<Rgb32FImage>,
+    pub headings: Vec<Option<f64>>,
+    pub heading: Heading,
+    pub note: Option<String>,
+}
+/// Which descriptor rows belong to one query, and the heading each row was turned to (`None`: as
+/// taken).
+#[derive(Debug, Clone)]
+struct QueryRows {
+    first: usize,
+    headings: Vec<Option<f64>>,
+    /// The heading of a query with one row.
+    heading: Heading,
+    note: Option<String>,
+}
+
+/// Encoded query photos: their descriptors (one row per rotation searched) and each query's share of
+/// the encoder's time.
 #[derive(Debug, Clone)]
 pub struct QueryBatch {
     pub descriptors: Descriptors,
     pub encode_ms: Vec<f64>,
+    rows: Vec<QueryRows>,
 }
 
 impl QueryBatch {
-    /// Encodes `images` in batches of `batch`.
-    pub fn encode(encoder: &Encoder, images: &[Rgb32FImage], batch: usize) -> Result<QueryBatch, EncoderError> {
-        let mut out = QueryBatch {
-            descriptors: Descriptors::empty(encoder.config.height_dim, encoder.config.place_dim()),
-            encode_ms: Vec::with_capacity(images.len()),
-        };
+    /// Encodes `photos` in batches of `batch` images, each turned as its orientation says (the
+    /// rotations of one photo are adjacent, so they share an encoder batch when it is large enough).
+    pub fn encode(encoder: &Encoder, photos: &[QueryPhoto], batch: usize) -> Result<QueryBatch, EncoderError> {
+        let size = encoder.config.image_size as u32;
+        let prepared: Vec<PreparedPhoto> = photos.iter().map(|p| p.prepare(size)).collect();
+        let mut images = Vec::new();
+        let mut rows = Vec::with_capacity(prepared.len());
+        for p in prepared {
+            rows.push(QueryRows {
+                first: images.len(),
+                headings: p.headings,
+                heading: p.heading,
+                note: p.note,
+            });
+            images.extend(p.images);
+        }
+        let mut descriptors = Descriptors::empty(encoder.config.height_dim, encoder.config.place_dim());
+        let mut row_ms = Vec::with_capacity(images.len());
         for chunk in images.chunks(batch.max(1)) {
             let t = Instant::now();
-            out.descriptors.append(encoder.encode_images(chunk, chunk.len())?);
+            descriptors.append(encoder.encode_images(chunk, chunk.len())?);
             let ms = t.elapsed().as_secs_f64() * 1e3 / chunk.len() as f64;
-            out.encode_ms.extend(std::iter::repeat_n(ms, chunk.len()));
+            row_ms.extend(std::iter::repeat_n(ms, chunk.len()));
         }
-        Ok(out)
+        let encode_ms = rows
+            .iter()
+            .map(|r| row_ms[r.first..r.first + r.headings.len()].iter().sum())
+            .collect();
+        Ok(QueryBatch {
+            descriptors,
+            encode_ms,
+            rows,
+        })
+    }
+
+    /// Prepared photos (as the server makes them, a few at a time) encoded as one batch.
+    pub fn encode_prepared(encoder: &Encoder, photos: &[PreparedPhoto]) -> Result<QueryBatch, EncoderError> {
+        let mut images = Vec::new();
+        let mut rows = Vec::with_capacity(photos.len());
+        for p in photos {
+            rows.push(QueryRows {
+                first: images.len(),
+                headings: p.headings.clone(),
+                heading: p.heading,
+                note: p.note.clone(),
+            });
+            images.extend(p.images.iter().cloned());
+        }
+        let t = Instant::now();
+        let descriptors = encoder.encode_images(&images, images.len())?;
+        let ms = t.elapsed().as_secs_f64() * 1e3 / images.len().max(1) as f64;
+        Ok(QueryBatch {
+            encode_ms: rows.iter().map(|r| ms * r.headings.len() as f64).collect(),
+            descriptors,
+            rows,
+        })
     }
 
     /// How many queries.
     pub fn len(&self) -> usize {
-        self.encode_ms.len()
+        self.rows.len()
+    }
+
+    /// Each query's first row: its only one, unless it searched rotations (then rotation 0, the photo as
+    /// taken).
+    pub fn first_rows(&self) -> Descriptors {
+        self.descriptors.select(self.rows.iter().map(|r| r.first))
     }
 
     pub fn is_empty(&self) -> bool {
-        self.encode_ms.is_empty()
+        self.rows.is_empty()
     }
 
     /// Appends another batch's queries.
     pub fn append(&mut self, other: QueryBatch) {
+        let offset = self.descriptors.count();
         self.descriptors.append(other.descriptors);
         self.encode_ms.extend(other.encode_ms);
+        self.rows.extend(other.rows.into_iter().map(|r| QueryRows {
+            first: r.first + offset,
+            ..r
+        }));
     }
 
-    /// Answers query `i` with `opts[i]`: queries with the same options are searched as one batch, and
-    /// each answer carries its query's encode time.
+    /// Answers query `i` with `opts[i]`: rows with the same options are searched as one batch; a query of
+    /// several rotations gets each tile at its best rotation's score and that rotation as its estimated
+    /// heading; each answer carries its query's encode time.
     pub fn answer(&self, searcher: &Searcher, opts: &[LookupOptions]) -> Result<Vec<Answer>, DatabaseError> {
         assert_eq!(opts.len(), self.len(), "one set of options per query");
-        let mut out: Vec<Option<Answer>> = vec![None; self.len()];
+        let n_rows = self.descriptors.count();
+        let mut row_opts = vec![LookupOptions::default(); n_rows];
+        for (r, o) in self.rows.iter().zip(opts) {
+            for k in 0..r.headings.len() {
+                row_opts[r.first + k] = *o;
+            }
+        }
+        let mut by_row: Vec<Option<Answer>> = vec![None; n_rows];
         let mut groups: Vec<LookupOptions> = Vec::new();
-        for o in opts {
+        for o in &row_opts {
             if !groups.contains(o) {
                 groups.push(*o);
             }
         }
         for g in groups {
-            let who: Vec<usize> = (0..self.len()).filter(|&i| opts[i] == g).collect();
+            let who: Vec<usize> = (0..n_rows).filter(|&i| row_opts[i] == g).collect();
             let answers = searcher.locate_batch(&self.descriptors.select(who.iter().copied()), g)?;
-            for (&i, mut a) in who.iter().zip(answers) {
-                a.times.encode_ms = self.encode_ms[i];
-                out[i] = Some(a);
+            for (&i, a) in who.iter().zip(answers) {
+                by_row[i] = Some(a);
             }
         }
-        Ok(out.into_iter().map(|a| a.expect("every query answered")).collect())
+        Ok(self
+            .rows
+            .iter()
+            .zip(opts)
+            .zip(&self.encode_ms)
+            .map(|((r, o), &ms)| {
+                let answers: Vec<Answer> = (0..r.headings.len())
+                    .map(|k| by_row[r.first + k].take().expect("every row answered"))
+                    .collect();
+                let mut a = merge(answers, r, o.top);
+                a.times.encode_ms = ms;
+                a
+            })
+            .collect())
     }
 
     /// Answers every query with `opts`, searching `batch` queries at a time (so per-query stage times
@@ -220,14 +388,73 @@ impl QueryBatch {
         batch: usize,
     ) -> Result<Vec<Answer>, DatabaseError> {
         let mut out = Vec::with_capacity(self.len());
-        let idx: Vec<usize> = (0..self.len()).collect();
-        for chunk in idx.chunks(batch.max(1)) {
-            let part = QueryBatch {
-                descriptors: self.descriptors.select(chunk.iter().copied()),
-                encode_ms: chunk.iter().map(|&i| self.encode_ms[i]).collect(),
+        let batch = batch.max(1);
+        for (c, chunk) in self.rows.chunks(batch).enumerate() {
+            let mut part = QueryBatch {
+                descriptors: Descriptors::empty(self.descriptors.height_dim, self.descriptors.place_dim),
+                encode_ms: Vec::new(),
+                rows: Vec::new(),
             };
+            for (j, r) in chunk.iter().enumerate() {
+                let i = c * batch + j;
+                part.rows.push(QueryRows {
+                    first: part.descriptors.count(),
+                    ..r.clone()
+                });
+                part.encode_ms.push(self.encode_ms[i]);
+                part.descriptors
+                    .append(self.descriptors.select(r.first..r.first + r.headings.len()));
+            }
             out.extend(part.answer(searcher, &vec![opts; chunk.len()])?);
         }
         Ok(out)
     }
+}
+
+/// One query's answer from the answers of its rows (rotations): every tile at its best score, the
+/// levels any rotation searched, the bytes all of them searched.
+fn merge(mut answers: Vec<Answer>, rows: &QueryRows, top: usize) -> Answer {
+    if answers.len() == 1 {
+        let mut a = answers.pop().expect("one");
+        a.heading = rows.heading;
+        a.heading_note = rows.note.clone();
+        return a;
+    }
+    let mut hits: Vec<(PlaceHit, usize)> = Vec::new();
+    let mut out = answers[0].clone();
+    out.hits.clear();
+    out.levels_searched.clear();
+    out.fallback = false;
+    out.bytes_searched = 0;
+    out.bytes_loaded = 0;
+    out.times.height_ms = 0.0;
+    out.times.place_ms = 0.0;
+    for (k, a) in answers.into_iter().enumerate() {
+        out.levels_searched.extend(a.levels_searched);
+        out.fallback |= a.fallback;
+        out.bytes_searched += a.bytes_searched;
+        out.bytes_loaded += a.bytes_loaded;
+        out.times.height_ms += a.times.height_ms;
+        out.times.place_ms += a.times.place_ms;
+        hits.extend(a.hits.into_iter().map(|h| (h, k)));
+    }
+    out.levels_searched.sort_unstable();
+    out.levels_searched.dedup();
+    hits.sort_by(|(x, _), (y, _)| {
+        y.score
+            .total_cmp(&x.score)
+            .then(x.record.tile_id.cmp(&y.record.tile_id))
+    });
+    let mut seen = std::collections::HashSet::new();
+    hits.retain(|(h, _)| seen.insert(h.record.tile_id.clone()));
+    out.heading = match hits.first() {
+        Some((_, k)) => Heading {
+            deg: rows.headings[*k],
+            source: HeadingSource::Estimated,
+        },
+        None => Heading::NONE,
+    };
+    out.hits = hits.into_iter().take(top).map(|(h, _)| h).collect();
+    out.heading_note = rows.note.clone();
+    out
 }

@@ -10,11 +10,12 @@ pub mod lookup;
 
 pub use cache::{CacheStats, LevelCache};
 pub use kernel::{dot, scores, scores_batch, top_n};
-pub use lookup::{Locator, LookupError, QueryBatch};
+pub use lookup::{Locator, LookupError, Orientation, PreparedPhoto, QueryBatch, QueryPhoto};
 
 use crate::database::{DatabaseError, Manifest, MANIFEST};
 use crate::encoder::Descriptors;
 use crate::error::FileProblem;
+use crate::heading::Heading;
 use crate::shards::{self, DescriptorDtype, DescriptorMatrix, PlaceRecord};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -100,6 +101,10 @@ pub struct Answer {
     /// Descriptor bytes this lookup read from shards into the cache.
     pub bytes_loaded: u64,
     pub times: StageTimes,
+    /// The heading the photo was searched with, and where it came from.
+    pub heading: Heading,
+    /// Why a heading the photo carried was not used.
+    pub heading_note: Option<String>,
 }
 
 /// An opened database snapshot: its manifest and height matrix, with level matrices loaded on first use.
@@ -342,6 +347,7 @@ impl Answer {
             "levels_searched": self.levels_searched,
             "levels_searched_m": self.levels_searched.iter().map(|&l| manifest.levels[l].centre_m).collect::<Vec<_>>(),
             "fallback": self.fallback,
+            "heading": {"deg": self.heading.deg, "source": self.heading.source, "note": self.heading_note},
             "bytes_searched": self.bytes_searched,
             "bytes_loaded": self.bytes_loaded,
             "time_ms": {
@@ -375,6 +381,8 @@ fn empty_answer(levels_searched: Vec<usize>, fallback: bool) -> Answer {
         bytes_searched: 0,
         bytes_loaded: 0,
         times: StageTimes::default(),
+        heading: Heading::NONE,
+        heading_note: None,
     }
 }
 

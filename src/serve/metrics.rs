@@ -15,6 +15,12 @@ pub struct RequestLabels {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct HeadingLabels {
+    /// explicit, xmp, csv, estimated or none.
+    pub source: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct StageLabels {
     /// decode, queue, encode, height, place or total.
     pub stage: String,
@@ -40,6 +46,7 @@ pub struct Metrics {
     pub snapshot: Gauge,
     pub snapshot_switches: Counter,
     pub snapshot_refused: Counter,
+    pub lookups_by_heading: Family<HeadingLabels, Counter>,
 }
 
 impl Metrics {
@@ -92,7 +99,14 @@ impl Metrics {
             "New snapshots not served (built with another encoder, or unreadable)",
             snapshot_refused.clone(),
         );
+        let lookups_by_heading = Family::<HeadingLabels, Counter>::default();
+        registry.register(
+            "lookups_by_heading",
+            "Lookups by where their heading came from",
+            lookups_by_heading.clone(),
+        );
         Metrics {
+            lookups_by_heading,
             registry,
             requests,
             stage_seconds,
@@ -112,6 +126,14 @@ impl Metrics {
         self.stage_seconds
             .get_or_create(&StageLabels { stage: stage.into() })
             .observe(seconds);
+    }
+
+    pub fn count_heading(&self, source: crate::heading::HeadingSource) {
+        self.lookups_by_heading
+            .get_or_create(&HeadingLabels {
+                source: source.name().into(),
+            })
+            .inc();
     }
 
     pub fn count_request(&self, endpoint: &str, status: u16) {

@@ -13,7 +13,8 @@ pub use error::ApiError;
 pub use snapshot::{Refresh, Snapshots};
 
 use crate::encoder::preprocess;
-use crate::search::{Locator, LookupOptions};
+use crate::heading::{self, Heading, HeadingSource};
+use crate::search::{Locator, LookupOptions, Orientation, PreparedPhoto, QueryPhoto};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
 use axum::http::{header, StatusCode};
@@ -21,7 +22,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use image::{ImageFormat, ImageReader, Rgb32FImage};
+use image::{DynamicImage, ImageFormat, ImageReader};
 use metrics::Metrics;
 use serde::Deserialize;
 use std::io::Cursor;
@@ -217,7 +218,16 @@ struct LocateParams {
     heights_top: Option<usize>,
     top: Option<usize>,
     full: Option<bool>,
+    /// The photo's heading, degrees clockwise from north to its top edge.
+    yaw_deg: Option<f64>,
+    /// Rotations searched when the heading is unknown.
+    rotations: Option<usize>,
 }
+
+/// Rotations searched for a photo of unknown heading unless the request says.
+const DEFAULT_ROTATIONS: usize = 4;
+/// The most rotations a request may ask for.
+const MAX_ROTATIONS: usize = 36;
 
 async fn locate(
     State(state): State<Shared>,
@@ -241,6 +251,20 @@ async fn locate(
             )));
         }
     }
+    let explicit = match p.yaw_deg {
+        Some(d) => Some(
+            heading::check(d)
+                .map(|d| Heading::new(d, HeadingSource::Explicit))
+                .map_err(|e| ApiError::bad_request(format!("query string: yaw_deg: {e}")))?,
+        ),
+        None => None,
+    };
+    let rotations = p.rotations.unwrap_or(DEFAULT_ROTATIONS);
+    if !(1..=MAX_ROTATIONS).contains(&rotations) {
+        return Err(ApiError::bad_request(format!(
+            "query string: rotations: {rotations} is not between 1 and {MAX_ROTATIONS}"
+        )));
+    }
     if body.is_empty() {
         return Err(ApiError::bad_request(
             "request body: empty; send a JPEG, PNG or TIFF image",
@@ -249,15 +273,18 @@ async fn locate(
 
     let permit = state.decoders.acquire().await.map_err(ApiError::internal)?;
     let (size, max_pixels) = (state.image_size, state.limits.max_pixels);
-    let image = tokio::task::spawn_blocking(move || decode_square(&body, size, max_pixels))
-        .await
-        .map_err(ApiError::internal)??;
+    let prepared = tokio::task::spawn_blocking(move || {
+        let img = decode(&body, max_pixels)?;
+        Ok::<_, ApiError>(prepare(&img, &body, explicit, rotations, size))
+    })
+    .await
+    .map_err(ApiError::internal)??;
     drop(permit);
     let decode_s = t0.elapsed().as_secs_f64();
 
     let (reply, answer) = oneshot::channel();
     let job = worker::Job {
-        image,
+        prepared,
         opts,
         queued: Instant::now(),
         reply,
@@ -284,6 +311,7 @@ async fn locate(
     m.bytes_searched.inc_by(a.bytes_searched);
     m.bytes_loaded.inc_by(a.bytes_loaded);
     m.batch_size.observe(located.batch as f64);
+    m.count_heading(a.heading.source);
 
     let manifest = &located.snapshot.manifest;
     let mut v = a.to_json(manifest);
@@ -296,9 +324,26 @@ async fn locate(
     Ok(Json(v))
 }
 
-/// Decodes an image body to the encoder's square input, refusing by its header what would decode to more
-/// than `max_pixels`, so a decompression bomb is never inflated.
-fn decode_square(body: &[u8], size: u32, max_pixels: u64) -> Result<Rgb32FImage, ApiError> {
+/// The encoder's square inputs of a decoded photo: turned north-up by the explicit heading, else by its
+/// XMP heading, else at `rotations` rotations (one: the centre crop of the photo as taken). The photo is
+/// shrunk before it is widened to f32, so a large one is never held as f32 whole.
+fn prepare(img: &DynamicImage, body: &[u8], explicit: Option<Heading>, rotations: usize, size: u32) -> PreparedPhoto {
+    let (orientation, note) = Orientation::of(explicit, heading::from_xmp(body), rotations);
+    let image = match orientation {
+        Orientation::Unknown { rotations: 1 } => preprocess::square_from(img, size),
+        _ => preprocess::shrunk(img, size),
+    };
+    QueryPhoto {
+        image,
+        orientation,
+        note,
+    }
+    .prepare(size)
+}
+
+/// Decodes an image body, refusing by its header what would decode to more than `max_pixels`, so a
+/// decompression bomb is never inflated.
+fn decode(body: &[u8], max_pixels: u64) -> Result<DynamicImage, ApiError> {
     let reader = || {
         let r = ImageReader::new(Cursor::new(body))
             .with_guessed_format()
@@ -331,10 +376,8 @@ fn decode_square(body: &[u8], size: u32, max_pixels: u64) -> Result<Rgb32FImage,
     // Room for the decoded image at 16-bit RGBA, and the decoder's own buffers.
     limits.max_alloc = Some(pixels * 8 + (64 << 20));
     r.limits(limits);
-    let img = r
-        .decode()
-        .map_err(|e| ApiError::bad_request(format!("image: cannot decode: {e}")))?;
-    Ok(preprocess::square_from(&img, size))
+    r.decode()
+        .map_err(|e| ApiError::bad_request(format!("image: cannot decode: {e}")))
 }
 
 async fn info(State(state): State<Shared>) -> Json<serde_json::Value> {

@@ -4,17 +4,17 @@
 use super::error::ApiError;
 use super::snapshot::Snapshots;
 use crate::encoder::Encoder;
+use crate::search::PreparedPhoto;
 use crate::search::{Answer, LookupOptions, QueryBatch, Searcher};
-use image::Rgb32FImage;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc::Receiver;
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::oneshot;
 
-/// One query waiting for the encoder: a preprocessed square image.
+/// One query waiting for the encoder: its preprocessed square images (one per rotation searched).
 pub struct Job {
-    pub image: Rgb32FImage,
+    pub prepared: PreparedPhoto,
     pub opts: LookupOptions,
     pub queued: Instant,
     pub reply: oneshot::Sender<Result<Located, ApiError>>,
@@ -65,9 +65,9 @@ pub fn run(encoder: Encoder, snapshots: Arc<Snapshots>, jobs: Receiver<Job>, max
 type Results = Vec<(Answer, Arc<Searcher>)>;
 
 fn locate(encoder: &Encoder, snapshots: &Snapshots, batch: &[Job]) -> Result<Results, ApiError> {
-    let images: Vec<Rgb32FImage> = batch.iter().map(|j| j.image.clone()).collect();
+    let photos: Vec<PreparedPhoto> = batch.iter().map(|j| j.prepared.clone()).collect();
     let opts: Vec<LookupOptions> = batch.iter().map(|j| j.opts).collect();
-    let q = QueryBatch::encode(encoder, &images, images.len()).map_err(ApiError::internal)?;
+    let q = QueryBatch::encode_prepared(encoder, &photos).map_err(ApiError::internal)?;
     let snapshot = snapshots.current();
     let answers = q.answer(&snapshot, &opts).map_err(ApiError::internal)?;
     Ok(answers.into_iter().map(|a| (a, snapshot.clone())).collect())

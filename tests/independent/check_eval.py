@@ -69,7 +69,11 @@ def close(a, b, what):
 
 full_sums = {}
 near_ties = 0
-for mode in report["modes"]:
+# descriptors.parquet holds one row per query of the first heading mode; modes that searched rotations
+# merge several rows per query and are hevpr's own (tests/heading.rs checks them).
+checked = [m for m in report["modes"] if m["heading"] == report["descriptors_heading"] and m["rotations"] == 1]
+assert checked, "no mode to check"
+for mode in checked:
     k = mode["k"]
     hits, usage, fallbacks = [], 0.0, 0
     for i in range(n):
@@ -128,5 +132,5 @@ for i in np.nonzero(known)[0]:
     if truth:
         confusion[truth[0], list(centres).index(labels[i, 0])] += 1
 assert confusion.tolist() == report["height"]["confusion"], "confusion matrix"
-print(f"check_eval: {n} queries, {len(report['modes'])} modes, every metric equals numpy's; "
+print(f"check_eval: {n} queries, {len(checked)} of {len(report['modes'])} modes, every metric equals numpy's; "
       f"{near_ties} hit lists reorder near-equal scores ({out})")
