@@ -23,12 +23,13 @@ rows = [("north-up photos", "r-north"), ("any heading, heading known", "r-known"
 north = None
 for label, d in rows:
     r = json.load(open(f"{w}/{d}/report.json"))
+    h = r["height"]
     for m in r["modes"]:
         r1 = m["place_recall"]["100"][0]
         north = r1 if north is None else north
         err = m["heading_error_deg_mean"]
         print(f"{label:28} {m['name']:10} R@1 100 m {100 * r1:5.1f}%  ({r1 / north:.2f} of north-up)  "
               f"encode p50 {m['latency_ms']['encode']['p50']:6.0f} ms/query  memory {100 * m['memory_usage']:5.1f}%"
-              + (f"  heading error {err:.0f} deg" if err is not None else ""))
+              + (f"  heading error {err:.0f} deg" if err is not None else "") + f"  height R@1 50 m {100*h['recall']['50'][0]:.0f}%")
 PY
 cargo bench --bench rotated_tiles -- "$work/any/queries.csv" 2>/dev/null | grep -v "^$"

@@ -269,3 +269,71 @@ fn a_rotation_search_finds_a_photo_and_estimates_its_heading() {
     let (db, r) = db_of(&dir, &model);
     rotation_search(&dir, &db, &r, &[-100.0, 170.0, 33.0], 8);
 }
+
+#[test]
+fn photos_from_synth_queries_turn_back_to_north_up() {
+    // `hevpr synth-queries` records the heading as hevpr reads it: a photo of any heading turned back by
+    // its yaw_deg shows what the north-up photo of the same centre shows, and turned the other way it
+    // does not.
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let r = sample_recipe(d, Path::new("unused.safetensors"), &[]);
+    let synth = |name: &str, max_yaw: &str| {
+        let out = d.join(name);
+        hevpr_ok(&[
+            "synth-queries",
+            r.to_str().unwrap(),
+            "--heights",
+            "300",
+            "--count",
+            "4",
+            "--seed",
+            "5",
+            "--jitter",
+            "0",
+            "--max-yaw-deg",
+            max_yaw,
+            "--width-px",
+            "400",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        out
+    };
+    let (north, any) = (synth("north", "0"), synth("any", "180"));
+    let csv = std::fs::read_to_string(any.join("queries.csv")).unwrap();
+    let size = 200;
+    let centre_diff = |a: &image::Rgb32FImage, b: &image::Rgb32FImage| {
+        let (lo, hi) = (size / 4, 3 * size / 4);
+        let mut sum = 0.0;
+        for y in lo..hi {
+            for x in lo..hi {
+                let (p, q) = (a.get_pixel(x, y).0, b.get_pixel(x, y).0);
+                sum += (0..3).map(|k| (p[k] - q[k]).abs()).sum::<f32>();
+            }
+        }
+        sum / (3 * (hi - lo) * (hi - lo)) as f32
+    };
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let yaw: f64 = f[7].parse().unwrap();
+        let open = |dir: &Path| hevpr::encoder::preprocess::open(&dir.join(f[0])).unwrap();
+        let want = hevpr::encoder::preprocess::square(&open(&north), size);
+        let photo = open(&any);
+        let turn = |deg: f64| {
+            hevpr::encoder::preprocess::square(
+                &hevpr::encoder::preprocess::north_up(&photo, hevpr::units::Degrees(deg), size),
+                size,
+            )
+        };
+        let (right, wrong) = (centre_diff(&turn(yaw), &want), centre_diff(&turn(-yaw), &want));
+        assert!(right < 0.04, "{} turned back by {yaw}: mean difference {right}", f[0]);
+        if yaw.abs() > 20.0 && (yaw.abs() - 180.0).abs() > 20.0 {
+            assert!(
+                wrong > 2.0 * right,
+                "{} turned by -{yaw}: {wrong} against {right}",
+                f[0]
+            );
+        }
+    }
+}

@@ -68,10 +68,11 @@ pub fn bilinear(img: &Rgb32FImage, col: f64, row: f64) -> [f32; 3] {
 /// so the rotation's bilinear samples do not alias.
 ///
 /// Corners: unless the heading is a multiple of 90 degrees, the turned square reaches outside the
-/// photo near its corners (at 45 degrees a 4:3 photo covers 91% of it, a square one 83%; the parts beyond the frame are
-/// triangles). They are filled with the ImageNet mean, which normalisation maps to zero, so they add
-/// no signal; benches/README.md compares this with the alternative of a smaller square that stays inside
-/// the frame (and so covers less ground than the tile).
+/// photo near its corners (at 45 degrees 9% of a 4:3 photo's square, 17% of a square photo's). Those
+/// pixels repeat the photo's nearest edge pixel. Measured on 100 simulated photos of any heading
+/// (benches/README.md), place R@1 within 100 m: edge pixels 47%, the ImageNet mean (zero after
+/// normalisation) 33%; a smaller square that stays inside the frame reached 58% but covers less ground
+/// than the tile and drops height R@1 within 50 m from 59% to 52%, so it is not used.
 pub fn north_up(img: &Rgb32FImage, heading: Degrees, size: u32) -> Rgb32FImage {
     let short = img.width().min(img.height());
     let img = if short > 2 * size {
@@ -93,11 +94,7 @@ pub fn north_up(img: &Rgb32FImage, heading: Degrees, size: u32) -> Rgb32FImage {
         let dv = v as f64 + 0.5 - side as f64 / 2.0;
         let col = w / 2.0 + du * cos + dv * sin;
         let row = h / 2.0 - du * sin + dv * cos;
-        if (0.0..w).contains(&col) && (0.0..h).contains(&row) {
-            image::Rgb(bilinear(&img, col, row))
-        } else {
-            image::Rgb(MEAN)
-        }
+        image::Rgb(bilinear(&img, col, row))
     })
 }
 
