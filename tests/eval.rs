@@ -49,6 +49,7 @@ fn readers_take_each_format() {
     assert_eq!(s.queries[1].image, fixture("visloc/drone/01_0002.JPG"));
     assert_eq!(s.queries[1].height, Some(Metres(473.4)));
     assert_eq!(s.queries[0].position, lonlat(115.970635, 29.774065));
+    assert_eq!(s.queries[1].yaw, Some(Degrees(102.1)), "Phi1 is the heading");
 
     let s = read(&fixture("vpr"), QueryFormat::Auto, None).unwrap();
     assert_eq!(s.format, QueryFormat::Vpr);

@@ -280,7 +280,7 @@ fn serve_moves_to_the_update_without_a_failed_request() {
         std::thread::spawn(move || {
             let mut seen = Vec::new();
             while !stop.load(std::sync::atomic::Ordering::SeqCst) {
-                let (status, v) = post(&base, "?full=true", &body);
+                let (status, v) = post(&base, "?full=true&rotations=1", &body);
                 assert_eq!(status, 200, "{v}");
                 seen.push((v["snapshot"].as_u64().unwrap(), v["bytes_searched"].as_u64().unwrap()));
             }

@@ -256,7 +256,11 @@ fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
                 lat: Degrees(rows.number(row, "lat", LAT)?),
             },
             height: Some(Metres(rows.number(row, "height", HEIGHT)?)),
-            yaw: None,
+            // Phi1 is the dataset's flight yaw, degrees clockwise from north.
+            yaw: match rows.optional(row, "Phi1") {
+                Some(t) => Some(Degrees(rows.parse(row.0, "Phi1", t, (-360.0, 360.0))?)),
+                None => None,
+            },
         });
     }
     Ok(out)
