@@ -257,8 +257,8 @@ fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
             },
             height: Some(Metres(rows.number(row, "height", HEIGHT)?)),
             // Phi1 is the dataset's flight yaw, degrees clockwise from north.
-            yaw: match rows.optional(row, "Phi1") {
-                Some(t) => Some(Degrees(rows.parse(row.0, "Phi1", t, (-360.0, 360.0))?)),
+            yaw: match rows.optional(row, "phi1") {
+                Some(t) => Some(Degrees(rows.parse(row.0, "phi1", t, (-360.0, 360.0))?)),
                 None => None,
             },
         });
