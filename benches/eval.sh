@@ -10,10 +10,10 @@ trap 'rm -rf "$work"' EXIT
 count=${COUNT:-100}
 $bin synth-queries recipes/sample.toml --heights 150,250,350,450,550 --count "$count" --seed 2 --out "$work/q" > /dev/null
 start=$EPOCHREALTIME
-$bin eval build/sample-db "$work/q/queries.csv" --recipe recipes/sample.toml --out "$work/report" -q > /dev/null
+$bin eval build/sample-db "$work/q/queries.csv" --recipe recipes/sample.toml --out "$work/report" -q --heading known > /dev/null
 eval_s=$(python3 -c "print($EPOCHREALTIME - $start)")
 start=$EPOCHREALTIME
-$bin query build/sample-db "$work"/q/q*.jpg --json > /dev/null
+$bin query build/sample-db "$work"/q/q*.jpg --rotations 1 --json > /dev/null
 query_s=$(python3 -c "print($EPOCHREALTIME - $start)")
 python3 - "$work/report/report.json" "$eval_s" "$query_s" "$count" <<'PY'
 import json, sys

@@ -18,7 +18,7 @@ for c in 1 8; do
   for _ in $(seq 100); do grep -q listening "$log" && break; sleep 0.1; done
   url=$(grep -o 'http://[0-9.:]*' "$log")
   echo -n "concurrency $c: "
-  HEVPR_BODY=$img wrk -t1 -c$c -d${duration}s --timeout 60s -s benches/locate.lua "$url/v1/locate?heights_top=5&top=5" | tail -1
+  HEVPR_BODY=$img wrk -t1 -c$c -d${duration}s --timeout 60s -s benches/locate.lua "$url/v1/locate?heights_top=5&top=5&rotations=1" | tail -1
   curl -s "$url/metrics" | awk '
     /^hevpr_locate_stage_seconds_sum/ { match($0, /stage="[a-z]+"/); s = substr($0, RSTART + 7, RLENGTH - 8); sum[s] = $2 }
     /^hevpr_locate_stage_seconds_count/ { match($0, /stage="[a-z]+"/); s = substr($0, RSTART + 7, RLENGTH - 8); n[s] = $2 }
