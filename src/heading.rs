@@ -24,15 +24,6 @@ pub enum HeadingSource {
 }
 
 impl HeadingSource {
-    /// Every source, in the order /metrics lists them.
-    pub const ALL: [HeadingSource; 5] = [
-        HeadingSource::Explicit,
-        HeadingSource::Xmp,
-        HeadingSource::Csv,
-        HeadingSource::Estimated,
-        HeadingSource::None,
-    ];
-
     /// The lowercase name used in JSON and metrics.
     pub fn name(self) -> &'static str {
         match self {

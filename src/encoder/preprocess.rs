@@ -133,11 +133,6 @@ pub fn open_each<P: AsRef<Path> + Sync>(paths: &[P]) -> Vec<Result<Rgb32FImage, 
         .collect()
 }
 
-/// [`open_each`], stopping at the first file that fails.
-pub fn open_all<P: AsRef<Path> + Sync>(paths: &[P]) -> Result<Vec<Rgb32FImage>, FileError> {
-    open_each(paths).into_iter().collect()
-}
-
 /// RGB in [0, 1] from any decoded image.
 pub fn to_rgb32f(img: &DynamicImage) -> Rgb32FImage {
     img.to_rgb32f()

@@ -140,12 +140,6 @@ impl Locator {
     pub fn into_parts(self) -> (Searcher, Encoder) {
         (self.searcher, self.encoder)
     }
-
-    /// Encodes `photos` and answers each with `opts`.
-    pub fn locate(&self, photos: &[QueryPhoto], opts: LookupOptions, batch: usize) -> Result<Vec<Answer>, LookupError> {
-        let q = QueryBatch::encode(&self.encoder, photos, batch)?;
-        Ok(q.answer(&self.searcher, &vec![opts; q.len()])?)
-    }
 }
 
 /// How a query photo's heading is used.
