@@ -14,22 +14,7 @@ use std::path::{Path, PathBuf};
 
 /// The tiny encoder's database of the sample's 500-600 m levels, and its recipe.
 fn tiny_db(dir: &Path) -> (PathBuf, PathBuf) {
-    db_of(dir, &tiny_weights(dir))
-}
-
-/// The database of the sample's 500-600 m levels with encoder `w`, and its recipe.
-fn db_of(dir: &Path, w: &Path) -> (PathBuf, PathBuf) {
-    let r = sample_recipe(
-        dir,
-        w,
-        &[
-            ("min_height_m = 100", "min_height_m = 500"),
-            ("samples_per_level = 20", "samples_per_level = 3"),
-        ],
-    );
-    let db = dir.join("db");
-    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
-    (db, r)
+    upper_levels_db(dir, &tiny_weights(dir))
 }
 
 /// A square photo of `tile`'s ground taken at `heading_deg`: its top edge faces that bearing.
@@ -266,7 +251,7 @@ fn a_rotation_search_finds_a_photo_and_estimates_its_heading() {
     let Some(model) = default_model() else { return };
     let dir = tmp.path().join("default");
     std::fs::create_dir(&dir).unwrap();
-    let (db, r) = db_of(&dir, &model);
+    let (db, r) = upper_levels_db(&dir, &model);
     rotation_search(&dir, &db, &r, &[-100.0, 170.0, 33.0], 8);
 }
 

@@ -14,16 +14,7 @@ use std::process::{Command, Stdio};
 /// A small database of the tiny encoder over the sample's 500-600 m levels: (db, recipe, weights).
 fn tiny_db(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let w = tiny_weights(dir);
-    let r = sample_recipe(
-        dir,
-        &w,
-        &[
-            ("min_height_m = 100", "min_height_m = 500"),
-            ("samples_per_level = 20", "samples_per_level = 3"),
-        ],
-    );
-    let db = dir.join("db");
-    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    let (db, r) = upper_levels_db(dir, &w);
     (db, r, w)
 }
 
@@ -209,16 +200,7 @@ fn damaged_databases_are_refused_on_open() {
     // A shard of another encoder with the same sizes is refused by its provenance.
     let other_dir = d.join("other").tap_mkdir();
     let other = tiny_weights_seeded(&other_dir, 1);
-    let r2 = sample_recipe(
-        &other_dir,
-        &other,
-        &[
-            ("min_height_m = 100", "min_height_m = 500"),
-            ("samples_per_level = 20", "samples_per_level = 3"),
-        ],
-    );
-    let db2 = other_dir.join("db");
-    hevpr_ok(&["build", r2.to_str().unwrap(), "--out", db2.to_str().unwrap(), "-q"]);
+    let (db2, _) = upper_levels_db(&other_dir, &other);
     let m2 = Manifest::load(&db2).unwrap();
     let a2 = m2.place_shards(a.level.unwrap()).next().unwrap();
     assert_eq!(a2.rows, a.rows);

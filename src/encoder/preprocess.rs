@@ -74,16 +74,9 @@ pub fn bilinear(img: &Rgb32FImage, col: f64, row: f64) -> [f32; 3] {
 /// normalisation) 33%; a smaller square that stays inside the frame reached 58% but covers less ground
 /// than the tile and drops height R@1 within 50 m from 59% to 52%, so it is not used.
 pub fn north_up(img: &Rgb32FImage, heading: Degrees, size: u32) -> Rgb32FImage {
-    let short = img.width().min(img.height());
-    let img = if short > 2 * size {
-        let s = (2 * size) as f64 / short as f64;
-        let (w, h) = (
-            ((img.width() as f64 * s).round() as u32).max(1),
-            ((img.height() as f64 * s).round() as u32).max(1),
-        );
-        imageops::resize(img, w, h, imageops::FilterType::Triangle)
-    } else {
-        img.clone()
+    let img = match shrunk_size(img.width(), img.height(), size) {
+        Some((w, h)) => imageops::resize(img, w, h, imageops::FilterType::Triangle),
+        None => img.clone(),
     };
     let (w, h) = (img.width() as f64, img.height() as f64);
     let side = img.width().min(img.height());
@@ -101,16 +94,22 @@ pub fn north_up(img: &Rgb32FImage, heading: Degrees, size: u32) -> Rgb32FImage {
 /// A decoded photo as RGB in [0, 1], shrunk (antialiased) first when its shorter side exceeds
 /// `2 * size`, so a large photo is never widened to f32 whole before it is turned.
 pub fn shrunk(img: &DynamicImage, size: u32) -> Rgb32FImage {
-    let short = img.width().min(img.height());
+    match shrunk_size(img.width(), img.height(), size) {
+        Some((w, h)) => img.resize_exact(w, h, imageops::FilterType::Triangle).to_rgb32f(),
+        None => img.to_rgb32f(),
+    }
+}
+
+/// The size a `w` x `h` photo is shrunk to before it is turned: its shorter side `2 * size`, the aspect
+/// kept; `None` when it is no larger than that.
+fn shrunk_size(w: u32, h: u32, size: u32) -> Option<(u32, u32)> {
+    let short = w.min(h);
     if short <= 2 * size {
-        return img.to_rgb32f();
+        return None;
     }
     let s = (2 * size) as f64 / short as f64;
-    let (w, h) = (
-        ((img.width() as f64 * s).round() as u32).max(1),
-        ((img.height() as f64 * s).round() as u32).max(1),
-    );
-    img.resize_exact(w, h, imageops::FilterType::Triangle).to_rgb32f()
+    let scaled = |v: u32| ((v as f64 * s).round() as u32).max(1);
+    Some((scaled(w), scaled(h)))
 }
 
 /// Opens a JPEG, PNG or TIFF (8 or 16 bit, grey or colour) as RGB in [0, 1].

@@ -352,9 +352,6 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
     if kept.is_empty() {
         return Err(FileError::new(&set.source, "no query image could be read").into());
     }
-    // The descriptors written and the height figures: each query's first row in the first heading mode
-    // (with a known heading, or as taken, that is its only row).
-    let first = 0;
     let set = &QuerySet {
         queries: kept,
         ..set.clone()
@@ -383,7 +380,9 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
     let label = |l: usize| m.levels[l].centre_m;
     let max_n = *RECALL_NS.iter().max().expect("non-empty");
     let max_h = *HEIGHT_NS.iter().max().expect("non-empty");
-    let first_rows = encoded[first].first_rows();
+    // The descriptors written and the height figures: each query's first row in the first heading mode
+    // (with a known heading, or as taken, that is its only row).
+    let first_rows = encoded[0].first_rows();
     let height_hits: Vec<Vec<f64>> = searcher
         .height_hits(&first_rows.height, n, max_h)
         .into_iter()
@@ -579,7 +578,7 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         },
         modes: mode_reports,
         skipped,
-        descriptors_heading: headings[first],
+        descriptors_heading: headings[0],
         timing: Timing {
             read_s,
             encode_s,

@@ -252,16 +252,25 @@ impl QueryBatch {
     pub fn encode(encoder: &Encoder, photos: &[QueryPhoto], batch: usize) -> Result<QueryBatch, EncoderError> {
         let size = encoder.config.image_size as u32;
         let prepared: Vec<PreparedPhoto> = photos.iter().map(|p| p.prepare(size)).collect();
+        QueryBatch::encode_prepared(encoder, &prepared, batch)
+    }
+
+    /// Prepared photos (as the server makes them) encoded in batches of `batch` images.
+    pub fn encode_prepared(
+        encoder: &Encoder,
+        photos: &[PreparedPhoto],
+        batch: usize,
+    ) -> Result<QueryBatch, EncoderError> {
         let mut images = Vec::new();
-        let mut rows = Vec::with_capacity(prepared.len());
-        for p in prepared {
+        let mut rows = Vec::with_capacity(photos.len());
+        for p in photos {
             rows.push(QueryRows {
                 first: images.len(),
-                headings: p.headings,
+                headings: p.headings.clone(),
                 heading: p.heading,
-                note: p.note,
+                note: p.note.clone(),
             });
-            images.extend(p.images);
+            images.extend(p.images.iter().cloned());
         }
         let mut descriptors = Descriptors::empty(encoder.config.height_dim, encoder.config.place_dim());
         let mut row_ms = Vec::with_capacity(images.len());
@@ -278,29 +287,6 @@ impl QueryBatch {
         Ok(QueryBatch {
             descriptors,
             encode_ms,
-            rows,
-        })
-    }
-
-    /// Prepared photos (as the server makes them, a few at a time) encoded as one batch.
-    pub fn encode_prepared(encoder: &Encoder, photos: &[PreparedPhoto]) -> Result<QueryBatch, EncoderError> {
-        let mut images = Vec::new();
-        let mut rows = Vec::with_capacity(photos.len());
-        for p in photos {
-            rows.push(QueryRows {
-                first: images.len(),
-                headings: p.headings.clone(),
-                heading: p.heading,
-                note: p.note.clone(),
-            });
-            images.extend(p.images.iter().cloned());
-        }
-        let t = Instant::now();
-        let descriptors = encoder.encode_images(&images, images.len())?;
-        let ms = t.elapsed().as_secs_f64() * 1e3 / images.len().max(1) as f64;
-        Ok(QueryBatch {
-            encode_ms: rows.iter().map(|r| ms * r.headings.len() as f64).collect(),
-            descriptors,
             rows,
         })
     }

@@ -67,7 +67,8 @@ type Results = Vec<(Answer, Arc<Searcher>)>;
 fn locate(encoder: &Encoder, snapshots: &Snapshots, batch: &[Job]) -> Result<Results, ApiError> {
     let photos: Vec<PreparedPhoto> = batch.iter().map(|j| j.prepared.clone()).collect();
     let opts: Vec<LookupOptions> = batch.iter().map(|j| j.opts).collect();
-    let q = QueryBatch::encode_prepared(encoder, &photos).map_err(ApiError::internal)?;
+    let images = photos.iter().map(|p| p.images.len()).sum();
+    let q = QueryBatch::encode_prepared(encoder, &photos, images).map_err(ApiError::internal)?;
     let snapshot = snapshots.current();
     let answers = q.answer(&snapshot, &opts).map_err(ApiError::internal)?;
     Ok(answers.into_iter().map(|a| (a, snapshot.clone())).collect())

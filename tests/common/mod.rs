@@ -151,6 +151,22 @@ pub fn default_model() -> Option<PathBuf> {
     }
 }
 
+/// The database `dir/db` of the sample's 500-600 m levels (40 tiles, 3 height samples a level) with
+/// encoder `weights`, and its recipe.
+pub fn upper_levels_db(dir: &Path, weights: &Path) -> (PathBuf, PathBuf) {
+    let r = sample_recipe(
+        dir,
+        weights,
+        &[
+            ("min_height_m = 100", "min_height_m = 500"),
+            ("samples_per_level = 20", "samples_per_level = 3"),
+        ],
+    );
+    let db = dir.join("db");
+    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    (db, r)
+}
+
 /// Builds `recipe` into `dir/db` and cuts its tiles into `dir/tiles`; returns both and the tile index.
 pub fn build_and_cut(dir: &Path, recipe: &Path) -> (PathBuf, PathBuf, Vec<hevpr::tiles::TileRecord>) {
     let db = dir.join("db");
