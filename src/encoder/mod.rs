@@ -11,7 +11,7 @@ pub mod pos_embed;
 pub mod preprocess;
 pub mod weights;
 
-pub use model::{HeVpr, Trace};
+pub use model::{Branches, Dropout, HeVpr, Trace};
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;

@@ -7,18 +7,76 @@
 use super::pos_embed::interpolate_dinov2;
 use super::Config;
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{layer_norm, linear, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use candle_nn::{linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use std::cell::RefCell;
 
-fn ln(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    layer_norm(
-        dim,
-        LayerNormConfig {
-            eps,
-            remove_mean: true,
-            affine: true,
-        },
-        vb,
-    )
+/// LayerNorm with affine parameters. It runs candle's fused kernel unless the input or a parameter needs
+/// a gradient: the fused kernel has no backward pass, so training goes through plain ops.
+struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl Norm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let eps = self.eps as f32;
+        if x.track_op() || self.weight.track_op() || self.bias.track_op() {
+            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, eps)
+        } else {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, eps)
+        }
+    }
+}
+
+fn ln(dim: usize, eps: f64, vb: VarBuilder) -> Result<Norm> {
+    Ok(Norm {
+        weight: vb.get(dim, "weight")?,
+        bias: vb.get(dim, "bias")?,
+        eps,
+    })
+}
+
+/// Training-time dropout (the authors': 0.1 after each adapter's GELU, 0.3 inside SALAD's cluster and
+/// score MLPs), its masks drawn from a seeded generator so a step can be replayed exactly.
+pub struct Dropout {
+    rng: RefCell<ChaCha8Rng>,
+    /// Drop probability in the adapters.
+    pub adapter: f32,
+    /// Drop probability in SALAD.
+    pub salad: f32,
+}
+
+impl Dropout {
+    /// Masks drawn from `rng`.
+    pub fn new(rng: ChaCha8Rng, adapter: f32, salad: f32) -> Dropout {
+        Dropout {
+            rng: RefCell::new(rng),
+            adapter,
+            salad,
+        }
+    }
+
+    fn apply(&self, x: &Tensor, p: f32) -> Result<Tensor> {
+        if p <= 0.0 {
+            return Ok(x.clone());
+        }
+        let keep = 1.0 / (1.0 - p);
+        let mut rng = self.rng.borrow_mut();
+        let mask: Vec<f32> = (0..x.elem_count())
+            .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+            .collect();
+        x * Tensor::from_vec(mask, x.shape(), x.device())?
+    }
+}
+
+fn drop(d: Option<&Dropout>, x: Tensor, p: impl Fn(&Dropout) -> f32) -> Result<Tensor> {
+    match d {
+        Some(d) => d.apply(&x, p(d)),
+        None => Ok(x),
+    }
 }
 
 /// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
@@ -73,10 +131,10 @@ impl Attention {
 }
 
 struct Block {
-    norm1: LayerNorm,
+    norm1: Norm,
     attn: Attention,
     ls1: Tensor,
-    norm2: LayerNorm,
+    norm2: Norm,
     fc1: Linear,
     fc2: Linear,
     ls2: Tensor,
@@ -118,13 +176,12 @@ impl Block {
     }
 }
 
-/// The frozen DINOv2 ViT backbone.
+/// The frozen DINOv2 ViT backbone up to its last block (its final norm ends each branch, in [`Branches`]).
 struct Backbone {
     patch: Conv2d,
     cls_token: Tensor,
     pos_embed: Tensor,
     blocks: Vec<Block>,
-    norm: LayerNorm,
 }
 
 impl Backbone {
@@ -155,7 +212,6 @@ impl Backbone {
             blocks: (0..cfg.depth)
                 .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
                 .collect::<Result<_>>()?,
-            norm: ln(d, cfg.ln_eps, vb.pp("norm"))?,
         })
     }
 
@@ -177,11 +233,11 @@ impl Backbone {
 
 /// Mona, the multi-cognitive adapter of one block of one branch.
 struct Mona {
-    norm: LayerNorm,
+    norm: Norm,
     gamma: Tensor,
     gammax: Tensor,
     project1: Linear,
-    /// Depth-wise 3x3 kernel as `[3, 3, A]` (tap-major, channels last) and its bias `[A]`.
+    /// Depth-wise 3x3 kernel `[A, 1, 3, 3]` as stored, and its bias `[A]`.
     dw_weight: Tensor,
     dw_bias: Tensor,
     dilation: usize,
@@ -200,12 +256,7 @@ impl Mona {
             gamma: vb.get(d, "gamma")?,
             gammax: vb.get(d, "gammax")?,
             project1: linear(d, a, vb.pp("project1"))?,
-            dw_weight: cv
-                .get((a, 1, 3, 3), "weight")?
-                .reshape((a, 9))?
-                .t()?
-                .reshape((3, 3, a))?
-                .contiguous()?,
+            dw_weight: cv.get((a, 1, 3, 3), "weight")?,
             dw_bias: cv.get(a, "bias")?,
             dilation: cfg.adapter_dilation,
             projector: conv1x1_as_linear(a, a, vb.pp("adapter_conv.projector"))?,
@@ -215,7 +266,7 @@ impl Mona {
         })
     }
 
-    fn forward(&self, t: &Tensor) -> Result<Tensor> {
+    fn forward(&self, t: &Tensor, dropout: Option<&Dropout>) -> Result<Tensor> {
         let (b, n, _) = t.dims3()?;
         let g = self.grid;
         let c = t.narrow(1, 0, 1)?;
@@ -227,23 +278,25 @@ impl Mona {
         let z = (self.depthwise(&p)? + &p)?.reshape((b, g * g, a))?;
         let zt = (linear3(&self.projector, &z)? + z)?;
         let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
-        let out = linear3(&self.project2, &zt.gelu_erf()?)?;
+        let h = drop(dropout, zt.gelu_erf()?, |d| d.adapter)?;
+        let out = linear3(&self.project2, &h)?;
         Tensor::cat(&[&c, &(identity + out)?], 1)
     }
 
     /// The dilated depth-wise 3x3 convolution (zero padding = dilation, so the grid keeps its size) on a
     /// channels-last `[B, g, g, A]` map, as nine shifted multiply-adds: candle's grouped conv2d runs one
-    /// convolution per channel, which made this tiny layer a third of the branches' time.
+    /// convolution per channel, which made this tiny layer a third of the branches' time. The taps are
+    /// taken from the stored kernel on every call, so a trained kernel's updates reach them.
     fn depthwise(&self, p: &Tensor) -> Result<Tensor> {
-        let (_, g, _, _) = p.dims4()?;
+        let (_, g, _, a) = p.dims4()?;
         let d = self.dilation;
+        let taps = self.dw_weight.reshape((a, 9))?.t()?.contiguous()?; // [9, A], row = ky * 3 + kx
         let padded = p.pad_with_zeros(1, d, d)?.pad_with_zeros(2, d, d)?;
         let mut acc = p.zeros_like()?.broadcast_add(&self.dw_bias)?;
         for ky in 0..3 {
             for kx in 0..3 {
                 let tap = padded.narrow(1, ky * d, g)?.narrow(2, kx * d, g)?;
-                let w = self.dw_weight.get(ky)?.get(kx)?;
-                acc = (acc + tap.broadcast_mul(&w)?)?;
+                acc = (acc + tap.broadcast_mul(&taps.get(ky * 3 + kx)?)?)?;
             }
         }
         Ok(acc)
@@ -270,7 +323,7 @@ fn centre_mask(z: &Tensor, g: usize) -> Result<Tensor> {
 
 /// One bypass branch: its running tensor starts at ones and takes each block's normalised output.
 struct Branch {
-    norm_a: Vec<LayerNorm>,
+    norm_a: Vec<Norm>,
     mona: Vec<Mona>,
 }
 
@@ -286,11 +339,16 @@ impl Branch {
         Ok(Branch { norm_a, mona })
     }
 
-    /// b_12 after the backbone's final norm.
-    fn forward(&self, blocks: &[Tensor], final_norm: &LayerNorm) -> Result<Tensor> {
-        let mut b = blocks[0].ones_like()?;
-        for ((x, n), m) in blocks.iter().zip(&self.norm_a).zip(&self.mona) {
-            b = m.forward(&(n.forward(x)? + b)?)?;
+    /// LN_a(x_l) of every block output: what the adapters read, and what training caches.
+    fn inputs(&self, blocks: &[Tensor]) -> Result<Vec<Tensor>> {
+        blocks.iter().zip(&self.norm_a).map(|(x, n)| n.forward(x)).collect()
+    }
+
+    /// b_12 after the backbone's final norm, from [`Branch::inputs`].
+    fn forward(&self, inputs: &[Tensor], final_norm: &Norm, dropout: Option<&Dropout>) -> Result<Tensor> {
+        let mut b = inputs[0].ones_like()?;
+        for (x, m) in inputs.iter().zip(&self.mona) {
+            b = m.forward(&(x + b)?, dropout)?;
         }
         final_norm.forward(&b)
     }
@@ -303,28 +361,26 @@ fn l2_normalize(x: &Tensor, dim: usize) -> Result<Tensor> {
 
 /// GeM pooling of the patch tokens plus the class token, projected to the height descriptor.
 struct Gem {
-    p: f64,
+    /// The learnable exponent, `[1]`.
+    p: Tensor,
     fc: Linear,
 }
 
 impl Gem {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let p = vb.get(1, "p")?.to_vec1::<f32>()?[0] as f64;
         Ok(Gem {
-            p,
+            p: vb.get(1, "p")?,
             fc: linear(cfg.hidden, cfg.height_dim, vb.pp("fc"))?,
         })
     }
 
+    /// `x^p` as `exp(p ln x)`, since `powf` takes a constant exponent and p is learnt.
     fn forward(&self, out: &Tensor) -> Result<Tensor> {
         let n = out.dim(1)?;
         let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
         let patches = out.narrow(1, 1, n - 1)?;
-        let pooled = patches
-            .clamp(1e-6, f64::INFINITY)?
-            .powf(self.p)?
-            .mean(1)?
-            .powf(1.0 / self.p)?;
+        let powered = patches.clamp(1e-6, f64::INFINITY)?.log()?.broadcast_mul(&self.p)?.exp()?;
+        let pooled = powered.mean(1)?.log()?.broadcast_div(&self.p)?.exp()?;
         l2_normalize(&self.fc.forward(&(pooled + cls)?)?, 1)
     }
 }
@@ -337,7 +393,8 @@ struct Salad {
     cluster2: Linear,
     score1: Linear,
     score2: Linear,
-    dust_bin: f64,
+    /// The dustbin score, a scalar.
+    dust_bin: Tensor,
 }
 
 impl Salad {
@@ -351,21 +408,25 @@ impl Salad {
             cluster2: conv1x1_as_linear(s.hidden, s.cluster_dim, vb.pp("cluster_features.3"))?,
             score1: conv1x1_as_linear(d, s.hidden, vb.pp("score.0"))?,
             score2: conv1x1_as_linear(s.hidden, s.clusters, vb.pp("score.3"))?,
-            dust_bin: vb.get((), "dust_bin")?.to_scalar::<f32>()? as f64,
+            dust_bin: vb.get((), "dust_bin")?,
         })
     }
 
-    fn forward(&self, out: &Tensor) -> Result<Tensor> {
+    fn forward(&self, out: &Tensor, dropout: Option<&Dropout>) -> Result<Tensor> {
         let (b, n, _) = out.dims3()?;
         let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
         let patches = out.narrow(1, 1, n - 1)?;
         let t = self.token2.forward(&self.token1.forward(&cls)?.relu()?)?;
+        let mlp = |first: &Linear, second: &Linear| -> Result<Tensor> {
+            let h = drop(dropout, linear3(first, &patches)?, |d| d.salad)?;
+            linear3(second, &h.relu()?)
+        };
         // Channels-last [B, T, C]; transposed to [B, C, T] to match the paper's conv layout.
-        let f = linear3(&self.cluster2, &linear3(&self.cluster1, &patches)?.relu()?)?.transpose(1, 2)?;
-        let s = linear3(&self.score2, &linear3(&self.score1, &patches)?.relu()?)?.transpose(1, 2)?;
+        let f = mlp(&self.cluster1, &self.cluster2)?.transpose(1, 2)?;
+        let s = mlp(&self.score1, &self.score2)?.transpose(1, 2)?;
         let (m, tokens) = (s.dim(1)?, s.dim(2)?);
-        let dust = Tensor::full(self.dust_bin as f32, (b, 1, tokens), s.device())?;
-        let scores = Tensor::cat(&[&s.contiguous()?, &dust], 1)?; // [B, m+1, T]
+        let dust = self.dust_bin.reshape((1, 1, 1))?.broadcast_as((b, 1, tokens))?;
+        let scores = Tensor::cat(&[&s.contiguous()?, &dust.contiguous()?], 1)?; // [B, m+1, T]
         let p = sinkhorn(&scores, m, tokens)?.narrow(1, 0, m)?; // [B, m, T]
         let v = f.contiguous()?.matmul(&p.t()?.contiguous()?)?; // [B, cluster_dim, m]
         let v = l2_normalize(&v, 1)?.flatten_from(1)?;
@@ -396,10 +457,11 @@ fn sinkhorn(scores: &Tensor, m: usize, n: usize) -> Result<Tensor> {
     log_p.exp()
 }
 
+/// Log-sum-exp over `dim`; the shift by the maximum is a constant for the gradient.
 fn logsumexp(x: &Tensor, dim: usize) -> Result<Tensor> {
-    let max = x.max_keepdim(dim)?;
+    let max = x.max_keepdim(dim)?.detach();
     let s = x.broadcast_sub(&max)?.exp()?.sum_keepdim(dim)?.log()?;
-    (s + max)?.squeeze(dim)
+    s.broadcast_add(&max)?.squeeze(dim)
 }
 
 /// Accumulates wall time per named part of a forward pass when on; free when off.
@@ -449,35 +511,84 @@ pub struct Trace {
     pub place: Tensor,
 }
 
-/// The whole HE-VPR encoder.
-pub struct HeVpr {
-    backbone: Backbone,
+/// Both bypass branches with their heads and the backbone's final norm they end in: everything after
+/// the backbone's blocks, and all that training touches.
+pub struct Branches {
     he: Branch,
     vpr: Branch,
     gem: Gem,
     salad: Salad,
+    norm: Norm,
+}
+
+impl Branches {
+    /// Reads `branches.*` and `backbone.norm.*` through `vb`; a VarBuilder over trained variables gives a
+    /// differentiable model.
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let br = vb.pp("branches");
+        Ok(Branches {
+            he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"))?,
+            vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"))?,
+            gem: Gem::new(cfg, br.pp("he.aggregator"))?,
+            salad: Salad::new(cfg, br.pp("vpr.aggregator"))?,
+            norm: ln(cfg.hidden, cfg.ln_eps, vb.pp("backbone.norm"))?,
+        })
+    }
+
+    /// The height branch's adapter inputs LN_a(x_l), one `[B, T, D]` per block.
+    pub fn he_inputs(&self, blocks: &[Tensor]) -> Result<Vec<Tensor>> {
+        self.he.inputs(blocks)
+    }
+
+    /// The place branch's adapter inputs.
+    pub fn vpr_inputs(&self, blocks: &[Tensor]) -> Result<Vec<Tensor>> {
+        self.vpr.inputs(blocks)
+    }
+
+    /// `[B, height_dim]` height descriptors from the height branch's adapter inputs.
+    pub fn height(&self, inputs: &[Tensor], dropout: Option<&Dropout>) -> Result<Tensor> {
+        self.gem.forward(&self.he.forward(inputs, &self.norm, dropout)?)
+    }
+
+    /// `[B, place_dim]` place descriptors from the place branch's adapter inputs.
+    pub fn place(&self, inputs: &[Tensor], dropout: Option<&Dropout>) -> Result<Tensor> {
+        self.salad.forward(&self.vpr.forward(inputs, &self.norm, dropout)?, dropout)
+    }
+}
+
+/// The whole HE-VPR encoder.
+pub struct HeVpr {
+    backbone: Backbone,
+    branches: Branches,
 }
 
 impl HeVpr {
     /// Builds the model; every tensor is read through `vb` under the project's checkpoint names.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let br = vb.pp("branches");
         Ok(HeVpr {
             backbone: Backbone::new(cfg, vb.pp("backbone"))?,
-            he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"))?,
-            vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"))?,
-            gem: Gem::new(cfg, br.pp("he.aggregator"))?,
-            salad: Salad::new(cfg, br.pp("vpr.aggregator"))?,
+            branches: Branches::new(cfg, vb)?,
         })
+    }
+
+    /// The frozen backbone's block outputs x_1 ..= x_depth for `[B, 3, S, S]` normalised images.
+    pub fn blocks(&self, images: &Tensor) -> Result<Vec<Tensor>> {
+        self.backbone.blocks(images, &mut Timer::off())
+    }
+
+    /// The branches and heads.
+    pub fn branches(&self) -> &Branches {
+        &self.branches
     }
 
     /// One backbone pass for `[B, 3, S, S]` normalised images; both branches read its block outputs.
     pub fn trace(&self, images: &Tensor) -> Result<Trace> {
-        let blocks = self.backbone.blocks(images, &mut Timer::off())?;
-        let he = self.he.forward(&blocks, &self.backbone.norm)?;
-        let vpr = self.vpr.forward(&blocks, &self.backbone.norm)?;
-        let height = self.gem.forward(&he)?;
-        let place = self.salad.forward(&vpr)?;
+        let br = &self.branches;
+        let blocks = self.blocks(images)?;
+        let he = br.he.forward(&br.he.inputs(&blocks)?, &br.norm, None)?;
+        let vpr = br.vpr.forward(&br.vpr.inputs(&blocks)?, &br.norm, None)?;
+        let height = br.gem.forward(&he)?;
+        let place = br.salad.forward(&vpr, None)?;
         Ok(Trace {
             blocks,
             he,
@@ -490,22 +601,26 @@ impl HeVpr {
     /// Wall time of each part of one forward pass: the backbone's layer norms, linear layers, attention
     /// and GELU, then each branch and head. CPU ops run synchronously, so laps time them.
     pub fn profile(&self, images: &Tensor) -> Result<Vec<(&'static str, std::time::Duration)>> {
+        let br = &self.branches;
         let mut timer = Timer::on();
         let blocks = self.backbone.blocks(images, &mut timer)?;
-        let he = self.he.forward(&blocks, &self.backbone.norm)?;
+        let he = br.he.forward(&br.he.inputs(&blocks)?, &br.norm, None)?;
         timer.lap("he branch");
-        let vpr = self.vpr.forward(&blocks, &self.backbone.norm)?;
+        let vpr = br.vpr.forward(&br.vpr.inputs(&blocks)?, &br.norm, None)?;
         timer.lap("vpr branch");
-        self.gem.forward(&he)?;
+        br.gem.forward(&he)?;
         timer.lap("gem head");
-        self.salad.forward(&vpr)?;
+        br.salad.forward(&vpr, None)?;
         timer.lap("salad head");
         Ok(timer.spans)
     }
 
     /// Height and place descriptors of `[B, 3, S, S]` normalised images.
     pub fn forward(&self, images: &Tensor) -> Result<(Tensor, Tensor)> {
-        let t = self.trace(images)?;
-        Ok((t.height, t.place))
+        let blocks = self.blocks(images)?;
+        let br = &self.branches;
+        let height = br.height(&br.he_inputs(&blocks)?, None)?;
+        let place = br.place(&br.vpr_inputs(&blocks)?, None)?;
+        Ok((height, place))
     }
 }
