@@ -3,7 +3,8 @@
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
 //! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] (the format on disk) ->
 //! [`build`] (the pipeline that writes it) -> [`search`] (lookups, images in and answers out) ->
-//! [`serve`] and [`eval`]. [`error`], [`staging`], [`checksum`], [`names`] and [`units`] serve them all.
+//! [`serve`] and [`eval`] -> [`train`] (branches trained from the map's own imagery, evaluated on
+//! held-out ground). [`error`], [`staging`], [`checksum`], [`names`] and [`units`] serve them all.
 
 pub mod build;
 pub mod camera;
@@ -22,4 +23,5 @@ pub mod serve;
 pub mod shards;
 pub mod staging;
 pub mod tiles;
+pub mod train;
 pub mod units;

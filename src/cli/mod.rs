@@ -9,6 +9,7 @@ mod query;
 mod serve;
 mod synth;
 mod tiles;
+mod train;
 mod update;
 mod weights;
 
@@ -42,6 +43,7 @@ pub enum Command {
     Serve(serve::ServeArgs),
     Eval(eval::EvalArgs),
     SynthQueries(synth::SynthArgs),
+    Train(train::TrainArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
 }
@@ -78,6 +80,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::Query(a) => query::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Train(a) => train::run(a),
         Command::SynthQueries(a) => synth::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),

@@ -40,6 +40,10 @@ pub struct SynthArgs {
     /// Frames with fewer valid pixels are redrawn elsewhere.
     #[arg(long, default_value_t = 0.98)]
     pub min_valid_fraction: f64,
+    /// Keep every frame inside this part of the mission area: east, west, north, south (its halves) or
+    /// MIN_X,MIN_Y,MAX_X,MAX_Y in metres in the planning CRS.
+    #[arg(long, value_parser = clap::value_parser!(hevpr::tiles::Region))]
+    pub within: Option<hevpr::tiles::Region>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Camera image width in pixels, for an imagery SOURCE.
@@ -83,6 +87,7 @@ pub fn run(a: SynthArgs) -> CliResult {
         max_yaw: Degrees(a.max_yaw_deg),
         jitter: a.jitter,
         min_valid_fraction: a.min_valid_fraction,
+        within: a.within,
         seed: a.seed,
     };
     let made = synth_queries(&recipe, a.imagery.as_deref(), &a.out, &opts)?;

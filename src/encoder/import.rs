@@ -99,6 +99,7 @@ pub fn import(o: &ImportOptions) -> Result<Weights, WeightsError> {
         source: source.join("; "),
         seed: (made > 0).then_some(o.seed),
         weights_sha256: String::new(),
+        training: None,
     };
     Ok(Weights {
         config: cfg,

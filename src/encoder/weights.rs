@@ -100,6 +100,36 @@ pub struct Identity {
     /// sha256 of the project weights file (set when loaded).
     #[serde(default)]
     pub weights_sha256: String,
+    /// How `hevpr train` made the branches, for trained weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training: Option<Training>,
+}
+
+/// The provenance of trained branches.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Training {
+    /// sha256 of the recipe text whose imagery gave the views.
+    pub recipe_sha256: String,
+    /// The ground never rendered for training (`east`, ... or a bbox), and the guard band around it.
+    pub holdout: String,
+    pub guard_m: f64,
+    /// `he`, `vpr` or `both`.
+    pub branch: String,
+    /// Whether the photos were trained as of known or unknown heading.
+    pub heading: String,
+    pub seed: u64,
+    pub steps: usize,
+    pub places_per_batch: usize,
+    pub views: usize,
+    pub lr: f64,
+    /// Mean losses of the last 20 steps.
+    pub final_place_loss: Option<f32>,
+    pub final_height_loss: Option<f32>,
+    pub hevpr_version: String,
+    /// The weights training started from.
+    pub start_weights_sha256: String,
+    /// Where the backbone (and the start) came from.
+    pub backbone_source: String,
 }
 
 /// The JSON stored under [`HEADER_KEY`].
@@ -338,6 +368,7 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
         "architecture": w.config.architecture,
         "source": w.identity.source,
         "seed": w.identity.seed,
+        "training": w.identity.training,
         "sha256": sha,
         "tensors": expected_tensors(&w.config).len(),
         "config": w.config,

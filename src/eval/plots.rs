@@ -43,12 +43,12 @@ fn font() -> Result<(), String> {
     .clone()
 }
 
-fn text(e: impl std::fmt::Display) -> String {
+pub(crate) fn text(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
 /// Draws a white `size` picture with `draw` and saves it as the PNG `path`; errors name the file.
-fn draw_png(
+pub(crate) fn draw_png(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
@@ -65,7 +65,7 @@ fn draw_png(
 
 const SIZE: (u32, u32) = (1000, 480);
 
-fn palette(i: usize) -> RGBColor {
+pub(crate) fn palette(i: usize) -> RGBColor {
     [
         RGBColor(31, 119, 180),
         RGBColor(255, 127, 14),

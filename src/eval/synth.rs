@@ -5,7 +5,7 @@
 use super::EvalError;
 use crate::encoder::preprocess::bilinear;
 use crate::error::{AtPath, FileProblem};
-use crate::imagery::{GroundWindow, Mosaic};
+use crate::imagery::{GroundWindow, Mosaic, TileReader};
 use crate::recipe::Recipe;
 use crate::staging::Staged;
 use crate::units::{Degrees, Metres};
@@ -34,7 +34,113 @@ pub struct SynthOptions {
     pub jitter: f64,
     /// Frames with fewer valid pixels than this fraction are redrawn elsewhere.
     pub min_valid_fraction: f64,
+    /// The part of the mission area frames lie wholly inside; all of it when `None`.
+    pub within: Option<crate::tiles::Region>,
     pub seed: u64,
+}
+
+/// Photometric changes of one photo, drawn by [`Jitter::draw`].
+#[derive(Debug, Clone, Copy)]
+pub struct Jitter {
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+    pub gamma: f32,
+    /// Standard deviation of the added Gaussian noise, in [0, 1] units.
+    pub noise: f64,
+}
+
+impl Jitter {
+    /// Factors uniform in `1 +- strength`; noise `strength / 20`.
+    pub fn draw(rng: &mut ChaCha8Rng, strength: f64) -> Jitter {
+        let mut j = || 1.0 + rng.random_range(-strength..=strength) as f32;
+        let (brightness, contrast, saturation, gamma) = (j(), j(), j(), j());
+        Jitter {
+            brightness,
+            contrast,
+            saturation,
+            gamma,
+            noise: strength / 20.0,
+        }
+    }
+}
+
+/// A nadir camera frame on the ground.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame {
+    pub centre_x: Metres,
+    pub centre_y: Metres,
+    /// Ground width of the frame (the camera's footprint width at its height).
+    pub width: Metres,
+    /// Height / width of the image.
+    pub aspect: f64,
+    /// Degrees clockwise from north to the image's top edge.
+    pub yaw: Degrees,
+}
+
+impl Frame {
+    /// Half the side of the north-up square window that holds the frame at any yaw.
+    pub fn radius(&self) -> Metres {
+        Metres(self.width.0.hypot(self.width.0 * self.aspect) / 2.0)
+    }
+}
+
+/// The pixels a camera at `frame` sees, `width_px` wide, as RGB in [0, 1], with the valid fraction of
+/// the window read for it.
+pub fn render_frame(
+    reader: &mut TileReader,
+    epsg: crate::units::Epsg,
+    frame: &Frame,
+    width_px: u32,
+) -> Result<(Rgb32FImage, f64), crate::imagery::ImageryError> {
+    let out_w = width_px;
+    let out_h = ((width_px as f64 * frame.aspect).round() as u32).max(1);
+    let diag = 2.0 * frame.radius().0;
+    let m_per_px = frame.width.0 / out_w as f64;
+    let window_px = (diag / m_per_px).ceil() as usize;
+    let (cx, cy) = (frame.centre_x.0, frame.centre_y.0);
+    let window = GroundWindow {
+        min_x: Metres(cx - diag / 2.0),
+        max_y: Metres(cy + diag / 2.0),
+        side: Metres(diag),
+        epsg,
+    };
+    let px = reader.read(&window, window_px)?;
+    let img = px.to_rgb32f();
+    // Image right points along bearing yaw + 90 degrees, image down along yaw + 180 degrees.
+    let t = frame.yaw.0.to_radians();
+    let (right, down) = ((t.cos(), -t.sin()), (-t.sin(), -t.cos()));
+    let px_m = diag / window_px as f64;
+    let mut out = Rgb32FImage::new(out_w, out_h);
+    for v in 0..out_h {
+        for u in 0..out_w {
+            let du = (u as f64 + 0.5 - out_w as f64 / 2.0) * m_per_px;
+            let dv = (v as f64 + 0.5 - out_h as f64 / 2.0) * m_per_px;
+            let (gx, gy) = (du * right.0 + dv * down.0, du * right.1 + dv * down.1);
+            let col = (gx + diag / 2.0) / px_m;
+            let row = (diag / 2.0 - gy) / px_m;
+            out.put_pixel(u, v, image::Rgb(bilinear(&img, col, row)));
+        }
+    }
+    Ok((out, px.valid_fraction))
+}
+
+/// The frame as an 8-bit photo after `jitter` (saturation, contrast, brightness, gamma, then noise).
+pub fn develop(frame: &Rgb32FImage, jitter: &Jitter, rng: &mut ChaCha8Rng) -> RgbImage {
+    let (w, h) = frame.dimensions();
+    let noise = Normal::new(0.0, jitter.noise.max(1e-12)).expect("positive sigma");
+    let mean: f32 = frame.pixels().map(|p| p.0.iter().sum::<f32>()).sum::<f32>() / (3 * w * h) as f32;
+    RgbImage::from_fn(w, h, |u, v| {
+        let p = frame.get_pixel(u, v).0;
+        let grey = (p[0] + p[1] + p[2]) / 3.0;
+        Rgb(std::array::from_fn(|k| {
+            let s = grey + (p[k] - grey) * jitter.saturation;
+            let c = mean + (s - mean) * jitter.contrast;
+            let b = (c * jitter.brightness).clamp(0.0, 1.0);
+            let g = b.powf(jitter.gamma) + noise.sample(rng) as f32;
+            (g.clamp(0.0, 1.0) * 255.0).round() as u8
+        }))
+    })
 }
 
 /// One simulated query.
@@ -89,49 +195,46 @@ pub fn synth_queries(
     let mut reader = mosaic.reader()?;
     let camera = recipe.camera();
     let aspect = camera.height_px.0 / camera.width_px.0;
-    let (out_w, out_h) = (opts.width_px, ((opts.width_px as f64 * aspect).round() as u32).max(1));
     let staged = Staged::begin(out, QUERIES_CSV, "a query set")?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let noise = Normal::new(0.0, (opts.jitter / 20.0).max(1e-12)).expect("positive sigma");
-    let (x0, y0, x1, y1) = (
-        area.rect.min().x,
-        area.rect.min().y,
-        area.rect.max().x,
-        area.rect.max().y,
-    );
+    let rect = match opts.within {
+        Some(region) => region.rect(&area.rect).ok_or_else(|| {
+            EvalError::file(&recipe.path, format!("the region {region} lies outside the mission area"))
+        })?,
+        None => area.rect,
+    };
+    let (x0, y0, x1, y1) = (rect.min().x, rect.min().y, rect.max().x, rect.max().y);
     let mut made = Vec::new();
     let mut csv = String::from("image,x,y,epsg,lat,lon,height_m,yaw_deg\n");
     for i in 0..opts.count {
         let h = opts.heights[i % opts.heights.len()];
-        let frame_w = camera.footprint_width(h).0;
-        let frame_h = frame_w * aspect;
-        let diag = frame_w.hypot(frame_h);
-        if diag >= (x1 - x0).min(y1 - y0) {
+        let mut frame = Frame {
+            centre_x: Metres(0.0),
+            centre_y: Metres(0.0),
+            width: camera.footprint_width(h),
+            aspect,
+            yaw: Degrees(0.0),
+        };
+        let r = frame.radius().0;
+        if 2.0 * r >= (x1 - x0).min(y1 - y0) {
             return Err(EvalError::file(
                 &recipe.path,
                 format!(
-                    "heights: a frame at {} m ({diag:.0} m across) does not fit in the mission area",
-                    h.0
+                    "heights: a frame at {} m ({:.0} m across) does not fit in the area it may lie in",
+                    h.0,
+                    2.0 * r
                 ),
             ));
         }
-        let m_per_px = frame_w / out_w as f64;
-        let window_px = (diag / m_per_px).ceil() as usize;
         let mut tries = 0;
-        let (cx, cy, yaw, img) = loop {
+        let img = loop {
             tries += 1;
-            let cx = rng.random_range(x0 + diag / 2.0..x1 - diag / 2.0);
-            let cy = rng.random_range(y0 + diag / 2.0..y1 - diag / 2.0);
-            let yaw = rng.random_range(-opts.max_yaw.0..=opts.max_yaw.0);
-            let window = GroundWindow {
-                min_x: Metres(cx - diag / 2.0),
-                max_y: Metres(cy + diag / 2.0),
-                side: Metres(diag),
-                epsg: mosaic.epsg,
-            };
-            let px = reader.read(&window, window_px)?;
-            if px.valid_fraction >= opts.min_valid_fraction {
-                break (cx, cy, yaw, px.to_rgb32f());
+            frame.centre_x = Metres(rng.random_range(x0 + r..x1 - r));
+            frame.centre_y = Metres(rng.random_range(y0 + r..y1 - r));
+            frame.yaw = Degrees(rng.random_range(-opts.max_yaw.0..=opts.max_yaw.0));
+            let (img, valid) = render_frame(&mut reader, mosaic.epsg, &frame, opts.width_px)?;
+            if valid >= opts.min_valid_fraction {
+                break img;
             }
             if tries >= 200 {
                 return Err(EvalError::file(
@@ -143,41 +246,15 @@ pub fn synth_queries(
                 ));
             }
         };
-        // Image right points along bearing yaw + 90 degrees, image down along yaw + 180 degrees.
-        let t = yaw.to_radians();
-        let (right, down) = ((t.cos(), -t.sin()), (-t.sin(), -t.cos()));
-        let px_m = diag / window_px as f64;
-        let j = |rng: &mut ChaCha8Rng| 1.0 + rng.random_range(-opts.jitter..=opts.jitter);
-        let (brightness, contrast, saturation, gamma) = (j(&mut rng), j(&mut rng), j(&mut rng), j(&mut rng));
-        let mut frame = Rgb32FImage::new(out_w, out_h);
-        for v in 0..out_h {
-            for u in 0..out_w {
-                let du = (u as f64 + 0.5 - out_w as f64 / 2.0) * m_per_px;
-                let dv = (v as f64 + 0.5 - out_h as f64 / 2.0) * m_per_px;
-                let (gx, gy) = (du * right.0 + dv * down.0, du * right.1 + dv * down.1);
-                let col = (gx + diag / 2.0) / px_m;
-                let row = (diag / 2.0 - gy) / px_m;
-                frame.put_pixel(u, v, image::Rgb(bilinear(&img, col, row)));
-            }
-        }
-        let mean: f32 = frame.pixels().map(|p| p.0.iter().sum::<f32>()).sum::<f32>() / (3 * out_w * out_h) as f32;
-        let photo = RgbImage::from_fn(out_w, out_h, |u, v| {
-            let p = frame.get_pixel(u, v).0;
-            let grey = (p[0] + p[1] + p[2]) / 3.0;
-            Rgb(std::array::from_fn(|k| {
-                let s = grey + (p[k] - grey) * saturation as f32;
-                let c = mean + (s - mean) * contrast as f32;
-                let b = (c * brightness as f32).clamp(0.0, 1.0);
-                let g = b.powf(gamma as f32) + noise.sample(&mut rng) as f32;
-                (g.clamp(0.0, 1.0) * 255.0).round() as u8
-            }))
-        });
+        let jitter = Jitter::draw(&mut rng, opts.jitter);
+        let photo = develop(&img, &jitter, &mut rng);
         let name = format!("q{i:04}.jpg");
         let path = staged.dir.join(&name);
         let mut jpeg = std::io::BufWriter::new(std::fs::File::create(&path).at(&path)?);
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
             .encode_image(&photo)
             .at(&path)?;
+        let (cx, cy, yaw) = (frame.centre_x.0, frame.centre_y.0, frame.yaw.0);
         let (lon, lat) = mosaic.to_lonlat(&[(Metres(cx), Metres(cy))])?[0];
         let _ = writeln!(
             csv,

@@ -66,6 +66,73 @@ pub struct MissionArea {
     pub polygon: Option<MultiPolygon>,
 }
 
+/// A part of the mission area: one of its halves, or a rectangle in the planning CRS.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Region {
+    East,
+    West,
+    North,
+    South,
+    /// `[min_x, min_y, max_x, max_y]`, metres in the planning CRS.
+    Bbox([f64; 4]),
+}
+
+impl std::str::FromStr for Region {
+    type Err = String;
+
+    /// `east`, `west`, `north`, `south`, or `MIN_X,MIN_Y,MAX_X,MAX_Y` in metres.
+    fn from_str(s: &str) -> Result<Region, String> {
+        Ok(match s.to_ascii_lowercase().as_str() {
+            "east" => Region::East,
+            "west" => Region::West,
+            "north" => Region::North,
+            "south" => Region::South,
+            other => {
+                let v: Vec<f64> = other
+                    .trim_start_matches("bbox:")
+                    .split(',')
+                    .map(|p| p.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|_| format!("{s:?} is not east, west, north, south or MIN_X,MIN_Y,MAX_X,MAX_Y"))?;
+                match v[..] {
+                    [x0, y0, x1, y1] if v.iter().all(|c| c.is_finite()) && x0 < x1 && y0 < y1 => {
+                        Region::Bbox([x0, y0, x1, y1])
+                    }
+                    _ => return Err(format!("{s:?}: a bbox is MIN_X,MIN_Y,MAX_X,MAX_Y with min < max")),
+                }
+            }
+        })
+    }
+}
+
+impl std::fmt::Display for Region {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        match self {
+            Region::East => f.write_str("east"),
+            Region::West => f.write_str("west"),
+            Region::North => f.write_str("north"),
+            Region::South => f.write_str("south"),
+            Region::Bbox([a, b, c, d]) => write!(f, "{a},{b},{c},{d}"),
+        }
+    }
+}
+
+impl Region {
+    /// The region's rectangle inside `area` (a bbox is clipped to it; `None` when they do not meet).
+    pub fn rect(&self, area: &Rect) -> Option<Rect> {
+        let (x0, y0, x1, y1) = (area.min().x, area.min().y, area.max().x, area.max().y);
+        let (xm, ym) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+        let [a, b, c, d] = match *self {
+            Region::East => [xm, y0, x1, y1],
+            Region::West => [x0, y0, xm, y1],
+            Region::North => [x0, ym, x1, y1],
+            Region::South => [x0, y0, x1, ym],
+            Region::Bbox([a, b, c, d]) => [a.max(x0), b.max(y0), c.min(x1), d.min(y1)],
+        };
+        (a < c && b < d).then(|| Rect::new(Coord { x: a, y: b }, Coord { x: c, y: d }))
+    }
+}
+
 fn rect_text(r: &Rect) -> String {
     format!(
         "x {:.1}..{:.1} m, y {:.1}..{:.1} m",

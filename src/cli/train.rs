@@ -1,0 +1,139 @@
+//! `hevpr train`: the branches trained for a mission area from its own imagery.
+
+use super::CliResult;
+use clap::Args;
+use hevpr::recipe::Recipe;
+use hevpr::tiles::Region;
+use hevpr::train::{self, BranchChoice, TrainOptions};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Train the adapters and heads of both branches on RECIPE's imagery (backbone frozen), starting from the
+/// recipe's encoder weights, with the --holdout ground never rendered for training; then evaluate the
+/// untrained and trained weights there.
+///
+/// Example: hevpr train recipes/sample.toml --out models/sample-trained.safetensors --holdout east
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// The recipe whose imagery, camera and levels give the views.
+    pub recipe: PathBuf,
+    /// The trained weights file; its report goes to <stem>.report/ beside it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Branches to train.
+    #[arg(long, value_enum, default_value = "both")]
+    pub branch: BranchChoice,
+    /// Ground held out: east, west, north, south (halves of the mission area) or MIN_X,MIN_Y,MAX_X,MAX_Y in
+    /// metres in the planning CRS.
+    #[arg(long, default_value = "east", value_parser = clap::value_parser!(Region))]
+    pub holdout: Region,
+    #[arg(long, default_value_t = 600)]
+    pub steps: usize,
+    /// P: places per batch.
+    #[arg(long, default_value_t = 32)]
+    pub places_per_batch: usize,
+    /// K: views per place (its tile and K - 1 photos).
+    #[arg(long, default_value_t = 2)]
+    pub views: usize,
+    /// AdamW learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// AdamW weight decay.
+    #[arg(long, default_value_t = 0.01)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from the work folder's last checkpoint (same recipe, weights and options).
+    #[arg(long)]
+    pub resume: bool,
+    /// Photos as of a known heading (turned north-up, 10 degrees of error) or of an unknown one (any).
+    #[arg(long, value_enum, default_value = "known")]
+    pub heading: hevpr::eval::HeadingMode,
+    /// Training places drawn per level.
+    #[arg(long, default_value_t = 60)]
+    pub places_per_level: usize,
+    /// Photos cached per training place.
+    #[arg(long, default_value_t = 3)]
+    pub photos_per_place: usize,
+    /// Validation places per level, inside the holdout.
+    #[arg(long, default_value_t = 16)]
+    pub val_places_per_level: usize,
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: usize,
+    /// Steps between validations on the holdout's cached views.
+    #[arg(long, default_value_t = 100)]
+    pub val_every: usize,
+    /// Simulated queries of the final evaluation inside the holdout (0: none).
+    #[arg(long, default_value_t = 300)]
+    pub eval_queries: usize,
+    /// Train without dropout.
+    #[arg(long)]
+    pub no_dropout: bool,
+    /// Cache and checkpoints [default: <stem>.work beside --out].
+    #[arg(long)]
+    pub work: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+pub fn run(a: TrainArgs) -> CliResult {
+    let recipe = Recipe::load(&a.recipe)?;
+    let mut o = TrainOptions::new(&a.out);
+    o.work = a.work.clone().unwrap_or_else(|| train::work_dir(&a.out));
+    o.branch = a.branch;
+    o.holdout = a.holdout;
+    o.steps = a.steps;
+    o.places_per_batch = a.places_per_batch;
+    o.views = a.views;
+    o.lr = a.lr;
+    o.weight_decay = a.weight_decay;
+    o.seed = a.seed;
+    o.resume = a.resume;
+    o.heading_known = a.heading == hevpr::eval::HeadingMode::Known;
+    o.places_per_level = a.places_per_level;
+    o.photos_per_place = a.photos_per_place;
+    o.val_places_per_level = a.val_places_per_level;
+    o.checkpoint_every = a.checkpoint_every;
+    o.val_every = a.val_every;
+    o.eval_queries = a.eval_queries;
+    o.dropout = !a.no_dropout;
+    o.batch_size = recipe.encoder.batch_size;
+    o.progress = !a.quiet;
+    let s = train::train(&recipe, &o)?;
+    let loss = |l: Option<f32>| l.map_or("-".into(), |v| format!("{v:.4}"));
+    println!(
+        "trained  {} steps on {} places ({} views, {:.1} MB cached in {:.0} s), holdout {} with a {:.0} m guard band",
+        s.steps,
+        s.train_places,
+        s.train_views,
+        s.cache_bytes as f64 / 1e6,
+        s.cache_s,
+        a.holdout,
+        s.guard_m
+    );
+    println!(
+        "speed    {:.2} steps/s, {:.1} views/s, {:.1} places per batch",
+        s.steps_per_s, s.views_per_s, s.mean_places_per_batch
+    );
+    println!(
+        "loss     place {} height {} (mean of the last 20 steps)",
+        loss(s.final_place_loss),
+        loss(s.final_height_loss)
+    );
+    if let (Some(f), Some(l)) = (s.validation.first(), s.validation.last()) {
+        println!(
+            "holdout  cached views: place R@1 within 100 m {:.1}% -> {:.1}%, height R@1 {:.1}% -> {:.1}%",
+            100.0 * f.place_r1_100m,
+            100.0 * l.place_r1_100m,
+            100.0 * f.height_r1_level,
+            100.0 * l.height_r1_level
+        );
+    }
+    println!("weights  {}", a.out.display());
+    println!("report   {}", train::report_dir(&a.out).display());
+    if let Some(t) = &s.evaluation {
+        println!("\n{t}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
