@@ -20,6 +20,7 @@ fn model(cfg: &Config) -> Encoder {
         source: "bench".into(),
         seed: None,
         weights_sha256: String::new(),
+        training: None,
     };
     Encoder::from_weights(
         Weights {

@@ -20,6 +20,9 @@ pub struct TrainArgs {
     /// The trained weights file; its report goes to <stem>.report/ beside it.
     #[arg(long)]
     pub out: PathBuf,
+    /// Start from these weights instead of the recipe's encoder weights.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// Branches to train.
     #[arg(long, value_enum, default_value = "both")]
     pub branch: BranchChoice,
@@ -81,6 +84,7 @@ pub fn run(a: TrainArgs) -> CliResult {
     let recipe = Recipe::load(&a.recipe)?;
     let mut o = TrainOptions::new(&a.out);
     o.work = a.work.clone().unwrap_or_else(|| train::work_dir(&a.out));
+    o.init = a.init.clone();
     o.branch = a.branch;
     o.holdout = a.holdout;
     o.steps = a.steps;

@@ -18,6 +18,19 @@ pub struct WeightsArgs {
 pub enum WeightsCommand {
     Import(ImportArgs),
     Inspect(InspectArgs),
+    ExportBranches(ExportArgs),
+}
+
+/// Write a weights file's branch and head tensors (f16) with its provenance: the part `hevpr train`
+/// changes, to ship and to combine with a backbone again (`import --branches`).
+///
+/// Example: hevpr weights export-branches trained.safetensors --out models/trained/branches.safetensors
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// A project weights file.
+    pub file: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -45,6 +58,9 @@ pub struct ImportArgs {
     /// The authors' Lightning checkpoint of the place branch (adapters + SALAD head).
     #[arg(long)]
     pub vpr_ckpt: Option<PathBuf>,
+    /// Trained branches and heads from `hevpr weights export-branches`.
+    #[arg(long)]
+    pub branches: Option<PathBuf>,
     /// Seed of the initialised tensors.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -86,6 +102,12 @@ pub fn run(args: WeightsArgs) -> CliResult {
     match args.command {
         WeightsCommand::Import(a) => import(a),
         WeightsCommand::Inspect(a) => inspect(a),
+        WeightsCommand::ExportBranches(a) => {
+            let n = hevpr::encoder::import::export_branches(&a.file, &a.out)?;
+            let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+            println!("wrote {} ({n} tensors, f16, {:.1} MB)", a.out.display(), size as f64 / 1e6);
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 
@@ -95,6 +117,7 @@ fn import(a: ImportArgs) -> CliResult {
         format: a.format,
         he_ckpt: a.he_ckpt.clone(),
         vpr_ckpt: a.vpr_ckpt.clone(),
+        branches: a.branches.clone(),
         seed: a.seed,
         image_size: a.image_size,
         heads: a.heads,
@@ -118,6 +141,10 @@ fn inspect(a: InspectArgs) -> CliResult {
     let tensors = read_any(&a.file, format, "he")?;
     let cfg = config_of(&a.file, format, &tensors, a.heads)?;
     let expected = weights::expected_tensors(&cfg);
+    let identity = match format {
+        Format::Native => Some(weights::read_header(&a.file)?.0.identity),
+        _ => None,
+    };
     let mut rows = Vec::new();
     let mut problems = 0;
     for (name, shape) in &expected {
@@ -140,7 +167,7 @@ fn inspect(a: InspectArgs) -> CliResult {
     }
     if a.json {
         let out =
-            serde_json::json!({"file": a.file, "format": format, "config": cfg, "tensors": rows, "problems": problems});
+            serde_json::json!({"file": a.file, "format": format, "config": cfg, "identity": identity, "tensors": rows, "problems": problems});
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
@@ -151,6 +178,17 @@ fn inspect(a: InspectArgs) -> CliResult {
             cfg.depth,
             cfg.heads
         );
+        if let Some(id) = &identity {
+            println!("source   {}", id.source);
+            if let Some(t) = &id.training {
+                let loss = |l: Option<f32>| l.map_or("-".into(), |v| format!("{v:.4}"));
+                println!(
+                    "trained  by hevpr {} train: {} branch(es), {} steps of {} x {}, lr {}, seed {}, heading {}, holdout {} (guard {:.0} m), final loss place {} height {}, recipe sha256 {}",
+                    t.hevpr_version, t.branch, t.steps, t.places_per_batch, t.views, t.lr, t.seed, t.heading,
+                    t.holdout, t.guard_m, loss(t.final_place_loss), loss(t.final_height_loss), t.recipe_sha256
+                );
+            }
+        }
         for r in &rows {
             println!(
                 "{:<64} {:<18} {:<5} {}",

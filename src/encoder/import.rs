@@ -4,7 +4,7 @@
 
 use super::weights::{self, Format, Identity, Weights, WeightsError};
 use super::{onnx, Config};
-use crate::error::AtPath;
+use crate::error::{AtPath, FileProblem};
 use candle_core::Tensor;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -20,6 +20,8 @@ pub struct ImportOptions {
     pub he_ckpt: Option<PathBuf>,
     /// The authors' Lightning checkpoint of the place branch.
     pub vpr_ckpt: Option<PathBuf>,
+    /// A branches file ([`export_branches`]): every `branches.*` tensor, trained by `hevpr train`.
+    pub branches: Option<PathBuf>,
     /// Seed of the initialised tensors.
     pub seed: u64,
     /// Input side in pixels the model runs at.
@@ -83,10 +85,31 @@ pub fn import(o: &ImportOptions) -> Result<Weights, WeightsError> {
             source.push(format!("{branch}: {}", file_label(path)?));
         }
     }
+    let mut training = None;
+    if let Some(path) = &o.branches {
+        let (t, header) = read_branches(path)?;
+        if header.config.hidden != cfg.hidden || header.config.depth != cfg.depth {
+            return Err(WeightsError::file(
+                path,
+                format!(
+                    "branches for a {}-wide, {}-block backbone, not this {}-wide, {}-block one",
+                    header.config.hidden, header.config.depth, cfg.hidden, cfg.depth
+                ),
+            ));
+        }
+        tensors.retain(|k, _| !k.starts_with("branches."));
+        tensors.extend(t);
+        cfg.he_centre_mask = header.config.he_centre_mask;
+        cfg.vpr_centre_mask = header.config.vpr_centre_mask;
+        source.push(format!("branches: {} ({})", file_label(path)?, header.identity.source));
+        training = header.identity.training;
+    }
     cfg.he_centre_mask = o
         .he_centre_mask
-        .unwrap_or(o.he_ckpt.is_some() || (format == Format::Native && cfg.he_centre_mask));
-    cfg.vpr_centre_mask = o.vpr_centre_mask.unwrap_or(true);
+        .unwrap_or(o.he_ckpt.is_some() || ((format == Format::Native || o.branches.is_some()) && cfg.he_centre_mask));
+    cfg.vpr_centre_mask = o
+        .vpr_centre_mask
+        .unwrap_or(o.branches.is_none() || cfg.vpr_centre_mask);
     let made = weights::init_missing(&cfg, &mut tensors, o.seed).at(&o.backbone)?;
     if made > 0 {
         source.push(format!(
@@ -99,11 +122,63 @@ pub fn import(o: &ImportOptions) -> Result<Weights, WeightsError> {
         source: source.join("; "),
         seed: (made > 0).then_some(o.seed),
         weights_sha256: String::new(),
-        training: None,
+        training,
     };
     Ok(Weights {
         config: cfg,
         identity,
         tensors,
     })
+}
+
+/// Writes the `branches.*` tensors of a project weights file as f16, with its header: a few MB that,
+/// with a backbone, make the whole model again (`import --branches`).
+pub fn export_branches(weights: &Path, out: &Path) -> Result<usize, WeightsError> {
+    let (header, bytes) = weights::read_header(weights)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| WeightsError::file(weights, format!("not a safetensors file: {e}")))?;
+    let mut data = Vec::new();
+    for (name, view) in st.tensors() {
+        if !name.starts_with("branches.") {
+            continue;
+        }
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(WeightsError::file(weights, format!("{name}: {:?}, not F32", view.dtype())));
+        }
+        let halves: Vec<u8> = view
+            .data()
+            .chunks_exact(4)
+            .flat_map(|b| half::f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])).to_le_bytes())
+            .collect();
+        data.push((name, halves, view.shape().to_vec()));
+    }
+    data.sort_by(|a, b| a.0.cmp(&b.0));
+    let views = data
+        .iter()
+        .map(|(k, b, s)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F16, s.clone(), b).at(out)?;
+            Ok((k.clone(), view))
+        })
+        .collect::<Result<Vec<_>, WeightsError>>()?;
+    let meta = HashMap::from([(
+        weights::HEADER_KEY.to_string(),
+        serde_json::to_string(&header).expect("header serialises"),
+    )]);
+    let bytes = safetensors::serialize(views, Some(meta)).at(out)?;
+    crate::staging::write_atomic(out, &bytes)?;
+    Ok(data.len())
+}
+
+/// The tensors and header of a branches file.
+fn read_branches(path: &Path) -> Result<(HashMap<String, Tensor>, weights::Header), WeightsError> {
+    let (header, bytes) = weights::read_header(path)?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).at(path)?;
+    if let Some(k) = tensors.keys().find(|k| !k.starts_with("branches.")) {
+        return Err(WeightsError::file(path, format!("holds {k}: a branches file holds branches.* only")));
+    }
+    let tensors = tensors
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.to_dtype(candle_core::DType::F32).at(path)?)))
+        .collect::<Result<_, WeightsError>>()?;
+    Ok((tensors, header))
 }

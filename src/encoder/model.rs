@@ -6,7 +6,7 @@
 
 use super::pos_embed::interpolate_dinov2;
 use super::Config;
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -22,13 +22,28 @@ struct Norm {
 
 impl Norm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let eps = self.eps as f32;
-        if x.track_op() || self.weight.track_op() || self.bias.track_op() {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, eps)
-        } else {
-            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, eps)
+        if !(x.track_op() || self.weight.track_op() || self.bias.track_op()) {
+            return candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32);
         }
+        let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
+        let std = (centred.sqr()?.mean_keepdim(D::Minus1)? + self.eps)?.sqrt()?;
+        let normed = centred.broadcast_div(&std)?;
+        (&normed * per_channel(&self.weight, &normed)?)? + per_channel(&self.bias, &normed)?
     }
+}
+
+/// A per-channel `[C]` tensor spread over every row of `like` (`[.., C]`). Constants are a broadcast
+/// view; a tensor being trained is spread as `ones @ v`, so its gradient's sum over the rows is a matrix
+/// product: candle sums over leading axes with a strided loop, which took a fifth of a training step.
+fn per_channel(v: &Tensor, like: &Tensor) -> Result<Tensor> {
+    if !v.track_op() {
+        return v.broadcast_as(like.shape());
+    }
+    let c = v.elem_count();
+    let rows = like.elem_count() / c;
+    Tensor::ones((rows, 1), v.dtype(), v.device())?
+        .matmul(&v.reshape((1, c))?)?
+        .reshape(like.shape())
 }
 
 fn ln(dim: usize, eps: f64, vb: VarBuilder) -> Result<Norm> {
@@ -90,7 +105,11 @@ fn conv1x1_as_linear(cin: usize, cout: usize, vb: VarBuilder) -> Result<Linear> 
 /// inputs on CPU, so the batch and token axes are folded into one.
 fn linear3(l: &Linear, x: &Tensor) -> Result<Tensor> {
     let (b, n, c) = x.dims3()?;
-    let y = l.forward(&x.reshape((b * n, c))?)?;
+    let y = x.reshape((b * n, c))?.matmul(&l.weight().t()?)?;
+    let y = match l.bias() {
+        Some(bias) => (&y + per_channel(bias, &y)?)?,
+        None => y,
+    };
     let out = y.dim(1)?;
     y.reshape((b, n, out))
 }
@@ -271,7 +290,8 @@ impl Mona {
         let g = self.grid;
         let c = t.narrow(1, 0, 1)?;
         let identity = t.narrow(1, 1, n - 1)?;
-        let x = (self.norm.forward(&identity)?.broadcast_mul(&self.gamma)? + identity.broadcast_mul(&self.gammax)?)?;
+        let normed = self.norm.forward(&identity)?;
+        let x = ((&normed * per_channel(&self.gamma, &normed)?)? + (&identity * per_channel(&self.gammax, &identity)?)?)?;
         let p = linear3(&self.project1, &x)?;
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
@@ -292,11 +312,11 @@ impl Mona {
         let d = self.dilation;
         let taps = self.dw_weight.reshape((a, 9))?.t()?.contiguous()?; // [9, A], row = ky * 3 + kx
         let padded = p.pad_with_zeros(1, d, d)?.pad_with_zeros(2, d, d)?;
-        let mut acc = p.zeros_like()?.broadcast_add(&self.dw_bias)?;
+        let mut acc = per_channel(&self.dw_bias, p)?;
         for ky in 0..3 {
             for kx in 0..3 {
                 let tap = padded.narrow(1, ky * d, g)?.narrow(2, kx * d, g)?;
-                acc = (acc + tap.broadcast_mul(&taps.get(ky * 3 + kx)?)?)?;
+                acc = (acc + (&tap * per_channel(&taps.get(ky * 3 + kx)?, &tap)?)?)?;
             }
         }
         Ok(acc)

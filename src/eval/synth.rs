@@ -83,10 +83,18 @@ impl Frame {
     pub fn radius(&self) -> Metres {
         Metres(self.width.0.hypot(self.width.0 * self.aspect) / 2.0)
     }
+
+    /// Half the side of the north-up square window that holds the frame at its yaw.
+    pub fn half_extent(&self) -> Metres {
+        let t = self.yaw.0.to_radians();
+        let (w, h) = (self.width.0, self.width.0 * self.aspect);
+        let (c, s) = (t.cos().abs(), t.sin().abs());
+        Metres((w * c + h * s).max(w * s + h * c) / 2.0)
+    }
 }
 
 /// The pixels a camera at `frame` sees, `width_px` wide, as RGB in [0, 1], with the valid fraction of
-/// the window read for it.
+/// the window read for it (the north-up square that holds the frame, see [`Frame::half_extent`]).
 pub fn render_frame(
     reader: &mut TileReader,
     epsg: crate::units::Epsg,
@@ -95,7 +103,8 @@ pub fn render_frame(
 ) -> Result<(Rgb32FImage, f64), crate::imagery::ImageryError> {
     let out_w = width_px;
     let out_h = ((width_px as f64 * frame.aspect).round() as u32).max(1);
-    let diag = 2.0 * frame.radius().0;
+    // The window holds the frame at its yaw, and no more ground.
+    let diag = 2.0 * frame.half_extent().0;
     let m_per_px = frame.width.0 / out_w as f64;
     let window_px = (diag / m_per_px).ceil() as usize;
     let (cx, cy) = (frame.centre_x.0, frame.centre_y.0);

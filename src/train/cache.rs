@@ -59,9 +59,12 @@ impl CacheWriter {
             .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
             .is_some_and(|v| &v == fingerprint);
         if !same {
-            if path.exists() {
-                std::fs::remove_file(path).at(path)?;
-            }
+            std::fs::OpenOptions::new()
+                .create(true)
+                .write(true)
+                .truncate(true)
+                .open(path)
+                .at(path)?;
             crate::staging::write_atomic(&fp, serde_json::to_string_pretty(fingerprint).expect("json").as_bytes())?;
         }
         let file = std::fs::OpenOptions::new()

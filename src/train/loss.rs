@@ -105,12 +105,12 @@ fn log1p_sum_exp(x: &Tensor, mask: &[bool]) -> Result<Tensor> {
 /// The multi-similarity loss of `[n, d]` embeddings over the mined pairs, averaged over all n anchors
 /// (pytorch-metric-learning's MeanReducer), with the similarity matrix it used.
 pub fn loss(embeddings: &Tensor, labels: &[u64], ms: &MultiSimilarity) -> Result<(Tensor, Mined)> {
-    let sim = embeddings.matmul(&embeddings.t()?)?;
-    // The miner's cosine similarity equals the dot product of these unit-length descriptors, so it reads
-    // the same matrix, without its gradient.
+    // pytorch-metric-learning normalises embeddings before either similarity, so the dot product is the
+    // cosine too, and the miner reads the same matrix without its gradient.
     let norms = embeddings.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
-    let unit = embeddings.broadcast_div(&norms)?.detach();
-    let cos: Vec<f32> = unit.matmul(&unit.t()?)?.flatten_all()?.to_vec1()?;
+    let unit = embeddings.broadcast_div(&norms)?;
+    let sim = unit.matmul(&unit.t()?)?;
+    let cos: Vec<f32> = sim.detach().flatten_all()?.to_vec1()?;
     let mined = mine(&cos, labels, ms.epsilon);
     let pos = (log1p_sum_exp(&((&sim - ms.base)? * -ms.alpha)?, &mined.positive)? / ms.alpha)?;
     let neg = (log1p_sum_exp(&((&sim - ms.base)? * ms.beta)?, &mined.negative)? / ms.beta)?;

@@ -12,7 +12,7 @@
 pub mod cache;
 mod curves;
 pub mod loss;
-mod optim;
+pub mod optim;
 pub mod views;
 
 use crate::encoder::weights::{self, Training, Weights, WeightsError};
@@ -96,6 +96,8 @@ pub struct TrainOptions {
     pub out: PathBuf,
     /// Cache and checkpoints; `<out stem>.work` beside `out` by default.
     pub work: PathBuf,
+    /// The weights training starts from; the recipe's encoder weights when `None`.
+    pub init: Option<PathBuf>,
     pub branch: BranchChoice,
     /// Ground never rendered for training, with a guard band around it.
     pub holdout: Region,
@@ -133,6 +135,7 @@ impl TrainOptions {
         TrainOptions {
             out: out.to_path_buf(),
             work: work_dir(out),
+            init: None,
             branch: BranchChoice::Both,
             holdout: Region::East,
             steps: 600,
@@ -215,10 +218,10 @@ pub struct TrainSummary {
     pub evaluation: Option<String>,
 }
 
-/// The trained variables over the branches built from them.
-struct Trainee {
-    branches: Branches,
-    vars: Vec<(String, Var)>,
+/// The trained variables, in name order, and the branches built over them.
+pub struct Trainee {
+    pub branches: Branches,
+    pub vars: Vec<(String, Var)>,
 }
 
 fn trained(name: &str, choice: BranchChoice) -> bool {
@@ -233,7 +236,9 @@ fn trained(name: &str, choice: BranchChoice) -> bool {
 }
 
 impl Trainee {
-    fn new(cfg: &Config, tensors: &HashMap<String, Tensor>, choice: BranchChoice) -> candle_core::Result<Trainee> {
+    /// Variables for the tensors `choice` trains (adapters and heads; never LN_a or the backbone); the
+    /// rest of `tensors` stays constant.
+    pub fn new(cfg: &Config, tensors: &HashMap<String, Tensor>, choice: BranchChoice) -> candle_core::Result<Trainee> {
         let mut map = HashMap::new();
         let mut vars = Vec::new();
         for (name, t) in tensors {
@@ -554,7 +559,11 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
             o.photos_per_place, o.views
         )));
     }
-    let start_path = weights::resolve(&recipe.encoder.weights).map_err(|e| TrainError::file(&recipe.path, format!("encoder.weights: {e}")))?;
+    let start_path = match &o.init {
+        Some(p) => p.clone(),
+        None => weights::resolve(&recipe.encoder.weights)
+            .map_err(|e| TrainError::file(&recipe.path, format!("encoder.weights: {e}")))?,
+    };
     let start = weights::load(&start_path, &Device::Cpu)?;
     let cfg = start.config.clone();
     let tensors = start.tensors.clone();
@@ -571,7 +580,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
     let levels = recipe.levels();
     let train_style = PhotoStyle::training(o.heading_known);
     let val_style = PhotoStyle::validation(o.heading_known);
-    let guard = views::guard_band(&camera, &levels, &train_style);
+    let guard = views::guard_band(&levels);
     let ground = Ground { area, holdout, guard };
     let min_valid = recipe.tiles.min_valid_fraction;
 
@@ -596,12 +605,12 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
         |x, y, h| ground.validates(x, y, h), &mut val_rng,
     )?;
     drop(reader);
-    let spaced = spaced_places(&train_places, &levels, usize::MAX, &mut rng.clone()).len();
-    if spaced < o.places_per_batch {
+    if train_places.len() < o.places_per_batch {
         return Err(TrainError::file(
             &recipe.path,
             format!(
-                "the training ground holds {} places (at most {spaced} far enough apart for one batch), fewer than --places-per-batch {}",
+                "the training ground outside --holdout {} holds {} places, fewer than --places-per-batch {}",
+                o.holdout,
                 train_places.len(),
                 o.places_per_batch
             ),
@@ -866,13 +875,15 @@ fn holdout_recipe(recipe: &Recipe, mosaic: &Mosaic, holdout: &geo::Rect, weights
     if let Some(list) = t.get_mut("imagery").and_then(|v| v.as_array_mut()) {
         for (entry, spec) in list.iter_mut().zip(&recipe.imagery) {
             if let Some(e) = entry.as_table_mut() {
-                e.insert("path".into(), spec.path.display().to_string().into());
+                let abs = std::path::absolute(&spec.path).at(&spec.path)?;
+                e.insert("path".into(), abs.display().to_string().into());
             }
         }
     }
     let enc = t.entry("encoder").or_insert(toml::Value::Table(Default::default()));
     if let Some(e) = enc.as_table_mut() {
-        e.insert("weights".into(), weights.display().to_string().into());
+        let abs = std::path::absolute(weights).at(weights)?;
+        e.insert("weights".into(), abs.display().to_string().into());
     }
     t.remove("output");
     let text = toml::to_string(&t).map_err(|e| TrainError::file(path, e))?;

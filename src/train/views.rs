@@ -2,9 +2,12 @@
 //! views are the north-up tile the database would store there, then simulated photos through
 //! synth-queries' renderer: a height anywhere inside the level, a heading residual (small when the
 //! heading is known, any when it is not), a small centre offset, photometric jitter, blur and JPEG.
+//! A photo is rendered as what the encoder sees of it: the camera's centred square turned north-up by
+//! the heading it reports, so off by the residual, read from the least ground that holds it.
 //!
 //! Ground is split once: validation places lie wholly inside the held-out region; training places render
-//! nothing inside it or inside a guard band around it as wide as the largest footprint radius.
+//! nothing inside it or inside a guard band around it as wide as the largest footprint radius (half the
+//! largest tile side).
 
 use crate::camera::Camera;
 use crate::encoder::preprocess;
@@ -32,7 +35,7 @@ pub struct PhotoStyle {
     pub max_blur_px: f32,
     /// JPEG quality is uniform in this range.
     pub jpeg_quality: (u8, u8),
-    /// Rendered photo width in pixels (the height follows the camera's aspect).
+    /// Rendered photo side in pixels (the encoder's input is resized from it).
     pub width_px: u32,
 }
 
@@ -45,7 +48,7 @@ impl PhotoStyle {
             jitter: 0.2,
             max_blur_px: 1.2,
             jpeg_quality: (50, 95),
-            width_px: 320,
+            width_px: 300,
         }
     }
 
@@ -121,17 +124,17 @@ impl Ground {
 }
 
 /// The largest half side of any window a place of `level` renders: its tile, or a photo from the top of
-/// the level at any yaw, moved by the largest offset.
+/// the level at the largest residual, moved by the largest offset.
 pub fn place_radius(camera: &Camera, level: &Level, style: &PhotoStyle) -> Metres {
-    let aspect = camera.height_px.0 / camera.width_px.0;
-    let w = camera.footprint_width(level.max_m).0;
-    let photo = w.hypot(w * aspect) / 2.0 + style.offset_fraction * level.footprint_m.0;
+    let side = camera.square_footprint(level.max_m).0;
+    let turn = style.heading_residual_deg.abs().min(45.0).to_radians();
+    let photo = side / 2.0 * (turn.cos() + turn.sin()) + style.offset_fraction * level.footprint_m.0;
     Metres((level.footprint_m.0 / 2.0).max(photo))
 }
 
-/// The guard band: the largest window radius of any level.
-pub fn guard_band(camera: &Camera, levels: &[Level], style: &PhotoStyle) -> Metres {
-    Metres(levels.iter().map(|l| place_radius(camera, l, style).0).fold(0.0, f64::max))
+/// The guard band: the largest footprint radius, half the largest tile side.
+pub fn guard_band(levels: &[Level]) -> Metres {
+    Metres(levels.iter().map(|l| l.footprint_m.0 / 2.0).fold(0.0, f64::max))
 }
 
 /// The tile window of a place.
@@ -207,21 +210,19 @@ pub fn render_place(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let tile = reader.read(&tile_window(mosaic, level, place.x, place.y), size as usize)?;
     let mut out = vec![tile.to_rgb32f()];
-    let aspect = camera.height_px.0 / camera.width_px.0;
     while out.len() < views {
         let h = Metres(rng.random_range(level.min_m.0..level.max_m.0));
         let (r, phi) = (
             rng.random_range(0.0..=style.offset_fraction) * level.footprint_m.0,
             rng.random_range(0.0..std::f64::consts::TAU),
         );
-        let yaw = rng.random_range(0.0..360.0);
         let residual = rng.random_range(-style.heading_residual_deg..=style.heading_residual_deg);
         let frame = Frame {
             centre_x: Metres(place.x.0 + r * phi.cos()),
             centre_y: Metres(place.y.0 + r * phi.sin()),
-            width: camera.footprint_width(h),
-            aspect,
-            yaw: Degrees(yaw),
+            width: camera.square_footprint(h),
+            aspect: 1.0,
+            yaw: Degrees(residual),
         };
         let (img, _) = render_frame(reader, mosaic.epsg, &frame, style.width_px)?;
         let jitter = Jitter::draw(&mut rng, style.jitter);
@@ -244,12 +245,10 @@ pub fn render_place(
             path: "a simulated photo".into(),
             message: e.to_string(),
         })?;
-        let turned = preprocess::north_up(&decoded.to_rgb32f(), Degrees(yaw - residual), size);
-        out.push(preprocess::square(&turned, size));
+        out.push(preprocess::square(&decoded.to_rgb32f(), size));
     }
     Ok(out)
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
