@@ -27,8 +27,11 @@ pub struct PhotoStyle {
     /// The turned photo's heading error is uniform in +-this (degrees): the heading sensor's error when
     /// the heading is known, 180 when it is not.
     pub heading_residual_deg: f64,
-    /// The photo centre lies within this fraction of the tile side of the place.
+    /// The photo centre lies within this fraction of the tile side of the place, and within
+    /// `max_offset_m`: the grid's tiles lie a tile side apart, so a photo is up to half a side from the
+    /// nearest one, and evaluation counts tiles within 100 m as correct.
     pub offset_fraction: f64,
+    pub max_offset_m: f64,
     /// Photometric jitter strength (see [`Jitter::draw`]).
     pub jitter: f64,
     /// Gaussian blur sigma is uniform in [0, this] pixels of the photo.
@@ -40,11 +43,17 @@ pub struct PhotoStyle {
 }
 
 impl PhotoStyle {
+    /// The largest photo centre offset at `level`.
+    pub fn max_offset(&self, level: &Level) -> Metres {
+        Metres((self.offset_fraction * level.footprint_m.0).min(self.max_offset_m))
+    }
+
     /// Training photos for a heading that is known to within 10 degrees, or unknown.
     pub fn training(heading_known: bool) -> PhotoStyle {
         PhotoStyle {
             heading_residual_deg: if heading_known { 10.0 } else { 180.0 },
-            offset_fraction: 0.1,
+            offset_fraction: 0.5,
+            max_offset_m: 100.0,
             jitter: 0.2,
             max_blur_px: 1.2,
             jpeg_quality: (50, 95),
@@ -128,7 +137,7 @@ impl Ground {
 pub fn place_radius(camera: &Camera, level: &Level, style: &PhotoStyle) -> Metres {
     let side = camera.square_footprint(level.max_m).0;
     let turn = style.heading_residual_deg.abs().min(45.0).to_radians();
-    let photo = side / 2.0 * (turn.cos() + turn.sin()) + style.offset_fraction * level.footprint_m.0;
+    let photo = side / 2.0 * (turn.cos() + turn.sin()) + style.max_offset(level).0;
     Metres((level.footprint_m.0 / 2.0).max(photo))
 }
 
@@ -213,7 +222,7 @@ pub fn render_place(
     while out.len() < views {
         let h = Metres(rng.random_range(level.min_m.0..level.max_m.0));
         let (r, phi) = (
-            rng.random_range(0.0..=style.offset_fraction) * level.footprint_m.0,
+            rng.random_range(0.0..=style.max_offset(level).0),
             rng.random_range(0.0..std::f64::consts::TAU),
         );
         let residual = rng.random_range(-style.heading_residual_deg..=style.heading_residual_deg);
