@@ -22,7 +22,10 @@ fn main() {
     let mut tensors = HashMap::new();
     for (name, shape) in expected_tensors(&cfg) {
         if name.starts_with("backbone.") {
-            tensors.insert(name, Tensor::ones(shape.as_slice(), candle_core::DType::F32, &Device::Cpu).unwrap());
+            tensors.insert(
+                name,
+                Tensor::ones(shape.as_slice(), candle_core::DType::F32, &Device::Cpu).unwrap(),
+            );
         }
     }
     init_missing(&cfg, &mut tensors, 0).unwrap();
@@ -68,7 +71,13 @@ fn main() {
         batch as f64 / backbone
     );
     for (name, place) in [("place (vpr + SALAD)", true), ("height (he + GeM)", false)] {
-        let fwd = |x: &[Tensor]| if place { t.branches.place(x, None) } else { t.branches.height(x, None) };
+        let fwd = |x: &[Tensor]| {
+            if place {
+                t.branches.place(x, None)
+            } else {
+                t.branches.height(x, None)
+            }
+        };
         let forward: Vec<f64> = (0..reps)
             .map(|_| {
                 let s = Instant::now();

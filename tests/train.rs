@@ -13,7 +13,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 fn fixture(name: &str) -> HashMap<String, Tensor> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder").join(name);
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/encoder")
+        .join(name);
     candle_core::safetensors::load(&p, &Device::Cpu).unwrap()
 }
 
@@ -63,14 +65,25 @@ fn one_step_matches_pytorch() {
     let height = t.branches.height(&inputs, None).unwrap();
     let (lp, _) = loss(&place, &labels(&f["place_labels"]), &ms).unwrap();
     let (lh, _) = loss(&height, &labels(&f["height_labels"]), &ms).unwrap();
-    assert!(rel_err(&lp.reshape(1).unwrap(), &f["loss.place"], 1e-6) < 1e-4, "place loss");
-    assert!(rel_err(&lh.reshape(1).unwrap(), &f["loss.height"], 1e-6) < 1e-4, "height loss");
+    assert!(
+        rel_err(&lp.reshape(1).unwrap(), &f["loss.place"], 1e-6) < 1e-4,
+        "place loss"
+    );
+    assert!(
+        rel_err(&lh.reshape(1).unwrap(), &f["loss.height"], 1e-6) < 1e-4,
+        "height loss"
+    );
     let grads = (lp + lh).unwrap().backward().unwrap();
     let trained: Vec<&String> = t.vars.iter().map(|(n, _)| n).collect();
-    let expected: Vec<String> = f.keys().filter_map(|k| k.strip_prefix("grad.").map(String::from)).collect();
+    let expected: Vec<String> = f
+        .keys()
+        .filter_map(|k| k.strip_prefix("grad.").map(String::from))
+        .collect();
     assert_eq!(trained.len(), expected.len(), "trained tensors: {trained:?}");
     for (name, v) in &t.vars {
-        let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
         let e = rel_err(g, &f[&format!("grad.{name}")], 1e-4);
         assert!(e < 1e-3, "gradient of {name}: relative error {e}");
     }
@@ -87,7 +100,10 @@ fn one_step_matches_pytorch() {
         let g = values(&f[&format!("grad.{name}")]);
         for ((x, y), gi) in a.iter().zip(&b).zip(&g) {
             let tol = if gi.abs() > 1e-5 { 0.05 * lr } else { 2.01 * lr };
-            assert!((x - y).abs() <= tol, "{name} after the step: {x} against {y} (gradient {gi})");
+            assert!(
+                (x - y).abs() <= tol,
+                "{name} after the step: {x} against {y} (gradient {gi})"
+            );
         }
     }
 }
@@ -98,7 +114,10 @@ fn tiny_recipe(dir: &Path) -> PathBuf {
     sample_recipe(
         dir,
         &w,
-        &[("max_height_m = 600", "max_height_m = 300"), ("samples_per_level = 20", "samples_per_level = 6")],
+        &[
+            ("max_height_m = 600", "max_height_m = 300"),
+            ("samples_per_level = 20", "samples_per_level = 6"),
+        ],
     )
 }
 
@@ -135,13 +154,28 @@ fn training_lowers_the_loss_and_raises_held_out_recall() {
         r,
         o,
         &[
-            "--steps", "60", "--lr", "1e-3", "--seed", "1", "--places-per-batch", "8", "--places-per-level", "24",
-            "--val-places-per-level", "12", "--val-every", "20", "--eval-queries", "12",
+            "--steps",
+            "60",
+            "--lr",
+            "1e-3",
+            "--seed",
+            "1",
+            "--places-per-batch",
+            "8",
+            "--places-per-level",
+            "24",
+            "--val-places-per-level",
+            "12",
+            "--val-every",
+            "20",
+            "--eval-queries",
+            "12",
         ],
     ));
     let j = training_json(&out);
     let hist = j["history"].as_array().unwrap();
-    let mean = |s: &[serde_json::Value], k: &str| s.iter().map(|l| l[k].as_f64().unwrap()).sum::<f64>() / s.len() as f64;
+    let mean =
+        |s: &[serde_json::Value], k: &str| s.iter().map(|l| l[k].as_f64().unwrap()).sum::<f64>() / s.len() as f64;
     for k in ["place_loss", "height_loss"] {
         let (first, last) = (mean(&hist[..8], k), mean(&hist[hist.len() - 8..], k));
         assert!(last < first, "{k}: first steps {first:.4}, last {last:.4}");
@@ -158,7 +192,13 @@ fn training_lowers_the_loss_and_raises_held_out_recall() {
     assert_eq!((t.holdout.as_str(), t.steps, t.seed), ("east", 60, 1));
     assert!(t.final_place_loss.is_some() && t.final_height_loss.is_some());
     let report = hevpr::train::report_dir(&out);
-    for f in ["curves.png", "val-queries/queries.csv", "untrained/report.md", "trained/report.md", "training.json"] {
+    for f in [
+        "curves.png",
+        "val-queries/queries.csv",
+        "untrained/report.md",
+        "trained/report.md",
+        "training.json",
+    ] {
         assert!(report.join(f).exists(), "{f}");
     }
     let inspect = hevpr_ok(&["weights", "inspect", o]);
@@ -173,10 +213,14 @@ fn resume_after_kill_equals_an_uninterrupted_run() {
     let r = recipe.to_str().unwrap();
     // With dropout on: its masks come from the seed and the step, so a resumed run replays them.
     let args = |out: &Path| -> Vec<String> {
-        let mut v: Vec<String> = train_args(r, out.to_str().unwrap(), &["--steps", "24", "--checkpoint-every", "4", "--val-every", "8"])
-            .into_iter()
-            .map(String::from)
-            .collect();
+        let mut v: Vec<String> = train_args(
+            r,
+            out.to_str().unwrap(),
+            &["--steps", "24", "--checkpoint-every", "4", "--val-every", "8"],
+        )
+        .into_iter()
+        .map(String::from)
+        .collect();
         v.retain(|a| a != "--no-dropout");
         v
     };
@@ -196,7 +240,10 @@ fn resume_after_kill_equals_an_uninterrupted_run() {
     let mut resumed: Vec<&str> = b_args.iter().map(String::as_str).collect();
     resumed.push("--resume");
     hevpr_ok(&resumed);
-    let (wa, wb) = (weights::load(&a, &Device::Cpu).unwrap(), weights::load(&b, &Device::Cpu).unwrap());
+    let (wa, wb) = (
+        weights::load(&a, &Device::Cpu).unwrap(),
+        weights::load(&b, &Device::Cpu).unwrap(),
+    );
     for (name, t) in &wa.tensors {
         assert_eq!(values(t), values(&wb.tensors[name]), "{name} differs after the resume");
     }
@@ -215,7 +262,11 @@ fn bad_training_runs_are_refused_clearly() {
     let e = hevpr_err(&train_args(r, o, &["--places-per-batch", "5000"]));
     assert!(e.contains("fewer than --places-per-batch 5000"), "{e}");
     // A learning rate that diverges stops with the last good checkpoint kept.
-    let e = hevpr_err(&train_args(r, o, &["--lr", "1e30", "--steps", "20", "--checkpoint-every", "1"]));
+    let e = hevpr_err(&train_args(
+        r,
+        o,
+        &["--lr", "1e30", "--steps", "20", "--checkpoint-every", "1"],
+    ));
     assert!(e.contains("diverged at step") && e.contains("checkpoint"), "{e}");
     assert!(!out.exists(), "no weights from a diverged run");
     // A full disk while caching.
@@ -227,10 +278,20 @@ fn bad_training_runs_are_refused_clearly() {
     // Start weights that are not an HE-VPR weights file.
     let hf = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_hf.safetensors");
     let e = hevpr_err(&train_args(r, o, &["--init", hf.to_str().unwrap()]));
-    assert!(e.contains("tiny_hf.safetensors") && e.contains("not an hevpr weights file"), "{e}");
+    assert!(
+        e.contains("tiny_hf.safetensors") && e.contains("not an hevpr weights file"),
+        "{e}"
+    );
     // Resuming a checkpoint with start weights of another architecture (the fixture's heads are smaller).
     hevpr_ok(&train_args(r, o, &["--steps", "2"]));
     let other = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny.safetensors");
-    let e = hevpr_err(&train_args(r, o, &["--steps", "4", "--resume", "--init", other.to_str().unwrap()]));
-    assert!(e.contains("checkpoint.safetensors") && e.contains("another architecture"), "{e}");
+    let e = hevpr_err(&train_args(
+        r,
+        o,
+        &["--steps", "4", "--resume", "--init", other.to_str().unwrap()],
+    ));
+    assert!(
+        e.contains("checkpoint.safetensors") && e.contains("another architecture"),
+        "{e}"
+    );
 }

@@ -105,7 +105,11 @@ pub fn run(args: WeightsArgs) -> CliResult {
         WeightsCommand::ExportBranches(a) => {
             let n = hevpr::encoder::import::export_branches(&a.file, &a.out)?;
             let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
-            println!("wrote {} ({n} tensors, f16, {:.1} MB)", a.out.display(), size as f64 / 1e6);
+            println!(
+                "wrote {} ({n} tensors, f16, {:.1} MB)",
+                a.out.display(),
+                size as f64 / 1e6
+            );
             Ok(ExitCode::SUCCESS)
         }
     }
@@ -166,8 +170,7 @@ fn inspect(a: InspectArgs) -> CliResult {
         rows.push(serde_json::json!({"name": name, "shape": shape, "dtype": dtype, "status": status}));
     }
     if a.json {
-        let out =
-            serde_json::json!({"file": a.file, "format": format, "config": cfg, "identity": identity, "tensors": rows, "problems": problems});
+        let out = serde_json::json!({"file": a.file, "format": format, "config": cfg, "identity": identity, "tensors": rows, "problems": problems});
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(

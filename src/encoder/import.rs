@@ -107,9 +107,7 @@ pub fn import(o: &ImportOptions) -> Result<Weights, WeightsError> {
     cfg.he_centre_mask = o
         .he_centre_mask
         .unwrap_or(o.he_ckpt.is_some() || ((format == Format::Native || o.branches.is_some()) && cfg.he_centre_mask));
-    cfg.vpr_centre_mask = o
-        .vpr_centre_mask
-        .unwrap_or(o.branches.is_none() || cfg.vpr_centre_mask);
+    cfg.vpr_centre_mask = o.vpr_centre_mask.unwrap_or(o.branches.is_none() || cfg.vpr_centre_mask);
     let made = weights::init_missing(&cfg, &mut tensors, o.seed).at(&o.backbone)?;
     if made > 0 {
         source.push(format!(
@@ -143,7 +141,10 @@ pub fn export_branches(weights: &Path, out: &Path) -> Result<usize, WeightsError
             continue;
         }
         if view.dtype() != safetensors::Dtype::F32 {
-            return Err(WeightsError::file(weights, format!("{name}: {:?}, not F32", view.dtype())));
+            return Err(WeightsError::file(
+                weights,
+                format!("{name}: {:?}, not F32", view.dtype()),
+            ));
         }
         let halves: Vec<u8> = view
             .data()
@@ -174,7 +175,10 @@ fn read_branches(path: &Path) -> Result<(HashMap<String, Tensor>, weights::Heade
     let (header, bytes) = weights::read_header(path)?;
     let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).at(path)?;
     if let Some(k) = tensors.keys().find(|k| !k.starts_with("branches.")) {
-        return Err(WeightsError::file(path, format!("holds {k}: a branches file holds branches.* only")));
+        return Err(WeightsError::file(
+            path,
+            format!("holds {k}: a branches file holds branches.* only"),
+        ));
     }
     let tensors = tensors
         .into_iter()

@@ -291,7 +291,8 @@ impl Mona {
         let c = t.narrow(1, 0, 1)?;
         let identity = t.narrow(1, 1, n - 1)?;
         let normed = self.norm.forward(&identity)?;
-        let x = ((&normed * per_channel(&self.gamma, &normed)?)? + (&identity * per_channel(&self.gammax, &identity)?)?)?;
+        let x =
+            ((&normed * per_channel(&self.gamma, &normed)?)? + (&identity * per_channel(&self.gammax, &identity)?)?)?;
         let p = linear3(&self.project1, &x)?;
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
@@ -399,7 +400,11 @@ impl Gem {
         let n = out.dim(1)?;
         let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
         let patches = out.narrow(1, 1, n - 1)?;
-        let powered = patches.clamp(1e-6, f64::INFINITY)?.log()?.broadcast_mul(&self.p)?.exp()?;
+        let powered = patches
+            .clamp(1e-6, f64::INFINITY)?
+            .log()?
+            .broadcast_mul(&self.p)?
+            .exp()?;
         let pooled = powered.mean(1)?.log()?.broadcast_div(&self.p)?.exp()?;
         l2_normalize(&self.fc.forward(&(pooled + cls)?)?, 1)
     }
@@ -572,7 +577,8 @@ impl Branches {
 
     /// `[B, place_dim]` place descriptors from the place branch's adapter inputs.
     pub fn place(&self, inputs: &[Tensor], dropout: Option<&Dropout>) -> Result<Tensor> {
-        self.salad.forward(&self.vpr.forward(inputs, &self.norm, dropout)?, dropout)
+        self.salad
+            .forward(&self.vpr.forward(inputs, &self.norm, dropout)?, dropout)
     }
 }
 

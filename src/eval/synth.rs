@@ -208,7 +208,10 @@ pub fn synth_queries(
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let rect = match opts.within {
         Some(region) => region.rect(&area.rect).ok_or_else(|| {
-            EvalError::file(&recipe.path, format!("the region {region} lies outside the mission area"))
+            EvalError::file(
+                &recipe.path,
+                format!("the region {region} lies outside the mission area"),
+            )
         })?,
         None => area.rect,
     };

@@ -16,11 +16,17 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
         let losses: [(&str, Vec<(f64, f64)>); 2] = [
             (
                 "place loss",
-                s.history.iter().filter_map(|l| Some((l.step as f64, l.place_loss? as f64))).collect(),
+                s.history
+                    .iter()
+                    .filter_map(|l| Some((l.step as f64, l.place_loss? as f64)))
+                    .collect(),
             ),
             (
                 "height loss",
-                s.history.iter().filter_map(|l| Some((l.step as f64, l.height_loss? as f64))).collect(),
+                s.history
+                    .iter()
+                    .filter_map(|l| Some((l.step as f64, l.height_loss? as f64)))
+                    .collect(),
             ),
         ];
         let top = losses
@@ -36,7 +42,12 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
             .y_label_area_size(56)
             .build_cartesian_2d(0f64..steps, 0f64..top)
             .map_err(text)?;
-        chart.configure_mesh().x_desc("step").y_desc("loss").draw().map_err(text)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc("loss")
+            .draw()
+            .map_err(text)?;
         for (i, (name, pts)) in losses.iter().enumerate().filter(|(_, (_, p))| !p.is_empty()) {
             let c = palette(i);
             chart
@@ -59,7 +70,12 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
             .y_label_area_size(56)
             .build_cartesian_2d(0f64..steps, 0f64..1.02f64)
             .map_err(text)?;
-        chart.configure_mesh().x_desc("step").y_desc("R@1").draw().map_err(text)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc("R@1")
+            .draw()
+            .map_err(text)?;
         let series: [(&str, Vec<(f64, f64)>); 2] = [
             (
                 "place R@1 within 100 m",
@@ -67,7 +83,10 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
             ),
             (
                 "height R@1 (level)",
-                s.validation.iter().map(|v| (v.step as f64, v.height_r1_level)).collect(),
+                s.validation
+                    .iter()
+                    .map(|v| (v.step as f64, v.height_r1_level))
+                    .collect(),
             ),
         ];
         for (i, (name, pts)) in series.iter().enumerate() {
@@ -137,10 +156,18 @@ pub fn comparison(rows: &[(&str, Report)]) -> String {
             );
         }
     }
-    let _ = writeln!(s, "\n| weights | height R@1 50 m | height R@1 100 m | E_avg |\n|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "\n| weights | height R@1 50 m | height R@1 100 m | E_avg |\n|---|---|---|---|"
+    );
     for (name, r) in rows {
         let h = &r.height;
-        let at = |t: &str| h.recall.get(t).and_then(|v| v.first()).map_or("-".into(), |v| format!("{:.1}%", 100.0 * v));
+        let at = |t: &str| {
+            h.recall
+                .get(t)
+                .and_then(|v| v.first())
+                .map_or("-".into(), |v| format!("{:.1}%", 100.0 * v))
+        };
         let _ = writeln!(
             s,
             "| {name} | {} | {} | {} |",

@@ -78,11 +78,7 @@ pub fn mine(sim: &[f32], labels: &[u64], epsilon: f32) -> Mined {
             }
         }
     }
-    Mined {
-        n,
-        positive,
-        negative,
-    }
+    Mined { n, positive, negative }
 }
 
 /// `log(1 + sum_{j in mask} exp(x_ij))` per row (0 for an empty row), stable, with gradients.

@@ -170,7 +170,10 @@ pub fn report_dir(out: &Path) -> PathBuf {
 }
 
 fn sibling(out: &Path, what: &str) -> PathBuf {
-    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = out
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     out.with_file_name(format!("{stem}.{what}"))
 }
 
@@ -369,8 +372,10 @@ fn progress(on: bool, len: u64, what: &str) -> ProgressBar {
     }
     let b = ProgressBar::new(len);
     b.set_style(
-        ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}} {{msg}}"))
-            .expect("template"),
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}} {{msg}}"
+        ))
+        .expect("template"),
     );
     b
 }
@@ -447,15 +452,23 @@ fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
     rng
 }
 
+/// One descriptor per view.
+type Rows = Vec<Vec<f32>>;
+
 /// Descriptors of every view of a set, without gradients.
-fn describe(t: &Trainee, set: &ViewSet, streams: (usize, usize), he: bool, vpr: bool) -> candle_core::Result<(Vec<Vec<f32>>, Vec<Vec<f32>>)> {
+fn describe(
+    t: &Trainee,
+    set: &ViewSet,
+    streams: (usize, usize),
+    he: bool,
+    vpr: bool,
+) -> candle_core::Result<(Rows, Rows)> {
     let n = set.cache.len();
     let (mut h, mut p) = (Vec::new(), Vec::new());
     for start in (0..n).step_by(32) {
         let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
         if he {
             let x = set.cache.inputs(&idx, streams.0, &Device::Cpu)?;
-            let x: Vec<Tensor> = x.iter().map(|t| t.detach()).collect();
             h.extend(t.branches.height(&x, None)?.detach().to_vec2::<f32>()?);
         }
         if vpr {
@@ -467,7 +480,13 @@ fn describe(t: &Trainee, set: &ViewSet, streams: (usize, usize), he: bool, vpr: 
 }
 
 /// Validation on the holdout's cached views: each photo against every tile.
-fn validate(t: &Trainee, set: &ViewSet, levels: &[Level], streams: (usize, usize), choice: BranchChoice, step: usize) -> candle_core::Result<ValLog> {
+fn validate(
+    t: &Trainee,
+    set: &ViewSet,
+    streams: (usize, usize),
+    choice: BranchChoice,
+    step: usize,
+) -> candle_core::Result<ValLog> {
     let (h, p) = describe(t, set, streams, choice.he(), choice.vpr())?;
     let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
     let tiles: Vec<usize> = (0..set.places.len()).map(|i| set.view(i, 0)).collect();
@@ -492,7 +511,6 @@ fn validate(t: &Trainee, set: &ViewSet, levels: &[Level], streams: (usize, usize
             }
         }
     }
-    let _ = levels;
     let frac = |k: usize| k as f64 / n.max(1) as f64;
     Ok(ValLog {
         step,
@@ -514,7 +532,11 @@ struct CheckpointMeta {
 }
 
 fn save_checkpoint(path: &Path, t: &Trainee, opt: &AdamW, meta: &CheckpointMeta) -> Result<(), TrainError> {
-    let mut tensors: Vec<(String, Tensor)> = t.vars.iter().map(|(n, v)| (format!("var.{n}"), v.as_tensor().clone())).collect();
+    let mut tensors: Vec<(String, Tensor)> = t
+        .vars
+        .iter()
+        .map(|(n, v)| (format!("var.{n}"), v.as_tensor().clone()))
+        .collect();
     tensors.extend(opt.state(&t.vars));
     let json = serde_json::to_string(meta).expect("json");
     let bytes = optim::serialize(&tensors, &json).at(path)?;
@@ -533,7 +555,11 @@ fn load_checkpoint(path: &Path, t: &Trainee, opt: &mut AdamW) -> Result<Checkpoi
         if saved.dims() != v.dims() {
             return Err(TrainError::file(
                 path,
-                format!("{name} is {:?}, not {:?}: a checkpoint of another architecture", saved.dims(), v.dims()),
+                format!(
+                    "{name} is {:?}, not {:?}: a checkpoint of another architecture",
+                    saved.dims(),
+                    v.dims()
+                ),
             ));
         }
         v.set(saved).at(path)?;
@@ -551,7 +577,10 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
         ));
     }
     if !(o.lr.is_finite() && o.lr > 0.0) {
-        return Err(TrainError::Options(format!("--lr {} is not a positive learning rate", o.lr)));
+        return Err(TrainError::Options(format!(
+            "--lr {} is not a positive learning rate",
+            o.lr
+        )));
     }
     if o.photos_per_place + 1 < o.views {
         return Err(TrainError::Options(format!(
@@ -572,10 +601,12 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
     let mut mosaic = Mosaic::open(recipe)?;
     mosaic.resolve_stretches()?;
     let area = crate::tiles::mission_area(recipe, &mosaic)?.rect;
-    let holdout = o
-        .holdout
-        .rect(&area)
-        .ok_or_else(|| TrainError::file(&recipe.path, format!("--holdout {} lies outside the mission area", o.holdout)))?;
+    let holdout = o.holdout.rect(&area).ok_or_else(|| {
+        TrainError::file(
+            &recipe.path,
+            format!("--holdout {} lies outside the mission area", o.holdout),
+        )
+    })?;
     let camera = recipe.camera();
     let levels = recipe.levels();
     let train_style = PhotoStyle::training(o.heading_known);
@@ -587,8 +618,16 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
     let mut reader = mosaic.reader()?;
     let train_places = views::sample_places(
-        &mut reader, &mosaic, &camera, &levels, &area, &train_style, o.places_per_level, min_valid,
-        |x, y, h| ground.trains(x, y, h), &mut rng,
+        &mut reader,
+        &mosaic,
+        &camera,
+        &levels,
+        &area,
+        &train_style,
+        o.places_per_level,
+        min_valid,
+        |x, y, h| ground.trains(x, y, h),
+        &mut rng,
     )?;
     if train_places.is_empty() {
         return Err(TrainError::file(
@@ -599,10 +638,18 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
             ),
         ));
     }
-    let mut val_rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0x5EED_0F_0A11);
+    let mut val_rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0x005E_ED0F_0A11);
     let val_places = views::sample_places(
-        &mut reader, &mosaic, &camera, &levels, &area, &val_style, o.val_places_per_level, min_valid,
-        |x, y, h| ground.validates(x, y, h), &mut val_rng,
+        &mut reader,
+        &mosaic,
+        &camera,
+        &levels,
+        &area,
+        &val_style,
+        o.val_places_per_level,
+        min_valid,
+        |x, y, h| ground.validates(x, y, h),
+        &mut val_rng,
     )?;
     drop(reader);
     if train_places.len() < o.places_per_batch {
@@ -625,7 +672,11 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
 
     // The cache.
     let shared = same_norm_a(&cfg, &tensors)?;
-    let streams = if o.branch == BranchChoice::Both && !shared { 2 } else { 1 };
+    let streams = if o.branch == BranchChoice::Both && !shared {
+        2
+    } else {
+        1
+    };
     let stream_of = (0, if streams == 2 { 1 } else { 0 });
     let shape = RecordShape {
         streams,
@@ -651,13 +702,34 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
     let t_cache = Instant::now();
     let cache_dir = o.work.join("cache");
     let train_set = fill_cache(
-        &cache_dir.join("train.f16"), "training", &encoder, &mosaic, recipe, &levels, train_places.clone(),
-        o.photos_per_place + 1, &train_style, o.seed, shape,
-        fp("train", &train_places, &train_style, o.photos_per_place + 1), o,
+        &cache_dir.join("train.f16"),
+        "training",
+        &encoder,
+        &mosaic,
+        recipe,
+        &levels,
+        train_places.clone(),
+        o.photos_per_place + 1,
+        &train_style,
+        o.seed,
+        shape,
+        fp("train", &train_places, &train_style, o.photos_per_place + 1),
+        o,
     )?;
     let val_set = fill_cache(
-        &cache_dir.join("val.f16"), "validation", &encoder, &mosaic, recipe, &levels, val_places.clone(), 2,
-        &val_style, o.seed ^ 0x0A11_DA7E, shape, fp("val", &val_places, &val_style, 2), o,
+        &cache_dir.join("val.f16"),
+        "validation",
+        &encoder,
+        &mosaic,
+        recipe,
+        &levels,
+        val_places.clone(),
+        2,
+        &val_style,
+        o.seed ^ 0x0A11_DA7E,
+        shape,
+        fp("val", &val_places, &val_style, 2),
+        o,
     )?;
     let cache_s = t_cache.elapsed().as_secs_f64();
     drop(encoder);
@@ -706,12 +778,15 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
     let first_step = meta.step;
     let mut views_done = 0usize;
     if meta.validation.is_empty() {
-        meta.validation.push(validate(&trainee, &val_set, &levels, stream_of, o.branch, 0)?);
+        meta.validation
+            .push(validate(&trainee, &val_set, stream_of, o.branch, 0)?);
     }
     while meta.step < o.steps {
         let step = meta.step + 1;
         let mut rng = step_rng(o.seed, step);
-        let dropout = o.dropout.then(|| Dropout::new(ChaCha8Rng::seed_from_u64(rng.random()), 0.1, 0.3));
+        let dropout = o
+            .dropout
+            .then(|| Dropout::new(ChaCha8Rng::seed_from_u64(rng.random()), 0.1, 0.3));
         let mut total: Option<Tensor> = None;
         let mut log = StepLog {
             step,
@@ -751,23 +826,37 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
             return Err(TrainError::Diverged {
                 step,
                 loss: value,
-                checkpoint: if ckpt.exists() { ckpt.display().to_string() } else { "none yet".into() },
+                checkpoint: if ckpt.exists() {
+                    ckpt.display().to_string()
+                } else {
+                    "none yet".into()
+                },
             });
         }
         let grads = total.backward()?;
         opt.step(&trainee.vars, &grads)?;
-        if trainee.vars.iter().any(|(_, v)| v.as_tensor().sum_all().and_then(|s| s.to_scalar::<f32>()).is_ok_and(|s| !s.is_finite())) {
+        if trainee.vars.iter().any(|(_, v)| {
+            v.as_tensor()
+                .sum_all()
+                .and_then(|s| s.to_scalar::<f32>())
+                .is_ok_and(|s| !s.is_finite())
+        }) {
             bar.abandon();
             return Err(TrainError::Diverged {
                 step,
                 loss: f32::NAN,
-                checkpoint: if ckpt.exists() { ckpt.display().to_string() } else { "none yet".into() },
+                checkpoint: if ckpt.exists() {
+                    ckpt.display().to_string()
+                } else {
+                    "none yet".into()
+                },
             });
         }
         meta.step = step;
         meta.history.push(log);
         if step % o.val_every.max(1) == 0 || step == o.steps {
-            meta.validation.push(validate(&trainee, &val_set, &levels, stream_of, o.branch, step)?);
+            meta.validation
+                .push(validate(&trainee, &val_set, stream_of, o.branch, step)?);
         }
         if step % o.checkpoint_every.max(1) == 0 || step == o.steps {
             save_checkpoint(&ckpt, &trainee, &opt, &meta)?;
@@ -863,7 +952,13 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
 
 /// A recipe for the holdout alone, encoded with `weights`: the mission recipe with its area cut to the
 /// holdout rectangle (in the planning CRS) and its paths made absolute.
-fn holdout_recipe(recipe: &Recipe, mosaic: &Mosaic, holdout: &geo::Rect, weights: &Path, path: &Path) -> Result<Recipe, TrainError> {
+fn holdout_recipe(
+    recipe: &Recipe,
+    mosaic: &Mosaic,
+    holdout: &geo::Rect,
+    weights: &Path,
+    path: &Path,
+) -> Result<Recipe, TrainError> {
     let mut t: toml::Table = recipe.text.parse().map_err(|e| TrainError::file(&recipe.path, e))?;
     let area = t.entry("area").or_insert(toml::Value::Table(Default::default()));
     if let Some(a) = area.as_table_mut() {
@@ -916,7 +1011,12 @@ fn evaluate(
             max_yaw: crate::units::Degrees(180.0),
             jitter: 0.12,
             min_valid_fraction: 0.98,
-            within: Some(Region::Bbox([holdout.min().x, holdout.min().y, holdout.max().x, holdout.max().y])),
+            within: Some(Region::Bbox([
+                holdout.min().x,
+                holdout.min().y,
+                holdout.max().x,
+                holdout.max().y,
+            ])),
             seed: o.seed.wrapping_add(1_000_003),
         },
     )?;
@@ -928,7 +1028,13 @@ fn evaluate(
     .map_err(crate::eval::EvalError::from)?;
     let mut rows = Vec::new();
     for (name, weights) in [("untrained", start.to_path_buf()), ("trained", o.out.clone())] {
-        let r = holdout_recipe(recipe, mosaic, holdout, &weights, &o.work.join(format!("holdout-{name}.toml")))?;
+        let r = holdout_recipe(
+            recipe,
+            mosaic,
+            holdout,
+            &weights,
+            &o.work.join(format!("holdout-{name}.toml")),
+        )?;
         let db = o.work.join(format!("holdout-db-{name}"));
         let encoder = Encoder::load(&weights)?;
         let mut b = crate::build::BuildOptions::new(&db);

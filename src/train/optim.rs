@@ -23,7 +23,11 @@ pub struct AdamW {
 impl AdamW {
     /// Betas (0.9, 0.999), eps 1e-8, as PyTorch's defaults.
     pub fn new(vars: &[(String, Var)], lr: f64, weight_decay: f64) -> Result<AdamW> {
-        let zeros = || vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<Result<Vec<_>>>();
+        let zeros = || {
+            vars.iter()
+                .map(|(_, v)| v.as_tensor().zeros_like())
+                .collect::<Result<Vec<_>>>()
+        };
         Ok(AdamW {
             lr,
             weight_decay,
@@ -71,7 +75,12 @@ impl AdamW {
     /// Takes the moments back from a checkpoint written after `step` updates.
     pub fn restore(&mut self, vars: &[(String, Var)], saved: &HashMap<String, Tensor>, step: usize) -> Result<()> {
         for (i, (name, _)) in vars.iter().enumerate() {
-            let get = |k: String| saved.get(&k).cloned().ok_or_else(|| candle_core::Error::Msg(format!("lacks {k}")));
+            let get = |k: String| {
+                saved
+                    .get(&k)
+                    .cloned()
+                    .ok_or_else(|| candle_core::Error::Msg(format!("lacks {k}")))
+            };
             self.m[i] = get(format!("adam_m.{name}"))?;
             self.v[i] = get(format!("adam_v.{name}"))?;
         }
@@ -86,7 +95,11 @@ pub fn serialize(tensors: &[(String, Tensor)], json: &str) -> Result<Vec<u8>> {
         .iter()
         .map(|(k, t)| {
             let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-            Ok((k.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect(), t.dims().to_vec()))
+            Ok((
+                k.clone(),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                t.dims().to_vec(),
+            ))
         })
         .collect::<Result<_>>()?;
     let views = data

@@ -97,7 +97,16 @@ fn contains(outer: &Rect, r: &Rect) -> bool {
 }
 
 fn square(x: f64, y: f64, half: f64) -> Rect {
-    Rect::new(Coord { x: x - half, y: y - half }, Coord { x: x + half, y: y + half })
+    Rect::new(
+        Coord {
+            x: x - half,
+            y: y - half,
+        },
+        Coord {
+            x: x + half,
+            y: y + half,
+        },
+    )
 }
 
 impl Ground {
@@ -121,7 +130,8 @@ impl Ground {
     pub fn trains(&self, x: f64, y: f64, half: f64) -> bool {
         let w = square(x, y, half);
         let e = self.excluded();
-        let apart = w.max().x <= e.min().x || w.min().x >= e.max().x || w.max().y <= e.min().y || w.min().y >= e.max().y;
+        let apart =
+            w.max().x <= e.min().x || w.min().x >= e.max().x || w.max().y <= e.min().y || w.min().y >= e.max().y;
         contains(&self.area, &w) && apart
     }
 
