@@ -30,6 +30,7 @@ pub struct TrainArgs {
     /// metres in the planning CRS.
     #[arg(long, default_value = "east", value_parser = clap::value_parser!(Region))]
     pub holdout: Region,
+    /// Optimiser steps.
     #[arg(long, default_value_t = 600)]
     pub steps: usize,
     /// P: places per batch.
@@ -44,6 +45,7 @@ pub struct TrainArgs {
     /// AdamW weight decay.
     #[arg(long, default_value_t = 0.01)]
     pub weight_decay: f64,
+    /// Seed of the places, views, batches and dropout masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Continue from the work folder's last checkpoint (same recipe, weights and options).
@@ -61,6 +63,7 @@ pub struct TrainArgs {
     /// Validation places per level, inside the holdout.
     #[arg(long, default_value_t = 16)]
     pub val_places_per_level: usize,
+    /// Steps between checkpoints.
     #[arg(long, default_value_t = 100)]
     pub checkpoint_every: usize,
     /// Steps between validations on the holdout's cached views.

@@ -7,6 +7,7 @@ use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::units::{Epsg, Metres};
 use image::{Rgb, RgbImage};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::collections::HashMap;
@@ -97,27 +98,42 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
                     .zip(&m.place_recall[&key])
                     .map(|(&n, &v)| (n as f64, v))
                     .collect();
-                let c = palette(i);
-                chart
-                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                    .map_err(text)?
-                    .label(m.name.clone())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
-                    .map_err(text)?;
+                line(&mut chart, &pts, palette(i), &m.name, 4)?;
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .label_font(("sans-serif", 15))
-                .draw()
-                .map_err(text)?;
+            legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
         Ok(())
     })
+}
+
+/// A chart with metres, steps or counts on both axes.
+pub(crate) type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A labelled line through `pts` in `c`, with a dot of radius `dot` at each point (none for 0).
+pub(crate) fn line(chart: &mut Chart, pts: &[(f64, f64)], c: RGBColor, label: &str, dot: u32) -> Result<(), String> {
+    chart
+        .draw_series(LineSeries::new(pts.to_vec(), c.stroke_width(2)))
+        .map_err(text)?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+    if dot > 0 {
+        chart
+            .draw_series(pts.iter().map(|&p| Circle::new(p, dot, c.filled())))
+            .map_err(text)?;
+    }
+    Ok(())
+}
+
+/// The chart's legend box at `pos`.
+pub(crate) fn legend<'a>(chart: &mut Chart<'a, 'a>, pos: SeriesLabelPosition) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(pos)
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(text)
 }
 
 /// memory.png: performance ratio against memory usage, a point per mode, a panel per threshold.

@@ -2,7 +2,7 @@
 //! comparison of the final evaluation.
 
 use super::{TrainError, TrainSummary};
-use crate::eval::plots::{draw_png, palette, text};
+use crate::eval::plots::{draw_png, legend, line, palette, text};
 use crate::eval::{threshold_key, Report};
 use plotters::prelude::*;
 use std::fmt::Write as _;
@@ -49,20 +49,9 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
             .draw()
             .map_err(text)?;
         for (i, (name, pts)) in losses.iter().enumerate().filter(|(_, (_, p))| !p.is_empty()) {
-            let c = palette(i);
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(1)))
-                .map_err(text)?
-                .label(*name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+            line(&mut chart, pts, palette(i), name, 0)?;
         }
-        chart
-            .configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .label_font(("sans-serif", 15))
-            .draw()
-            .map_err(text)?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         let mut chart = ChartBuilder::on(&panels[1])
             .caption("Validation on the holdout's cached views", ("sans-serif", 20))
             .margin(12)
@@ -90,24 +79,9 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
             ),
         ];
         for (i, (name, pts)) in series.iter().enumerate() {
-            let c = palette(i + 2);
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                .map_err(text)?
-                .label(*name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-            chart
-                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                .map_err(text)?;
+            line(&mut chart, pts, palette(i + 2), name, 3)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .label_font(("sans-serif", 15))
-            .draw()
-            .map_err(text)?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())
     })?;
     Ok(())
