@@ -232,9 +232,10 @@ pub fn synth_queries(
             return Err(EvalError::file(
                 &recipe.path,
                 format!(
-                    "heights: a frame at {} m ({:.0} m across) does not fit in the area it may lie in",
+                    "heights: a frame at {} m ({:.0} m across) does not fit in {}",
                     h.0,
-                    2.0 * r
+                    2.0 * r,
+                    opts.within.map_or("the mission area".into(), |w| format!("the region {w}"))
                 ),
             ));
         }
