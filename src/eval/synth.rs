@@ -235,7 +235,8 @@ pub fn synth_queries(
                     "heights: a frame at {} m ({:.0} m across) does not fit in {}",
                     h.0,
                     2.0 * r,
-                    opts.within.map_or("the mission area".into(), |w| format!("the region {w}"))
+                    opts.within
+                        .map_or("the mission area".into(), |w| format!("the region {w}"))
                 ),
             ));
         }
