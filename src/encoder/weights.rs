@@ -345,22 +345,14 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
         HEADER_KEY.to_string(),
         serde_json::to_string(&header).expect("header serialises"),
     )]);
-    let data: Vec<(String, Vec<u8>, Vec<usize>)> = expected_tensors(&w.config)
+    let ordered: Vec<(String, Tensor)> = expected_tensors(&w.config)
         .into_keys()
         .map(|k| {
-            let t = &tensors[&k];
-            let v: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).at(path)?;
-            Ok((k, v.iter().flat_map(|x| x.to_le_bytes()).collect(), t.dims().to_vec()))
+            let t = tensors[&k].clone();
+            (k, t)
         })
-        .collect::<Result<_, WeightsError>>()?;
-    let views: Vec<(String, safetensors::tensor::TensorView)> = data
-        .iter()
-        .map(|(k, b, s)| {
-            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).at(path)?;
-            Ok((k.clone(), view))
-        })
-        .collect::<Result<_, WeightsError>>()?;
-    let bytes = safetensors::serialize(views, Some(meta)).at(path)?;
+        .collect();
+    let bytes = serialize_f32(&ordered, meta).at(path)?;
     let sha = sha256_hex(&bytes);
     write_atomic(path, &bytes)?;
     let sidecar = serde_json::json!({
@@ -376,6 +368,30 @@ pub fn save(path: &Path, w: &Weights) -> Result<String, WeightsError> {
     let side = sidecar_path(path);
     write_atomic(&side, serde_json::to_string_pretty(&sidecar).expect("json").as_bytes())?;
     Ok(sha)
+}
+
+/// A safetensors file of `tensors` as f32 with `meta` as its metadata.
+pub fn serialize_f32(tensors: &[(String, Tensor)], meta: HashMap<String, String>) -> candle_core::Result<Vec<u8>> {
+    let msg = |e: safetensors::SafeTensorError| candle_core::Error::Msg(e.to_string());
+    let data: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, t)| {
+            let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+            Ok((
+                k.clone(),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                t.dims().to_vec(),
+            ))
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let views = data
+        .iter()
+        .map(|(k, b, s)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map_err(msg)?;
+            Ok((k.clone(), view))
+        })
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    safetensors::serialize(views, Some(meta)).map_err(msg)
 }
 
 /// `<weights>.json`.

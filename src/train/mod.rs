@@ -336,14 +336,13 @@ fn fill_cache(
         let skip = w.len - first * per_place;
         let x = crate::encoder::preprocess::batch(&images[skip..], size as usize, &Device::Cpu)?;
         let blocks = encoder.model().blocks(&x.to_device(encoder.device())?)?;
-        let mut streams = Vec::new();
-        if opts.branch.he() || shape.streams == 1 {
-            streams.push(if opts.branch.he() {
-                model.he_inputs(&blocks)?
-            } else {
-                model.vpr_inputs(&blocks)?
-            });
-        }
+        // Stream 0 feeds the height branch when it is trained (else the place branch); stream 1, when
+        // there is one, the place branch.
+        let mut streams = vec![if opts.branch.he() {
+            model.he_inputs(&blocks)?
+        } else {
+            model.vpr_inputs(&blocks)?
+        }];
         if shape.streams == 2 {
             streams.push(model.vpr_inputs(&blocks)?);
         }
@@ -596,7 +595,15 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
     let start = weights::load(&start_path, &Device::Cpu)?;
     let cfg = start.config.clone();
     let tensors = start.tensors.clone();
-    let encoder = Encoder::load(&start_path)?;
+    // The backbone pass for the cache reads the same tensors; the file is read once.
+    let encoder = Encoder::from_weights(
+        Weights {
+            config: cfg.clone(),
+            identity: start.identity.clone(),
+            tensors: tensors.clone(),
+        },
+        crate::encoder::default_device(),
+    )?;
 
     let mut mosaic = Mosaic::open(recipe)?;
     mosaic.resolve_stretches()?;

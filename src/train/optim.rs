@@ -4,7 +4,7 @@
 
 use crate::error::{AtPath, FileError};
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_core::{Device, Result, Tensor, Var};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -91,27 +91,8 @@ impl AdamW {
 
 /// A safetensors file of f32 tensors with `json` under the metadata key `hevpr-train`.
 pub fn serialize(tensors: &[(String, Tensor)], json: &str) -> Result<Vec<u8>> {
-    let data: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
-        .iter()
-        .map(|(k, t)| {
-            let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-            Ok((
-                k.clone(),
-                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                t.dims().to_vec(),
-            ))
-        })
-        .collect::<Result<_>>()?;
-    let views = data
-        .iter()
-        .map(|(k, b, s)| {
-            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-            Ok((k.clone(), view))
-        })
-        .collect::<Result<Vec<_>>>()?;
     let meta = HashMap::from([("hevpr-train".to_string(), json.to_string())]);
-    safetensors::serialize(views, Some(meta)).map_err(|e| candle_core::Error::Msg(e.to_string()))
+    crate::encoder::weights::serialize_f32(tensors, meta)
 }
 
 /// The tensors and the JSON of a file [`serialize`] wrote.
