@@ -828,36 +828,31 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
         }
         let total = total.expect("a branch is trained");
         let value = total.to_scalar::<f32>()?;
+        let diverged = |loss: f32| TrainError::Diverged {
+            step,
+            loss,
+            checkpoint: if ckpt.exists() {
+                ckpt.display().to_string()
+            } else {
+                "none yet".into()
+            },
+        };
         if !value.is_finite() {
             bar.abandon();
-            return Err(TrainError::Diverged {
-                step,
-                loss: value,
-                checkpoint: if ckpt.exists() {
-                    ckpt.display().to_string()
-                } else {
-                    "none yet".into()
-                },
-            });
+            return Err(diverged(value));
         }
         let grads = total.backward()?;
         opt.step(&trainee.vars, &grads)?;
-        if trainee.vars.iter().any(|(_, v)| {
+        // A finite loss can still leave weights at infinity; the next forward pass would then be NaN.
+        let weights_blew_up = trainee.vars.iter().any(|(_, v)| {
             v.as_tensor()
                 .sum_all()
                 .and_then(|s| s.to_scalar::<f32>())
                 .is_ok_and(|s| !s.is_finite())
-        }) {
+        });
+        if weights_blew_up {
             bar.abandon();
-            return Err(TrainError::Diverged {
-                step,
-                loss: f32::NAN,
-                checkpoint: if ckpt.exists() {
-                    ckpt.display().to_string()
-                } else {
-                    "none yet".into()
-                },
-            });
+            return Err(diverged(f32::NAN));
         }
         meta.step = step;
         meta.history.push(log);
