@@ -50,11 +50,38 @@ pub enum Command {
 
 /// Runs the command line of this process.
 pub fn run() -> CliResult {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) if e.use_stderr() && e.kind() != clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+            return Err(one_line(&e).into())
+        }
+        Err(e) => e.exit(),
+    };
     if !matches!(cli.command, Command::Serve(_)) {
         default_sigpipe();
     }
     dispatch(cli.command).map_err(common::with_flag_hint)
+}
+
+/// A clap error as README's one line: the message, then the usage and where the help is.
+fn one_line(e: &clap::Error) -> String {
+    let text = e.render().to_string();
+    let mut parts = Vec::new();
+    let mut usage = None;
+    for line in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
+        if let Some(u) = line.strip_prefix("Usage: ") {
+            usage = Some(u.to_string());
+        } else if !line.starts_with("For more information") {
+            parts.push(line.trim_start_matches("error: ").to_string());
+        }
+    }
+    let mut out = parts.join(" ").replace(" tip: ", "; tip: ");
+    if let Some(u) = usage {
+        out.push_str(&format!(" (usage: {u}; see --help)"));
+    } else {
+        out.push_str(" (see --help)");
+    }
+    out
 }
 
 /// A command whose reader went away (`hevpr info DB | head -1`) ends quietly, as other Unix tools do,
@@ -115,5 +142,22 @@ mod tests {
         assert!(matches!(c.command, Command::Tiles(ref a) if a.levels == vec![125, 175]));
         assert!(Cli::try_parse_from(["hevpr", "tiles", "r.toml"]).is_err());
         assert!(Cli::try_parse_from(["hevpr", "tiles", "r.toml", "--out", "d", "--levels", "x"]).is_err());
+    }
+
+    #[test]
+    fn argument_errors_are_one_line() {
+        for args in [
+            vec!["hevpr", "build"],
+            vec!["hevpr", "query", "db", "q.jpg", "--top", "x"],
+            vec!["hevpr", "bogus"],
+            vec!["hevpr", "plan", "r.toml", "--nope"],
+        ] {
+            let e = Cli::try_parse_from(&args).unwrap_err();
+            let line = one_line(&e);
+            assert!(!line.contains('\n') && !line.starts_with("error"), "{args:?}: {line}");
+            assert!(line.contains("--help"), "{line}");
+        }
+        let e = Cli::try_parse_from(["hevpr", "build"]).unwrap_err();
+        assert!(one_line(&e).contains("<RECIPE>"), "{}", one_line(&e));
     }
 }

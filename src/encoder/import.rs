@@ -37,7 +37,7 @@ pub struct ImportOptions {
 /// Tensors of any supported file, in the project's names (`branch` picks a checkpoint's branch).
 pub fn read_any(path: &Path, format: Format, branch: &str) -> Result<HashMap<String, Tensor>, WeightsError> {
     Ok(match format {
-        Format::Native => weights::load(path, &candle_core::Device::Cpu)?.tensors,
+        Format::Native => weights::load_unchecked(path, &candle_core::Device::Cpu)?.tensors,
         Format::Pth => weights::import_meta_pth(path)?,
         Format::Hf => weights::import_hf(path)?,
         Format::Onnx => onnx::import_onnx(path)?,

@@ -319,9 +319,16 @@ pub fn read_config(path: &Path) -> Result<Config, WeightsError> {
 
 /// Loads a project weights file onto `device`, checking every tensor.
 pub fn load(path: &Path, device: &Device) -> Result<Weights, WeightsError> {
+    let w = load_unchecked(path, device)?;
+    let tensors = check(path, &w.config, w.tensors)?;
+    Ok(Weights { tensors, ..w })
+}
+
+/// A project weights file's header and tensors as stored, without checking them against its
+/// configuration (for `weights inspect`, which reports what is missing instead of stopping at it).
+pub fn load_unchecked(path: &Path, device: &Device) -> Result<Weights, WeightsError> {
     let (header, bytes) = read_header(path)?;
     let tensors = candle_core::safetensors::load_buffer(&bytes, device).at(path)?;
-    let tensors = check(path, &header.config, tensors)?;
     let mut identity = header.identity;
     identity.weights_sha256 = sha256_hex(&bytes);
     Ok(Weights {

@@ -192,8 +192,9 @@ const HEIGHT: (f64, f64) = (0.0, 100_000.0);
 fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     let rows = Rows::open(path)?;
     rows.need(&["image", "height_m"])?;
-    // Projected coordinates are exact where both kinds are given.
+    // Projected coordinates are exact where both kinds are given; the geographic ones must then agree.
     let lonlat = !(rows.has("x") && rows.has("y") && rows.has("epsg"));
+    let both = !lonlat && rows.has("lat") && rows.has("lon");
     if lonlat {
         rows.need(&["lat", "lon"]).map_err(|_| {
             QueryError::file(
@@ -204,6 +205,8 @@ fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     }
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut out = Vec::new();
+    let mut stated_lonlat = Vec::new();
+    let mut known_crs: Vec<u32> = Vec::new();
     for row in &rows.records {
         let position = if lonlat {
             Position::LonLat {
@@ -213,9 +216,20 @@ fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
         } else {
             let e = rows.text(row, "epsg")?;
             let code = e.trim_start_matches("EPSG:").trim_start_matches("epsg:");
+            let line = row.0;
             let epsg = code
                 .parse::<u32>()
-                .map_err(|_| QueryError::file(path, format!("line {}: epsg: {e:?} is not an EPSG code", row.0)))?;
+                .ok()
+                .filter(|&c| known_crs.contains(&c) || crate::imagery::srs_from_epsg(Epsg(c)).is_ok())
+                .ok_or_else(|| QueryError::file(path, format!("line {line}: epsg: {e:?} is not a known EPSG code")))?;
+            if !known_crs.contains(&epsg) {
+                known_crs.push(epsg);
+            }
+            if both {
+                let lon = rows.number(row, "lon", LON)?;
+                let lat = rows.number(row, "lat", LAT)?;
+                stated_lonlat.push((out.len(), line, (lon, lat)));
+            }
             Position::Projected {
                 x: Metres(rows.number(row, "x", ANY)?),
                 y: Metres(rows.number(row, "y", ANY)?),
@@ -233,7 +247,37 @@ fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
             yaw,
         });
     }
+    check_lonlat_agrees(path, &out, &stated_lonlat)?;
     Ok(out)
+}
+
+/// How far a row's `lat`/`lon` may lie from its `x`/`y` (the CSV's decimals, not a second position).
+const AGREEMENT_M: f64 = 5.0;
+
+/// Each row's stated `lat`/`lon` (row index, line, (lon, lat)) against its projected position.
+fn check_lonlat_agrees(
+    path: &Path,
+    queries: &[QueryRecord],
+    stated: &[(usize, u64, (f64, f64))],
+) -> Result<(), QueryError> {
+    for &(i, line, (lon, lat)) in stated {
+        let Position::Projected { x, y, epsg } = queries[i].position else {
+            continue;
+        };
+        let at = crate::imagery::transform_points(Epsg::WGS84, epsg, &[(lon, lat)], path)
+            .map_err(|e| QueryError::file(path, format!("line {line}: lat/lon: {e}")))?[0];
+        let off = (at.0 - x.0).hypot(at.1 - y.0);
+        if off > AGREEMENT_M {
+            return Err(QueryError::file(
+                path,
+                format!(
+                    "line {line}: lat {lat}, lon {lon} lie {off:.0} m from x {}, y {} in {epsg}; the columns must describe one position",
+                    x.0, y.0
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
