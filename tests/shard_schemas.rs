@@ -67,6 +67,7 @@ fn manifest_schema_matches_a_built_manifest() {
         recipe: String::new(),
         recipe_path: Some("/r.toml".into()),
         weights_path: Some("/w.safetensors".into()),
+        area_bounds_m: Some([0.0, 0.0, 1.0, 1.0]),
         camera: hevpr::camera::Camera::new(
             hevpr::units::Pixels(1.0),
             hevpr::units::Pixels(1.0),

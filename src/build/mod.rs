@@ -7,7 +7,7 @@ mod encode;
 mod height;
 mod update;
 
-pub use update::{update, LevelChange, UpdateSummary};
+pub use update::{update, ChangePolicy, LevelChange, UpdateSummary};
 
 use crate::checksum::sha256_hex;
 use crate::database::journal::Journal;
@@ -50,6 +50,14 @@ pub enum BuildError {
         recipe: PathBuf,
         min_valid: f64,
         candidates: usize,
+    },
+    /// An update that would change the CRS or area, drop too many of a level's tiles or empty a level.
+    #[error("{}: the update would {}; nothing was published (snapshot {live} stays live){}", db.display(), changes.join("; "), if *kept_shards { "; the shards it encoded are kept for a rerun that accepts it" } else { "" })]
+    Refused {
+        db: PathBuf,
+        changes: Vec<String>,
+        live: u64,
+        kept_shards: bool,
     },
     #[error("opening the imagery for reading: {0}")]
     Reader(String),
@@ -125,7 +133,7 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
         return Err(BuildError::NotADatabase { db: db.clone() });
     }
     let created = !db.exists();
-    let result = Pipeline::prepare(recipe, encoder, opts, adopt).and_then(|p| p.run(None));
+    let result = Pipeline::prepare(recipe, encoder, opts, adopt, None).and_then(|p| p.run(None));
     if result.is_err() && created && is_only_journal(db) {
         // Nothing a resume could use was made: leave no folder behind.
         let _ = std::fs::remove_dir_all(db);
@@ -150,6 +158,8 @@ pub(crate) struct RunCounts {
     pub encoded: usize,
     pub reused: usize,
     pub height_changed: usize,
+    /// Tiles kept, changed, added and removed per level, against the previous snapshot.
+    pub levels: Vec<LevelChange>,
 }
 
 /// The progress bars of a run.
@@ -201,18 +211,23 @@ struct Pipeline<'a> {
 
 impl<'a> Pipeline<'a> {
     /// The plan stage: opens the imagery, plans every level (refusing sizes over the limits before
-    /// anything is allocated), resolves the stretches, and opens the journal (recorded before any shard
-    /// is written, so an interrupted first build is recognised as resumable).
+    /// anything is allocated), checks an update's CRS and area against the previous snapshot, resolves
+    /// the stretches, and opens the journal (recorded before any shard is written, so an interrupted
+    /// first build is recognised as resumable).
     fn prepare(
         recipe: &'a Recipe,
         encoder: &'a Encoder,
         opts: &'a BuildOptions,
         adopt: Option<Manifest>,
+        previous: Option<&Previous>,
     ) -> Result<Pipeline<'a>, BuildError> {
         let start = Instant::now();
         let db = opts.out.as_path();
         let mut mosaic = Mosaic::open(recipe)?;
         let plan = tiles::plan(recipe, &mosaic, opts.max_tiles)?;
+        if let Some(p) = previous {
+            p.accept_area(mosaic.epsg, &plan.area.rect)?;
+        }
         mosaic.resolve_stretches()?;
         let projjson = srs_from_epsg(mosaic.epsg)
             .and_then(|s| s.to_projjson())
@@ -299,7 +314,7 @@ impl<'a> Pipeline<'a> {
         self.summary.height_samples = height_entry.rows;
         let mut all = vec![height_entry];
         all.extend(shard_entries);
-        self.publish(level_entries, all, height_changed)
+        self.publish(level_entries, all, height_changed, previous)
     }
 
     /// The read, encode and write stages of one level: its candidate tiles in chunks of a shard each.
@@ -418,12 +433,14 @@ impl<'a> Pipeline<'a> {
         })
     }
 
-    /// The publish stage: the manifest joins the history and becomes live; the journal goes.
+    /// The publish stage: an update's changes are checked against its policy, then the manifest joins
+    /// the history and becomes live; the journal goes.
     fn publish(
         self,
         levels: Vec<LevelEntry>,
         shards: Vec<ShardEntry>,
         height_changed: usize,
+        previous: Option<&Previous>,
     ) -> Result<(Manifest, BuildSummary, RunCounts), BuildError> {
         let cfg = &self.encoder.config;
         let absolute = |p: &Path| std::path::absolute(p).ok().map(|p| p.display().to_string());
@@ -437,6 +454,10 @@ impl<'a> Pipeline<'a> {
             recipe: self.recipe.text.clone(),
             recipe_path: absolute(&self.recipe.path),
             weights_path: self.opts.weights_path.as_deref().and_then(absolute),
+            area_bounds_m: Some({
+                let r = &self.plan.area.rect;
+                [r.min().x, r.min().y, r.max().x, r.max().y]
+            }),
             camera: self.recipe.camera(),
             levels,
             encoder: EncoderEntry {
@@ -448,6 +469,10 @@ impl<'a> Pipeline<'a> {
                 dtype: self.recipe.encoder.dtype,
             },
             shards,
+        };
+        let level_changes = match previous {
+            Some(p) => p.accept_levels(&manifest)?,
+            None => Vec::new(),
         };
         manifest.snapshot = snapshots::number_for(self.db, &manifest);
         snapshots::publish(self.db, &manifest)?;
@@ -463,6 +488,7 @@ impl<'a> Pipeline<'a> {
             encoded: t.encoded,
             reused: t.reused,
             height_changed,
+            levels: level_changes,
         };
         Ok((manifest, summary, counts))
     }

@@ -3,19 +3,43 @@
 //! are kept; the result is published as a new snapshot.
 
 use super::{BuildError, BuildOptions, Pipeline};
+use crate::checksum::sha256_hex;
+use crate::database::journal::Journal;
 use crate::database::{layout, DatabaseError, Manifest, ShardEntry, MANIFEST};
 use crate::encoder::Encoder;
 use crate::recipe::Recipe;
 use crate::shards::{self, HeightRecord, PlaceRecord};
+use crate::units::Epsg;
+use geo::Rect;
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
 
+/// What an update may change without being told to: it is refused when it would move the CRS or the
+/// area, drop more than `max_drop_share` of a level's tiles, or leave a level empty.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChangePolicy {
+    /// Accept every such change.
+    pub allow: bool,
+    /// The share of a level's tiles (0-1) an update may remove.
+    pub max_drop_share: f64,
+}
+
+impl Default for ChangePolicy {
+    fn default() -> Self {
+        ChangePolicy {
+            allow: false,
+            max_drop_share: 0.1,
+        }
+    }
+}
+
 /// The snapshot an update starts from: its rows and descriptors, loaded a level at a time.
 pub(super) struct Previous<'a> {
     db: &'a Path,
     manifest: Manifest,
+    policy: ChangePolicy,
 }
 
 /// One level of the previous snapshot.
@@ -35,7 +59,75 @@ pub(super) struct OldHeight {
     pub by_centre: HashMap<(u32, u64, u64), (String, Vec<f32>)>,
 }
 
+/// How far an area's edge may move before it counts as another area (floating-point noise, not ground).
+const SAME_EDGE_M: f64 = 0.01;
+
 impl Previous<'_> {
+    fn refuse(&self, changes: Vec<String>, kept_shards: bool) -> Result<(), BuildError> {
+        if changes.is_empty() || self.policy.allow {
+            return Ok(());
+        }
+        Err(BuildError::Refused {
+            db: self.db.to_path_buf(),
+            changes,
+            live: self.manifest.snapshot,
+            kept_shards,
+        })
+    }
+
+    /// Refuses a planning CRS or area other than the previous snapshot's, before anything is encoded.
+    pub fn accept_area(&self, epsg: Epsg, rect: &Rect) -> Result<(), BuildError> {
+        let old = &self.manifest;
+        let mut changes = Vec::new();
+        if epsg.0 != old.epsg {
+            changes.push(format!("change the CRS from EPSG:{} to {epsg}", old.epsg));
+        }
+        let new = [rect.min().x, rect.min().y, rect.max().x, rect.max().y];
+        if let Some(b) = old.area_bounds_m {
+            if epsg.0 != old.epsg || b.iter().zip(&new).any(|(a, n)| (a - n).abs() > SAME_EDGE_M) {
+                let km = |b: &[f64; 4]| format!("{:.2} x {:.2} km", (b[2] - b[0]) / 1e3, (b[3] - b[1]) / 1e3);
+                changes.push(format!(
+                    "move the area from [{:.0}, {:.0}, {:.0}, {:.0}] ({}) to [{:.0}, {:.0}, {:.0}, {:.0}] ({})",
+                    b[0],
+                    b[1],
+                    b[2],
+                    b[3],
+                    km(&b),
+                    new[0],
+                    new[1],
+                    new[2],
+                    new[3],
+                    km(&new)
+                ));
+            }
+        }
+        self.refuse(changes, false)
+    }
+
+    /// What the update changes per level, refused when a level loses more than the policy's share of
+    /// its tiles or is left empty.
+    pub fn accept_levels(&self, new: &Manifest) -> Result<Vec<LevelChange>, BuildError> {
+        let changes = level_changes(&self.manifest, new, self.db)?;
+        let mut refused = Vec::new();
+        for c in &changes {
+            let before = c.kept + c.changed + c.removed;
+            let after = c.kept + c.changed + c.added;
+            if before > 0 && after == 0 {
+                refused.push(format!("leave level {} m empty (it had {before} tiles)", c.centre_m));
+            } else if before > 0 && c.removed as f64 > self.policy.max_drop_share * before as f64 {
+                refused.push(format!(
+                    "remove {} of level {} m's {before} tiles ({:.0}%, more than the {:.0}% allowed)",
+                    c.removed,
+                    c.centre_m,
+                    100.0 * c.removed as f64 / before as f64,
+                    100.0 * self.policy.max_drop_share
+                ));
+            }
+        }
+        self.refuse(refused, true)?;
+        Ok(changes)
+    }
+
     /// The previous snapshot's level with this centre height, if it had one.
     pub fn level(&self, centre_m: f64) -> Result<OldLevel, DatabaseError> {
         let mut out = OldLevel::default();
@@ -154,6 +246,7 @@ pub fn update(
     recipe: &Recipe,
     encoder: &Encoder,
     opts: &BuildOptions,
+    policy: ChangePolicy,
 ) -> Result<(Manifest, UpdateSummary), BuildError> {
     let start = Instant::now();
     let db = &opts.out;
@@ -175,13 +268,27 @@ pub fn update(
     let previous = Previous {
         db,
         manifest: old.clone(),
+        policy,
     };
-    let (m, _, t) = Pipeline::prepare(recipe, encoder, opts, None)?.run(Some(&previous))?;
+    let had_journal = db.join(layout::JOURNAL_DIR).exists();
+    let result = Pipeline::prepare(recipe, encoder, opts, None, Some(&previous)).and_then(|p| p.run(Some(&previous)));
+    if result.is_err() && !had_journal {
+        let journal = Journal::load(
+            db,
+            &sha256_hex(recipe.text.as_bytes()),
+            &encoder.identity.weights_sha256,
+        );
+        if !journal.holds_new_shards(&old) {
+            // Nothing a rerun could reuse was made: leave the live database as it was.
+            Journal::remove(db);
+        }
+    }
+    let (m, _, t) = result?;
     let written: Vec<&ShardEntry> = m.shards.iter().filter(|s| !old.shards.contains(s)).collect();
     let summary = UpdateSummary {
         from_snapshot: old.snapshot,
         to_snapshot: m.snapshot,
-        levels: level_changes(&old, &m, db)?,
+        levels: t.levels,
         encoded: t.encoded,
         reused: t.reused,
         height_samples_changed: t.height_changed,

@@ -52,6 +52,7 @@ pub fn with_flag_hint(e: Box<dyn Error>) -> Box<dyn Error> {
         match b {
             BuildError::OtherDatabase { .. } => Some("pass --force to build over it"),
             BuildError::NeedsRebuild { .. } => Some("hevpr build --force does"),
+            BuildError::Refused { .. } => Some("--allow-changes accepts it (or --max-drop raises the share)"),
             BuildError::Tiles(TilesError::TooManyTiles { .. }) => Some("--max-tiles N raises the limit"),
             _ => None,
         }

@@ -1,9 +1,9 @@
 //! `hevpr update`, `hevpr rollback` and `hevpr gc`: snapshots after imagery changes.
 
-use super::common::human_bytes;
+use super::common::{human_bytes, with_flag_hint};
 use super::CliResult;
 use clap::Args;
-use hevpr::build::{self, BuildOptions};
+use hevpr::build::{self, BuildOptions, ChangePolicy};
 use hevpr::database::{self, layout, snapshots, Manifest};
 use hevpr::encoder::{weights, Encoder};
 use hevpr::recipe::{edit_imagery, ImageryEdit, Recipe, RecipeError};
@@ -31,12 +31,26 @@ pub struct UpdateArgs {
     /// Acquisition date of `--imagery`, YYYY-MM-DD.
     #[arg(long, requires = "imagery")]
     pub date: Option<String>,
+    /// Accept an update that changes the CRS or the area, removes more than --max-drop of a level's
+    /// tiles or leaves a level empty (refused otherwise, naming the change).
+    #[arg(long)]
+    pub allow_changes: bool,
+    /// The share of a level's tiles (0-1) an update may remove without --allow-changes.
+    #[arg(long, default_value_t = ChangePolicy::default().max_drop_share, value_parser = share)]
+    pub max_drop: f64,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+fn share(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a share between 0 and 1")),
+    }
 }
 
 /// Make an earlier snapshot live again (its files must still exist).
@@ -62,8 +76,9 @@ pub struct GcArgs {
 }
 
 /// The live recipe with `--imagery` added on top or replacing a source, every path made absolute;
-/// written into `DB/recipes/` so the manifest can point at it.
-fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<Recipe, Box<dyn std::error::Error>> {
+/// written into `DB/recipes/` so the manifest can point at it. Also the stored file when this run made
+/// it, to remove if the update fails.
+fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<(Recipe, Option<PathBuf>), Box<dyn std::error::Error>> {
     let imagery = a.imagery.as_ref().expect("clap requires it");
     let manifest = a.db.join(database::MANIFEST);
     let base = m.recipe_path.as_ref().ok_or_else(|| {
@@ -82,16 +97,54 @@ fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<Recipe, Box<dyn std::er
         RecipeError::Invalid { .. } => format!("--replace: {e}"),
         other => other.to_string(),
     })?;
+    let existed = layout::stored_recipe_path(&a.db, &text).exists();
     let path = layout::store_recipe(&a.db, &text)?;
-    Ok(Recipe::parse(&path, &text)?)
+    let created = (!existed).then(|| path.clone());
+    match Recipe::parse(&path, &text) {
+        Ok(r) => Ok((r, created)),
+        Err(e) => {
+            remove_stored(created.as_deref());
+            Err(name_the_update(Box::new(e), &path, a))
+        }
+    }
+}
+
+/// An error that names the stored recipe, hevpr's own file, naming what the user gave instead.
+fn name_the_update(e: Box<dyn std::error::Error>, stored: &Path, a: &UpdateArgs) -> Box<dyn std::error::Error> {
+    let given = match &a.imagery {
+        Some(i) => format!("{} updated with --imagery {}", a.db.display(), i.display()),
+        None => return e,
+    };
+    with_flag_hint(e)
+        .to_string()
+        .replace(&stored.display().to_string(), &given)
+        .into()
+}
+
+fn remove_stored(recipe: Option<&Path>) {
+    if let Some(p) = recipe {
+        let _ = std::fs::remove_file(p);
+        if let Some(dir) = p.parent() {
+            // Only when empty: other updates' recipes stay.
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
 }
 
 pub fn run_update(a: UpdateArgs) -> CliResult {
     let live = Manifest::load(&a.db)?;
-    let recipe = match &a.recipe {
-        Some(r) => Recipe::load(r)?,
+    let (recipe, stored) = match &a.recipe {
+        Some(r) => (Recipe::load(r)?, None),
         None => edited_recipe(&a, &live)?,
     };
+    let result = update_with(&a, &live, &recipe);
+    if result.is_err() {
+        remove_stored(stored.as_deref());
+    }
+    result.map_err(|e| name_the_update(e, &recipe.path, &a))
+}
+
+fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
     let weights = match (&live.weights_path, recipe.encoder.weights.as_str()) {
         (Some(p), "default") if Path::new(p).is_file() => PathBuf::from(p),
         _ => weights::resolve(&recipe.encoder.weights)
@@ -103,7 +156,11 @@ pub fn run_update(a: UpdateArgs) -> CliResult {
         weights_path: Some(weights),
         ..BuildOptions::new(&a.db)
     };
-    let (m, s) = build::update(&recipe, &encoder, &opts)?;
+    let policy = ChangePolicy {
+        allow: a.allow_changes,
+        max_drop_share: a.max_drop,
+    };
+    let (m, s) = build::update(recipe, &encoder, &opts, policy)?;
     if a.json {
         println!(
             "{}",

@@ -84,6 +84,11 @@ impl Journal {
         }
     }
 
+    /// Whether the journal records a shard that `m` does not list: work a rerun would reuse.
+    pub fn holds_new_shards(&self, m: &Manifest) -> bool {
+        self.done.values().any(|e| !m.shards.contains(e))
+    }
+
     /// Removes the journal of a build whose manifest is published.
     pub fn remove(db: &Path) {
         let _ = std::fs::remove_dir_all(db.join(JOURNAL_DIR));

@@ -58,11 +58,17 @@ pub fn shard_dirs(db: &Path) -> Vec<PathBuf> {
     dirs
 }
 
+/// Where [`store_recipe`] puts a recipe text: the recipes folder, named by its content.
+pub fn stored_recipe_path(db: &Path, text: &str) -> PathBuf {
+    db.join(RECIPES_DIR)
+        .join(format!("{}.toml", &crate::checksum::sha256_hex(text.as_bytes())[..16]))
+}
+
 /// Stores a recipe text in the database's recipes folder, named by its content; returns its path.
 pub fn store_recipe(db: &Path, text: &str) -> Result<PathBuf, FileError> {
     let dir = db.join(RECIPES_DIR);
     std::fs::create_dir_all(&dir).map_err(|e| FileError::new(&dir, e))?;
-    let path = dir.join(format!("{}.toml", &crate::checksum::sha256_hex(text.as_bytes())[..16]));
+    let path = stored_recipe_path(db, text);
     crate::staging::write_atomic(&path, text.as_bytes())?;
     Ok(path)
 }

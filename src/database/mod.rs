@@ -96,6 +96,10 @@ pub struct Manifest {
     /// Where the encoder's weights file was (absolute), so lookups find it from any directory.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weights_path: Option<String>,
+    /// The mission area's bounding rectangle in `epsg`, metres: [min x, min y, max x, max y]. An update
+    /// that would move it is refused unless accepted (absent in databases of older hevpr).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub area_bounds_m: Option<[f64; 4]>,
     pub camera: Camera,
     pub levels: Vec<LevelEntry>,
     pub encoder: EncoderEntry,
