@@ -80,13 +80,30 @@ pub fn remove_partials(dir: &Path) -> Result<usize, FileError> {
     Ok(n)
 }
 
-/// A folder being written aside for `out`.
+/// The outermost ancestor of `path` (or `path` itself) that does not exist yet: what creating `path`
+/// with its parents makes, and what a failed run removes again.
+pub fn first_missing(path: &Path) -> Option<PathBuf> {
+    let abs = std::path::absolute(path).ok()?;
+    let mut missing = None;
+    for a in abs.ancestors() {
+        if a.exists() {
+            break;
+        }
+        missing = Some(a.to_path_buf());
+    }
+    missing
+}
+
+/// A folder being written aside for `out`; dropped unpublished (a failed run), it is removed, with the
+/// parent folders it created.
 #[derive(Debug)]
 pub struct Staged {
     /// Where to write now.
     pub dir: PathBuf,
     out: PathBuf,
     old: PathBuf,
+    /// The outermost parent folder this run created, if any.
+    created: Option<PathBuf>,
 }
 
 impl Staged {
@@ -114,12 +131,15 @@ impl Staged {
         if dir.exists() {
             std::fs::remove_dir_all(&dir).at(out)?;
         }
-        std::fs::create_dir_all(&dir).map_err(|e| FileError::new(out, format!("cannot create: {e}")))?;
-        Ok(Staged {
+        let created = first_missing(parent_of(out));
+        let staged = Staged {
             dir,
             out: out.to_path_buf(),
             old,
-        })
+            created,
+        };
+        std::fs::create_dir_all(&staged.dir).map_err(|e| FileError::new(out, format!("cannot create: {e}")))?;
+        Ok(staged)
     }
 
     /// Swaps the staged folder in place of `out`.
@@ -136,10 +156,16 @@ impl Staged {
         }
         Ok(())
     }
+}
 
-    /// Removes the staging folder of a run that failed, leaving `out` as it was.
-    pub fn abandon(self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
+impl Drop for Staged {
+    fn drop(&mut self) {
+        if self.dir.exists() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+            if let Some(c) = &self.created {
+                let _ = std::fs::remove_dir_all(c);
+            }
+        }
     }
 }
 
@@ -159,6 +185,25 @@ mod tests {
         let e = write_atomic(&missing, b"x").unwrap_err().to_string();
         assert!(e.starts_with(&missing.display().to_string()), "{e}");
         assert!(!e.contains(PARTIAL_SUFFIX), "{e}");
+    }
+
+    #[test]
+    fn a_dropped_stage_leaves_nothing() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("new/deeper/report");
+        let staged = Staged::begin(&out, "report.json", "a report").unwrap();
+        std::fs::write(staged.dir.join("half.json"), b"{").unwrap();
+        drop(staged);
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 0);
+        let staged = Staged::begin(&out, "report.json", "a report").unwrap();
+        std::fs::write(staged.dir.join("report.json"), b"{}").unwrap();
+        staged.publish().unwrap();
+        assert!(out.join("report.json").exists());
+        let names: Vec<_> = std::fs::read_dir(out.parent().unwrap())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("report")]);
     }
 
     #[test]

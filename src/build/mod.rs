@@ -132,11 +132,13 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
     } else if db.exists() && !layout::is_resumable(db) && std::fs::read_dir(db).at(db)?.next().is_some() {
         return Err(BuildError::NotADatabase { db: db.clone() });
     }
-    let created = !db.exists();
+    let created = crate::staging::first_missing(db);
     let result = Pipeline::prepare(recipe, encoder, opts, adopt, None).and_then(|p| p.run(None));
-    if result.is_err() && created && is_only_journal(db) {
-        // Nothing a resume could use was made: leave no folder behind.
-        let _ = std::fs::remove_dir_all(db);
+    if let (Err(_), Some(created)) = (&result, &created) {
+        if is_only_journal(db) {
+            // Nothing a resume could use was made: leave no folder behind, nor the parents it needed.
+            let _ = std::fs::remove_dir_all(created);
+        }
     }
     let (m, summary, _) = result?;
     Ok((m, summary))

@@ -260,17 +260,9 @@ fn ground_truth(set: &QuerySet, epsg: Epsg) -> Result<Vec<(f64, f64)>, EvalError
 pub fn evaluate(locator: &Locator, set: &QuerySet, out: &Path, opts: &EvalOptions) -> Result<Report, EvalError> {
     let t_all = Instant::now();
     let staged = crate::staging::Staged::begin(out, "report.json", "an evaluation report")?;
-    let result = run(locator, set, &staged.dir, opts, t_all);
-    match result {
-        Ok(report) => {
-            staged.publish()?;
-            Ok(report)
-        }
-        Err(e) => {
-            staged.abandon();
-            Err(e)
-        }
-    }
+    let report = run(locator, set, &staged.dir, opts, t_all)?;
+    staged.publish()?;
+    Ok(report)
 }
 
 fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all: Instant) -> Result<Report, EvalError> {

@@ -147,6 +147,15 @@ pub fn cut_tiles(
     bar.finish_and_clear();
 
     let records: Vec<TileRecord> = results.into_iter().flatten().collect();
+    if records.is_empty() {
+        return Err(TilesError::file(
+            &recipe.path,
+            format!(
+                "no tile of any level has at least {min_valid} valid pixels ({} tiles read): the imagery is nodata over the area, or its bands or area are wrong; nothing was written",
+                jobs.len()
+            ),
+        ));
+    }
     let levels = plan
         .levels
         .iter()

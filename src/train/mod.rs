@@ -587,6 +587,45 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, Train
             o.photos_per_place, o.views
         )));
     }
+    let out_dir = o
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if !out_dir.is_dir() {
+        return Err(TrainError::file(
+            &o.out,
+            format!("cannot write: {} is not a directory", out_dir.display()),
+        ));
+    }
+    let work = work_dir(&o.out);
+    let created = !work.exists();
+    std::fs::create_dir_all(&work).map_err(|e| {
+        TrainError::file(
+            &o.out,
+            format!("cannot create the run's work folder {}: {e}", work.display()),
+        )
+    })?;
+    let result = run(recipe, o);
+    if result.is_err() && created && holds_no_file(&work) {
+        // Nothing a resume could reuse was made.
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    result
+}
+
+/// Whether a folder tree holds folders only.
+fn holds_no_file(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|entries| {
+        entries
+            .filter_map(|e| e.ok())
+            .all(|e| e.path().is_dir() && holds_no_file(&e.path()))
+    })
+}
+
+/// [`train`] after its options and output folder are checked.
+fn run(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
+    let o = opts;
     let start_path = match &o.init {
         Some(p) => p.clone(),
         None => weights::resolve(&recipe.encoder.weights)
