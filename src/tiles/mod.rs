@@ -11,8 +11,8 @@ use crate::error::FileProblem;
 use crate::imagery::{GroundWindow, ImageryError, Mosaic};
 use crate::levels::Level;
 use crate::recipe::Recipe;
-use crate::units::{Epsg, Metres};
-use geo::{BoundingRect, Coord, Intersects, MultiPolygon, Polygon, Rect};
+use crate::units::{Degrees, Epsg, Metres};
+use geo::{BoundingRect, Coord, Intersects, MultiPolygon, Polygon, Rect, Validation};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -176,10 +176,65 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
             epsg: mosaic.epsg,
         });
     }
-    Ok(MissionArea {
-        rect: Rect::new(Coord { x: x0, y: y0 }, Coord { x: x1, y: y1 }),
-        polygon,
-    })
+    let rect = Rect::new(Coord { x: x0, y: y0 }, Coord { x: x1, y: y1 });
+    let (error, at) = scale_error(mosaic, &rect)?;
+    if error > MAX_SCALE_ERROR {
+        return Err(TilesError::file(
+            &recipe.path,
+            format!(
+                "area.crs: {} stretches distances by {:.1}% at lon {:.4}, lat {:.4} inside the area (at most {:.0}% is accepted): tiles would not cover the ground the camera sees; use crs = \"auto\" (the area's UTM zone) or a CRS made for the area",
+                mosaic.epsg,
+                100.0 * error,
+                at.0 .0,
+                at.1 .0,
+                100.0 * MAX_SCALE_ERROR
+            ),
+        ));
+    }
+    Ok(MissionArea { rect, polygon })
+}
+
+/// The largest distortion of distances a planning CRS may have over the mission area: UTM's is 0.1%
+/// inside its zone, a CRS made for another part of the world is off by tens of percent.
+pub const MAX_SCALE_ERROR: f64 = 0.01;
+
+/// The planning CRS's largest distance distortion |k - 1| over `rect` (its corners and centre, east and
+/// north), against the WGS 84 ellipsoid, and where it is largest (lon, lat).
+pub fn scale_error(mosaic: &Mosaic, rect: &Rect) -> Result<(f64, (Degrees, Degrees)), TilesError> {
+    const STEP_M: f64 = 100.0;
+    let (a, f) = (6_378_137.0, 1.0 / 298.257_223_563);
+    let e2 = f * (2.0 - f);
+    let c = rect.center();
+    let probes = [
+        (rect.min().x, rect.min().y),
+        (rect.min().x, rect.max().y),
+        (rect.max().x, rect.min().y),
+        (rect.max().x, rect.max().y),
+        (c.x, c.y),
+    ];
+    let mut points = Vec::new();
+    for (x, y) in probes {
+        for (dx, dy) in [(0.0, 0.0), (STEP_M, 0.0), (0.0, STEP_M)] {
+            points.push((Metres(x + dx), Metres(y + dy)));
+        }
+    }
+    let ll = mosaic.to_lonlat(&points)?;
+    let mut worst = (0.0, ll[0]);
+    for p in ll.chunks(3) {
+        let (lon, lat) = (p[0].0 .0.to_radians(), p[0].1 .0.to_radians());
+        let w = (1.0 - e2 * lat.sin().powi(2)).sqrt();
+        let (meridian, normal) = (a * (1.0 - e2) / w.powi(3), a / w);
+        for q in &p[1..] {
+            let dlat = q.1 .0.to_radians() - lat;
+            let dlon = q.0 .0.to_radians() - lon;
+            let ground = (meridian * dlat).hypot(normal * lat.cos() * dlon);
+            let error = (STEP_M / ground - 1.0).abs();
+            if !error.is_finite() || error > worst.0 {
+                worst = (if error.is_finite() { error } else { f64::INFINITY }, p[0]);
+            }
+        }
+    }
+    Ok(worst)
 }
 
 /// Polygons of a GeoJSON file (geometry, feature or feature collection), in longitude/latitude.
@@ -194,7 +249,7 @@ pub fn read_polygons(path: &Path) -> Result<MultiPolygon, TilesError> {
         geojson::GeoJson::Feature(f) => f.geometry.into_iter().collect(),
         geojson::GeoJson::FeatureCollection(fc) => fc.features.into_iter().filter_map(|f| f.geometry).collect(),
     };
-    let mut polys = Vec::new();
+    let mut polys: Vec<Polygon> = Vec::new();
     for g in geometries {
         let geom: geo::Geometry = g.try_into().map_err(|e: geojson::Error| err(e.to_string()))?;
         match geom {
@@ -210,6 +265,13 @@ pub fn read_polygons(path: &Path) -> Result<MultiPolygon, TilesError> {
     }
     if polys.is_empty() {
         return Err(err("holds no Polygon or MultiPolygon".into()));
+    }
+    for (i, p) in polys.iter().enumerate() {
+        if let Err(e) = p.check_validation() {
+            return Err(err(format!(
+                "polygon {i} (counting from 0 in file order) is not valid: {e}; fix its rings (a ring must not cross itself)"
+            )));
+        }
     }
     Ok(MultiPolygon::new(polys))
 }
