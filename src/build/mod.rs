@@ -134,10 +134,16 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
     }
     let created = crate::staging::first_missing(db);
     let result = Pipeline::prepare(recipe, encoder, opts, adopt, None).and_then(|p| p.run(None));
-    if let (Err(_), Some(created)) = (&result, &created) {
-        if is_only_journal(db) {
-            // Nothing a resume could use was made: leave no folder behind, nor the parents it needed.
-            let _ = std::fs::remove_dir_all(created);
+    if result.is_err() && is_only_journal(db) {
+        // Nothing a resume could use was made: leave no folder behind, nor the parents it needed.
+        match &created {
+            Some(c) => {
+                let _ = std::fs::remove_dir_all(c);
+            }
+            None => {
+                Journal::remove(db);
+                let _ = layout::remove_partials(db);
+            }
         }
     }
     let (m, summary, _) = result?;

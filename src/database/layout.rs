@@ -89,17 +89,32 @@ pub fn remove_partials(db: &Path) -> Result<(), FileError> {
     Ok(())
 }
 
-/// Whether `db` holds only what an interrupted first build of hevpr leaves (its journal, temporaries
-/// and shard folders, no manifest), so a rerun may resume into it.
+/// Whether `db` holds only what an interrupted first build of hevpr leaves, at whatever moment it was
+/// killed: its journal, temporaries, shard folders with shards or temporaries in them, the snapshot
+/// history, and no manifest. A rerun may resume into it; anything else there is not hevpr's.
 pub fn is_resumable(db: &Path) -> bool {
-    let Ok(entries) = std::fs::read_dir(db) else {
-        return false;
+    let is_temp = |name: &str| crate::staging::is_partial(name);
+    let only = |dir: &Path, ok: &dyn Fn(&str, bool) -> bool| {
+        std::fs::read_dir(dir).is_ok_and(|entries| {
+            entries.filter_map(|e| e.ok()).all(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                is_temp(&name) || ok(&name, e.path().is_dir())
+            })
+        })
     };
-    entries.filter_map(|e| e.ok()).all(|e| {
-        let name = e.file_name().to_string_lossy().into_owned();
-        crate::staging::is_partial(&name)
-            || [JOURNAL_DIR, HEIGHT_DIR, PLACE_DIR, SNAPSHOTS_DIR].contains(&name.as_str())
-    }) && db.join(JOURNAL_DIR).exists()
+    let shard = |name: &str, is_dir: bool| !is_dir && name.starts_with("part") && name.ends_with(".parquet");
+    only(db, &|name, is_dir| {
+        is_dir
+            && match name {
+                JOURNAL_DIR => only(&db.join(JOURNAL_DIR), &|n, d| !d && n == JOURNAL),
+                HEIGHT_DIR => only(&db.join(HEIGHT_DIR), &shard),
+                PLACE_DIR => only(&db.join(PLACE_DIR), &|n, d| {
+                    d && n.starts_with("level=") && only(&db.join(PLACE_DIR).join(n), &shard)
+                }),
+                SNAPSHOTS_DIR => only(&db.join(SNAPSHOTS_DIR), &|n, d| !d && n.ends_with(".json")),
+                _ => false,
+            }
+    })
 }
 
 #[cfg(test)]
@@ -114,5 +129,35 @@ mod tests {
             Some(12)
         );
         assert_eq!(chunk_of("height/part-0123.parquet"), None);
+    }
+
+    #[test]
+    fn what_a_killed_first_build_leaves_is_resumable() {
+        let d = tempfile::tempdir().unwrap();
+        let at = |rel: &str| {
+            let p = d.path().join(rel);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(&p, b"x").unwrap();
+        };
+        assert!(is_resumable(d.path()), "an empty folder");
+        at(".build/.journal.json.partial");
+        assert!(is_resumable(d.path()), "killed at the journal's first rename");
+        std::fs::remove_dir_all(d.path().join(".build")).unwrap();
+        at("place/level=525/.part-00000-ab.parquet.partial");
+        assert!(is_resumable(d.path()), "temporaries only, no journal");
+        at("place/level=525/part-00000-ab.parquet");
+        at("height/part-cd.parquet");
+        at("snapshots/000001.json");
+        at(".manifest.json.partial");
+        at(".build/journal.json");
+        assert!(is_resumable(d.path()), "killed before the manifest's rename");
+        at("place/notes.txt");
+        assert!(!is_resumable(d.path()), "a file that is not hevpr's");
+        std::fs::remove_file(d.path().join("place/notes.txt")).unwrap();
+        at("manifest.json");
+        assert!(
+            !is_resumable(d.path()),
+            "a published database is not an interrupted build"
+        );
     }
 }
