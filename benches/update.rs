@@ -4,7 +4,7 @@
 //! (HEVPR_BENCH_WEIGHTS picks other weights; the default is models/default.safetensors).
 
 use gdal::raster::Buffer;
-use hevpr::build::{build, update, BuildOptions};
+use hevpr::build::{build, update, BuildOptions, ChangePolicy};
 use hevpr::encoder::Encoder;
 use hevpr::recipe::Recipe;
 use std::path::Path;
@@ -57,7 +57,7 @@ fn main() {
     let new_recipe = Recipe::parse(&work.path().join("sample-2024.toml"), &new_text).unwrap();
 
     let t = Instant::now();
-    let (m1, s) = update(&new_recipe, &encoder, &opts("db")).unwrap();
+    let (m1, s) = update(&new_recipe, &encoder, &opts("db"), ChangePolicy::default()).unwrap();
     let update_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let (m2, _) = build(&new_recipe, &encoder, &opts("clean")).unwrap();
