@@ -368,6 +368,20 @@ fn bad_input_is_refused_cleanly_and_leaves_nothing() {
             2,
             "area.crs: EPSG:3031 stretches distances by 18",
         ),
+        (
+            &[
+                "synth-queries",
+                &antarctic,
+                "--heights",
+                "550",
+                "--count",
+                "2",
+                "--out",
+                "as",
+            ],
+            2,
+            "antarctic.toml: area.crs: EPSG:3031 stretches",
+        ),
         (&["plan", &mercator], 2, "area.crs: EPSG:3857 stretches distances by 6"),
         (
             &["build", &antarctic, "--out", "adb", "-q"],

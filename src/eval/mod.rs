@@ -43,6 +43,8 @@ pub enum EvalError {
     #[error(transparent)]
     Imagery(#[from] crate::imagery::ImageryError),
     #[error(transparent)]
+    Tiles(#[from] crate::tiles::TilesError),
+    #[error(transparent)]
     Encoder(#[from] crate::encoder::EncoderError),
     #[error(transparent)]
     Shard(#[from] crate::shards::ShardError),

@@ -178,7 +178,9 @@ pub fn synth_queries(
             "needs at least one height, one query and an image width of 16 px or more",
         ));
     }
-    let area = crate::tiles::mission_area(recipe, &Mosaic::open(recipe)?).at(&recipe.path)?;
+    let mosaic = Mosaic::open(recipe)?;
+    let area = crate::tiles::mission_area(recipe, &mosaic)?;
+    crate::tiles::check_scale(recipe, &mosaic, &area.rect)?;
     let mut source = recipe.clone();
     if let Some(path) = imagery {
         source.imagery = vec![crate::recipe::ImagerySpec {

@@ -176,8 +176,16 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
             epsg: mosaic.epsg,
         });
     }
-    let rect = Rect::new(Coord { x: x0, y: y0 }, Coord { x: x1, y: y1 });
-    let (error, at) = scale_error(mosaic, &rect)?;
+    Ok(MissionArea {
+        rect: Rect::new(Coord { x: x0, y: y0 }, Coord { x: x1, y: y1 }),
+        polygon,
+    })
+}
+
+/// Refuses a planning CRS that distorts distances by more than [`MAX_SCALE_ERROR`] over `rect`: tile
+/// footprints in metres of that CRS would not be metres on the ground.
+pub fn check_scale(recipe: &Recipe, mosaic: &Mosaic, rect: &Rect) -> Result<(), TilesError> {
+    let (error, at) = scale_error(mosaic, rect)?;
     if error > MAX_SCALE_ERROR {
         return Err(TilesError::file(
             &recipe.path,
@@ -191,7 +199,7 @@ pub fn mission_area(recipe: &Recipe, mosaic: &Mosaic) -> Result<MissionArea, Til
             ),
         ));
     }
-    Ok(MissionArea { rect, polygon })
+    Ok(())
 }
 
 /// The largest distortion of distances a planning CRS may have over the mission area: UTM's is 0.1%
@@ -406,6 +414,7 @@ pub fn plan(recipe: &Recipe, mosaic: &Mosaic, max_tiles: usize) -> Result<TilePl
             });
         }
     }
+    check_scale(recipe, mosaic, &r)?;
     let levels = recipe
         .levels()
         .iter()

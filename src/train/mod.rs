@@ -647,6 +647,7 @@ fn run(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, TrainError>
     let mut mosaic = Mosaic::open(recipe)?;
     mosaic.resolve_stretches()?;
     let area = crate::tiles::mission_area(recipe, &mosaic)?.rect;
+    crate::tiles::check_scale(recipe, &mosaic, &area)?;
     let holdout = o.holdout.rect(&area).ok_or_else(|| {
         TrainError::file(
             &recipe.path,
