@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bin=${CARGO_TARGET_DIR:-target}/release/hevpr
 db=build/sample-db
-img=build/sample-tiles/level=275/h0275-r0002-c0003.png
+img=build/sample-tiles/centre_m=275/h0275-r0002-c0003.png
 duration=${DURATION:-30}
 log=$(mktemp)
 pid=

@@ -11,7 +11,7 @@ cargo run --release --quiet -- plan recipes/sample.toml
 cargo run --release --quiet -- build recipes/sample.toml
 cargo run --release --quiet -- info build/sample-db --verify
 cargo run --release --quiet -- tiles recipes/sample.toml --out build/sample-tiles --levels 275 -q
-cargo run --release --quiet -- query build/sample-db build/sample-tiles/level=275/h0275-r0002-c0003.png --top 3
+cargo run --release --quiet -- query build/sample-db build/sample-tiles/centre_m=275/h0275-r0002-c0003.png --top 3
 
 # The sample's simulated queries through full and two-stage search: build/sample-eval/report.md.
 cargo run --release --quiet -- eval build/sample-db samples/queries/queries.csv --recipe recipes/sample.toml \
@@ -24,7 +24,7 @@ pid=$!
 for _ in $(seq 100); do grep -q listening "$log" && break; sleep 0.1; done
 url=$(grep -o 'http://[0-9.:]*' "$log")
 echo "POST $url/v1/locate?top=3:"
-curl -sS --data-binary @build/sample-tiles/level=275/h0275-r0002-c0003.png "$url/v1/locate?top=3" \
+curl -sS --data-binary @build/sample-tiles/centre_m=275/h0275-r0002-c0003.png "$url/v1/locate?top=3" \
   | grep -o '"tile_id":"[^"]*"\|"score":[0-9.]*' | paste - - | head -3
 kill -TERM $pid
 wait $pid

@@ -3,6 +3,10 @@
 
 /// Column names.
 pub mod col {
+    /// The Hive partition key of a level's folder (`centre_m=<centre m>`), in tile sets and databases.
+    /// Not `level`: that is an in-file column (the level's index), and Hive-aware readers (DataFusion,
+    /// pyarrow.dataset, DuckDB) refuse a key that repeats a column.
+    pub const LEVEL_DIR_KEY: &str = "centre_m";
     pub const TILE_ID: &str = "tile_id";
     pub const SAMPLE_ID: &str = "sample_id";
     pub const LEVEL: &str = "level";

@@ -91,7 +91,7 @@ fn built_shards_match_the_plan_and_the_encoder() {
             assert!(
                 shard
                     .path
-                    .starts_with(&format!("place/level={}/part-00000-", lp.level.label())),
+                    .starts_with(&format!("place/centre_m={}/part-00000-", lp.level.label())),
                 "{}",
                 shard.path
             );
@@ -347,4 +347,61 @@ fn sample_builds_with_the_default_model() {
             .fold(0f32, f32::max);
         assert!(worst < 2e-3, "descriptor off by {worst}");
     }
+}
+
+#[test]
+fn a_legacy_level_layout_is_read_and_moved_by_the_next_build() {
+    let tmp = tempfile::tempdir().unwrap();
+    let w = tiny_weights(tmp.path());
+    let r = recipe(tmp.path(), &w, "f16", (400, 500));
+    let (rs, db) = (r.to_str().unwrap(), tmp.path().join("db"));
+    let dbs = db.to_str().unwrap();
+    hevpr_ok(&["build", rs, "--out", dbs, "-q"]);
+    let current = Manifest::load(&db).unwrap();
+    // What hevpr 0.1 wrote: `place/level=<centre m>/`, a key that repeats the in-file `level` column.
+    for l in &current.levels {
+        let label = l.centre_m.round() as u32;
+        std::fs::rename(
+            db.join(format!("place/centre_m={label}")),
+            db.join(format!("place/level={label}")),
+        )
+        .unwrap();
+    }
+    for f in [db.join("manifest.json"), db.join("snapshots/000001.json")] {
+        let text = std::fs::read_to_string(&f).unwrap();
+        std::fs::write(&f, text.replace("place/centre_m=", "place/level=")).unwrap();
+    }
+    hevpr_ok(&["info", dbs, "--verify"]);
+    let img = tmp.path().join("tile.png");
+    let legacy = Manifest::load(&db).unwrap();
+    let first = legacy.place_shards(0).next().unwrap();
+    let rows = read_place_rows(&db.join(&first.path)).unwrap();
+    let recipe = Recipe::load(&r).unwrap();
+    let mosaic = Mosaic::open(&recipe).unwrap();
+    let mut reader = mosaic.reader().unwrap();
+    let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
+    let tile = plan.levels[0].tiles.iter().find(|t| t.id == rows[0].tile_id).unwrap();
+    let px = reader.read(&tile.window, 112).unwrap();
+    image::save_buffer(&img, &px.rgb, 112, 112, image::ColorType::Rgb8).unwrap();
+    let hit = hevpr_ok(&["query", dbs, img.to_str().unwrap(), "--full", "--top", "1", "--json"]);
+    assert!(hit.contains(&rows[0].tile_id), "the legacy layout is read: {hit}");
+
+    // The next build of the same recipe encodes nothing and publishes the current layout.
+    let out = hevpr_ok(&["build", rs, "--out", dbs, "--json"]);
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(summary["summary"]["shards_written"], 0, "{out}");
+    let moved = Manifest::load(&db).unwrap();
+    assert_eq!(moved.snapshot, 2);
+    for (a, b) in moved.shards.iter().zip(&current.shards) {
+        assert_eq!((&a.path, &a.sha256), (&b.path, &b.sha256));
+    }
+    moved.verify(&db).unwrap();
+    hevpr_ok(&["gc", dbs, "--keep", "1"]);
+    let mut dirs: Vec<_> = std::fs::read_dir(db.join("place"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    dirs.sort();
+    assert_eq!(dirs, vec!["centre_m=425", "centre_m=475"]);
+    moved.verify(&db).unwrap();
 }

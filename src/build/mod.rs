@@ -451,6 +451,10 @@ impl<'a> Pipeline<'a> {
         previous: Option<&Previous>,
     ) -> Result<(Manifest, BuildSummary, RunCounts), BuildError> {
         let cfg = &self.encoder.config;
+        let shards = shards
+            .into_iter()
+            .map(|e| layout::to_current_layout(self.db, e))
+            .collect::<Result<Vec<_>, _>>()?;
         let absolute = |p: &Path| std::path::absolute(p).ok().map(|p| p.display().to_string());
         let mut manifest = Manifest {
             format_version: FORMAT_VERSION,

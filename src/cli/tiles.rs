@@ -9,7 +9,7 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Cut the tiles of a recipe into a directory: level=<height>/<tile_id>.png and tiles.parquet.
+/// Cut the tiles of a recipe into a directory: centre_m=<height>/<tile_id>.png and tiles.parquet.
 ///
 /// Example: hevpr tiles recipes/sample.toml --out build/sample-tiles --levels 125,175
 #[derive(Args, Debug)]

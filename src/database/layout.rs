@@ -1,7 +1,9 @@
 //! Where things are inside a database directory: the manifest, the snapshot history, the height and
 //! place shard folders, edited recipes and the build journal. Paths in a manifest are relative to it.
 
-use crate::error::FileError;
+use super::ShardEntry;
+use crate::error::{AtPath, FileError};
+use crate::names::col::LEVEL_DIR_KEY as LEVEL_KEY;
 use std::path::{Path, PathBuf};
 
 /// The live snapshot's manifest.
@@ -19,9 +21,18 @@ pub const JOURNAL_DIR: &str = ".build";
 /// The journal's file inside [`JOURNAL_DIR`].
 pub const JOURNAL: &str = "journal.json";
 
-/// A level's shard folder, relative to the database: `place/level=<centre m>`.
+/// The key databases of hevpr 0.1 before this layout used; still read, and moved by the next publish.
+const LEGACY_LEVEL_KEY: &str = "level";
+
+/// A level's shard folder, relative to the database: `place/centre_m=<centre m>`.
 pub fn place_dir(label: u32) -> String {
-    format!("{PLACE_DIR}/level={label}")
+    format!("{PLACE_DIR}/{LEVEL_KEY}={label}")
+}
+
+/// A manifest path in the legacy `place/level=<centre m>/` folders, in the current layout.
+pub fn current_place_path(path: &str) -> Option<String> {
+    let rest = path.strip_prefix(&format!("{PLACE_DIR}/{LEGACY_LEVEL_KEY}="))?;
+    Some(format!("{PLACE_DIR}/{LEVEL_KEY}={rest}"))
 }
 
 /// File stem of a level's place shard `chunk` (the content hash follows it).
@@ -43,7 +54,24 @@ pub fn chunk_of(path: &str) -> Option<usize> {
         .ok()
 }
 
-/// Every folder that holds shards: `height/` and each `place/level=*`.
+/// A shard of a legacy `place/level=*` folder, linked (or copied) into its current folder and listed
+/// there; the old file stays for the snapshots that list it until `gc`. Other shards are left as they are.
+pub fn to_current_layout(db: &Path, entry: ShardEntry) -> Result<ShardEntry, FileError> {
+    let Some(path) = current_place_path(&entry.path) else {
+        return Ok(entry);
+    };
+    let (from, to) = (db.join(&entry.path), db.join(&path));
+    if !to.exists() {
+        let dir = to.parent().expect("a shard path has a folder");
+        std::fs::create_dir_all(dir).at(dir)?;
+        if std::fs::hard_link(&from, &to).is_err() {
+            crate::staging::write_atomic(&to, &std::fs::read(&from).at(&from)?)?;
+        }
+    }
+    Ok(ShardEntry { path, ..entry })
+}
+
+/// Every folder that holds shards: `height/` and each level's folder under `place/`.
 pub fn shard_dirs(db: &Path) -> Vec<PathBuf> {
     let mut dirs = vec![db.join(HEIGHT_DIR)];
     if let Ok(levels) = std::fs::read_dir(db.join(PLACE_DIR)) {
@@ -109,7 +137,7 @@ pub fn is_resumable(db: &Path) -> bool {
                 JOURNAL_DIR => only(&db.join(JOURNAL_DIR), &|n, d| !d && n == JOURNAL),
                 HEIGHT_DIR => only(&db.join(HEIGHT_DIR), &shard),
                 PLACE_DIR => only(&db.join(PLACE_DIR), &|n, d| {
-                    d && n.starts_with("level=") && only(&db.join(PLACE_DIR).join(n), &shard)
+                    d && n.starts_with(&format!("{LEVEL_KEY}=")) && only(&db.join(PLACE_DIR).join(n), &shard)
                 }),
                 SNAPSHOTS_DIR => only(&db.join(SNAPSHOTS_DIR), &|n, d| !d && n.ends_with(".json")),
                 _ => false,
@@ -123,7 +151,15 @@ mod tests {
 
     #[test]
     fn chunk_numbers() {
-        assert_eq!(chunk_of("place/level=125/part-00003-0123456789abcdef.parquet"), Some(3));
+        assert_eq!(
+            chunk_of("place/centre_m=125/part-00003-0123456789abcdef.parquet"),
+            Some(3)
+        );
+        assert_eq!(
+            current_place_path("place/level=125/part-00003-ab.parquet").as_deref(),
+            Some("place/centre_m=125/part-00003-ab.parquet")
+        );
+        assert_eq!(current_place_path("place/centre_m=125/part-00003-ab.parquet"), None);
         assert_eq!(
             chunk_of(&format!("{}/{}-ab.parquet", place_dir(575), place_stem(12))),
             Some(12)
@@ -143,9 +179,9 @@ mod tests {
         at(".build/.journal.json.partial");
         assert!(is_resumable(d.path()), "killed at the journal's first rename");
         std::fs::remove_dir_all(d.path().join(".build")).unwrap();
-        at("place/level=525/.part-00000-ab.parquet.partial");
+        at("place/centre_m=525/.part-00000-ab.parquet.partial");
         assert!(is_resumable(d.path()), "temporaries only, no journal");
-        at("place/level=525/part-00000-ab.parquet");
+        at("place/centre_m=525/part-00000-ab.parquet");
         at("height/part-cd.parquet");
         at("snapshots/000001.json");
         at(".manifest.json.partial");

@@ -160,6 +160,10 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
                 summary.files_removed += 1;
             }
         }
+        if dir.starts_with(db.join(super::layout::PLACE_DIR)) {
+            // A level folder left empty (a level dropped, or the legacy layout moved): only when empty.
+            let _ = std::fs::remove_dir(&dir);
+        }
     }
     Ok(summary)
 }

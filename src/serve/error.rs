@@ -64,7 +64,7 @@ mod tests {
 
     #[test]
     fn internal_errors_keep_their_details_on_the_server() {
-        let e = ApiError::internal("/srv/db/place/level=125/part-00000.parquet: holds 3 rows");
+        let e = ApiError::internal("/srv/db/place/centre_m=125/part-00000.parquet: holds 3 rows");
         assert_eq!(e.status, StatusCode::INTERNAL_SERVER_ERROR);
         assert!(
             !e.message.contains("/srv") && !e.message.contains("rows"),

@@ -67,7 +67,7 @@ fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
     Ok(())
 }
 
-/// Reads every candidate tile of `plan` and writes the tile set to `out`: `level=<centre m>/<id>.png`
+/// Reads every candidate tile of `plan` and writes the tile set to `out`: `centre_m=<centre m>/<id>.png`
 /// and `tiles.parquet`. Nothing appears at `out` until the whole set is written.
 pub fn cut_tiles(
     recipe: &Recipe,
@@ -90,7 +90,7 @@ pub fn cut_tiles(
         .flat_map(|lp| lp.candidates(min_valid).map(move |t| (lp, t)))
         .collect();
     for lp in &plan.levels {
-        let dir = staging.join(format!("level={}", lp.level.label()));
+        let dir = staging.join(format!("{}={}", crate::names::col::LEVEL_DIR_KEY, lp.level.label()));
         std::fs::create_dir_all(&dir).at(&dir)?;
     }
     let centres = mosaic.to_lonlat(&jobs.iter().map(|(_, t)| t.window.centre()).collect::<Vec<_>>())?;
@@ -118,7 +118,12 @@ pub fn cut_tiles(
                 if pixels.valid_fraction < min_valid {
                     return Ok(None);
                 }
-                let rel = format!("level={}/{}.png", lp.level.label(), tile.id);
+                let rel = format!(
+                    "{}={}/{}.png",
+                    crate::names::col::LEVEL_DIR_KEY,
+                    lp.level.label(),
+                    tile.id
+                );
                 write_png(&staging.join(&rel), &pixels.rgb, px)?;
                 let (x, y) = tile.window.centre();
                 let source = pixels

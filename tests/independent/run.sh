@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Builds a small database with a tiny encoder and reads it back with pyarrow (PyPI), independently of
-# hevpr's own reader; then evaluates simulated queries on it and recomputes the report with numpy. Needs a
-# release build and python3 with pip.
+# hevpr's own reader, and opens its folders with Hive-aware readers (pyarrow.dataset, DuckDB, DataFusion);
+# then evaluates simulated queries on it and recomputes the report with numpy. Needs a release build and
+# python3 with pip.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv=build/venv-independent
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-"$venv/bin/python" -c "import pyarrow, numpy" 2>/dev/null || "$venv/bin/pip" install -q pyarrow numpy
+"$venv/bin/python" -c "import pyarrow, numpy, duckdb, datafusion" 2>/dev/null ||
+  "$venv/bin/pip" install -q pyarrow numpy duckdb datafusion
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 bin=${CARGO_TARGET_DIR:-target}/release/hevpr
@@ -17,6 +19,7 @@ for dtype in f16 f32; do
   $bin build "$work/r.toml" --out "$work/db-$dtype" -q > /dev/null
   $bin info "$work/db-$dtype" --json --verify > "$work/info.json"
   "$venv/bin/python" tests/independent/check_db.py "$work/db-$dtype" "$work/info.json"
+  "$venv/bin/python" tests/independent/check_hive.py "$work/db-$dtype"
 done
 # `hevpr eval` against numpy: simulated queries through each database, every metric recomputed.
 $bin synth-queries "$work/r.toml" --heights 150,250,350,450,550 --count 30 --out "$work/queries" > /dev/null
