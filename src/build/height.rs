@@ -15,11 +15,15 @@ use rand::{Rng, SeedableRng};
 use std::time::Instant;
 
 impl Pipeline<'_> {
-    /// The height shard, and how many samples were encoded anew.
-    pub(super) fn height_database(&mut self, previous: Option<&Previous>) -> Result<(ShardEntry, usize), BuildError> {
+    /// The height shard (none for a part without height samples), and how many samples were encoded
+    /// anew.
+    pub(super) fn height_database(
+        &mut self,
+        previous: Option<&Previous>,
+    ) -> Result<(Option<ShardEntry>, usize), BuildError> {
         if let Some(entry) = self.journal.reusable(self.db, Journal::HEIGHT_KEY) {
             self.summary.shards_reused += 1;
-            return Ok((entry, 0));
+            return Ok((Some(entry), 0));
         }
         let old = match previous {
             Some(p) => p.height()?,
@@ -29,7 +33,11 @@ impl Pipeline<'_> {
         let mut changed = 0;
         let levels = std::mem::take(&mut self.plan.levels);
         for lp in &levels {
-            let windows = height_windows(self.recipe, &self.mosaic, lp, &self.plan.area);
+            let all = height_windows(self.recipe, &self.mosaic, lp, &self.plan.area);
+            let Some(range) = self.units.height_range(lp.level.index, all.len()) else {
+                continue;
+            };
+            let windows = &all[range.clone()];
             let reuse = |i: usize, fp: &str| {
                 let old = old.as_ref()?;
                 let (x, y) = windows[i].centre();
@@ -44,7 +52,11 @@ impl Pipeline<'_> {
             for (n, e) in encoded.iter().enumerate() {
                 let (x, y) = windows[e.index].centre();
                 rows.push(HeightRecord {
-                    sample_id: format!("h{:04}-s{n:04}", lp.level.label()),
+                    sample_id: match self.opts.part {
+                        None => height_sample_id(lp.level.label(), n),
+                        // Numbered by `assemble`, which knows the other parts' samples.
+                        Some(_) => format!("h{:04}-w{:04}", lp.level.label(), range.start + e.index),
+                    },
                     level: lp.level.index as u32,
                     height_m: lp.level.centre_m.0,
                     footprint_m: lp.level.footprint_m.0,
@@ -57,6 +69,9 @@ impl Pipeline<'_> {
             }
         }
         self.plan.levels = levels;
+        if rows.is_empty() && self.opts.part.is_some() {
+            return Ok((None, 0));
+        }
         let entry = match old.filter(|o| o.rows == rows) {
             Some(o) => {
                 self.summary.shards_reused += 1;
@@ -66,7 +81,7 @@ impl Pipeline<'_> {
         };
         self.journal
             .record(self.db, Journal::HEIGHT_KEY.into(), entry.clone())?;
-        Ok((entry, changed))
+        Ok((Some(entry), changed))
     }
 
     fn write_height(&mut self, rows: &[HeightRecord], desc: &[f32]) -> Result<ShardEntry, BuildError> {
@@ -95,8 +110,18 @@ impl Pipeline<'_> {
     }
 }
 
+/// The id of a level's `n`th kept height sample.
+pub(super) fn height_sample_id(label: u32, n: usize) -> String {
+    format!("h{label:04}-s{n:04}")
+}
+
 /// Random windows of one level's footprint inside the mission area, kept when valid enough.
-fn height_windows(recipe: &Recipe, mosaic: &Mosaic, lp: &LevelPlan, area: &tiles::MissionArea) -> Vec<GroundWindow> {
+pub(super) fn height_windows(
+    recipe: &Recipe,
+    mosaic: &Mosaic,
+    lp: &LevelPlan,
+    area: &tiles::MissionArea,
+) -> Vec<GroundWindow> {
     let side = lp.level.footprint_m.0;
     let r = area.rect;
     let seed = recipe.height_database.seed ^ ((lp.level.index as u64 + 1) * 0x9E37_79B9_7F4A_7C15);

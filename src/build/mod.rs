@@ -5,8 +5,10 @@
 
 mod encode;
 mod height;
+mod parts;
 mod update;
 
+pub use parts::{assemble, AssembleSummary, Part, PartManifest, PART_MANIFEST};
 pub use update::{update, ChangePolicy, LevelChange, UpdateSummary};
 
 use crate::checksum::sha256_hex;
@@ -85,6 +87,8 @@ pub struct BuildOptions {
     pub max_tiles: usize,
     /// The weights file the encoder was loaded from, recorded in the manifest.
     pub weights_path: Option<PathBuf>,
+    /// Build only this part of the plan, into a part folder for [`assemble`].
+    pub part: Option<Part>,
 }
 
 impl BuildOptions {
@@ -96,6 +100,7 @@ impl BuildOptions {
             progress: false,
             max_tiles: tiles::DEFAULT_MAX_TILES,
             weights_path: None,
+            part: None,
         }
     }
 }
@@ -120,7 +125,26 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
     let db = &opts.out;
     let recipe_sha = sha256_hex(recipe.text.as_bytes());
     let mut adopt = None;
-    if db.join(MANIFEST).exists() {
+    if let Some(part) = opts.part {
+        if db.join(MANIFEST).exists() {
+            return Err(BuildError::NotADatabase { db: db.clone() });
+        }
+        if let Some(done) = parts::finished_part(db, &recipe_sha, &encoder.identity.weights_sha256, part) {
+            let m = done.manifest;
+            let summary = BuildSummary {
+                tiles_kept: m.levels.iter().map(|l| l.tiles).sum(),
+                tiles_dropped: m.levels.iter().map(|l| l.dropped).sum(),
+                height_samples: m.height_shard().map_or(0, |e| e.rows),
+                shards_reused: m.shards.len(),
+                bytes: m.total_bytes(),
+                ..BuildSummary::default()
+            };
+            return Ok((m, summary));
+        }
+        if db.join(PART_MANIFEST).exists() && !opts.force {
+            return Err(BuildError::OtherDatabase { db: db.clone() });
+        }
+    } else if db.join(MANIFEST).exists() {
         let old = Manifest::load(db)?;
         let same = old.recipe_sha256 == recipe_sha && old.encoder.weights_sha256 == encoder.identity.weights_sha256;
         if !opts.force && !same {
@@ -129,7 +153,11 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
         if same {
             adopt = Some(old);
         }
-    } else if db.exists() && !layout::is_resumable(db) && std::fs::read_dir(db).at(db)?.next().is_some() {
+    }
+    let other_files = || -> Result<bool, BuildError> {
+        Ok(!layout::is_resumable(db) && std::fs::read_dir(db).at(db)?.next().is_some())
+    };
+    if !db.join(MANIFEST).exists() && !db.join(PART_MANIFEST).exists() && db.exists() && other_files()? {
         return Err(BuildError::NotADatabase { db: db.clone() });
     }
     let created = crate::staging::first_missing(db);
@@ -209,6 +237,8 @@ struct Pipeline<'a> {
     db: &'a Path,
     mosaic: Mosaic,
     plan: TilePlan,
+    /// The plan's encoding units (every level's candidate tiles, then its height windows) this run does.
+    units: parts::Units,
     projjson: String,
     identity_json: String,
     journal: Journal,
@@ -237,6 +267,7 @@ impl<'a> Pipeline<'a> {
             p.accept_area(mosaic.epsg, &plan.area.rect)?;
         }
         mosaic.resolve_stretches()?;
+        let units = parts::Units::of(recipe, &mosaic, &plan, opts.part);
         let projjson = srs_from_epsg(mosaic.epsg)
             .and_then(|s| s.to_projjson())
             .map_err(|e| BuildError::file(&recipe.path, format!("area.crs: {e}")))?;
@@ -255,6 +286,7 @@ impl<'a> Pipeline<'a> {
             db,
             mosaic,
             plan,
+            units,
             projjson,
             identity_json: serde_json::to_string(&encoder.identity).expect("identity serialises"),
             journal,
@@ -308,7 +340,7 @@ impl<'a> Pipeline<'a> {
             bars.levels.inc(1);
         }
         self.plan.levels = plan;
-        if self.summary.tiles_kept == 0 {
+        if self.summary.tiles_kept == 0 && self.opts.part.is_none() {
             return Err(BuildError::Empty {
                 recipe: self.recipe.path.clone(),
                 min_valid,
@@ -319,8 +351,8 @@ impl<'a> Pipeline<'a> {
         let (height_entry, height_changed) = self.height_database(previous)?;
         bars.levels.inc(1);
         bars.multi.clear().ok();
-        self.summary.height_samples = height_entry.rows;
-        let mut all = vec![height_entry];
+        self.summary.height_samples = height_entry.as_ref().map_or(0, |e| e.rows);
+        let mut all: Vec<ShardEntry> = height_entry.into_iter().collect();
         all.extend(shard_entries);
         self.publish(level_entries, all, height_changed, previous)
     }
@@ -334,11 +366,19 @@ impl<'a> Pipeline<'a> {
     ) -> Result<(LevelEntry, Vec<ShardEntry>), BuildError> {
         let min_valid = self.recipe.tiles.min_valid_fraction;
         let candidates: Vec<&TileSpec> = lp.candidates(min_valid).collect();
-        let (mut kept, mut dropped) = (0, lp.dropped_by_footprint);
+        let (mut kept, mut dropped) = (0, self.units.footprint_drops(lp));
         let centres: Vec<_> = candidates.iter().map(|t| t.window.centre()).collect();
         let lonlat = self.mosaic.to_lonlat(&centres)?;
         let mut entries = Vec::new();
-        for (chunk_no, chunk) in candidates.chunks(SHARD_ROWS).enumerate() {
+        for (chunk_no, whole) in candidates.chunks(SHARD_ROWS).enumerate() {
+            let Some(first) = self
+                .units
+                .place_range(lp.level.index, chunk_no * SHARD_ROWS, whole.len())
+            else {
+                continue;
+            };
+            let chunk = &whole[first.clone()];
+            let base = chunk_no * SHARD_ROWS + first.start;
             let key = Journal::place_key(lp.level.index, chunk_no);
             if let Some(entry) = self.journal.reusable(self.db, &key) {
                 bar.inc(chunk.len() as u64);
@@ -354,7 +394,6 @@ impl<'a> Pipeline<'a> {
                 (r.source_fingerprint == fp).then(|| (Vec::new(), d.clone()))
             };
             let encoded = self.read_and_encode(&windows, &reuse, bar)?;
-            let base = chunk_no * SHARD_ROWS;
             let place_dim = self.encoder.config.place_dim();
             let mut rows = Vec::with_capacity(encoded.len());
             let mut desc = Vec::with_capacity(encoded.len() * place_dim);
@@ -486,8 +525,20 @@ impl<'a> Pipeline<'a> {
             Some(p) => p.accept_levels(&manifest)?,
             None => Vec::new(),
         };
-        manifest.snapshot = snapshots::number_for(self.db, &manifest);
-        snapshots::publish(self.db, &manifest)?;
+        match self.opts.part {
+            Some(part) => parts::publish_part(
+                self.db,
+                part,
+                &self.units,
+                &manifest,
+                &self.identity_json,
+                &self.projjson,
+            )?,
+            None => {
+                manifest.snapshot = snapshots::number_for(self.db, &manifest);
+                snapshots::publish(self.db, &manifest)?;
+            }
+        }
         Journal::remove(self.db);
         let t = &self.timings;
         let mut summary = self.summary;

@@ -3,7 +3,7 @@
 use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
-use hevpr::build::{self, BuildOptions};
+use hevpr::build::{self, BuildOptions, Part};
 use hevpr::database::{self, Manifest};
 use hevpr::encoder::{weights, Encoder};
 use hevpr::recipe::Recipe;
@@ -35,6 +35,51 @@ pub struct BuildArgs {
     /// Grid tiles a level may have.
     #[arg(long, default_value_t = tiles::DEFAULT_MAX_TILES)]
     pub max_tiles: usize,
+    /// Build only part I of N (for example 2/3) into --out, a part folder for `hevpr assemble`.
+    #[arg(long, requires = "out")]
+    pub part: Option<Part>,
+}
+
+/// Check a complete set of part folders (`hevpr build --part I/N`) and write the database a single
+/// build of their recipe makes.
+///
+/// Example: hevpr assemble parts/1 parts/2 parts/3 --out build/sample-db
+#[derive(Args, Debug)]
+pub struct AssembleArgs {
+    /// The part folders, each once.
+    #[arg(required = true)]
+    pub parts: Vec<PathBuf>,
+    /// The database directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run_assemble(a: AssembleArgs) -> CliResult {
+    let (m, s) = build::assemble(&a.parts, &a.out)?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"db": a.out, "summary": s, "snapshot": m.snapshot}))?
+        );
+    } else {
+        println!(
+            "assembled {} (snapshot {}) from {} parts: {} tiles, {} height samples, {} shards ({} copied, {} merged), {}, {:.1} s",
+            a.out.display(),
+            m.snapshot,
+            s.parts,
+            s.tiles,
+            s.height_samples,
+            m.shards.len(),
+            s.shards_copied,
+            s.shards_merged,
+            human_bytes(s.bytes),
+            s.total_s
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// Show a database's snapshot, levels, counts, bytes, encoder and recipe.
@@ -73,6 +118,7 @@ pub fn run_build(a: BuildArgs) -> CliResult {
         progress: !a.quiet && std::io::stderr().is_terminal(),
         max_tiles: a.max_tiles,
         weights_path: Some(weights),
+        part: a.part,
         ..BuildOptions::new(&out)
     };
     let (manifest, s) = build::build(&recipe, &encoder, &opts)?;
@@ -80,6 +126,19 @@ pub fn run_build(a: BuildArgs) -> CliResult {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({"db": out, "summary": s, "snapshot": manifest.snapshot}))?
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    if let Some(part) = a.part {
+        println!(
+            "built part {part} into {}: {} tiles, {} height samples, {} shards ({} written, {} reused), {}; assemble every part with hevpr assemble",
+            out.display(),
+            s.tiles_kept,
+            s.height_samples,
+            manifest.shards.len(),
+            s.shards_written,
+            s.shards_reused,
+            human_bytes(s.bytes)
         );
         return Ok(ExitCode::SUCCESS);
     }
