@@ -47,7 +47,7 @@ impl Pipeline<'_> {
                 (f == fp).then(|| (d.clone(), Vec::new()))
             };
             let before = self.timings.encoded;
-            let encoded = self.read_and_encode(&windows, &reuse, &ProgressBar::hidden())?;
+            let encoded = self.read_and_encode(windows, &reuse, &ProgressBar::hidden())?;
             changed += self.timings.encoded - before;
             for (n, e) in encoded.iter().enumerate() {
                 let (x, y) = windows[e.index].centre();
