@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Builds a small database with a tiny encoder and reads it back with pyarrow (PyPI), independently of
 # hevpr's own reader, and opens its folders with Hive-aware readers (pyarrow.dataset, DuckDB, DataFusion);
-# then evaluates simulated queries on it and recomputes the report with numpy. Needs a release build and
+# then evaluates simulated queries on it and recomputes the report with numpy; then builds one in 3 parts
+# through a local Ray cluster (loopback only) and compares it with a plain build. Needs a release build and
 # python3 with pip.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv=build/venv-independent
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-"$venv/bin/python" -c "import pyarrow, numpy, duckdb, datafusion" 2>/dev/null ||
-  "$venv/bin/pip" install -q pyarrow numpy duckdb datafusion
+"$venv/bin/python" -c "import pyarrow, numpy, duckdb, datafusion, ray" 2>/dev/null ||
+  "$venv/bin/pip" install -q pyarrow numpy duckdb datafusion ray
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 bin=${CARGO_TARGET_DIR:-target}/release/hevpr
@@ -28,3 +29,8 @@ for dtype in f16 f32; do
       --examples 4 --out "$work/eval-$dtype" -q > /dev/null
   "$venv/bin/python" tests/independent/check_eval.py "$work/db-$dtype" "$work/eval-$dtype"
 done
+# A partitioned build through a real local Ray cluster (head + one worker on 127.0.0.1) against a plain one.
+sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
+    -e "s#min_height_m = 100#min_height_m = 300#" -e "s#samples_per_level = 20#samples_per_level = 3#" \
+    recipes/sample.toml > "$work/ray.toml"
+"$venv/bin/python" tests/independent/check_ray.py "$(cd "$(dirname "$bin")" && pwd)/hevpr" "$work/ray.toml" "$work"
