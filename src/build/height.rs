@@ -4,7 +4,7 @@
 use super::update::Previous;
 use super::{BuildError, Pipeline};
 use crate::database::journal::Journal;
-use crate::database::{layout, ShardEntry, ShardKind};
+use crate::database::{layout, ShardEntry};
 use crate::imagery::{GroundWindow, Mosaic};
 use crate::recipe::Recipe;
 use crate::shards::{self, HeightRecord};
@@ -99,14 +99,7 @@ impl Pipeline<'_> {
         )?;
         self.timings.write += w.elapsed();
         self.summary.shards_written += 1;
-        Ok(ShardEntry {
-            kind: ShardKind::Height,
-            level: None,
-            path: format!("{}/{}", layout::HEIGHT_DIR, info.path),
-            rows: info.rows,
-            bytes: info.bytes,
-            sha256: info.sha256,
-        })
+        Ok(ShardEntry::written(None, layout::HEIGHT_DIR, info))
     }
 }
 

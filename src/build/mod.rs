@@ -13,7 +13,7 @@ pub use update::{update, ChangePolicy, LevelChange, UpdateSummary};
 
 use crate::checksum::sha256_hex;
 use crate::database::journal::Journal;
-use crate::database::{layout, snapshots, DatabaseError, EncoderEntry, LevelEntry, Manifest, ShardEntry, ShardKind};
+use crate::database::{layout, snapshots, DatabaseError, EncoderEntry, LevelEntry, Manifest, ShardEntry};
 use crate::database::{FORMAT_VERSION, MANIFEST};
 use crate::encoder::Encoder;
 use crate::error::{AtPath, FileError, FileProblem};
@@ -470,14 +470,7 @@ impl<'a> Pipeline<'a> {
         )?;
         self.timings.write += w.elapsed();
         self.summary.shards_written += 1;
-        Ok(ShardEntry {
-            kind: ShardKind::Place,
-            level: Some(lp.level.index),
-            path: format!("{dir_rel}/{}", info.path),
-            rows: info.rows,
-            bytes: info.bytes,
-            sha256: info.sha256,
-        })
+        Ok(ShardEntry::written(Some(lp.level.index), &dir_rel, info))
     }
 
     /// The publish stage: an update's changes are checked against its policy, then the manifest joins

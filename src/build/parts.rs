@@ -7,7 +7,7 @@
 use super::height::{height_sample_id, height_windows};
 use super::BuildError;
 use crate::checksum::sha256_file;
-use crate::database::{layout, snapshots, LevelEntry, Manifest, ShardEntry, ShardKind, MANIFEST};
+use crate::database::{layout, snapshots, LevelEntry, Manifest, ShardEntry, MANIFEST};
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::imagery::Mosaic;
 use crate::recipe::Recipe;
@@ -256,14 +256,7 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
                     kv,
                     &first.projjson,
                 )?;
-                ShardEntry {
-                    kind: ShardKind::Place,
-                    level: Some(level.index),
-                    path: format!("{dir_rel}/{}", info.path),
-                    rows: info.rows,
-                    bytes: info.bytes,
-                    sha256: info.sha256,
-                }
+                ShardEntry::written(Some(level.index), &dir_rel, info)
             };
             shard_entries.push(entry);
         }
@@ -439,14 +432,7 @@ fn assemble_height(
         dtype,
         kv,
     )?;
-    Ok(ShardEntry {
-        kind: ShardKind::Height,
-        level: None,
-        path: format!("{}/{}", layout::HEIGHT_DIR, info.path),
-        rows: info.rows,
-        bytes: info.bytes,
-        sha256: info.sha256,
-    })
+    Ok(ShardEntry::written(None, layout::HEIGHT_DIR, info))
 }
 
 #[cfg(test)]

@@ -78,6 +78,25 @@ pub struct ShardEntry {
     pub sha256: String,
 }
 
+impl ShardEntry {
+    /// The entry of a shard just written into `dir` (relative to the database): a place shard of
+    /// `level`, or the height shard when `level` is None.
+    pub fn written(level: Option<usize>, dir: &str, info: shards::ShardInfo) -> ShardEntry {
+        ShardEntry {
+            kind: if level.is_some() {
+                ShardKind::Place
+            } else {
+                ShardKind::Height
+            },
+            level,
+            path: format!("{dir}/{}", info.path),
+            rows: info.rows,
+            bytes: info.bytes,
+            sha256: info.sha256,
+        }
+    }
+}
+
 /// The snapshot manifest (JSON Schema: schemas/manifest.schema.json).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
