@@ -144,21 +144,9 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
         if db.join(PART_MANIFEST).exists() && !opts.force {
             return Err(BuildError::OtherDatabase { db: db.clone() });
         }
-    } else if db.join(MANIFEST).exists() {
-        let old = Manifest::load(db)?;
-        let same = old.recipe_sha256 == recipe_sha && old.encoder.weights_sha256 == encoder.identity.weights_sha256;
-        if !opts.force && !same {
-            return Err(BuildError::OtherDatabase { db: db.clone() });
-        }
-        if same {
-            adopt = Some(old);
-        }
-    }
-    let other_files = || -> Result<bool, BuildError> {
-        Ok(!layout::is_resumable(db) && std::fs::read_dir(db).at(db)?.next().is_some())
-    };
-    if !db.join(MANIFEST).exists() && !db.join(PART_MANIFEST).exists() && db.exists() && other_files()? {
-        return Err(BuildError::NotADatabase { db: db.clone() });
+        database_at(db, &recipe_sha, &encoder.identity.weights_sha256, opts.force)?;
+    } else {
+        adopt = database_at(db, &recipe_sha, &encoder.identity.weights_sha256, opts.force)?;
     }
     let created = crate::staging::first_missing(db);
     let result = Pipeline::prepare(recipe, encoder, opts, adopt, None).and_then(|p| p.run(None));
@@ -176,6 +164,25 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
     }
     let (m, summary, _) = result?;
     Ok((m, summary))
+}
+
+/// The database already in `db` when it is of this recipe and encoder (a rerun adopts its shards), or
+/// none. A database of another recipe or encoder is refused unless `force`; a folder holding anything
+/// but a database, an interrupted build or a part folder is refused.
+fn database_at(db: &Path, recipe_sha: &str, weights_sha: &str, force: bool) -> Result<Option<Manifest>, BuildError> {
+    if db.join(MANIFEST).exists() {
+        let old = Manifest::load(db)?;
+        let same = old.recipe_sha256 == recipe_sha && old.encoder.weights_sha256 == weights_sha;
+        if !force && !same {
+            return Err(BuildError::OtherDatabase { db: db.to_path_buf() });
+        }
+        return Ok(same.then_some(old));
+    }
+    let resumable = db.join(PART_MANIFEST).exists() || layout::is_resumable(db);
+    if db.exists() && !resumable && std::fs::read_dir(db).at(db)?.next().is_some() {
+        return Err(BuildError::NotADatabase { db: db.to_path_buf() });
+    }
+    Ok(None)
 }
 
 /// Whether a folder this run created holds nothing but an empty journal.

@@ -7,7 +7,7 @@
 use super::height::{height_sample_id, height_windows};
 use super::BuildError;
 use crate::checksum::sha256_file;
-use crate::database::{layout, snapshots, LevelEntry, Manifest, ShardEntry, MANIFEST};
+use crate::database::{layout, snapshots, LevelEntry, Manifest, ShardEntry};
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::imagery::Mosaic;
 use crate::recipe::Recipe;
@@ -198,15 +198,10 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
     let loaded = check_parts(parts)?;
     let first = &loaded[0].1;
     let template = &first.manifest;
-    if out.join(MANIFEST).exists() {
-        let old = Manifest::load(out)?;
-        if old.recipe_sha256 != template.recipe_sha256 || old.encoder.weights_sha256 != template.encoder.weights_sha256
-        {
-            return Err(BuildError::OtherDatabase { db: out.to_path_buf() });
-        }
-    } else if out.exists() && !layout::is_resumable(out) && std::fs::read_dir(out).at(out)?.next().is_some() {
+    if out.join(PART_MANIFEST).exists() {
         return Err(BuildError::NotADatabase { db: out.to_path_buf() });
     }
+    super::database_at(out, &template.recipe_sha256, &template.encoder.weights_sha256, false)?;
     std::fs::create_dir_all(out).map_err(|e| BuildError::file(out, format!("cannot create: {e}")))?;
     layout::remove_partials(out)?;
     let dtype = template.encoder.dtype;
@@ -380,9 +375,9 @@ fn short(sha: &str) -> &str {
 fn copy_shard(from: &Path, db: &Path, e: &ShardEntry) -> Result<ShardEntry, BuildError> {
     let to = db.join(&e.path);
     if sha256_file(&to).ok().as_deref() != Some(e.sha256.as_str()) {
-        let dir = to.parent().expect("a shard path has a folder");
-        std::fs::create_dir_all(dir).at(dir)?;
-        write_atomic(&to, &std::fs::read(from).at(from)?)?;
+        // A damaged leftover of an interrupted assemble is replaced, not linked over.
+        let _ = std::fs::remove_file(&to);
+        layout::link_or_copy(from, &to)?;
     }
     Ok(e.clone())
 }

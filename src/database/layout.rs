@@ -60,15 +60,22 @@ pub fn to_current_layout(db: &Path, entry: ShardEntry) -> Result<ShardEntry, Fil
     let Some(path) = current_place_path(&entry.path) else {
         return Ok(entry);
     };
-    let (from, to) = (db.join(&entry.path), db.join(&path));
+    let to = db.join(&path);
     if !to.exists() {
-        let dir = to.parent().expect("a shard path has a folder");
-        std::fs::create_dir_all(dir).at(dir)?;
-        if std::fs::hard_link(&from, &to).is_err() {
-            crate::staging::write_atomic(&to, &std::fs::read(&from).at(&from)?)?;
-        }
+        link_or_copy(&db.join(&entry.path), &to)?;
     }
     Ok(ShardEntry { path, ..entry })
+}
+
+/// Puts the finished file `from` at `to` (its folder made as needed): a hard link where the file system
+/// allows one, else a copy written aside and renamed, so `to` never holds half a file.
+pub fn link_or_copy(from: &Path, to: &Path) -> Result<(), FileError> {
+    let dir = to.parent().expect("a file path has a folder");
+    std::fs::create_dir_all(dir).at(dir)?;
+    if std::fs::hard_link(from, to).is_err() {
+        crate::staging::write_atomic(to, &std::fs::read(from).at(from)?)?;
+    }
+    Ok(())
 }
 
 /// Every folder that holds shards: `height/` and each level's folder under `place/`.

@@ -236,9 +236,12 @@ pub fn scale_error(mosaic: &Mosaic, rect: &Rect) -> Result<(f64, (Degrees, Degre
             let dlat = q.1 .0.to_radians() - lat;
             let dlon = q.0 .0.to_radians() - lon;
             let ground = (meridian * dlat).hypot(normal * lat.cos() * dlon);
-            let error = (STEP_M / ground - 1.0).abs();
-            if !error.is_finite() || error > worst.0 {
-                worst = (if error.is_finite() { error } else { f64::INFINITY }, p[0]);
+            // A CRS that cannot place the point at all counts as infinitely wrong.
+            let error = Some((STEP_M / ground - 1.0).abs())
+                .filter(|e| e.is_finite())
+                .unwrap_or(f64::INFINITY);
+            if error > worst.0 {
+                worst = (error, p[0]);
             }
         }
     }
