@@ -3,7 +3,7 @@
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
 //! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] (the format on disk) ->
 //! [`build`] (the pipeline that writes it) -> [`search`] (lookups, images in and answers out) ->
-//! [`serve`] and [`eval`] -> [`train`] (branches trained from the map's own imagery, evaluated on
+//! [`serve`], [`eval`] and [`sql`] -> [`train`] (branches trained from the map's own imagery, evaluated on
 //! held-out ground). [`error`], [`staging`], [`checksum`], [`names`] and [`units`] serve them all.
 
 pub mod build;
@@ -21,6 +21,7 @@ pub mod recipe;
 pub mod search;
 pub mod serve;
 pub mod shards;
+pub mod sql;
 pub mod staging;
 pub mod tiles;
 pub mod train;

@@ -7,6 +7,7 @@ mod eval;
 mod plan;
 mod query;
 mod serve;
+mod sql;
 mod synth;
 mod tiles;
 mod train;
@@ -47,6 +48,7 @@ pub enum Command {
     Train(train::TrainArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
+    Sql(sql::SqlArgs),
 }
 
 /// Runs the command line of this process.
@@ -113,6 +115,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::SynthQueries(a) => synth::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
+        Command::Sql(a) => sql::run(a),
     }
 }
 

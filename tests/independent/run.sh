@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Builds a small database with a tiny encoder and reads it back with pyarrow (PyPI), independently of
 # hevpr's own reader, and opens its folders with Hive-aware readers (pyarrow.dataset, DuckDB, DataFusion);
-# then evaluates simulated queries on it and recomputes the report with numpy; then builds one in 3 parts
-# through a local Ray cluster (loopback only) and compares it with a plain build. Needs a release build and
-# python3 with pip.
+# checks `hevpr sql` against numpy and DataFusion; then evaluates simulated queries on it and recomputes
+# the report with numpy; then builds one in 3 parts through a local Ray cluster (loopback only) and
+# compares it with a plain build. Needs a release build and python3 with pip.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv=build/venv-independent
@@ -21,6 +21,13 @@ for dtype in f16 f32; do
   $bin info "$work/db-$dtype" --json --verify > "$work/info.json"
   "$venv/bin/python" tests/independent/check_db.py "$work/db-$dtype" "$work/info.json"
   "$venv/bin/python" tests/independent/check_hive.py "$work/db-$dtype"
+done
+# `hevpr sql` against numpy and DataFusion's own ranking, one tile's photo as the query.
+$bin tiles "$work/r.toml" --levels 325 --out "$work/tiles" -q > /dev/null
+photo=$(ls "$work"/tiles/centre_m=325/*.png | sed -n 3p)
+$bin encode --weights "$work/tiny.safetensors" "$photo" --out "$work/q.parquet" > /dev/null
+for dtype in f16 f32; do
+  "$venv/bin/python" tests/independent/check_sql.py "$bin" "$work/db-$dtype" "$work/q.parquet"
 done
 # `hevpr eval` against numpy: simulated queries through each database, every metric recomputed.
 $bin synth-queries "$work/r.toml" --heights 150,250,350,450,550 --count 30 --out "$work/queries" > /dev/null
