@@ -39,7 +39,13 @@ fn ids(sql: &Sql, statement: &str) -> Vec<String> {
     let (_, batches) = sql.query(statement).unwrap_or_else(|e| panic!("{e}"));
     batches
         .iter()
-        .flat_map(|b| b.column(0).as_string::<i32>().iter().map(|s| s.unwrap().to_string()).collect::<Vec<_>>())
+        .flat_map(|b| {
+            b.column(0)
+                .as_string::<i32>()
+                .iter()
+                .map(|s| s.unwrap().to_string())
+                .collect::<Vec<_>>()
+        })
         .collect()
 }
 
@@ -69,11 +75,13 @@ fn main() {
     // The query as a scalar subquery is evaluated once and reaches the function as a constant; as a
     // cross join it is copied into every row first.
     let ip = "SELECT tile_id, hevpr_ip(descriptor, (SELECT place FROM q)) AS s FROM place ORDER BY s DESC LIMIT 10";
-    let ip_join = "SELECT p.tile_id, hevpr_ip(p.descriptor, q.place) AS s FROM place p CROSS JOIN q ORDER BY s DESC LIMIT 10";
+    let ip_join =
+        "SELECT p.tile_id, hevpr_ip(p.descriptor, q.place) AS s FROM place p CROSS JOIN q ORDER BY s DESC LIMIT 10";
     let l2 = "SELECT tile_id, array_distance(descriptor, (SELECT place FROM q)) AS d FROM place ORDER BY d LIMIT 10";
 
     let t = Instant::now();
-    let sql = Sql::open(&db, &tables).unwrap_or_else(|e| panic!("{e} (build the sample first: bash scripts/sample.sh)"));
+    let sql =
+        Sql::open(&db, &tables).unwrap_or_else(|e| panic!("{e} (build the sample first: bash scripts/sample.sh)"));
     let open_s = t.elapsed().as_secs_f64();
     let (ip_cold, ip_warm, ip_ids) = cold_warm(|| ids(&sql, ip));
     let sql = Sql::open(&db, &tables).unwrap();
@@ -110,7 +118,12 @@ fn main() {
         ("hevpr sql, decoding the descriptors only", scan_cold, scan_warm),
         ("hevpr search (full)", s_cold, s_warm),
     ] {
-        println!("| {name} | {:.1} | {:.1} | {:.1}x |", cold * 1e3, warm * 1e3, warm / s_warm);
+        println!(
+            "| {name} | {:.1} | {:.1} | {:.1}x |",
+            cold * 1e3,
+            warm * 1e3,
+            warm / s_warm
+        );
     }
     assert_eq!(ip_ids, s_ids, "hevpr_ip's top 10 differs from the search's");
     assert_eq!(join_ids, s_ids, "the cross join's top 10 differs from the search's");

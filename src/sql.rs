@@ -48,22 +48,14 @@ pub enum SqlError {
     },
 }
 
-/// A table registered for SQL: its name and what it reads.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TableInfo {
-    pub name: String,
-    /// Files read, or the folder for a user's table given as one.
-    pub files: usize,
-    pub rows: Option<usize>,
-}
-
 /// A DataFusion session over one database or tile set, with its own runtime: callers stay synchronous.
 pub struct Sql {
     /// The database or tile set opened.
     source: PathBuf,
     ctx: SessionContext,
     runtime: tokio::runtime::Runtime,
-    tables: Vec<TableInfo>,
+    /// The registered tables' names, in registration order.
+    tables: Vec<String>,
 }
 
 impl Sql {
@@ -87,7 +79,7 @@ impl Sql {
             sql.register_database(path)?;
         } else if path.join(TILE_INDEX_FILE).is_file() {
             let index = path.join(TILE_INDEX_FILE);
-            sql.register_files("tiles", &index, &[index.clone()], tile_index_schema(), None)?;
+            sql.register_files("tiles", &index, std::slice::from_ref(&index), tile_index_schema())?;
         } else {
             return Err(SqlError::file(
                 path,
@@ -100,11 +92,6 @@ impl Sql {
         Ok(sql)
     }
 
-    /// The registered tables, in registration order.
-    pub fn tables(&self) -> &[TableInfo] {
-        &self.tables
-    }
-
     fn register_database(&mut self, db: &Path) -> Result<(), SqlError> {
         let m = Manifest::load(db)?;
         let (dtype, place_dims, height_dims) = (m.encoder.dtype, m.encoder.place_dims, m.encoder.height_dims);
@@ -115,21 +102,18 @@ impl Sql {
                 .map(|s| db.join(&s.path))
                 .collect()
         };
-        let rows = |kind: ShardKind| m.shards.iter().filter(|s| s.kind == kind).map(|s| s.rows).sum();
         let manifest = db.join(MANIFEST);
         self.register_files(
             "place",
             &manifest,
             &files(ShardKind::Place),
             place_schema(dtype, place_dims),
-            Some(rows(ShardKind::Place)),
         )?;
         self.register_files(
             "height",
             &manifest,
             &files(ShardKind::Height),
             height_schema(dtype, height_dims),
-            Some(rows(ShardKind::Height)),
         )?;
         self.register_levels(&m, &manifest)
     }
@@ -156,7 +140,9 @@ impl Sql {
         let batch = RecordBatch::try_new(
             schema.clone(),
             vec![
-                Arc::new(arrow::array::UInt32Array::from_iter_values(l.iter().map(|e| e.index as u32))),
+                Arc::new(arrow::array::UInt32Array::from_iter_values(
+                    l.iter().map(|e| e.index as u32),
+                )),
                 floats(|e| e.centre_m),
                 floats(|e| e.min_m),
                 floats(|e| e.max_m),
@@ -168,11 +154,7 @@ impl Sql {
         .at(manifest)?;
         let table = MemTable::try_new(schema, vec![vec![batch]]).at(manifest)?;
         self.ctx.register_table("levels", Arc::new(table)).at(manifest)?;
-        self.tables.push(TableInfo {
-            name: "levels".into(),
-            files: 0,
-            rows: Some(l.len()),
-        });
+        self.tables.push("levels".into());
         Ok(())
     }
 
@@ -184,7 +166,6 @@ impl Sql {
         owner: &Path,
         files: &[PathBuf],
         schema: SchemaRef,
-        rows: Option<usize>,
     ) -> Result<(), SqlError> {
         if files.is_empty() {
             let table = MemTable::try_new(schema, vec![vec![]]).at(owner)?;
@@ -197,17 +178,13 @@ impl Sql {
             let table = ListingTable::try_new(config).at(owner)?;
             self.ctx.register_table(name, Arc::new(table)).at(owner)?;
         }
-        self.tables.push(TableInfo {
-            name: name.into(),
-            files: files.len(),
-            rows,
-        });
+        self.tables.push(name.into());
         Ok(())
     }
 
     /// A user's Parquet file or folder, its schema read from the files.
     fn register_user_table(&mut self, name: &str, path: &Path) -> Result<(), SqlError> {
-        if self.tables.iter().any(|t| t.name == name) {
+        if self.tables.iter().any(|t| t == name) {
             return Err(SqlError::file(path, format!("table name {name:?} is already taken")));
         }
         if !valid_name(name) {
@@ -234,11 +211,7 @@ impl Sql {
             .map_err(|e| SqlError::file(path, format!("cannot read as Parquet: {}", clean(&e.to_string()))))?;
         let table = ListingTable::try_new(config).at(path)?;
         self.ctx.register_table(name, Arc::new(table)).at(path)?;
-        self.tables.push(TableInfo {
-            name: name.into(),
-            files: 1,
-            rows: None,
-        });
+        self.tables.push(name.into());
         Ok(())
     }
 
@@ -293,7 +266,8 @@ impl Sql {
                     KeyValue::new("hevpr.version".into(), env!("CARGO_PKG_VERSION").to_string()),
                 ];
                 let props = WriterProperties::builder().set_key_value_metadata(Some(kv)).build();
-                let file = std::fs::File::create(&tmp).map_err(|e| SqlError::file(out, format!("cannot write: {e}")))?;
+                let file =
+                    std::fs::File::create(&tmp).map_err(|e| SqlError::file(out, format!("cannot write: {e}")))?;
                 writer = Some(ArrowWriter::try_new(file, schema.clone(), Some(props)).at(out)?);
             }
             if let Some(b) = batch {
@@ -323,7 +297,7 @@ impl Sql {
         SqlError::Statement {
             source_path: self.source.clone(),
             message: clean(&e.to_string()),
-            tables: self.tables.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", "),
+            tables: self.tables.join(", "),
         }
     }
 }
@@ -335,7 +309,9 @@ fn listing_options() -> ListingOptions {
 }
 
 fn url(file: &Path) -> Result<ListingTableUrl, FileError> {
-    let abs = file.canonicalize().map_err(|e| FileError::new(file, format!("cannot open: {e}")))?;
+    let abs = file
+        .canonicalize()
+        .map_err(|e| FileError::new(file, format!("cannot open: {e}")))?;
     ListingTableUrl::parse(abs.to_string_lossy()).at(file)
 }
 
@@ -384,7 +360,10 @@ impl ScalarUDFImpl for InnerProduct {
     fn return_type(&self, args: &[DataType]) -> datafusion::error::Result<DataType> {
         for (i, t) in args.iter().enumerate() {
             if element_type(t).is_none() {
-                return plan_err!("{INNER_PRODUCT}: argument {} is {t}, not a list of f16, f32 or f64", i + 1);
+                return plan_err!(
+                    "{INNER_PRODUCT}: argument {} is {t}, not a list of f16, f32 or f64",
+                    i + 1
+                );
             }
         }
         Ok(DataType::Float32)
@@ -406,7 +385,9 @@ impl ScalarUDFImpl for InnerProduct {
         let all_constant = a.constant.is_some() && b.constant.is_some();
         let array = Float32Array::from(out);
         if all_constant && rows == 1 {
-            return Ok(ColumnarValue::Scalar(datafusion::scalar::ScalarValue::try_from_array(&array, 0)?));
+            return Ok(ColumnarValue::Scalar(datafusion::scalar::ScalarValue::try_from_array(
+                &array, 0,
+            )?));
         }
         Ok(ColumnarValue::Array(Arc::new(array)))
     }
@@ -479,7 +460,10 @@ impl Side {
             ColumnarValue::Scalar(s) => {
                 let a = s.to_array_of_size(1)?;
                 check_elements(&a)?;
-                let side = Side { array: a, constant: None };
+                let side = Side {
+                    array: a,
+                    constant: None,
+                };
                 let value = side.row(0)?.map(|v| v.to_f32());
                 Ok(Side {
                     constant: Some(value),
@@ -591,10 +575,20 @@ mod tests {
     fn unequal_lengths_and_null_elements_are_errors_and_null_rows_null() {
         let col = fsl_f16(&[vec![1.0, 2.0], vec![3.0, 4.0]]);
         let short = ListArray::from_iter_primitive::<Float32Type, _, _>([Some(vec![Some(1.0)]), None]);
-        let e = invoke(ColumnarValue::Array(col.clone()), ColumnarValue::Array(Arc::new(short)), 2).unwrap_err();
+        let e = invoke(
+            ColumnarValue::Array(col.clone()),
+            ColumnarValue::Array(Arc::new(short)),
+            2,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("vectors of 2 and 1 values (row 0)"), "{e}");
         let holes = ListArray::from_iter_primitive::<Float32Type, _, _>([Some(vec![Some(1.0), None]), None]);
-        let e = invoke(ColumnarValue::Array(col.clone()), ColumnarValue::Array(Arc::new(holes)), 2).unwrap_err();
+        let e = invoke(
+            ColumnarValue::Array(col.clone()),
+            ColumnarValue::Array(Arc::new(holes)),
+            2,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("NULL element"), "{e}");
         let with_null = ListArray::from_iter_primitive::<Float32Type, _, _>([None, Some(vec![Some(1.0), Some(1.0)])]);
         let out = invoke(ColumnarValue::Array(col), ColumnarValue::Array(Arc::new(with_null)), 2).unwrap();
@@ -608,9 +602,13 @@ mod tests {
     fn only_float_lists_are_accepted() {
         let f = InnerProduct::new();
         let list = |t: DataType| DataType::List(Arc::new(Field::new("item", t, true)));
-        assert!(f.return_type(&[list(DataType::Float16), list(DataType::Float64)]).is_ok());
+        assert!(f
+            .return_type(&[list(DataType::Float16), list(DataType::Float64)])
+            .is_ok());
         let e = f.return_type(&[list(DataType::Float32), DataType::Utf8]).unwrap_err();
         assert!(e.to_string().contains("argument 2 is Utf8"), "{e}");
-        assert!(f.return_type(&[list(DataType::Int32), list(DataType::Float32)]).is_err());
+        assert!(f
+            .return_type(&[list(DataType::Int32), list(DataType::Float32)])
+            .is_err());
     }
 }

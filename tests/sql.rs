@@ -41,26 +41,48 @@ fn sql_over_a_database_and_a_tile_set() {
         &[],
         "SELECT l.centre_m, count(*) AS n FROM place p JOIN levels l ON p.level = l.level GROUP BY l.centre_m ORDER BY l.centre_m",
     );
-    let got: Vec<(f64, u64)> = rows.iter().map(|r| (r["centre_m"].as_f64().unwrap(), r["n"].as_u64().unwrap())).collect();
+    let got: Vec<(f64, u64)> = rows
+        .iter()
+        .map(|r| (r["centre_m"].as_f64().unwrap(), r["n"].as_u64().unwrap()))
+        .collect();
     let want: Vec<(f64, u64)> = m.levels.iter().map(|l| (l.centre_m, l.tiles as u64)).collect();
     assert_eq!(got, want);
-    let n = sql_json(&db, &[], "SELECT count(*) AS n FROM height")[0]["n"].as_u64().unwrap();
-    assert_eq!(n as usize, m.shards.iter().filter(|s| s.level.is_none()).map(|s| s.rows).sum::<usize>());
+    let n = sql_json(&db, &[], "SELECT count(*) AS n FROM height")[0]["n"]
+        .as_u64()
+        .unwrap();
+    assert_eq!(
+        n as usize,
+        m.shards
+            .iter()
+            .filter(|s| s.level.is_none())
+            .map(|s| s.rows)
+            .sum::<usize>()
+    );
 
     // A stray copy of a shard in a level folder (what a superseded snapshot leaves) is not a row: the
     // tables read the manifest's list.
     let shard = m.place_shards(0).next().unwrap();
     let stray = db.join(&shard.path).with_file_name("part-9999-stray.parquet");
     std::fs::copy(db.join(&shard.path), &stray).unwrap();
-    let n = sql_json(&db, &[], "SELECT count(*) AS n FROM place")[0]["n"].as_u64().unwrap();
+    let n = sql_json(&db, &[], "SELECT count(*) AS n FROM place")[0]["n"]
+        .as_u64()
+        .unwrap();
     assert_eq!(n as usize, m.tiles());
     std::fs::remove_file(&stray).unwrap();
 
     // A tile's photo, encoded by `hevpr encode`, ranked by hevpr_ip over every level equals the full
     // search of the same photo: the same tiles in the same order, scores within f16 rounding.
     let tiles = dir.path().join("tiles");
-    hevpr_ok(&["tiles", recipe.to_str().unwrap(), "--out", tiles.to_str().unwrap(), "-q"]);
-    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE)).unwrap().0;
+    hevpr_ok(&[
+        "tiles",
+        recipe.to_str().unwrap(),
+        "--out",
+        tiles.to_str().unwrap(),
+        "-q",
+    ]);
+    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
+        .unwrap()
+        .0;
     let photo = tiles.join(&index[index.len() / 2].path);
     let q = dir.path().join("q.parquet");
     hevpr_ok(&[
@@ -110,20 +132,31 @@ fn sql_over_a_database_and_a_tile_set() {
         "score",
     );
     assert_eq!(by_level, all[..5]);
-    let levels: BTreeMap<String, u32> = hevpr::shards::read_place_rows(&db.join(&m.place_shards(upper).next().unwrap().path))
-        .unwrap()
-        .into_iter()
-        .map(|r| (r.tile_id, r.level))
-        .collect();
+    let levels: BTreeMap<String, u32> =
+        hevpr::shards::read_place_rows(&db.join(&m.place_shards(upper).next().unwrap().path))
+            .unwrap()
+            .into_iter()
+            .map(|r| (r.tile_id, r.level))
+            .collect();
     assert!(by_level.iter().all(|(t, _)| levels.contains_key(t)), "{by_level:?}");
 
     // Parquet output: the same rows, the statement in its metadata, nothing left aside.
     let out = dir.path().join("top.parquet");
-    hevpr_ok(&["sql", db.to_str().unwrap(), "--table", &table, top, "--out", out.to_str().unwrap()]);
+    hevpr_ok(&[
+        "sql",
+        db.to_str().unwrap(),
+        "--table",
+        &table,
+        top,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let file = std::fs::File::open(&out).unwrap();
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
     let kv = reader.metadata().file_metadata().key_value_metadata().unwrap().clone();
-    assert!(kv.iter().any(|k| k.key == "hevpr.sql" && k.value.as_deref() == Some(top)));
+    assert!(kv
+        .iter()
+        .any(|k| k.key == "hevpr.sql" && k.value.as_deref() == Some(top)));
     let mut written = Vec::new();
     for b in reader.build().unwrap() {
         let b = b.unwrap();
@@ -131,15 +164,32 @@ fn sql_over_a_database_and_a_tile_set() {
         written.extend(ids.iter().map(|s| s.unwrap().to_string()));
     }
     assert_eq!(written, ids(&by_sql));
-    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-    assert!(!names.iter().any(|n| n.to_string_lossy().ends_with(".partial")), "{names:?}");
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(
+        !names.iter().any(|n| n.to_string_lossy().ends_with(".partial")),
+        "{names:?}"
+    );
 
     // The table output cuts descriptors and footprints short.
-    let text = hevpr_ok(&["sql", db.to_str().unwrap(), "SELECT tile_id, geometry, descriptor FROM place LIMIT 2"]);
-    assert!(text.contains("values)]") && text.contains("<93 bytes>") && text.ends_with("2 rows\n"), "{text}");
+    let text = hevpr_ok(&[
+        "sql",
+        db.to_str().unwrap(),
+        "SELECT tile_id, geometry, descriptor FROM place LIMIT 2",
+    ]);
+    assert!(
+        text.contains("values)]") && text.contains("<93 bytes>") && text.ends_with("2 rows\n"),
+        "{text}"
+    );
 
     // A tile set's index is the table `tiles`.
-    let rows = sql_json(&tiles, &[], "SELECT count(*) AS n, count(DISTINCT level) AS levels FROM tiles");
+    let rows = sql_json(
+        &tiles,
+        &[],
+        "SELECT count(*) AS n, count(DISTINCT level) AS levels FROM tiles",
+    );
     assert_eq!(rows[0]["n"].as_u64().unwrap() as usize, index.len());
     assert_eq!(rows[0]["levels"].as_u64().unwrap() as usize, m.levels.len());
 
@@ -155,7 +205,10 @@ fn sql_over_a_database_and_a_tile_set() {
     // Errors: one line naming the folder and what is wrong.
     let dbs = db.to_str().unwrap();
     let e = hevpr_err(&["sql", dbs, "SELECT * FROM nowhere"]);
-    assert!(e.contains(dbs) && e.contains("nowhere") && e.contains("(tables: place, height, levels)"), "{e}");
+    assert!(
+        e.contains(dbs) && e.contains("nowhere") && e.contains("(tables: place, height, levels)"),
+        "{e}"
+    );
     let e = hevpr_err(&["sql", dbs, "SELECT hevpr_ip(tile_id, descriptor) FROM place"]);
     assert!(e.contains("hevpr_ip: argument 1 is Utf8"), "{e}");
     let e = hevpr_err(&["sql", dbs, "SELEC 1"]);
@@ -167,7 +220,10 @@ fn sql_over_a_database_and_a_tile_set() {
     let e = hevpr_err(&["sql", dbs, "--table", "place=q.parquet", "SELECT 1"]);
     assert!(e.contains("already taken"), "{e}");
     let e = hevpr_err(&["sql", dbs, "--table", &format!("q={}", recipe.display()), "SELECT 1"]);
-    assert!(e.contains(&recipe.display().to_string()) && e.contains("cannot read as Parquet"), "{e}");
+    assert!(
+        e.contains(&recipe.display().to_string()) && e.contains("cannot read as Parquet"),
+        "{e}"
+    );
     let nodir = dir.path().join("nodir/x.parquet");
     let e = hevpr_err(&["sql", dbs, "SELECT 1", "--out", nodir.to_str().unwrap()]);
     assert!(e.contains("x.parquet") && e.contains("is not a directory"), "{e}");

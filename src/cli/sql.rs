@@ -54,8 +54,14 @@ pub fn run(a: SqlArgs) -> CliResult {
     } else {
         let (schema, batches) = sql.query(&a.statement)?;
         let shown = batches.iter().map(shorten).collect::<Result<Vec<_>, _>>()?;
-        let schema = shown.first().map(|b| b.schema()).unwrap_or_else(|| shorten_schema(&schema));
-        println!("{}", arrow::util::pretty::pretty_format_batches_with_schema(schema, &shown)?);
+        let schema = shown
+            .first()
+            .map(|b| b.schema())
+            .unwrap_or_else(|| shorten_schema(&schema));
+        println!(
+            "{}",
+            arrow::util::pretty::pretty_format_batches_with_schema(schema, &shown)?
+        );
         let rows: usize = batches.iter().map(|b| b.num_rows()).sum();
         println!("{rows} row{}", if rows == 1 { "" } else { "s" });
     }
@@ -131,7 +137,9 @@ fn shorten_column(c: &ArrayRef) -> Result<ArrayRef, arrow::error::ArrowError> {
         };
         let f = ArrayFormatter::try_new(values.as_ref(), &options)?;
         let n = values.len();
-        let head = (0..n.min(LIST_VALUES_SHOWN)).map(|k| f.value(k).to_string()).collect::<Vec<_>>();
+        let head = (0..n.min(LIST_VALUES_SHOWN))
+            .map(|k| f.value(k).to_string())
+            .collect::<Vec<_>>();
         Ok(Some(if n > LIST_VALUES_SHOWN {
             format!("[{}, … ({n} values)]", head.join(", "))
         } else {
