@@ -21,6 +21,7 @@ pub mod recipe;
 pub mod search;
 pub mod serve;
 pub mod shards;
+#[cfg(feature = "sql")]
 pub mod sql;
 pub mod staging;
 pub mod tiles;

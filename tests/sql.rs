@@ -1,6 +1,7 @@
 //! `hevpr sql` on a real database and tile set: the tables are the live snapshot's rows, `hevpr_ip`
 //! ranks like hevpr's own full search, a filter before ranking keeps only what it selects, Parquet and
 //! JSON outputs hold the same rows, and bad statements, paths and tables are one-line errors.
+#![cfg(feature = "sql")]
 
 mod common;
 
