@@ -44,9 +44,10 @@ assert all(abs(g[1] - w[1]) < 1e-4 for g, w in zip(got, want)), (got, want)
 # README's datafusion-cli statements.
 ctx = datafusion.SessionContext()
 ctx.sql(f"CREATE EXTERNAL TABLE place STORED AS PARQUET LOCATION '{db}/place/'").collect()
+ctx.sql(f"CREATE EXTERNAL TABLE height STORED AS PARQUET LOCATION '{db}/height/'").collect()
 ctx.sql(f"CREATE EXTERNAL TABLE q STORED AS PARQUET LOCATION '{q}'").collect()
 batches = ctx.sql(
-    "SELECT p.tile_id FROM place p CROSS JOIN q ORDER BY array_distance(p.descriptor, q.place), p.tile_id LIMIT 10"
+    "SELECT p.tile_id, p.centre_m FROM place p CROSS JOIN q ORDER BY array_distance(p.descriptor, q.place) LIMIT 10"
 ).collect()
 by_distance = [t for b in batches for t in b.to_pydict()["tile_id"]]
 assert by_distance == [w[0] for w in want], ("array_distance in DataFusion", by_distance, want)
