@@ -33,7 +33,16 @@ fn ranking(rows: &[Value], score: &str) -> Vec<(String, f64)> {
 fn sql_over_a_database_and_a_tile_set() {
     let dir = tempfile::tempdir().unwrap();
     let w = tiny_weights(dir.path());
-    let (db, recipe) = upper_levels_db(dir.path(), &w);
+    // The sample's 500-600 m levels, as common::upper_levels_db makes them, and their tile set.
+    let recipe = sample_recipe(
+        dir.path(),
+        &w,
+        &[
+            ("min_height_m = 100", "min_height_m = 500"),
+            ("samples_per_level = 20", "samples_per_level = 3"),
+        ],
+    );
+    let (db, tiles, index) = build_and_cut(dir.path(), &recipe);
     let m = Manifest::load(&db).unwrap();
 
     // Rows per level, joined with the levels table, equal the manifest's.
@@ -73,17 +82,6 @@ fn sql_over_a_database_and_a_tile_set() {
 
     // A tile's photo, encoded by `hevpr encode`, ranked by hevpr_ip over every level equals the full
     // search of the same photo: the same tiles in the same order, scores within f16 rounding.
-    let tiles = dir.path().join("tiles");
-    hevpr_ok(&[
-        "tiles",
-        recipe.to_str().unwrap(),
-        "--out",
-        tiles.to_str().unwrap(),
-        "-q",
-    ]);
-    let index = hevpr::tiles::read_tile_index(&tiles.join(hevpr::tiles::TILE_INDEX_FILE))
-        .unwrap()
-        .0;
     let photo = tiles.join(&index[index.len() / 2].path);
     let q = dir.path().join("q.parquet");
     hevpr_ok(&[
