@@ -6,7 +6,7 @@
 //! `tiles` (its index). More Parquet files or folders join under names of the user's choosing, for
 //! example `hevpr encode` output as the queries.
 
-use crate::database::{DatabaseError, Manifest, ShardEntry, ShardKind, MANIFEST};
+use crate::database::{DatabaseError, LevelEntry, Manifest, MANIFEST};
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::search::{dot, dot_f16};
 use crate::shards::{height_schema, place_schema};
@@ -75,10 +75,10 @@ impl Sql {
             runtime,
             tables: Vec::new(),
         };
+        let index = path.join(TILE_INDEX_FILE);
         if path.join(MANIFEST).is_file() {
             sql.register_database(path)?;
-        } else if path.join(TILE_INDEX_FILE).is_file() {
-            let index = path.join(TILE_INDEX_FILE);
+        } else if index.is_file() {
             sql.register_files("tiles", &index, std::slice::from_ref(&index), tile_index_schema())?;
         } else {
             return Err(SqlError::file(
@@ -95,26 +95,14 @@ impl Sql {
     fn register_database(&mut self, db: &Path) -> Result<(), SqlError> {
         let m = Manifest::load(db)?;
         let (dtype, place_dims, height_dims) = (m.encoder.dtype, m.encoder.place_dims, m.encoder.height_dims);
-        let files = |kind: ShardKind| -> Vec<PathBuf> {
-            m.shards
-                .iter()
-                .filter(|s: &&ShardEntry| s.kind == kind)
-                .map(|s| db.join(&s.path))
-                .collect()
-        };
+        let place: Vec<PathBuf> = (m.levels.iter())
+            .flat_map(|l| m.place_shards(l.index))
+            .map(|s| db.join(&s.path))
+            .collect();
+        let height: Vec<PathBuf> = m.height_shard().map(|s| db.join(&s.path)).into_iter().collect();
         let manifest = db.join(MANIFEST);
-        self.register_files(
-            "place",
-            &manifest,
-            &files(ShardKind::Place),
-            place_schema(dtype, place_dims),
-        )?;
-        self.register_files(
-            "height",
-            &manifest,
-            &files(ShardKind::Height),
-            height_schema(dtype, height_dims),
-        )?;
+        self.register_files("place", &manifest, &place, place_schema(dtype, place_dims))?;
+        self.register_files("height", &manifest, &height, height_schema(dtype, height_dims))?;
         self.register_levels(&m, &manifest)
     }
 
@@ -131,10 +119,9 @@ impl Sql {
             f("dropped", DataType::UInt64),
         ]));
         let l = &m.levels;
-        let floats = |g: fn(&crate::database::LevelEntry) -> f64| -> ArrayRef {
-            Arc::new(Float64Array::from_iter_values(l.iter().map(g)))
-        };
-        let counts = |g: fn(&crate::database::LevelEntry) -> usize| -> ArrayRef {
+        let floats =
+            |g: fn(&LevelEntry) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values(l.iter().map(g))) };
+        let counts = |g: fn(&LevelEntry) -> usize| -> ArrayRef {
             Arc::new(UInt64Array::from_iter_values(l.iter().map(|e| g(e) as u64)))
         };
         let batch = RecordBatch::try_new(
@@ -217,79 +204,59 @@ impl Sql {
 
     /// Plans and runs one statement, returning its schema and every row.
     pub fn query(&self, statement: &str) -> Result<(SchemaRef, Vec<RecordBatch>), SqlError> {
-        self.runtime.block_on(async {
-            let df = self.ctx.sql(statement).await.map_err(|e| self.statement_error(e))?;
-            let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
-            let batches = df.collect().await.map_err(|e| self.statement_error(e))?;
-            Ok((schema, batches))
-        })
+        self.query_each(
+            statement,
+            |schema| Ok((schema.clone(), Vec::new())),
+            |(_, rows), batch| {
+                rows.push(batch);
+                Ok(())
+            },
+        )
     }
 
-    /// Runs one statement and streams its rows to `write`, batch by batch, so an export of any size
-    /// holds one batch in memory at a time.
-    pub fn query_each(
+    /// Runs one statement and streams its rows, batch by batch, so an export of any size holds one batch
+    /// in memory at a time: `start` makes the sink from the result's schema, `each` feeds it every batch,
+    /// and the sink is returned.
+    pub fn query_each<S>(
         &self,
         statement: &str,
-        mut write: impl FnMut(&SchemaRef, Option<&RecordBatch>) -> Result<(), SqlError>,
-    ) -> Result<(), SqlError> {
+        start: impl FnOnce(&SchemaRef) -> Result<S, SqlError>,
+        mut each: impl FnMut(&mut S, RecordBatch) -> Result<(), SqlError>,
+    ) -> Result<S, SqlError> {
         use futures::StreamExt;
         self.runtime.block_on(async {
             let df = self.ctx.sql(statement).await.map_err(|e| self.statement_error(e))?;
-            let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
+            let mut sink = start(&Arc::new(df.schema().as_arrow().clone()))?;
             let mut stream = df.execute_stream().await.map_err(|e| self.statement_error(e))?;
             while let Some(batch) = stream.next().await {
-                let batch = batch.map_err(|e| self.statement_error(e))?;
-                write(&schema, Some(&batch))?;
+                each(&mut sink, batch.map_err(|e| self.statement_error(e))?)?;
             }
-            write(&schema, None)
+            Ok(sink)
         })
     }
 
-    /// Runs one statement into the Parquet file `out`, streamed, written aside and renamed; the file's
-    /// metadata records the statement and what it ran over. Returns the rows written.
+    /// Runs one statement into the Parquet file `out`, streamed and written atomically
+    /// ([`staging::write_atomic_with`](crate::staging::write_atomic_with)); the file's metadata records
+    /// the statement and what it ran over. Returns the rows written.
     pub fn write_parquet(&self, statement: &str, out: &Path) -> Result<usize, SqlError> {
-        let tmp = crate::staging::partial_path(out)?;
-        let dir = tmp.parent().unwrap_or(Path::new("."));
-        if !dir.is_dir() {
-            return Err(SqlError::file(
-                out,
-                format!("cannot write: {} is not a directory", dir.display()),
-            ));
-        }
-        let mut writer = None;
         let mut rows = 0;
-        let written = self.query_each(statement, |schema, batch| {
-            if writer.is_none() {
+        crate::staging::write_atomic_with(out, |file| {
+            let start = |schema: &SchemaRef| {
                 let kv = vec![
                     KeyValue::new("hevpr.sql".into(), statement.to_string()),
                     KeyValue::new("hevpr.sql_source".into(), self.source.display().to_string()),
                     KeyValue::new("hevpr.version".into(), env!("CARGO_PKG_VERSION").to_string()),
                 ];
                 let props = WriterProperties::builder().set_key_value_metadata(Some(kv)).build();
-                let file =
-                    std::fs::File::create(&tmp).map_err(|e| SqlError::file(out, format!("cannot write: {e}")))?;
-                writer = Some(ArrowWriter::try_new(file, schema.clone(), Some(props)).at(out)?);
-            }
-            if let Some(b) = batch {
-                rows += b.num_rows();
-                writer.as_mut().expect("created above").write(b).at(out)?;
-            }
-            Ok(())
-        });
-        let finished = written.and_then(|()| {
-            let w = writer.take().expect("the writer is made before the end of the rows");
-            let file = w.into_inner().at(out)?;
-            file.sync_all().at(out)?;
-            std::fs::rename(&tmp, out).map_err(|e| SqlError::file(out, format!("cannot write: {e}")))
-        });
-        if let Err(e) = finished {
-            drop(writer);
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e);
-        }
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
+                Ok(ArrowWriter::try_new(file, schema.clone(), Some(props)).at(out)?)
+            };
+            let writer = self.query_each(statement, start, |w, batch| {
+                rows += batch.num_rows();
+                Ok(w.write(&batch).at(out)?)
+            })?;
+            writer.close().at(out)?;
+            Ok::<(), SqlError>(())
+        })?;
         Ok(rows)
     }
 
@@ -359,7 +326,7 @@ impl ScalarUDFImpl for InnerProduct {
 
     fn return_type(&self, args: &[DataType]) -> datafusion::error::Result<DataType> {
         for (i, t) in args.iter().enumerate() {
-            if element_type(t).is_none() {
+            if !is_float_list(t) {
                 return plan_err!(
                     "{INNER_PRODUCT}: argument {} is {t}, not a list of f16, f32 or f64",
                     i + 1
@@ -382,25 +349,20 @@ impl ScalarUDFImpl for InnerProduct {
                 _ => None,
             });
         }
-        let all_constant = a.constant.is_some() && b.constant.is_some();
         let array = Float32Array::from(out);
-        if all_constant && rows == 1 {
-            return Ok(ColumnarValue::Scalar(datafusion::scalar::ScalarValue::try_from_array(
-                &array, 0,
-            )?));
-        }
         Ok(ColumnarValue::Array(Arc::new(array)))
     }
 }
 
-/// The element type of a list type `hevpr_ip` accepts.
-fn element_type(t: &DataType) -> Option<&DataType> {
-    let child = match t {
-        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => f.data_type(),
-        DataType::Null => return Some(t),
-        _ => return None,
-    };
-    matches!(child, DataType::Float16 | DataType::Float32 | DataType::Float64).then_some(child)
+/// Whether `hevpr_ip` takes an argument of type `t`: a list of floats, or NULL.
+fn is_float_list(t: &DataType) -> bool {
+    match t {
+        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => {
+            matches!(f.data_type(), DataType::Float16 | DataType::Float32 | DataType::Float64)
+        }
+        DataType::Null => true,
+        _ => false,
+    }
 }
 
 /// One vector, borrowed where the kernel can read it as stored.
@@ -441,90 +403,64 @@ fn inner_product(a: &Vector, b: &Vector, row: usize) -> datafusion::error::Resul
     })
 }
 
-/// One argument: a column of vectors, or a constant widened to f32 once for every row.
-struct Side {
-    array: ArrayRef,
-    constant: Option<Option<Vec<f32>>>,
+/// One argument: a column of vectors, or a constant (NULL, or a vector widened to f32 once for every row).
+enum Side {
+    Column(ArrayRef),
+    Constant(Option<Vec<f32>>),
 }
 
 impl Side {
     fn new(v: &ColumnarValue) -> datafusion::error::Result<Side> {
-        match v {
-            ColumnarValue::Array(a) => {
-                check_elements(a)?;
-                Ok(Side {
-                    array: a.clone(),
-                    constant: None,
-                })
-            }
-            ColumnarValue::Scalar(s) => {
-                let a = s.to_array_of_size(1)?;
-                check_elements(&a)?;
-                let side = Side {
-                    array: a,
-                    constant: None,
-                };
-                let value = side.row(0)?.map(|v| v.to_f32());
-                Ok(Side {
-                    constant: Some(value),
-                    ..side
-                })
-            }
-        }
+        Ok(match v {
+            ColumnarValue::Array(a) => Side::Column(a.clone()),
+            ColumnarValue::Scalar(s) => Side::Constant(vector_at(&s.to_array_of_size(1)?, 0)?.map(|v| v.to_f32())),
+        })
     }
 
     fn row(&self, i: usize) -> datafusion::error::Result<Option<Vector<'_>>> {
-        if let Some(c) = &self.constant {
-            return Ok(c.as_deref().map(|v| Vector::F32(Cow::Borrowed(v))));
+        match self {
+            Side::Column(a) => vector_at(a, i),
+            Side::Constant(c) => Ok(c.as_deref().map(|v| Vector::F32(Cow::Borrowed(v)))),
         }
-        let a = &self.array;
-        if a.data_type() == &DataType::Null || a.is_null(i) {
-            return Ok(None);
-        }
-        let (values, start, len) = match a.data_type() {
-            DataType::FixedSizeList(_, _) => {
-                let l: &FixedSizeListArray = a.as_fixed_size_list();
-                (l.values(), l.value_offset_at(i), l.value_length() as usize)
-            }
-            DataType::List(_) => {
-                let l = a.as_list::<i32>();
-                let o = l.value_offsets();
-                (l.values(), o[i] as usize, (o[i + 1] - o[i]) as usize)
-            }
-            DataType::LargeList(_) => {
-                let l = a.as_list::<i64>();
-                let o = l.value_offsets();
-                (l.values(), o[i] as usize, (o[i + 1] - o[i]) as usize)
-            }
-            t => return exec_err!("{INNER_PRODUCT}: {t} is not a list"),
-        };
-        let range = start..start + len;
-        Ok(Some(match values.data_type() {
-            DataType::Float16 => Vector::F16(&values.as_primitive::<Float16Type>().values()[range]),
-            DataType::Float32 => Vector::F32(Cow::Borrowed(&values.as_primitive::<Float32Type>().values()[range])),
-            DataType::Float64 => Vector::F32(Cow::Owned(
-                values.as_primitive::<Float64Type>().values()[range]
-                    .iter()
-                    .map(|&x| x as f32)
-                    .collect(),
-            )),
-            t => return exec_err!("{INNER_PRODUCT}: elements of {t} are not floats"),
-        }))
     }
 }
 
-/// A NULL inside a vector has no value to multiply; refuse it instead of reading the slot beneath.
-fn check_elements(a: &ArrayRef) -> datafusion::error::Result<()> {
-    let values = match a.data_type() {
-        DataType::FixedSizeList(_, _) => a.as_fixed_size_list().values(),
-        DataType::List(_) => a.as_list::<i32>().values(),
-        DataType::LargeList(_) => a.as_list::<i64>().values(),
-        _ => return Ok(()),
-    };
-    if values.null_count() > 0 {
-        return exec_err!("{INNER_PRODUCT}: a vector holds a NULL element");
+/// Row `i` of a list array as a vector; None where the row is NULL.
+fn vector_at(a: &ArrayRef, i: usize) -> datafusion::error::Result<Option<Vector<'_>>> {
+    if a.data_type() == &DataType::Null || a.is_null(i) {
+        return Ok(None);
     }
-    Ok(())
+    let (values, start, len) = match a.data_type() {
+        DataType::FixedSizeList(_, _) => {
+            let l: &FixedSizeListArray = a.as_fixed_size_list();
+            (l.values(), l.value_offset_at(i), l.value_length() as usize)
+        }
+        DataType::List(_) => {
+            let o = a.as_list::<i32>().value_offsets();
+            (a.as_list::<i32>().values(), o[i] as usize, (o[i + 1] - o[i]) as usize)
+        }
+        DataType::LargeList(_) => {
+            let o = a.as_list::<i64>().value_offsets();
+            (a.as_list::<i64>().values(), o[i] as usize, (o[i + 1] - o[i]) as usize)
+        }
+        t => return exec_err!("{INNER_PRODUCT}: {t} is not a list"),
+    };
+    // A NULL inside a vector has no value to multiply; refuse it instead of reading the slot beneath.
+    if values.nulls().is_some_and(|n| n.slice(start, len).null_count() > 0) {
+        return exec_err!("{INNER_PRODUCT}: a vector holds a NULL element (row {i})");
+    }
+    let range = start..start + len;
+    Ok(Some(match values.data_type() {
+        DataType::Float16 => Vector::F16(&values.as_primitive::<Float16Type>().values()[range]),
+        DataType::Float32 => Vector::F32(Cow::Borrowed(&values.as_primitive::<Float32Type>().values()[range])),
+        DataType::Float64 => Vector::F32(Cow::Owned(
+            values.as_primitive::<Float64Type>().values()[range]
+                .iter()
+                .map(|&x| x as f32)
+                .collect(),
+        )),
+        t => return exec_err!("{INNER_PRODUCT}: elements of {t} are not floats"),
+    }))
 }
 
 #[cfg(test)]

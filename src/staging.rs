@@ -34,25 +34,34 @@ fn parent_of(out: &Path) -> &Path {
 /// Writes `bytes` to `path` through its partial sibling: fsynced, renamed, the directory fsynced. The
 /// parent directory must exist; errors name `path`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
+    write_atomic_with(path, |f| {
+        f.write_all(bytes)
+            .map_err(|e| FileError::new(path, format!("cannot write: {e}")))
+    })
+}
+
+/// [`write_atomic`] for a file written piece by piece: `write` fills the partial sibling, which is then
+/// fsynced and renamed over `path`; if `write` fails the sibling is removed and its error returned.
+pub fn write_atomic_with<E: From<FileError>>(
+    path: &Path,
+    write: impl FnOnce(&mut std::fs::File) -> Result<(), E>,
+) -> Result<(), E> {
     let tmp = partial_path(path)?;
     let dir = parent_of(path);
     if !dir.is_dir() {
-        return Err(FileError::new(
-            path,
-            format!("cannot write: {} is not a directory", dir.display()),
-        ));
+        return Err(FileError::new(path, format!("cannot write: {} is not a directory", dir.display())).into());
     }
-    let written = std::fs::File::create(&tmp).and_then(|mut f| {
-        f.write_all(bytes)?;
-        f.sync_all()
-    });
-    if let Err(e) = written {
+    let cannot = |e: std::io::Error| FileError::new(path, format!("cannot write: {e}"));
+    let written = std::fs::File::create(&tmp)
+        .map_err(|e| E::from(cannot(e)))
+        .and_then(|mut f| {
+            write(&mut f)?;
+            f.sync_all().map_err(|e| E::from(cannot(e)))
+        });
+    let renamed = written.and_then(|()| std::fs::rename(&tmp, path).map_err(|e| E::from(cannot(e))));
+    if renamed.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        return Err(FileError::new(path, format!("cannot write: {e}")));
-    }
-    if let Err(e) = std::fs::rename(&tmp, path) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(FileError::new(path, format!("cannot write: {e}")));
+        return renamed;
     }
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();

@@ -33,15 +33,8 @@ fn ranking(rows: &[Value], score: &str) -> Vec<(String, f64)> {
 fn sql_over_a_database_and_a_tile_set() {
     let dir = tempfile::tempdir().unwrap();
     let w = tiny_weights(dir.path());
-    // The sample's 500-600 m levels, as common::upper_levels_db makes them, and their tile set.
-    let recipe = sample_recipe(
-        dir.path(),
-        &w,
-        &[
-            ("min_height_m = 100", "min_height_m = 500"),
-            ("samples_per_level = 20", "samples_per_level = 3"),
-        ],
-    );
+    // The sample's 500-600 m levels and their tile set.
+    let recipe = upper_levels_recipe(dir.path(), &w);
     let (db, tiles, index) = build_and_cut(dir.path(), &recipe);
     let m = Manifest::load(&db).unwrap();
 
@@ -163,14 +156,7 @@ fn sql_over_a_database_and_a_tile_set() {
         written.extend(ids.iter().map(|s| s.unwrap().to_string()));
     }
     assert_eq!(written, ids(&by_sql));
-    let names: Vec<_> = std::fs::read_dir(dir.path())
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    assert!(
-        !names.iter().any(|n| n.to_string_lossy().ends_with(".partial")),
-        "{names:?}"
-    );
+    assert_eq!(partials(dir.path()), Vec::<String>::new());
 
     // The table output cuts descriptors and footprints short.
     let text = hevpr_ok(&[

@@ -471,14 +471,7 @@ fn killed_run_leaves_previous_tile_set_intact() {
     }
     hevpr_ok(&["tiles", r, "--out", o, "-q"]);
     assert!(index(&out).len() > before.len());
-    let leftovers: Vec<_> = std::fs::read_dir(tmp.path())
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    assert!(
-        !leftovers.iter().any(|n| n.to_string_lossy().contains(".partial")),
-        "{leftovers:?}"
-    );
+    assert_eq!(partials(tmp.path()), Vec::<String>::new(), "no leftovers");
 }
 
 fn walk(dir: &Path) -> usize {

@@ -70,20 +70,17 @@ pub fn run(a: SqlArgs) -> CliResult {
 
 /// Streams the rows to stdout as one JSON array.
 fn print_json(sql: &Sql, statement: &str) -> Result<(), SqlError> {
-    let stdout = std::io::stdout().lock();
-    let mut writer = arrow::json::WriterBuilder::new()
-        .with_explicit_nulls(true)
-        .build::<_, arrow::json::writer::JsonArray>(stdout);
-    let stdout_error = |e: arrow::error::ArrowError| hevpr::error::FileError::new("stdout".as_ref(), e);
-    sql.query_each(statement, |_, batch| {
-        match batch {
-            Some(b) => writer.write(b).map_err(stdout_error)?,
-            None => writer.finish().map_err(stdout_error)?,
-        }
-        Ok(())
+    let stdout_error = |e: &dyn std::fmt::Display| hevpr::error::FileError::new("stdout".as_ref(), e);
+    let start = |_: &_| {
+        Ok(arrow::json::WriterBuilder::new()
+            .with_explicit_nulls(true)
+            .build::<_, arrow::json::writer::JsonArray>(std::io::stdout().lock()))
+    };
+    let mut writer = sql.query_each(statement, start, |w, batch| {
+        Ok(w.write(&batch).map_err(|e| stdout_error(&e))?)
     })?;
-    let mut stdout = writer.into_inner();
-    writeln!(stdout).map_err(|e| hevpr::error::FileError::new("stdout".as_ref(), e))?;
+    writer.finish().map_err(|e| stdout_error(&e))?;
+    writeln!(writer.into_inner()).map_err(|e| stdout_error(&e))?;
     Ok(())
 }
 

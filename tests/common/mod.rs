@@ -151,17 +151,32 @@ pub fn default_model() -> Option<PathBuf> {
     }
 }
 
-/// The database `dir/db` of the sample's 500-600 m levels (40 tiles, 3 height samples a level) with
-/// encoder `weights`, and its recipe.
-pub fn upper_levels_db(dir: &Path, weights: &Path) -> (PathBuf, PathBuf) {
-    let r = sample_recipe(
+/// The recipe of the sample's 500-600 m levels (40 tiles, 3 height samples a level) with encoder
+/// `weights`, written into `dir`.
+pub fn upper_levels_recipe(dir: &Path, weights: &Path) -> PathBuf {
+    sample_recipe(
         dir,
         weights,
         &[
             ("min_height_m = 100", "min_height_m = 500"),
             ("samples_per_level = 20", "samples_per_level = 3"),
         ],
-    );
+    )
+}
+
+/// Names of the staging temporaries (`.<name>.partial`) directly in `dir`: a finished run leaves none.
+pub fn partials(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| hevpr::staging::is_partial(n))
+        .collect()
+}
+
+/// The database `dir/db` of the sample's 500-600 m levels (40 tiles, 3 height samples a level) with
+/// encoder `weights`, and its recipe.
+pub fn upper_levels_db(dir: &Path, weights: &Path) -> (PathBuf, PathBuf) {
+    let r = upper_levels_recipe(dir, weights);
     let db = dir.join("db");
     hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
     (db, r)
