@@ -9,7 +9,7 @@ bin=${CARGO_TARGET_DIR:-target}/release/hevpr
 $bin weights import --backbone tests/fixtures/encoder/tiny_meta.pth --heads 4 --image-size 112 --out "$work/tiny.safetensors" > /dev/null
 for frac in 1.0 0.5 0.25 0.15; do
   sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
-      -e "s#stride_fraction = 1.0#stride_fraction = $frac#" recipes/sample.toml > "$work/r.toml"
+      -e "s#stride_m = 125#stride_fraction = $frac#" recipes/sample.toml > "$work/r.toml"
   rm -rf "$work/db"
   /usr/bin/time -f "%M %e" -o "$work/time" $bin build "$work/r.toml" --out "$work/db" -q --json > "$work/out.json"
   read -r rss secs < "$work/time"

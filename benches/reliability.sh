@@ -17,7 +17,7 @@ cd "$W"
   --seed 0 --out tiny.safetensors >/dev/null
 # The sample's 400-600 m levels (4 levels, 4 shards a level at most) with the tiny encoder.
 sed -e "s#../samples/#$OLDPWD/samples/#" -e "s#weights = \"default\"#weights = \"$W/tiny.safetensors\"#" \
-  -e "s/min_height_m = 100/min_height_m = 400/" -e "s/samples_per_level = 20/samples_per_level = 5/" \
+  -e "s/min_height_m = 100/min_height_m = 400/" -e "s/samples_per_level = 60/samples_per_level = 5/" \
   "$OLDPWD/recipes/sample.toml" > r.toml
 gdal_translate -q -srcwin 100 100 80 80 -scale 0 255 255 0 "$OLDPWD/samples/haiti_rgbn_5m.tif" patch.tif
 rm -f "$OLDPWD/samples/haiti_rgbn_5m.tif.aux.xml"

@@ -10,7 +10,7 @@ work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
 for frac in 1.0 0.5 0.25; do
-  sed "s/stride_fraction = 0.5/stride_fraction = $frac/" recipes/sample.toml > "$work/r.toml"
+  sed "s/stride_m = 125/stride_fraction = $frac/" recipes/sample.toml > "$work/r.toml"
   sed -i "s#\.\./samples/#$PWD/samples/#" "$work/r.toml"
   start=$(date +%s.%N)
   $BIN tiles "$work/r.toml" --out "$work/tiles" -q > /dev/null

@@ -396,9 +396,32 @@ fn plan_json_has_levels_footprints_and_storage() {
         assert!((l["footprint_source_px"].as_f64().unwrap() - h * 3000.0 / focal / 5.0).abs() < 1e-6);
         let kept = l["kept_estimate"].as_u64().unwrap();
         assert_eq!(l["place_bytes_f16"].as_u64().unwrap(), kept * 8448 * 2);
-        assert_eq!(l["height_bytes_f32"].as_u64().unwrap(), 20 * 128 * 4);
+        assert_eq!(l["height_bytes_f32"].as_u64().unwrap(), 60 * 128 * 4);
+        // The shipped grid: a tile every 125 m, so no photo centre lies over 88.4 m from a tile centre.
+        assert_eq!(l["stride_m"].as_f64().unwrap(), 125.0);
+        assert!((l["reach_m"].as_f64().unwrap() - 125.0 / 2f64.sqrt()).abs() < 1e-9);
     }
     assert_eq!(v["epsg"], 32618);
+    let text = hevpr_ok(&["plan", sample("../recipes/sample.toml").to_str().unwrap()]);
+    assert!(!text.contains("note:"), "{text}");
+}
+
+#[test]
+fn plan_names_levels_whose_grid_is_coarser_than_the_place_threshold() {
+    // Tiles a side apart: from the 175 m level (side 184 m) on, a photo can lie over 100 m from every tile.
+    let tmp = tempfile::tempdir().unwrap();
+    let r = sample_recipe(tmp.path(), Path::new("absent.safetensors"), &[]);
+    let v: serde_json::Value = serde_json::from_str(&hevpr_ok(&["plan", r.to_str().unwrap(), "--json"])).unwrap();
+    for l in v["levels"].as_array().unwrap() {
+        let side = l["footprint_m"].as_f64().unwrap();
+        assert_eq!(l["stride_m"].as_f64().unwrap(), side);
+        assert!((l["reach_m"].as_f64().unwrap() - side / 2f64.sqrt()).abs() < 1e-9);
+    }
+    let text = hevpr_ok(&["plan", r.to_str().unwrap()]);
+    let note = text.lines().find(|l| l.starts_with("note:")).expect(&text);
+    assert!(note.contains("175 m, 225 m") && note.contains("575 m"), "{note}");
+    assert!(!note.contains("125 m,"), "{note}");
+    assert!(note.contains("tiles.stride_m = 141 or less"), "{note}");
 }
 
 #[test]

@@ -12,6 +12,9 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// The place threshold the plan's reach note speaks of: the usual first threshold of aerial VPR.
+const REACH_NOTE_M: f64 = 100.0;
+
 /// Plan the height levels and tile grids of a recipe without reading pixels.
 ///
 /// Example: hevpr plan recipes/sample.toml --json
@@ -35,6 +38,9 @@ struct LevelReport {
     max_m: Metres,
     footprint_m: Metres,
     footprint_source_px: f64,
+    stride_m: Metres,
+    /// The farthest a photo centre inside the grid lies from its nearest tile centre.
+    reach_m: Metres,
     grid_tiles: usize,
     kept_estimate: usize,
     dropped_estimate: usize,
@@ -88,6 +94,7 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
         .iter()
         .map(|lp| {
             let kept = lp.candidates(min_valid).count();
+            let stride = recipe.stride(lp.level.footprint_m);
             LevelReport {
                 index: lp.level.index,
                 centre_m: lp.level.centre_m,
@@ -95,6 +102,8 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
                 max_m: lp.level.max_m,
                 footprint_m: lp.level.footprint_m,
                 footprint_source_px: lp.footprint_source_px,
+                stride_m: stride,
+                reach_m: tiles::grid_reach(stride),
                 grid_tiles: lp.tiles.len(),
                 kept_estimate: kept,
                 dropped_estimate: lp.dropped_by_footprint,
@@ -168,17 +177,30 @@ pub fn run(args: PlanArgs) -> CliResult {
     }
     println!();
     println!(
-        "{:>5} {:>9} {:>11} {:>11} {:>9} {:>6} {:>6} {:>7} {:>10} {:>10}",
-        "level", "height_m", "range_m", "footprint_m", "source_px", "grid", "kept", "dropped", "f16", "f32"
+        "{:>5} {:>9} {:>11} {:>11} {:>9} {:>8} {:>7} {:>6} {:>6} {:>7} {:>10} {:>10}",
+        "level",
+        "height_m",
+        "range_m",
+        "footprint_m",
+        "source_px",
+        "stride_m",
+        "reach_m",
+        "grid",
+        "kept",
+        "dropped",
+        "f16",
+        "f32"
     );
     for l in &rep.levels {
         println!(
-            "{:>5} {:>9.0} {:>11} {:>11.1} {:>9.1} {:>6} {:>6} {:>7} {:>10} {:>10}",
+            "{:>5} {:>9.0} {:>11} {:>11.1} {:>9.1} {:>8.1} {:>7.1} {:>6} {:>6} {:>7} {:>10} {:>10}",
             l.index,
             l.centre_m.0,
             format!("{:.0}-{:.0}", l.min_m.0, l.max_m.0),
             l.footprint_m.0,
             l.footprint_source_px,
+            l.stride_m.0,
+            l.reach_m.0,
             l.grid_tiles,
             l.kept_estimate,
             l.dropped_estimate,
@@ -196,5 +218,20 @@ pub fn run(args: PlanArgs) -> CliResult {
         "storage counts {} place dims per tile and {} height dims x {} height samples per level (sizes from {})",
         rep.place_dims, rep.height_dims, recipe.height_database.samples_per_level, rep.dims_from
     );
+    let far: Vec<String> = rep
+        .levels
+        .iter()
+        .filter(|l| l.reach_m.0 > REACH_NOTE_M)
+        .map(|l| format!("{:.0} m", l.centre_m.0))
+        .collect();
+    if !far.is_empty() {
+        println!(
+            "note: at the {} level(s) a photo can lie more than {REACH_NOTE_M:.0} m from every tile centre (reach_m), so a \
+             {REACH_NOTE_M:.0} m place threshold cannot always be met there, nor by a two-stage search that picks them; \
+             tiles.stride_m = {:.0} or less keeps every photo within {REACH_NOTE_M:.0} m",
+            far.join(", "),
+            (REACH_NOTE_M * std::f64::consts::SQRT_2).floor()
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -316,6 +316,12 @@ pub fn grid_count(min: Metres, max: Metres, side: Metres, stride: Metres) -> u64
     }
 }
 
+/// The farthest a point inside a grid of `stride` lies from its nearest tile centre: half the grid
+/// cell's diagonal (the last tile of a row, flush with the area's edge, only shortens a step).
+pub fn grid_reach(stride: Metres) -> Metres {
+    Metres(stride.0 * std::f64::consts::FRAC_1_SQRT_2)
+}
+
 /// Start coordinates of tiles of `side` along [min, max] at `stride`, the last flush with `max`; a span
 /// shorter than one tile gets one tile centred on it.
 ///

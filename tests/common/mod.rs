@@ -117,10 +117,23 @@ pub fn tiny_weights_seeded(dir: &Path, seed: u64) -> PathBuf {
     out
 }
 
-/// recipes/sample.toml with absolute imagery paths, `weights` as its encoder and `edits` applied.
+/// The sample recipe's tile grid and height database, and what the tests use instead: tiles a side apart
+/// and 20 height windows per level, a third of the shipped counts, which keeps the real encoder's tests
+/// quick.
+pub const SAMPLE_QUICK: [(&str, &str); 2] = [
+    ("stride_m = 125", "stride_fraction = 1.0"),
+    ("samples_per_level = 60", "samples_per_level = 20"),
+];
+
+/// recipes/sample.toml with absolute imagery paths, `weights` as its encoder, [`SAMPLE_QUICK`] and then
+/// `edits` applied.
 pub fn sample_recipe(dir: &Path, weights: &Path, edits: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
-        .unwrap()
+    let mut text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml")).unwrap();
+    for (from, to) in SAMPLE_QUICK {
+        assert!(text.contains(from), "recipes/sample.toml has no {from:?}");
+        text = text.replace(from, to);
+    }
+    text = text
         .replace("../samples/", &format!("{}/", sample("").display()))
         .replace("weights = \"default\"", &format!("weights = \"{}\"", weights.display()));
     for (from, to) in edits {

@@ -16,7 +16,7 @@ bin=${CARGO_TARGET_DIR:-target}/release/hevpr
 $bin weights import --backbone tests/fixtures/encoder/tiny_meta.pth --heads 4 --image-size 112 --out "$work/tiny.safetensors" > /dev/null
 for dtype in f16 f32; do
   sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
-      -e "s#dtype = \"f16\"#dtype = \"$dtype\"#" -e "s#stride_fraction = 1.0#stride_fraction = 0.5#" recipes/sample.toml > "$work/r.toml"
+      -e "s#dtype = \"f16\"#dtype = \"$dtype\"#" -e "s#stride_m = 125#stride_fraction = 0.5#" recipes/sample.toml > "$work/r.toml"
   $bin build "$work/r.toml" --out "$work/db-$dtype" -q > /dev/null
   $bin info "$work/db-$dtype" --json --verify > "$work/info.json"
   "$venv/bin/python" tests/independent/check_db.py "$work/db-$dtype" "$work/info.json"
@@ -38,6 +38,6 @@ for dtype in f16 f32; do
 done
 # A partitioned build through a real local Ray cluster (head + one worker on 127.0.0.1) against a plain one.
 sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
-    -e "s#min_height_m = 100#min_height_m = 300#" -e "s#samples_per_level = 20#samples_per_level = 3#" \
+    -e "s#min_height_m = 100#min_height_m = 300#" -e "s#samples_per_level = 60#samples_per_level = 3#" \
     recipes/sample.toml > "$work/ray.toml"
 "$venv/bin/python" tests/independent/check_ray.py "$(cd "$(dirname "$bin")" && pwd)/hevpr" "$work/ray.toml" "$work"
