@@ -211,6 +211,43 @@ fn training_lowers_the_loss_and_raises_held_out_recall() {
 }
 
 #[test]
+fn height_branch_alone_leaves_the_place_branch_as_it_started() {
+    // Stage 2 of scripts/train-default.sh: `--branch he` from trained weights.
+    let dir = tempfile::tempdir().unwrap();
+    let recipe = tiny_recipe(dir.path());
+    let start = tiny_weights(dir.path());
+    let out = dir.path().join("he.safetensors");
+    let (r, o) = (recipe.to_str().unwrap(), out.to_str().unwrap());
+    hevpr_ok(&train_args(
+        r,
+        o,
+        &["--init", start.to_str().unwrap(), "--branch", "he", "--steps", "6", "--lr", "1e-3", "--val-every", "3"],
+    ));
+    let (a, b) = (
+        weights::load(&start, &Device::Cpu).unwrap(),
+        weights::load(&out, &Device::Cpu).unwrap(),
+    );
+    let (mut he_changed, mut vpr) = (0, 0);
+    for (name, t) in &a.tensors {
+        let same = values(t) == values(&b.tensors[name]);
+        if name.starts_with("branches.vpr.") || name.starts_with("backbone.") {
+            assert!(same, "{name} changed");
+            vpr += name.starts_with("branches.vpr.") as usize;
+        } else if name.starts_with("branches.he.") && !name.contains("norm_a") && !same {
+            he_changed += 1;
+        }
+    }
+    assert!(vpr > 0 && he_changed > 0, "{vpr} place tensors, {he_changed} height tensors changed");
+    let t = b.identity.training.expect("training provenance");
+    assert!(t.final_place_loss.is_none() && t.final_height_loss.is_some());
+    // The place branch is not validated, rather than validated at zero.
+    let j = training_json(&out);
+    for v in j["validation"].as_array().unwrap() {
+        assert!(v["place_r1_100m"].is_null() && v["height_r1_level"].is_f64(), "{v}");
+    }
+}
+
+#[test]
 fn resume_after_kill_equals_an_uninterrupted_run() {
     let dir = tempfile::tempdir().unwrap();
     let recipe = tiny_recipe(dir.path());

@@ -129,12 +129,14 @@ pub fn run(a: TrainArgs) -> CliResult {
         loss(s.final_height_loss)
     );
     if let (Some(f), Some(l)) = (s.validation.first(), s.validation.last()) {
+        let change = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(a), Some(b)) => format!("{:.1}% -> {:.1}%", 100.0 * a, 100.0 * b),
+            _ => "not trained".to_string(),
+        };
         println!(
-            "holdout  cached views: place R@1 within 100 m {:.1}% -> {:.1}%, height R@1 {:.1}% -> {:.1}%",
-            100.0 * f.place_r1_100m,
-            100.0 * l.place_r1_100m,
-            100.0 * f.height_r1_level,
-            100.0 * l.height_r1_level
+            "holdout  cached views: place R@1 within 100 m {}, height R@1 {}",
+            change(f.place_r1_100m, l.place_r1_100m),
+            change(f.height_r1_level, l.height_r1_level)
         );
     }
     println!("weights  {}", a.out.display());

@@ -68,18 +68,23 @@ pub fn draw(path: &Path, s: &TrainSummary) -> Result<(), TrainError> {
         let series: [(&str, Vec<(f64, f64)>); 2] = [
             (
                 "place R@1 within 100 m",
-                s.validation.iter().map(|v| (v.step as f64, v.place_r1_100m)).collect(),
+                s.validation
+                    .iter()
+                    .filter_map(|v| Some((v.step as f64, v.place_r1_100m?)))
+                    .collect(),
             ),
             (
                 "height R@1 (level)",
                 s.validation
                     .iter()
-                    .map(|v| (v.step as f64, v.height_r1_level))
+                    .filter_map(|v| Some((v.step as f64, v.height_r1_level?)))
                     .collect(),
             ),
         ];
         for (i, (name, pts)) in series.iter().enumerate() {
-            line(&mut chart, pts, palette(i + 2), name, 3)?;
+            if !pts.is_empty() {
+                line(&mut chart, pts, palette(i + 2), name, 3)?;
+            }
         }
         legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())

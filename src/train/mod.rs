@@ -192,10 +192,12 @@ pub struct StepLog {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ValLog {
     pub step: usize,
-    /// Photos whose nearest validation tile (place descriptor) lies within 100 m.
-    pub place_r1_100m: f64,
-    /// Photos whose nearest validation tile (height descriptor) is of their level.
-    pub height_r1_level: f64,
+    /// Photos whose nearest validation tile (place descriptor) lies within 100 m; None when the place
+    /// branch is not trained.
+    pub place_r1_100m: Option<f64>,
+    /// Photos whose nearest validation tile (height descriptor) is of their level; None when the height
+    /// branch is not trained.
+    pub height_r1_level: Option<f64>,
 }
 
 /// What a run did.
@@ -513,8 +515,8 @@ fn validate(
     let frac = |k: usize| k as f64 / n.max(1) as f64;
     Ok(ValLog {
         step,
-        place_r1_100m: frac(place_ok),
-        height_r1_level: frac(height_ok),
+        place_r1_100m: (!p.is_empty()).then(|| frac(place_ok)),
+        height_r1_level: (!h.is_empty()).then(|| frac(height_ok)),
     })
 }
 

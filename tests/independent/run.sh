@@ -39,5 +39,6 @@ done
 # A partitioned build through a real local Ray cluster (head + one worker on 127.0.0.1) against a plain one.
 sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
     -e "s#min_height_m = 100#min_height_m = 300#" -e "s#samples_per_level = 60#samples_per_level = 3#" \
+    -e "s#stride_m = 125#stride_fraction = 1.0#" \
     recipes/sample.toml > "$work/ray.toml"
 "$venv/bin/python" tests/independent/check_ray.py "$(cd "$(dirname "$bin")" && pwd)/hevpr" "$work/ray.toml" "$work"
