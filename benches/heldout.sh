@@ -23,6 +23,7 @@ echo "| weights | grid | queries | full R@1 100 m | HE-VPR(1) R@1 | HE-VPR(1) ra
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for w in "$@"; do
   stem=$(basename "$w" .safetensors)
+  wabs=$(realpath "$w")
   for grid in side-20 125m-20 125m-60; do
     case $grid in
       side-20) edits=(-e "s#stride_m = 125#stride_fraction = 1.0#" -e "s#samples_per_level = 60#samples_per_level = 20#") ;;
@@ -31,7 +32,7 @@ for w in "$@"; do
     esac
     dir="$out/$stem-$grid"
     mkdir -p "$dir"
-    sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$PWD/$w\"#" \
+    sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$wabs\"#" \
       -e "s#crs = \"auto\"#crs = \"EPSG:$epsg\"\nbbox = [$bbox]#" -e "s#\.\./build/sample-db#$PWD/$dir/db#" \
       "${edits[@]}" recipes/sample.toml > "$dir/r.toml"
     $bin build "$dir/r.toml" --force -q > /dev/null

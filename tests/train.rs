@@ -221,7 +221,18 @@ fn height_branch_alone_leaves_the_place_branch_as_it_started() {
     hevpr_ok(&train_args(
         r,
         o,
-        &["--init", start.to_str().unwrap(), "--branch", "he", "--steps", "6", "--lr", "1e-3", "--val-every", "3"],
+        &[
+            "--init",
+            start.to_str().unwrap(),
+            "--branch",
+            "he",
+            "--steps",
+            "6",
+            "--lr",
+            "1e-3",
+            "--val-every",
+            "3",
+        ],
     ));
     let (a, b) = (
         weights::load(&start, &Device::Cpu).unwrap(),
@@ -237,7 +248,10 @@ fn height_branch_alone_leaves_the_place_branch_as_it_started() {
             he_changed += 1;
         }
     }
-    assert!(vpr > 0 && he_changed > 0, "{vpr} place tensors, {he_changed} height tensors changed");
+    assert!(
+        vpr > 0 && he_changed > 0,
+        "{vpr} place tensors, {he_changed} height tensors changed"
+    );
     let t = b.identity.training.expect("training provenance");
     assert!(t.final_place_loss.is_none() && t.final_height_loss.is_some());
     // The place branch is not validated, rather than validated at zero.
