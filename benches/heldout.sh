@@ -13,9 +13,8 @@ bin=${CARGO_TARGET_DIR:-target}/release/hevpr
 out=build/heldout
 mkdir -p "$out"
 [ $# -gt 0 ] || set -- models/untrained.safetensors models/default.safetensors
-bbox=$($bin plan recipes/sample.toml --json | python3 -c \
-  "import json, sys; x0, y0, x1, y1 = json.load(sys.stdin)['area_bbox_m']; print(f'{(x0 + x1) / 2},{y0},{x1},{y1}')")
-epsg=$($bin plan recipes/sample.toml --json | python3 -c "import json, sys; print(json.load(sys.stdin)['epsg'])")
+read -r epsg bbox < <($bin plan recipes/sample.toml --json | python3 -c "import json, sys
+p = json.load(sys.stdin); x0, y0, x1, y1 = p['area_bbox_m']; print(p['epsg'], f'{(x0 + x1) / 2},{y0},{x1},{y1}')")
 heights=125,175,225,275,325,375,425,475,525,575
 [ -f "$out/q/queries.csv" ] || $bin synth-queries recipes/sample.toml --heights $heights --count 300 --jitter 0.12 \
   --within "$bbox" --seed 1000003 --out "$out/q" > /dev/null

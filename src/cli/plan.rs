@@ -230,7 +230,7 @@ pub fn run(args: PlanArgs) -> CliResult {
              {REACH_NOTE_M:.0} m place threshold cannot always be met there, nor by a two-stage search that picks them; \
              tiles.stride_m = {:.0} or less keeps every photo within {REACH_NOTE_M:.0} m",
             far.join(", "),
-            (REACH_NOTE_M * std::f64::consts::SQRT_2).floor()
+            tiles::stride_for_reach(Metres(REACH_NOTE_M)).0.floor()
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -322,6 +322,11 @@ pub fn grid_reach(stride: Metres) -> Metres {
     Metres(stride.0 * std::f64::consts::FRAC_1_SQRT_2)
 }
 
+/// The longest stride whose [`grid_reach`] stays within `reach`.
+pub fn stride_for_reach(reach: Metres) -> Metres {
+    Metres(reach.0 * std::f64::consts::SQRT_2)
+}
+
 /// Start coordinates of tiles of `side` along [min, max] at `stride`, the last flush with `max`; a span
 /// shorter than one tile gets one tile centred on it.
 ///

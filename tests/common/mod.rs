@@ -128,15 +128,11 @@ pub const SAMPLE_QUICK: [(&str, &str); 2] = [
 /// recipes/sample.toml with absolute imagery paths, `weights` as its encoder, [`SAMPLE_QUICK`] and then
 /// `edits` applied.
 pub fn sample_recipe(dir: &Path, weights: &Path, edits: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml")).unwrap();
-    for (from, to) in SAMPLE_QUICK {
-        assert!(text.contains(from), "recipes/sample.toml has no {from:?}");
-        text = text.replace(from, to);
-    }
-    text = text
+    let mut text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/sample.toml"))
+        .unwrap()
         .replace("../samples/", &format!("{}/", sample("").display()))
         .replace("weights = \"default\"", &format!("weights = \"{}\"", weights.display()));
-    for (from, to) in edits {
+    for (from, to) in SAMPLE_QUICK.iter().chain(edits) {
         assert!(text.contains(from), "recipes/sample.toml has no {from:?}");
         text = text.replace(from, to);
     }
