@@ -52,6 +52,7 @@ fn main() {
             tensors: tensors.clone(),
         },
         Device::Cpu,
+        hevpr::encoder::Precision::F32,
     )
     .unwrap();
     let images = Tensor::randn(0f32, 1.0, (16, 3, cfg.image_size, cfg.image_size), &Device::Cpu).unwrap();

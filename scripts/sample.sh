@@ -6,6 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+export HEVPR_MKL=$PWD/build/venv-mkl/lib/libmkl_rt.so.3
 bash scripts/default-model.sh
 cargo run --release --quiet -- plan recipes/sample.toml
 # --force: build/sample-db is this script's own; a database of an earlier sample recipe is rebuilt, this

@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Installs the system packages hevpr builds and tests with (Debian 12: GDAL 3.6 and PROJ 9.1 come with
 # libgdal-dev; gdal-bin gives the tests an independent gdalwarp; curl talks to `hevpr serve` in
-# scripts/sample.sh; DejaVu Sans labels the plots of `hevpr eval`). Safe to run again.
+# scripts/sample.sh; DejaVu Sans labels the plots of `hevpr eval`), and Intel MKL from PyPI into
+# build/venv-mkl for the bf16 encoder (`--precision`; hevpr opens it at run time from $HEVPR_MKL, so a
+# build needs none of it). Safe to run again.
 set -euo pipefail
 need=()
-for p in libgdal-dev gdal-bin pkg-config curl fonts-dejavu-core; do
+for p in libgdal-dev gdal-bin pkg-config curl fonts-dejavu-core python3-venv; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
 done
 if [ ${#need[@]} -gt 0 ]; then
@@ -17,4 +19,12 @@ fi
 # The test script checks formatting and lints; the toolchain normally ships both.
 if ! cargo clippy --version >/dev/null 2>&1 || ! cargo fmt --version >/dev/null 2>&1; then
   rustup component add clippy rustfmt
+fi
+# MKL 2026.2 has cblas_gemm_bf16bf16f32 on AMX and AVX512-BF16 (and emulates it elsewhere).
+cd "$(dirname "$0")/.."
+mkl=build/venv-mkl
+if [ ! -e "$mkl/lib/libmkl_rt.so.3" ]; then
+  rm -rf "$mkl"
+  python3 -m venv "$mkl"
+  "$mkl/bin/pip" install -q mkl==2026.2.2
 fi

@@ -5,6 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+export HEVPR_MKL=$PWD/build/venv-mkl/lib/libmkl_rt.so.3
 bash scripts/default-model.sh
 cargo fmt --check
 cargo clippy --release --all-targets -- -D warnings

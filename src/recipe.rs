@@ -3,6 +3,7 @@
 //! own directory.
 
 use crate::camera::Camera;
+use crate::encoder::PrecisionChoice;
 use crate::levels::{plan_levels, Level};
 use crate::shards::DescriptorDtype;
 use crate::units::{Degrees, Epsg, Metres, Pixels};
@@ -272,6 +273,9 @@ pub struct EncoderSpec {
     /// Images per encoder batch.
     #[serde(default = "default_batch")]
     pub batch_size: usize,
+    /// The encoder's arithmetic; `hevpr build --precision` overrides it.
+    #[serde(default)]
+    pub precision: PrecisionChoice,
 }
 
 impl Default for EncoderSpec {
@@ -280,6 +284,7 @@ impl Default for EncoderSpec {
             weights: default_weights(),
             dtype: DescriptorDtype::default(),
             batch_size: 16,
+            precision: PrecisionChoice::default(),
         }
     }
 }

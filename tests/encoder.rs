@@ -84,7 +84,7 @@ fn descriptors_with(replace: HashMap<String, Tensor>, cfg: Config) -> (Tensor, T
     }
     let path = Path::new("test");
     w.tensors = weights::check(path, &w.config, w.tensors).unwrap();
-    let enc = Encoder::from_weights(w, Device::Cpu).unwrap();
+    let enc = Encoder::from_weights(w, Device::Cpu, hevpr::encoder::Precision::F32).unwrap();
     enc.model()
         .forward(&expected("tiny_expected.safetensors")["input"])
         .unwrap()

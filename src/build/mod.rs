@@ -129,7 +129,7 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
         if db.join(MANIFEST).exists() {
             return Err(BuildError::NotADatabase { db: db.clone() });
         }
-        if let Some(done) = parts::finished_part(db, &recipe_sha, &encoder.identity.weights_sha256, part) {
+        if let Some(done) = parts::finished_part(db, &recipe_sha, &encoder.key(), part) {
             let m = done.manifest;
             let summary = BuildSummary {
                 tiles_kept: m.levels.iter().map(|l| l.tiles).sum(),
@@ -144,9 +144,9 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
         if db.join(PART_MANIFEST).exists() && !opts.force {
             return Err(BuildError::OtherDatabase { db: db.clone() });
         }
-        database_at(db, &recipe_sha, &encoder.identity.weights_sha256, opts.force)?;
+        database_at(db, &recipe_sha, &encoder.key(), opts.force)?;
     } else {
-        adopt = database_at(db, &recipe_sha, &encoder.identity.weights_sha256, opts.force)?;
+        adopt = database_at(db, &recipe_sha, &encoder.key(), opts.force)?;
     }
     let created = crate::staging::first_missing(db);
     let result = Pipeline::prepare(recipe, encoder, opts, adopt, None).and_then(|p| p.run(None));
@@ -169,10 +169,10 @@ pub fn build(recipe: &Recipe, encoder: &Encoder, opts: &BuildOptions) -> Result<
 /// The database already in `db` when it is of this recipe and encoder (a rerun adopts its shards), or
 /// none. A database of another recipe or encoder is refused unless `force`; a folder holding anything
 /// but a database, an interrupted build or a part folder is refused.
-fn database_at(db: &Path, recipe_sha: &str, weights_sha: &str, force: bool) -> Result<Option<Manifest>, BuildError> {
+fn database_at(db: &Path, recipe_sha: &str, encoder_key: &str, force: bool) -> Result<Option<Manifest>, BuildError> {
     if db.join(MANIFEST).exists() {
         let old = Manifest::load(db)?;
-        let same = old.recipe_sha256 == recipe_sha && old.encoder.weights_sha256 == weights_sha;
+        let same = old.recipe_sha256 == recipe_sha && old.encoder.key() == encoder_key;
         if !force && !same {
             return Err(BuildError::OtherDatabase { db: db.to_path_buf() });
         }
@@ -281,7 +281,7 @@ impl<'a> Pipeline<'a> {
         std::fs::create_dir_all(db).map_err(|e| BuildError::file(db, format!("cannot create: {e}")))?;
         layout::remove_partials(db)?;
         let recipe_sha = sha256_hex(recipe.text.as_bytes());
-        let mut journal = Journal::load(db, &recipe_sha, &encoder.identity.weights_sha256);
+        let mut journal = Journal::load(db, &recipe_sha, &encoder.key());
         if let Some(m) = &adopt {
             journal.adopt(m);
         }
@@ -518,6 +518,7 @@ impl<'a> Pipeline<'a> {
                 height_dims: cfg.height_dim,
                 place_dims: cfg.place_dim(),
                 dtype: self.recipe.encoder.dtype,
+                precision: self.encoder.precision,
             },
             shards,
         };

@@ -171,9 +171,9 @@ pub(super) fn publish_part(
 }
 
 /// A finished part of this recipe and encoder in `dir`, if it holds one.
-pub(super) fn finished_part(dir: &Path, recipe_sha: &str, weights_sha: &str, part: Part) -> Option<PartManifest> {
+pub(super) fn finished_part(dir: &Path, recipe_sha: &str, encoder_key: &str, part: Part) -> Option<PartManifest> {
     let pm = PartManifest::load(dir).ok()?;
-    (pm.part == part && pm.manifest.recipe_sha256 == recipe_sha && pm.manifest.encoder.weights_sha256 == weights_sha)
+    (pm.part == part && pm.manifest.recipe_sha256 == recipe_sha && pm.manifest.encoder.key() == encoder_key)
         .then_some(pm)
 }
 
@@ -201,7 +201,7 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
     if out.join(PART_MANIFEST).exists() {
         return Err(BuildError::NotADatabase { db: out.to_path_buf() });
     }
-    super::database_at(out, &template.recipe_sha256, &template.encoder.weights_sha256, false)?;
+    super::database_at(out, &template.recipe_sha256, &template.encoder.key(), false)?;
     std::fs::create_dir_all(out).map_err(|e| BuildError::file(out, format!("cannot create: {e}")))?;
     layout::remove_partials(out)?;
     let dtype = template.encoder.dtype;
@@ -304,11 +304,11 @@ fn check_parts(parts: &[PathBuf]) -> Result<Vec<(PathBuf, PartManifest)>, BuildE
                     &pm.manifest.recipe_sha256,
                 ));
             }
-            if f.manifest.encoder.weights_sha256 != pm.manifest.encoder.weights_sha256 {
+            if f.manifest.encoder.key() != pm.manifest.encoder.key() {
                 return Err(differ(
-                    "encoder sha256",
-                    &f.manifest.encoder.weights_sha256,
-                    &pm.manifest.encoder.weights_sha256,
+                    "encoder sha256 (+precision)",
+                    &f.manifest.encoder.key(),
+                    &pm.manifest.encoder.key(),
                 ));
             }
             if f.part.count != pm.part.count || f.total_units != pm.total_units {

@@ -259,6 +259,9 @@ pub fn update(
     if old.encoder.weights_sha256 != encoder.identity.weights_sha256 {
         return Err(rebuild(&db.join(MANIFEST), "encoder", "descriptor"));
     }
+    if old.encoder.precision != encoder.precision {
+        return Err(rebuild(&db.join(MANIFEST), "encoder precision", "descriptor"));
+    }
     if old.camera != recipe.camera() {
         return Err(rebuild(&recipe.path, "camera", "footprint"));
     }
@@ -273,11 +276,7 @@ pub fn update(
     let had_journal = db.join(layout::JOURNAL_DIR).exists();
     let result = Pipeline::prepare(recipe, encoder, opts, None, Some(&previous)).and_then(|p| p.run(Some(&previous)));
     if result.is_err() && !had_journal {
-        let journal = Journal::load(
-            db,
-            &sha256_hex(recipe.text.as_bytes()),
-            &encoder.identity.weights_sha256,
-        );
+        let journal = Journal::load(db, &sha256_hex(recipe.text.as_bytes()), &encoder.key());
         if !journal.holds_new_shards(&old) {
             // Nothing a rerun could reuse was made: leave the live database as it was.
             Journal::remove(db);

@@ -5,7 +5,7 @@ use super::CliResult;
 use clap::Args;
 use hevpr::build::{self, BuildOptions, Part};
 use hevpr::database::{self, Manifest};
-use hevpr::encoder::{weights, Encoder};
+use hevpr::encoder::{weights, Encoder, EncoderError, PrecisionChoice};
 use hevpr::recipe::Recipe;
 use hevpr::tiles;
 use std::io::IsTerminal;
@@ -38,6 +38,10 @@ pub struct BuildArgs {
     /// Build only part I of N (for example 2/3) into --out, a part folder for `hevpr assemble`.
     #[arg(long, requires = "out")]
     pub part: Option<Part>,
+    /// The encoder's arithmetic (default: the recipe's encoder.precision, else auto: bf16 on CPUs with
+    /// AMX or AVX512-BF16). The database records it.
+    #[arg(long, value_enum)]
+    pub precision: Option<PrecisionChoice>,
 }
 
 /// Check a complete set of part folders (`hevpr build --part I/N`) and write the database a single
@@ -112,7 +116,12 @@ pub fn run_build(a: BuildArgs) -> CliResult {
     };
     let weights = weights::resolve(&recipe.encoder.weights)
         .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?;
-    let encoder = Encoder::load(&weights)?;
+    let precision = a
+        .precision
+        .unwrap_or(recipe.encoder.precision)
+        .resolve()
+        .map_err(EncoderError::Precision)?;
+    let encoder = Encoder::load_with(&weights, precision)?;
     let opts = BuildOptions {
         force: a.force,
         progress: !a.quiet && std::io::stderr().is_terminal(),
@@ -185,8 +194,13 @@ pub fn run_info(a: InfoArgs) -> CliResult {
     println!("area     {} in EPSG:{}", m.area, m.epsg);
     println!("recipe   sha256 {} (its text: hevpr info --json)", m.recipe_sha256);
     println!(
-        "encoder  {} {}-D place, {}-D height, {:?}, weights sha256 {}",
-        m.encoder.architecture, m.encoder.place_dims, m.encoder.height_dims, m.encoder.dtype, m.encoder.weights_sha256
+        "encoder  {} {}-D place, {}-D height, {:?}, computed in {}, weights sha256 {}",
+        m.encoder.architecture,
+        m.encoder.place_dims,
+        m.encoder.height_dims,
+        m.encoder.dtype,
+        m.encoder.precision,
+        m.encoder.weights_sha256
     );
     println!("         {}", m.encoder.source);
     if let Some(w) = &m.weights_path {

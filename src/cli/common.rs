@@ -4,6 +4,7 @@
 use clap::Args;
 use hevpr::build::BuildError;
 use hevpr::encoder::weights::WeightsError;
+use hevpr::encoder::{EncoderError, PrecisionChoice};
 use hevpr::eval::queries::QueryError;
 use hevpr::search::{Locator, LookupError};
 use hevpr::tiles::TilesError;
@@ -21,12 +22,17 @@ pub struct SearchArgs {
     /// Level matrices held in memory at once (least recently used evicted), e.g. 512MiB or 4GiB.
     #[arg(long, default_value = "4GiB", value_name = "BYTES")]
     pub memory_budget: bytesize::ByteSize,
+    /// The queries' encoder arithmetic: auto takes bf16 on CPUs with AMX or AVX512-BF16. It may differ
+    /// from the database's.
+    #[arg(long, value_enum, default_value_t = PrecisionChoice::Auto)]
+    pub precision: PrecisionChoice,
 }
 
 impl SearchArgs {
     /// Opens the database with the encoder it was built with.
     pub fn open(&self, db: &Path) -> Result<Locator, LookupError> {
-        Locator::open(db, self.weights.as_deref(), self.memory_budget.as_u64())
+        let precision = self.precision.resolve().map_err(EncoderError::Precision)?;
+        Locator::open(db, self.weights.as_deref(), self.memory_budget.as_u64(), precision)
     }
 }
 

@@ -3,7 +3,7 @@
 use super::common::Failures;
 use super::CliResult;
 use clap::Args;
-use hevpr::encoder::{preprocess, Encoder};
+use hevpr::encoder::{preprocess, Encoder, EncoderError, PrecisionChoice};
 use std::path::PathBuf;
 
 /// Encode images (JPEG, PNG, TIFF; 8 or 16 bit) into height and place descriptors.
@@ -29,13 +29,17 @@ pub struct EncodeArgs {
     /// Stop at the first image that cannot be read (by default it is reported and the rest go on).
     #[arg(long)]
     pub fail_fast: bool,
+    /// The encoder's arithmetic: auto takes bf16 (Intel MKL) on CPUs with AMX or AVX512-BF16.
+    #[arg(long, value_enum, default_value_t = PrecisionChoice::Auto)]
+    pub precision: PrecisionChoice,
 }
 
 pub fn run(a: EncodeArgs) -> CliResult {
     if a.out.is_none() && !a.json {
         return Err("encode: give --out FILE.parquet or --json".into());
     }
-    let enc = Encoder::load(&a.weights)?;
+    let precision = a.precision.resolve().map_err(EncoderError::Precision)?;
+    let enc = Encoder::load_with(&a.weights, precision)?;
     let mut failures = Failures::default();
     let mut images = Vec::new();
     let mut names = Vec::new();
@@ -68,7 +72,7 @@ pub fn run(a: EncodeArgs) -> CliResult {
         println!(
             "{}",
             serde_json::to_string(
-                &serde_json::json!({"encoder": enc.identity, "descriptors": rows, "failed": failures.to_json()})
+                &serde_json::json!({"encoder": enc.identity, "precision": enc.precision, "descriptors": rows, "failed": failures.to_json()})
             )?
         );
         return Ok(failures.exit_code());

@@ -81,6 +81,10 @@ pub struct TrainArgs {
     /// No progress bars.
     #[arg(short, long)]
     pub quiet: bool,
+    /// The arithmetic of the frozen backbone's pass for the cache and of the final evaluation (default:
+    /// the recipe's encoder.precision, else auto). The branches train in f32.
+    #[arg(long, value_enum)]
+    pub precision: Option<hevpr::encoder::PrecisionChoice>,
 }
 
 pub fn run(a: TrainArgs) -> CliResult {
@@ -106,6 +110,11 @@ pub fn run(a: TrainArgs) -> CliResult {
     o.eval_queries = a.eval_queries;
     o.dropout = !a.no_dropout;
     o.batch_size = recipe.encoder.batch_size;
+    o.precision = a
+        .precision
+        .unwrap_or(recipe.encoder.precision)
+        .resolve()
+        .map_err(hevpr::encoder::EncoderError::Precision)?;
     o.progress = !a.quiet;
     let s = train::train(&recipe, &o)?;
     let loss = |l: Option<f32>| l.map_or("-".into(), |v| format!("{v:.4}"));

@@ -5,7 +5,7 @@ use super::CliResult;
 use clap::Args;
 use hevpr::build::{self, BuildOptions, ChangePolicy};
 use hevpr::database::{self, layout, snapshots, Manifest};
-use hevpr::encoder::{weights, Encoder};
+use hevpr::encoder::{weights, Encoder, PrecisionChoice};
 use hevpr::recipe::{edit_imagery, ImageryEdit, Recipe, RecipeError};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -44,6 +44,9 @@ pub struct UpdateArgs {
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
+    /// The encoder's arithmetic: auto keeps the database's (`hevpr info` shows it); another is refused.
+    #[arg(long, value_enum, default_value_t = PrecisionChoice::Auto)]
+    pub precision: PrecisionChoice,
 }
 
 fn share(s: &str) -> Result<f64, String> {
@@ -150,7 +153,11 @@ fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
         _ => weights::resolve(&recipe.encoder.weights)
             .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?,
     };
-    let encoder = Encoder::load(&weights)?;
+    let precision = a
+        .precision
+        .resolve_for_update(live.encoder.precision)
+        .map_err(|e| format!("{}: {e}", a.db.join(hevpr::database::MANIFEST).display()))?;
+    let encoder = Encoder::load_with(&weights, precision)?;
     let opts = BuildOptions {
         progress: !a.quiet && std::io::stderr().is_terminal(),
         weights_path: Some(weights),

@@ -12,6 +12,7 @@ pub use layout::MANIFEST;
 
 use crate::camera::Camera;
 use crate::checksum::sha256_hex;
+use crate::encoder::Precision;
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::shards::{self, col, DescriptorDtype};
 use serde::{Deserialize, Serialize};
@@ -54,6 +55,16 @@ pub struct EncoderEntry {
     pub height_dims: usize,
     pub place_dims: usize,
     pub dtype: DescriptorDtype,
+    /// The arithmetic the descriptors were computed in (f32 in databases of older hevpr).
+    #[serde(default)]
+    pub precision: Precision,
+}
+
+impl EncoderEntry {
+    /// What a rerun or an update must match: [`crate::encoder::Encoder::key`] of the encoder that built it.
+    pub fn key(&self) -> String {
+        crate::encoder::encoder_key(&self.weights_sha256, self.precision)
+    }
 }
 
 /// What a shard holds.

@@ -5,13 +5,16 @@
 //! models/default.safetensors tile.png --json`.
 
 pub mod import;
+pub mod mkl;
 mod model;
 pub mod onnx;
 pub mod pos_embed;
+pub mod precision;
 pub mod preprocess;
 pub mod weights;
 
 pub use model::{Branches, Dropout, HeVpr, Trace};
+pub use precision::{Bf16Hardware, Precision, PrecisionChoice};
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -161,12 +164,16 @@ pub enum EncoderError {
     File(#[from] crate::error::FileError),
     #[error("encoder: {0}")]
     Model(#[from] candle_core::Error),
+    #[error("--precision bf16: {0}")]
+    Precision(String),
 }
 
 /// The loaded model with its configuration, ready to encode batches.
 pub struct Encoder {
     pub config: Config,
     pub identity: weights::Identity,
+    /// The arithmetic of its matrix products.
+    pub precision: Precision,
     model: HeVpr,
     device: Device,
 }
@@ -229,24 +236,42 @@ impl Descriptors {
 }
 
 impl Encoder {
-    /// Loads a project weights file (see [`weights`]); the device is the GPU when built with `cuda` and
-    /// one is present, else the CPU.
+    /// Loads a project weights file (see [`weights`]) in f32; the device is the GPU when built with
+    /// `cuda` and one is present, else the CPU.
     pub fn load(path: &Path) -> Result<Encoder, EncoderError> {
-        let device = default_device();
+        Encoder::load_with(path, Precision::F32)
+    }
+
+    /// Loads a weights file to run in `precision` (bf16 runs on the CPU only).
+    pub fn load_with(path: &Path, precision: Precision) -> Result<Encoder, EncoderError> {
+        let device = match precision {
+            Precision::F32 => default_device(),
+            Precision::Bf16 => Device::Cpu,
+        };
         let w = weights::load(path, &device)?;
-        Encoder::from_weights(w, device)
+        Encoder::from_weights(w, device, precision)
     }
 
     /// Builds the model from loaded weights.
-    pub fn from_weights(w: weights::Weights, device: Device) -> Result<Encoder, EncoderError> {
+    pub fn from_weights(w: weights::Weights, device: Device, precision: Precision) -> Result<Encoder, EncoderError> {
+        if precision == Precision::Bf16 {
+            mkl::mkl().map_err(EncoderError::Precision)?;
+        }
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &device);
-        let model = HeVpr::new(&w.config, vb)?;
+        let model = HeVpr::new(&w.config, vb, precision)?;
         Ok(Encoder {
             config: w.config,
             identity: w.identity,
+            precision,
             model,
             device,
         })
+    }
+
+    /// The weights' SHA-256, marked `+bf16` in bf16: what a rerun of a build, its journal and its parts
+    /// compare, since descriptors of one weights file differ between precisions.
+    pub fn key(&self) -> String {
+        encoder_key(&self.identity.weights_sha256, self.precision)
     }
 
     /// The network itself, for parity checks.
@@ -281,6 +306,14 @@ impl Encoder {
     }
 }
 
+/// [`Encoder::key`] of weights with this SHA-256 run in `precision`.
+pub fn encoder_key(weights_sha256: &str, precision: Precision) -> String {
+    match precision {
+        Precision::F32 => weights_sha256.to_string(),
+        Precision::Bf16 => format!("{weights_sha256}+bf16"),
+    }
+}
+
 /// The GPU when the `cuda` feature is on and a device answers, else the CPU.
 pub fn default_device() -> Device {
     #[cfg(feature = "cuda")]
@@ -309,7 +342,7 @@ mod tests {
     fn tiny_model_shapes_from_zeros() {
         let cfg = Config::tiny();
         let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
-        let m = HeVpr::new(&cfg, vb).unwrap();
+        let m = HeVpr::new(&cfg, vb, Precision::F32).unwrap();
         let x = Tensor::zeros((2, 3, cfg.image_size, cfg.image_size), DType::F32, &Device::Cpu).unwrap();
         let t = m.trace(&x).unwrap();
         assert_eq!(t.blocks.len(), 2);

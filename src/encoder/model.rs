@@ -4,10 +4,11 @@
 //! Meta's DINOv2 names, `branches.<he|vpr>.blocks.<i>.{norm_a,mona_adapter_ffn}.*` and
 //! `branches.<he|vpr>.aggregator.*` the authors' names.
 
+use super::mkl::{self, Mkl};
 use super::pos_embed::interpolate_dinov2;
-use super::Config;
+use super::{Config, Precision};
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use std::cell::RefCell;
@@ -94,56 +95,111 @@ fn drop(d: Option<&Dropout>, x: Tensor, p: impl Fn(&Dropout) -> f32) -> Result<T
     }
 }
 
-/// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
-fn conv1x1_as_linear(cin: usize, cout: usize, vb: VarBuilder) -> Result<Linear> {
-    let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
-    let b = vb.get(cout, "bias")?;
-    Ok(Linear::new(w, Some(b)))
+/// MKL when the model runs in bf16.
+fn kernels(precision: Precision) -> Result<Option<&'static Mkl>> {
+    match precision {
+        Precision::F32 => Ok(None),
+        Precision::Bf16 => mkl::mkl().map(Some).map_err(candle_core::Error::msg),
+    }
 }
 
-/// `x @ w.T + b` for `[B, N, in]` inputs: candle's Linear broadcasts the weight, which is slow for 3-D
-/// inputs on CPU, so the batch and token axes are folded into one.
-fn linear3(l: &Linear, x: &Tensor) -> Result<Tensor> {
-    let (b, n, c) = x.dims3()?;
-    let y = x.reshape((b * n, c))?.matmul(&l.weight().t()?)?;
-    let y = match l.bias() {
-        Some(bias) => (&y + per_channel(bias, &y)?)?,
-        None => y,
-    };
-    let out = y.dim(1)?;
-    y.reshape((b, n, out))
+/// A linear layer: candle's f32 product, or MKL's bf16 one from weights converted once, at load.
+struct Dense {
+    f32: Linear,
+    bf16: Option<mkl::Linear>,
+}
+
+impl Dense {
+    fn new(f32: Linear, mkl: Option<&'static Mkl>) -> Result<Dense> {
+        let bf16 = match mkl {
+            Some(mkl) => {
+                let (out_dim, in_dim) = f32.weight().dims2()?;
+                let w: Vec<f32> = f32.weight().flatten_all()?.to_vec1()?;
+                let b = f32.bias().map(|b| b.to_vec1()).transpose()?;
+                Some(mkl::Linear::new(mkl, &w, b, out_dim, in_dim))
+            }
+            None => None,
+        };
+        Ok(Dense { f32, bf16 })
+    }
+
+    /// `x @ w.T + b` over the last axis of `x`. The f32 path folds the leading axes into one: candle's
+    /// Linear broadcasts the weight, which is slow for 3-D inputs on CPU.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(op) = &self.bf16 {
+            if !x.track_op() {
+                return x.contiguous()?.apply_op1_no_bwd(op);
+            }
+        }
+        let dims = x.dims().to_vec();
+        let c = *dims.last().expect("a linear layer's input has an axis");
+        let y = x.reshape((x.elem_count() / c, c))?.matmul(&self.f32.weight().t()?)?;
+        let y = match self.f32.bias() {
+            Some(bias) => (&y + per_channel(bias, &y)?)?,
+            None => y,
+        };
+        let mut out = dims;
+        *out.last_mut().expect("checked above") = y.dim(1)?;
+        y.reshape(out)
+    }
+}
+
+fn dense(cin: usize, cout: usize, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Dense> {
+    Dense::new(candle_nn::linear(cin, cout, vb)?, mkl)
+}
+
+/// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
+fn conv1x1_as_dense(cin: usize, cout: usize, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Dense> {
+    let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
+    let b = vb.get(cout, "bias")?;
+    Dense::new(Linear::new(w, Some(b)), mkl)
+}
+
+/// `a @ b^T` (`b_transposed`) or `a @ b` over the last two axes: bf16 through MKL, or candle's f32.
+fn batch_matmul(a: &Tensor, b: &Tensor, b_transposed: bool, mkl: Option<&'static Mkl>) -> Result<Tensor> {
+    match mkl {
+        Some(mkl) if !a.track_op() && !b.track_op() => a
+            .contiguous()?
+            .apply_op2_no_bwd(&b.contiguous()?, &mkl::BatchMatmul::new(mkl, b_transposed)),
+        _ if b_transposed => a.matmul(&b.t()?),
+        _ => a.matmul(b),
+    }
 }
 
 struct Attention {
-    qkv: Linear,
-    proj: Linear,
+    qkv: Dense,
+    proj: Dense,
     heads: usize,
     scale: f64,
+    mkl: Option<&'static Mkl>,
 }
 
 impl Attention {
-    fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(dim: usize, heads: usize, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         Ok(Attention {
-            qkv: linear(dim, dim * 3, vb.pp("qkv"))?,
-            proj: linear(dim, dim, vb.pp("proj"))?,
+            qkv: dense(dim, dim * 3, vb.pp("qkv"), mkl)?,
+            proj: dense(dim, dim, vb.pp("proj"), mkl)?,
             heads,
             scale: 1.0 / ((dim / heads) as f64).sqrt(),
+            mkl,
         })
     }
 
     fn forward(&self, x: &Tensor, timer: &mut Timer) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.heads;
-        let qkv = linear3(&self.qkv, x)?;
+        let qkv = self.qkv.forward(x)?;
         timer.lap("linear layers");
         let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let q = (qkv.get(0)?.contiguous()? * self.scale)?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        let attn = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
-        let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
+        let attn = candle_nn::ops::softmax_last_dim(&batch_matmul(&q, &k, true, self.mkl)?)?;
+        let out = batch_matmul(&attn, &v, false, self.mkl)?
+            .transpose(1, 2)?
+            .reshape((b, n, c))?;
         timer.lap("attention (QK^T, softmax, AV)");
-        let out = linear3(&self.proj, &out)?;
+        let out = self.proj.forward(&out)?;
         timer.lap("linear layers");
         Ok(out)
     }
@@ -154,22 +210,22 @@ struct Block {
     attn: Attention,
     ls1: Tensor,
     norm2: Norm,
-    fc1: Linear,
-    fc2: Linear,
+    fc1: Dense,
+    fc2: Dense,
     ls2: Tensor,
 }
 
 impl Block {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         let d = cfg.hidden;
         let hidden = d * cfg.mlp_ratio;
         Ok(Block {
             norm1: ln(d, cfg.ln_eps, vb.pp("norm1"))?,
-            attn: Attention::new(d, cfg.heads, vb.pp("attn"))?,
+            attn: Attention::new(d, cfg.heads, vb.pp("attn"), mkl)?,
             ls1: vb.get(d, "ls1.gamma")?,
             norm2: ln(d, cfg.ln_eps, vb.pp("norm2"))?,
-            fc1: linear(d, hidden, vb.pp("mlp.fc1"))?,
-            fc2: linear(hidden, d, vb.pp("mlp.fc2"))?,
+            fc1: dense(d, hidden, vb.pp("mlp.fc1"), mkl)?,
+            fc2: dense(hidden, d, vb.pp("mlp.fc2"), mkl)?,
             ls2: vb.get(d, "ls2.gamma")?,
         })
     }
@@ -183,11 +239,11 @@ impl Block {
         timer.lap("other");
         let n2 = self.norm2.forward(&x)?;
         timer.lap("layer norms");
-        let h = linear3(&self.fc1, &n2)?;
+        let h = self.fc1.forward(&n2)?;
         timer.lap("linear layers");
         let h = h.gelu_erf()?;
         timer.lap("gelu");
-        let m = linear3(&self.fc2, &h)?;
+        let m = self.fc2.forward(&h)?;
         timer.lap("linear layers");
         let out = (x + m.broadcast_mul(&self.ls2)?)?;
         timer.lap("other");
@@ -204,7 +260,7 @@ struct Backbone {
 }
 
 impl Backbone {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         let d = cfg.hidden;
         let conv = Conv2dConfig {
             stride: cfg.patch,
@@ -229,7 +285,7 @@ impl Backbone {
             cls_token: vb.get((1, 1, d), "cls_token")?,
             pos_embed,
             blocks: (0..cfg.depth)
-                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
+                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")), mkl))
                 .collect::<Result<_>>()?,
         })
     }
@@ -255,31 +311,31 @@ struct Mona {
     norm: Norm,
     gamma: Tensor,
     gammax: Tensor,
-    project1: Linear,
+    project1: Dense,
     /// Depth-wise 3x3 kernel `[A, 1, 3, 3]` as stored, and its bias `[A]`.
     dw_weight: Tensor,
     dw_bias: Tensor,
     dilation: usize,
-    projector: Linear,
-    project2: Linear,
+    projector: Dense,
+    project2: Dense,
     centre_mask: bool,
     grid: usize,
 }
 
 impl Mona {
-    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         let (d, a) = (cfg.hidden, cfg.adapter_dim);
         let cv = vb.pp("adapter_conv.conv");
         Ok(Mona {
             norm: ln(d, 1e-5, vb.pp("norm"))?,
             gamma: vb.get(d, "gamma")?,
             gammax: vb.get(d, "gammax")?,
-            project1: linear(d, a, vb.pp("project1"))?,
+            project1: dense(d, a, vb.pp("project1"), mkl)?,
             dw_weight: cv.get((a, 1, 3, 3), "weight")?,
             dw_bias: cv.get(a, "bias")?,
             dilation: cfg.adapter_dilation,
-            projector: conv1x1_as_linear(a, a, vb.pp("adapter_conv.projector"))?,
-            project2: linear(a, d, vb.pp("project2"))?,
+            projector: conv1x1_as_dense(a, a, vb.pp("adapter_conv.projector"), mkl)?,
+            project2: dense(a, d, vb.pp("project2"), mkl)?,
             centre_mask,
             grid: cfg.grid(),
         })
@@ -293,14 +349,14 @@ impl Mona {
         let normed = self.norm.forward(&identity)?;
         let x =
             ((&normed * per_channel(&self.gamma, &normed)?)? + (&identity * per_channel(&self.gammax, &identity)?)?)?;
-        let p = linear3(&self.project1, &x)?;
+        let p = self.project1.forward(&x)?;
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
         let z = (self.depthwise(&p)? + &p)?.reshape((b, g * g, a))?;
-        let zt = (linear3(&self.projector, &z)? + z)?;
+        let zt = (self.projector.forward(&z)? + z)?;
         let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
         let h = drop(dropout, zt.gelu_erf()?, |d| d.adapter)?;
-        let out = linear3(&self.project2, &h)?;
+        let out = self.project2.forward(&h)?;
         Tensor::cat(&[&c, &(identity + out)?], 1)
     }
 
@@ -349,13 +405,13 @@ struct Branch {
 }
 
 impl Branch {
-    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         let mut norm_a = Vec::new();
         let mut mona = Vec::new();
         for i in 0..cfg.depth {
             let vb = vb.pp(format!("blocks.{i}"));
             norm_a.push(ln(cfg.hidden, cfg.ln_eps, vb.pp("norm_a"))?);
-            mona.push(Mona::new(cfg, centre_mask, vb.pp("mona_adapter_ffn"))?);
+            mona.push(Mona::new(cfg, centre_mask, vb.pp("mona_adapter_ffn"), mkl)?);
         }
         Ok(Branch { norm_a, mona })
     }
@@ -384,14 +440,14 @@ fn l2_normalize(x: &Tensor, dim: usize) -> Result<Tensor> {
 struct Gem {
     /// The learnable exponent, `[1]`.
     p: Tensor,
-    fc: Linear,
+    fc: Dense,
 }
 
 impl Gem {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         Ok(Gem {
             p: vb.get(1, "p")?,
-            fc: linear(cfg.hidden, cfg.height_dim, vb.pp("fc"))?,
+            fc: dense(cfg.hidden, cfg.height_dim, vb.pp("fc"), mkl)?,
         })
     }
 
@@ -412,27 +468,27 @@ impl Gem {
 
 /// SALAD: optimal-transport assignment of patch features to clusters with a dustbin, plus a global token.
 struct Salad {
-    token1: Linear,
-    token2: Linear,
-    cluster1: Linear,
-    cluster2: Linear,
-    score1: Linear,
-    score2: Linear,
+    token1: Dense,
+    token2: Dense,
+    cluster1: Dense,
+    cluster2: Dense,
+    score1: Dense,
+    score2: Dense,
     /// The dustbin score, a scalar.
     dust_bin: Tensor,
 }
 
 impl Salad {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
         let s = &cfg.salad;
         let d = cfg.hidden;
         Ok(Salad {
-            token1: linear(d, s.hidden, vb.pp("token_features.0"))?,
-            token2: linear(s.hidden, s.token_dim, vb.pp("token_features.2"))?,
-            cluster1: conv1x1_as_linear(d, s.hidden, vb.pp("cluster_features.0"))?,
-            cluster2: conv1x1_as_linear(s.hidden, s.cluster_dim, vb.pp("cluster_features.3"))?,
-            score1: conv1x1_as_linear(d, s.hidden, vb.pp("score.0"))?,
-            score2: conv1x1_as_linear(s.hidden, s.clusters, vb.pp("score.3"))?,
+            token1: dense(d, s.hidden, vb.pp("token_features.0"), mkl)?,
+            token2: dense(s.hidden, s.token_dim, vb.pp("token_features.2"), mkl)?,
+            cluster1: conv1x1_as_dense(d, s.hidden, vb.pp("cluster_features.0"), mkl)?,
+            cluster2: conv1x1_as_dense(s.hidden, s.cluster_dim, vb.pp("cluster_features.3"), mkl)?,
+            score1: conv1x1_as_dense(d, s.hidden, vb.pp("score.0"), mkl)?,
+            score2: conv1x1_as_dense(s.hidden, s.clusters, vb.pp("score.3"), mkl)?,
             dust_bin: vb.get((), "dust_bin")?,
         })
     }
@@ -442,9 +498,9 @@ impl Salad {
         let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
         let patches = out.narrow(1, 1, n - 1)?;
         let t = self.token2.forward(&self.token1.forward(&cls)?.relu()?)?;
-        let mlp = |first: &Linear, second: &Linear| -> Result<Tensor> {
-            let h = drop(dropout, linear3(first, &patches)?, |d| d.salad)?;
-            linear3(second, &h.relu()?)
+        let mlp = |first: &Dense, second: &Dense| -> Result<Tensor> {
+            let h = drop(dropout, first.forward(&patches)?, |d| d.salad)?;
+            second.forward(&h.relu()?)
         };
         // Channels-last [B, T, C]; transposed to [B, C, T] to match the paper's conv layout.
         let f = mlp(&self.cluster1, &self.cluster2)?.transpose(1, 2)?;
@@ -548,14 +604,15 @@ pub struct Branches {
 
 impl Branches {
     /// Reads `branches.*` and `backbone.norm.*` through `vb`; a VarBuilder over trained variables gives a
-    /// differentiable model.
-    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    /// differentiable model (in f32: bf16 weights are converted once, so they would not follow training).
+    pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
         let br = vb.pp("branches");
+        let mkl = kernels(precision)?;
         Ok(Branches {
-            he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"))?,
-            vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"))?,
-            gem: Gem::new(cfg, br.pp("he.aggregator"))?,
-            salad: Salad::new(cfg, br.pp("vpr.aggregator"))?,
+            he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"), mkl)?,
+            vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"), mkl)?,
+            gem: Gem::new(cfg, br.pp("he.aggregator"), mkl)?,
+            salad: Salad::new(cfg, br.pp("vpr.aggregator"), mkl)?,
             norm: ln(cfg.hidden, cfg.ln_eps, vb.pp("backbone.norm"))?,
         })
     }
@@ -589,11 +646,12 @@ pub struct HeVpr {
 }
 
 impl HeVpr {
-    /// Builds the model; every tensor is read through `vb` under the project's checkpoint names.
-    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    /// Builds the model; every tensor is read through `vb` under the project's checkpoint names. In
+    /// bf16 the linear layers' weights are converted here, once.
+    pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
         Ok(HeVpr {
-            backbone: Backbone::new(cfg, vb.pp("backbone"))?,
-            branches: Branches::new(cfg, vb)?,
+            backbone: Backbone::new(cfg, vb.pp("backbone"), kernels(precision)?)?,
+            branches: Branches::new(cfg, vb, precision)?,
         })
     }
 

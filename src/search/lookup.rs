@@ -6,7 +6,7 @@
 use super::{Answer, LookupOptions, PlaceHit, Searcher};
 use crate::database::{DatabaseError, Manifest};
 use crate::encoder::{preprocess, weights};
-use crate::encoder::{Descriptors, Encoder, EncoderError};
+use crate::encoder::{Descriptors, Encoder, EncoderError, Precision};
 use crate::heading::{Heading, HeadingSource, XmpHeading};
 use crate::units::Degrees;
 use image::Rgb32FImage;
@@ -105,11 +105,17 @@ pub struct Locator {
 }
 
 impl Locator {
-    /// Opens `db` under a memory budget for level matrices, with the weights [`weights_for`] finds.
-    pub fn open(db: &Path, weights: Option<&Path>, budget_bytes: u64) -> Result<Locator, LookupError> {
+    /// Opens `db` under a memory budget for level matrices, with the weights [`weights_for`] finds run in
+    /// `precision` (which may differ from the database's: benches/README.md measures the mix).
+    pub fn open(
+        db: &Path,
+        weights: Option<&Path>,
+        budget_bytes: u64,
+        precision: Precision,
+    ) -> Result<Locator, LookupError> {
         let searcher = Searcher::open_with_budget(db, budget_bytes)?;
         let weights = weights_for(db, &searcher.manifest, weights)?;
-        let encoder = Encoder::load(&weights)?;
+        let encoder = Encoder::load_with(&weights, precision)?;
         Locator::new(searcher, encoder, weights)
     }
 

@@ -16,7 +16,7 @@ pub mod optim;
 pub mod views;
 
 use crate::encoder::weights::{self, Training, Weights, WeightsError};
-use crate::encoder::{Branches, Config, Dropout, Encoder, EncoderError};
+use crate::encoder::{Branches, Config, Dropout, Encoder, EncoderError, Precision};
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::imagery::Mosaic;
 use crate::levels::Level;
@@ -126,6 +126,8 @@ pub struct TrainOptions {
     /// Adapter and SALAD dropout as the authors train; off for exact comparisons.
     pub dropout: bool,
     pub batch_size: usize,
+    /// The backbone pass's arithmetic for the cache and the final evaluation; training itself is f32.
+    pub precision: Precision,
     pub progress: bool,
 }
 
@@ -154,6 +156,7 @@ impl TrainOptions {
             eval_queries: 300,
             dropout: true,
             batch_size: 16,
+            precision: Precision::F32,
             progress: true,
         }
     }
@@ -256,7 +259,11 @@ impl Trainee {
             }
         }
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let branches = Branches::new(cfg, VarBuilder::from_tensors(map, DType::F32, &Device::Cpu))?;
+        let branches = Branches::new(
+            cfg,
+            VarBuilder::from_tensors(map, DType::F32, &Device::Cpu),
+            Precision::F32,
+        )?;
         Ok(Trainee { branches, vars })
     }
 }
@@ -644,6 +651,7 @@ fn run(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, TrainError>
             tensors: tensors.clone(),
         },
         crate::encoder::default_device(),
+        o.precision,
     )?;
 
     let mut mosaic = Mosaic::open(recipe)?;
@@ -746,6 +754,7 @@ fn run(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, TrainError>
             "style": style,
             "per_place": per_place,
             "seed": o.seed,
+            "precision": o.precision,
         })
     };
     let t_cache = Instant::now();
@@ -1080,13 +1089,13 @@ fn evaluate(
             &o.work.join(format!("holdout-{name}.toml")),
         )?;
         let db = o.work.join(format!("holdout-db-{name}"));
-        let encoder = Encoder::load(&weights)?;
+        let encoder = Encoder::load_with(&weights, o.precision)?;
         let mut b = crate::build::BuildOptions::new(&db);
         b.force = true;
         b.progress = o.progress;
         b.weights_path = Some(weights.clone());
         crate::build::build(&r, &encoder, &b)?;
-        let locator = crate::search::Locator::open(&db, Some(&weights), 1 << 30)?;
+        let locator = crate::search::Locator::open(&db, Some(&weights), 1 << 30, o.precision)?;
         let eval_opts = crate::eval::EvalOptions {
             thresholds_m: vec![100.0, 200.0],
             ks: vec![1, 5, 10],

@@ -1,0 +1,146 @@
+//! The arithmetic of the encoder's matrix products: f32 (candle's own kernels) or bf16 operands with f32
+//! accumulation (Intel MKL, see [`super::mkl`]), and the run-time choice between them.
+
+use serde::{Deserialize, Serialize};
+
+/// What a command asks for: `auto` takes bf16 where the CPU multiplies bf16 natively, else f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PrecisionChoice {
+    F32,
+    Bf16,
+    #[default]
+    Auto,
+}
+
+/// The arithmetic an encoder runs, recorded in every database it builds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 everywhere.
+    #[default]
+    F32,
+    /// The backbone's and branches' matrix products in bf16 with f32 accumulation; everything else f32.
+    Bf16,
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+/// The bf16 units of this CPU that MKL uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bf16Hardware {
+    /// AMX tiles with bf16 (CPUID.7.0:EDX bits 22 and 24).
+    pub amx: bool,
+    /// AVX512-BF16 dot products (CPUID.7.1:EAX bit 5), with the OS saving AVX-512 state.
+    pub avx512_bf16: bool,
+}
+
+impl Bf16Hardware {
+    /// This CPU's.
+    pub fn detect() -> Bf16Hardware {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // CPUID leaf 7 is read only where the CPU reports it.
+            let edx = if std::arch::x86_64::__cpuid(0).eax >= 7 {
+                std::arch::x86_64::__cpuid_count(7, 0).edx
+            } else {
+                0
+            };
+            Bf16Hardware {
+                amx: edx & (1 << 22) != 0 && edx & (1 << 24) != 0,
+                avx512_bf16: std::arch::is_x86_feature_detected!("avx512bf16"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Bf16Hardware {
+            amx: false,
+            avx512_bf16: false,
+        }
+    }
+
+    /// Whether bf16 products run natively (faster than f32) here.
+    pub fn native(self) -> bool {
+        self.amx || self.avx512_bf16
+    }
+}
+
+impl PrecisionChoice {
+    /// The precision to run: `auto` is bf16 when the CPU has AMX or AVX512-BF16 and MKL opens, else f32
+    /// (MKL's bf16 emulation elsewhere is slower than f32). An explicit bf16 needs MKL; its error says
+    /// where MKL was looked for.
+    pub fn resolve(self) -> Result<Precision, String> {
+        match self {
+            PrecisionChoice::F32 => Ok(Precision::F32),
+            PrecisionChoice::Bf16 => super::mkl::mkl().map(|_| Precision::Bf16),
+            PrecisionChoice::Auto => {
+                let native = Bf16Hardware::detect().native();
+                Ok(if native && super::mkl::mkl().is_ok() {
+                    Precision::Bf16
+                } else {
+                    Precision::F32
+                })
+            }
+        }
+    }
+
+    /// The precision a database built with `recorded` is updated with: `auto` keeps the recorded one, so
+    /// one database holds one precision; an explicit choice must equal it.
+    pub fn resolve_for_update(self, recorded: Precision) -> Result<Precision, String> {
+        let asked = match self {
+            PrecisionChoice::Auto => return PrecisionChoice::from(recorded).resolve(),
+            other => other.resolve()?,
+        };
+        if asked != recorded {
+            return Err(format!(
+                "the database was built with precision {recorded}; updating it with {asked} would mix \
+                 precisions in one database (rebuild it with `hevpr build --force --precision {asked}`)"
+            ));
+        }
+        Ok(asked)
+    }
+}
+
+impl From<Precision> for PrecisionChoice {
+    fn from(p: Precision) -> PrecisionChoice {
+        match p {
+            Precision::F32 => PrecisionChoice::F32,
+            Precision::Bf16 => PrecisionChoice::Bf16,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f32_is_always_available_and_auto_never_emulates() {
+        assert_eq!(PrecisionChoice::F32.resolve().unwrap(), Precision::F32);
+        let auto = PrecisionChoice::Auto.resolve().unwrap();
+        if !Bf16Hardware::detect().native() {
+            assert_eq!(auto, Precision::F32);
+        }
+    }
+
+    #[test]
+    fn an_update_keeps_the_database_precision() {
+        assert_eq!(
+            PrecisionChoice::Auto.resolve_for_update(Precision::F32).unwrap(),
+            Precision::F32
+        );
+        if super::super::mkl::mkl().is_ok() {
+            let e = PrecisionChoice::Bf16.resolve_for_update(Precision::F32).unwrap_err();
+            assert!(
+                e.contains("built with precision f32") && e.contains("--precision bf16"),
+                "{e}"
+            );
+        }
+    }
+}

@@ -1,0 +1,214 @@
+//! The bf16 encoder (Intel MKL's bf16 products, from PyPI's `mkl` wheel that scripts/setup.sh installs
+//! and `HEVPR_MKL` names) against f32: its descriptors of real tiles and photos, the precision a database
+//! records, and the refusals around it.
+
+mod common;
+
+use common::{bin, default_model, hevpr_err, hevpr_ok, sample, tiny_weights, upper_levels_recipe};
+use hevpr::encoder::{mkl, preprocess, Encoder, Precision};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// MKL as the tests find it; a missing library fails the test, naming the fix.
+fn require_mkl() {
+    if let Err(e) = mkl::mkl() {
+        panic!(
+            "{e} (scripts/test.sh exports {}=build/venv-mkl/lib/libmkl_rt.so.3)",
+            mkl::ENV
+        );
+    }
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64) * (*y as f64)).sum();
+    let na: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    dot / (na * nb)
+}
+
+/// Tile images of the sample's 500-600 m levels, cut by `hevpr tiles` into `dir`.
+fn sample_tiles(dir: &Path, weights: &Path) -> Vec<PathBuf> {
+    let r = upper_levels_recipe(dir, weights);
+    let out = dir.join("tiles");
+    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", out.to_str().unwrap(), "-q"]);
+    let mut tiles = Vec::new();
+    for level in std::fs::read_dir(&out).unwrap() {
+        let level = level.unwrap().path();
+        if level.is_dir() {
+            for t in std::fs::read_dir(level).unwrap() {
+                tiles.push(t.unwrap().path());
+            }
+        }
+    }
+    tiles.sort();
+    tiles
+}
+
+#[test]
+fn bf16_descriptors_stay_within_cosine_0_999_of_f32_on_tiles_and_photos() {
+    let Some(model) = default_model() else {
+        return;
+    };
+    require_mkl();
+    let tmp = tempfile::tempdir().unwrap();
+    let tiles = sample_tiles(tmp.path(), &model);
+    assert!(tiles.len() >= 16, "{} tiles", tiles.len());
+    let step = tiles.len() / 16;
+    let tiles: Vec<PathBuf> = tiles.into_iter().step_by(step).take(16).collect();
+    let mut photos: Vec<PathBuf> = std::fs::read_dir(sample("queries"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "jpg"))
+        .collect();
+    photos.sort();
+    assert!(photos.len() >= 16);
+    let f32 = Encoder::load_with(&model, Precision::F32).unwrap();
+    let bf16 = Encoder::load_with(&model, Precision::Bf16).unwrap();
+    for (what, paths) in [("tiles", &tiles), ("photos", &photos)] {
+        let images: Vec<_> = preprocess::open_each(paths).into_iter().map(|r| r.unwrap()).collect();
+        let a = f32.encode_images(&images, 8).unwrap();
+        let b = bf16.encode_images(&images, 8).unwrap();
+        let mut differs = false;
+        for i in 0..images.len() {
+            for (kind, x, y) in [
+                ("height", a.height_row(i), b.height_row(i)),
+                ("place", a.place_row(i), b.place_row(i)),
+            ] {
+                let c = cosine(x, y);
+                assert!(c >= 0.999, "{what} {}: {kind} cosine {c}", paths[i].display());
+                differs |= x != y;
+            }
+        }
+        assert!(
+            differs,
+            "{what}: bf16 gave exactly the f32 descriptors, so it did not run"
+        );
+    }
+}
+
+fn manifest(db: &Path) -> serde_json::Value {
+    serde_json::from_str(&hevpr_ok(&["info", db.to_str().unwrap(), "--json"])).unwrap()
+}
+
+#[test]
+fn a_database_records_its_precision_and_refuses_another_without_a_rebuild() {
+    require_mkl();
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tiny_weights(tmp.path());
+    let r = upper_levels_recipe(tmp.path(), &weights);
+    let (r, db) = (r.to_str().unwrap(), tmp.path().join("db"));
+    let d = db.to_str().unwrap();
+    hevpr_ok(&["build", r, "--out", d, "-q", "--precision", "bf16"]);
+    assert_eq!(manifest(&db)["encoder"]["precision"], "bf16");
+    // Same recipe and weights in another precision: other descriptors, so only --force rebuilds.
+    let err = hevpr_err(&["build", r, "--out", d, "-q", "--precision", "f32"]);
+    assert!(err.contains("--force"), "{err}");
+    let err = hevpr_err(&[
+        "update",
+        d,
+        "--imagery",
+        sample("haiti_rgbn_5m_suba.tif").to_str().unwrap(),
+        "--precision",
+        "f32",
+    ]);
+    assert!(err.contains("built with precision bf16"), "{err}");
+    assert_eq!(
+        manifest(&db)["snapshot"],
+        1,
+        "a refused update leaves the database as it was"
+    );
+    // A rerun in the recorded precision adopts every shard.
+    let again: serde_json::Value =
+        serde_json::from_str(&hevpr_ok(&["build", r, "--out", d, "--json", "--precision", "bf16"])).unwrap();
+    assert_eq!(again["summary"]["shards_written"], 0, "{again}");
+    hevpr_ok(&["build", r, "--out", d, "-q", "--precision", "f32", "--force"]);
+    assert_eq!(manifest(&db)["encoder"]["precision"], "f32");
+}
+
+#[test]
+fn queries_in_either_precision_search_a_bf16_database_alike() {
+    require_mkl();
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tiny_weights(tmp.path());
+    let tiles = sample_tiles(tmp.path(), &weights);
+    let r = tmp.path().join("sample.toml");
+    let db = tmp.path().join("db");
+    hevpr_ok(&[
+        "build",
+        r.to_str().unwrap(),
+        "--out",
+        db.to_str().unwrap(),
+        "-q",
+        "--precision",
+        "bf16",
+    ]);
+    let picks: Vec<String> = tiles
+        .iter()
+        .step_by(7)
+        .take(5)
+        .map(|p| p.display().to_string())
+        .collect();
+    let run = |precision: &str| -> serde_json::Value {
+        let mut args = vec![
+            "query",
+            db.to_str().unwrap(),
+            "--full",
+            "--json",
+            "--precision",
+            precision,
+        ];
+        args.extend(picks.iter().map(String::as_str));
+        serde_json::from_str(&hevpr_ok(&args)).unwrap()
+    };
+    let (same, mixed) = (run("bf16"), run("f32"));
+    for (s, m) in same["answers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(mixed["answers"].as_array().unwrap())
+    {
+        assert_eq!(s["hits"][0]["tile_id"], m["hits"][0]["tile_id"]);
+        let (a, b) = (
+            s["hits"][0]["score"].as_f64().unwrap(),
+            m["hits"][0]["score"].as_f64().unwrap(),
+        );
+        assert!((a - b).abs() < 0.01, "top scores {a} and {b}");
+    }
+}
+
+#[test]
+fn bf16_without_mkl_is_a_clear_error_and_auto_falls_back_to_f32() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tiny_weights(tmp.path());
+    let photo = sample("queries/q0000.jpg");
+    let run = |precision: &str| {
+        Command::new(bin())
+            .env(mkl::ENV, "/nonexistent/libmkl_rt.so.3")
+            .args([
+                "encode",
+                "--weights",
+                weights.to_str().unwrap(),
+                "--json",
+                "--precision",
+                precision,
+            ])
+            .arg(&photo)
+            .output()
+            .unwrap()
+    };
+    let bad = run("bf16");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(2), "{err}");
+    assert!(
+        err.starts_with("hevpr: --precision bf16: ") && !err.contains("panicked"),
+        "{err}"
+    );
+    assert!(
+        err.contains("/nonexistent/libmkl_rt.so.3") && err.contains(mkl::ENV),
+        "{err}"
+    );
+    let auto = run("auto");
+    assert!(auto.status.success(), "{}", String::from_utf8_lossy(&auto.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&auto.stdout).unwrap();
+    assert_eq!(v["precision"], "f32");
+}
