@@ -4,7 +4,7 @@
 //! the time goes. Run with `cargo bench --bench encoder`; benches/encoder.sh runs the PyTorch peer in the
 //! same run.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use hevpr::encoder::weights::{expected_tensors, Identity, Weights};
 use hevpr::encoder::{mkl, Bf16Hardware, Config, Encoder, Precision};
 use std::collections::HashMap;

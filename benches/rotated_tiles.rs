@@ -22,7 +22,13 @@ fn main() {
         .skip(1)
         .find(|a| a.ends_with(".csv"))
         .expect("give the queries CSV (hevpr synth-queries ... --out DIR: DIR/queries.csv)");
-    let locator = Locator::open(&root.join("build/sample-db"), None, 4 << 30).expect("bash scripts/sample.sh first");
+    let locator = Locator::open(
+        &root.join("build/sample-db"),
+        None,
+        4 << 30,
+        hevpr::encoder::Precision::F32,
+    )
+    .expect("bash scripts/sample.sh first");
     let (searcher, encoder) = (locator.searcher(), locator.encoder());
     let recipe = Recipe::load(&root.join("recipes/sample.toml")).unwrap();
     let mut mosaic = Mosaic::open(&recipe).unwrap();

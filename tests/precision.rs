@@ -69,13 +69,13 @@ fn bf16_descriptors_stay_within_cosine_0_999_of_f32_on_tiles_and_photos() {
         let a = f32.encode_images(&images, 8).unwrap();
         let b = bf16.encode_images(&images, 8).unwrap();
         let mut differs = false;
-        for i in 0..images.len() {
+        for (i, path) in paths.iter().enumerate() {
             for (kind, x, y) in [
                 ("height", a.height_row(i), b.height_row(i)),
                 ("place", a.place_row(i), b.place_row(i)),
             ] {
                 let c = cosine(x, y);
-                assert!(c >= 0.999, "{what} {}: {kind} cosine {c}", paths[i].display());
+                assert!(c >= 0.999, "{what} {}: {kind} cosine {c}", path.display());
                 differs |= x != y;
             }
         }

@@ -89,6 +89,7 @@ fn manifest_schema_matches_a_built_manifest() {
             height_dims: 128,
             place_dims: 8448,
             dtype: DescriptorDtype::F16,
+            precision: hevpr::encoder::Precision::Bf16,
         },
         shards: vec![hevpr::database::ShardEntry {
             kind: hevpr::database::ShardKind::Place,
