@@ -76,7 +76,12 @@ fn main() {
         }
         Err(e) => println!("bf16 skipped: {e}"),
     }
+    // `cargo bench --bench encoder -- vits14` measures one architecture (cargo passes `--bench` too).
+    let only: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with("--"));
     for cfg in [Config::vits14(), Config::vitb14()] {
+        if only.as_ref().is_some_and(|o| *o != cfg.architecture) {
+            continue;
+        }
         for &(precision, rate) in &precisions {
             let enc = model(&cfg, precision);
             for batch in [1usize, 16] {

@@ -5,5 +5,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
-cargo bench --bench encoder 2>/dev/null | grep -E '^candle'
+cargo bench --bench encoder 2>/dev/null | grep -E '^(candle|mkl|bf16)'
 THREADS=$(nproc) "$PY" benches/encoder_torch.py 2>/dev/null

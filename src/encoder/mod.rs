@@ -5,6 +5,7 @@
 //! models/default.safetensors tile.png --json`.
 
 pub mod import;
+mod kernels;
 pub mod mkl;
 mod model;
 pub mod onnx;

@@ -4,6 +4,7 @@
 //! Meta's DINOv2 names, `branches.<he|vpr>.blocks.<i>.{norm_a,mona_adapter_ffn}.*` and
 //! `branches.<he|vpr>.aggregator.*` the authors' names.
 
+use super::kernels;
 use super::mkl::{self, Mkl};
 use super::pos_embed::interpolate_dinov2;
 use super::{Config, Precision};
@@ -194,7 +195,7 @@ impl Attention {
         let q = (qkv.get(0)?.contiguous()? * self.scale)?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        let attn = candle_nn::ops::softmax_last_dim(&batch_matmul(&q, &k, true, self.mkl)?)?;
+        let attn = kernels::softmax_last_dim(&batch_matmul(&q, &k, true, self.mkl)?)?;
         let out = batch_matmul(&attn, &v, false, self.mkl)?
             .transpose(1, 2)?
             .reshape((b, n, c))?;
@@ -241,7 +242,7 @@ impl Block {
         timer.lap("layer norms");
         let h = self.fc1.forward(&n2)?;
         timer.lap("linear layers");
-        let h = h.gelu_erf()?;
+        let h = kernels::gelu_erf(&h)?;
         timer.lap("gelu");
         let m = self.fc2.forward(&h)?;
         timer.lap("linear layers");
@@ -352,24 +353,28 @@ impl Mona {
         let p = self.project1.forward(&x)?;
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
-        let z = (self.depthwise(&p)? + &p)?.reshape((b, g * g, a))?;
+        let z = self.depthwise_residual(&p)?.reshape((b, g * g, a))?;
         let zt = (self.projector.forward(&z)? + z)?;
         let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
-        let h = drop(dropout, zt.gelu_erf()?, |d| d.adapter)?;
+        let h = drop(dropout, kernels::gelu_erf(&zt)?, |d| d.adapter)?;
         let out = self.project2.forward(&h)?;
         Tensor::cat(&[&c, &(identity + out)?], 1)
     }
 
-    /// The dilated depth-wise 3x3 convolution (zero padding = dilation, so the grid keeps its size) on a
-    /// channels-last `[B, g, g, A]` map, as nine shifted multiply-adds: candle's grouped conv2d runs one
-    /// convolution per channel, which made this tiny layer a third of the branches' time. The taps are
-    /// taken from the stored kernel on every call, so a trained kernel's updates reach them.
-    fn depthwise(&self, p: &Tensor) -> Result<Tensor> {
+    /// `p` plus the dilated depth-wise 3x3 convolution of `p` (zero padding = dilation, so the grid keeps
+    /// its size) on a channels-last `[B, g, g, A]` map. Without gradients it is one fused kernel; with
+    /// them, nine shifted multiply-adds (candle's grouped conv2d runs one convolution per channel, which
+    /// made this tiny layer a third of the branches' time). The taps are taken from the stored kernel on
+    /// every call, so a trained kernel's updates reach them.
+    fn depthwise_residual(&self, p: &Tensor) -> Result<Tensor> {
         let (_, g, _, a) = p.dims4()?;
         let d = self.dilation;
         let taps = self.dw_weight.reshape((a, 9))?.t()?.contiguous()?; // [9, A], row = ky * 3 + kx
+        if let Some(z) = kernels::depthwise_residual(p, &taps, &self.dw_bias, d)? {
+            return Ok(z);
+        }
         let padded = p.pad_with_zeros(1, d, d)?.pad_with_zeros(2, d, d)?;
-        let mut acc = per_channel(&self.dw_bias, p)?;
+        let mut acc = (per_channel(&self.dw_bias, p)? + p)?;
         for ky in 0..3 {
             for kx in 0..3 {
                 let tap = padded.narrow(1, ky * d, g)?.narrow(2, kx * d, g)?;
