@@ -555,7 +555,7 @@ fn run(locator: &Locator, set: &QuerySet, dir: &Path, opts: &EvalOptions, t_all:
         }),
         encoder: m.encoder.clone(),
         queries: serde_json::json!({
-            "source": set.source, "format": set.format, "count": n,
+            "source": set.source, "format": set.format, "count": n, "precision": encoder.precision,
             "with_height": truth_h.iter().filter(|h| h.is_some()).count(),
         }),
         thresholds_m: opts.thresholds_m.clone(),

@@ -115,8 +115,11 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
     );
     let _ = writeln!(
         s,
-        "- Encoder: {} (weights sha256 {})",
-        r.encoder.architecture, r.encoder.weights_sha256
+        "- Encoder: {} (weights sha256 {}); the database computed in {}, the queries in {}",
+        r.encoder.architecture,
+        r.encoder.weights_sha256,
+        r.encoder.precision,
+        r.queries["precision"].as_str().unwrap_or("?")
     );
     let _ = writeln!(
         s,

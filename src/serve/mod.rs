@@ -96,6 +96,8 @@ struct AppState {
     decoders: Semaphore,
     image_size: u32,
     encoder: crate::encoder::weights::Identity,
+    /// The arithmetic queries are encoded in (the database's may differ).
+    precision: crate::encoder::Precision,
 }
 
 type Shared = Arc<AppState>;
@@ -124,6 +126,7 @@ pub fn run(
         decoders: Semaphore::new(std::thread::available_parallelism().map_or(2, |n| n.get())),
         image_size: encoder.config.image_size as u32,
         encoder: encoder.identity.clone(),
+        precision: encoder.precision,
     });
     let max_batch = opts.max_batch.max(1);
     let worker_snapshots = snapshots.clone();
@@ -392,7 +395,10 @@ async fn info(State(state): State<Shared>) -> Json<serde_json::Value> {
         "camera": m.camera,
         "levels": m.levels,
         "encoder": m.encoder,
-        "loaded_encoder": {"architecture": state.encoder.architecture, "weights_sha256": state.encoder.weights_sha256},
+        "loaded_encoder": {
+            "architecture": state.encoder.architecture, "weights_sha256": state.encoder.weights_sha256,
+            "precision": state.precision,
+        },
         "place_bytes": s.full_bytes(),
         "shards": m.shards.len(),
         "cache": {
