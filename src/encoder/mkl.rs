@@ -1,6 +1,6 @@
 //! bf16 matrix products through Intel MKL's `cblas_gemm_bf16bf16f32`: bf16 operands, f32 accumulation
 //! and output. MKL runs it on AMX tiles or AVX512-BF16 where the CPU has them and emulates it in f32
-//! elsewhere, so the same numbers come out on every x86-64 CPU, only at different speeds.
+//! elsewhere, so every x86-64 CPU rounds the operands the same way; speed and summation order differ.
 //!
 //! The library is opened at run time (`$HEVPR_MKL`, else `libmkl_rt.so.3` or `.so.2` on the loader's
 //! path): a build needs nothing from MKL, and a machine without it keeps the f32 path.
