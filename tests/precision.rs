@@ -26,22 +26,12 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
     dot / (na * nb)
 }
 
-/// Tile images of the sample's 500-600 m levels, cut by `hevpr tiles` into `dir`.
-fn sample_tiles(dir: &Path, weights: &Path) -> Vec<PathBuf> {
-    let r = upper_levels_recipe(dir, weights);
+/// The tile images of `recipe`, cut by `hevpr tiles` into `dir/tiles`, in the tile index's order.
+fn cut_tiles(dir: &Path, recipe: &Path) -> Vec<PathBuf> {
     let out = dir.join("tiles");
-    hevpr_ok(&["tiles", r.to_str().unwrap(), "--out", out.to_str().unwrap(), "-q"]);
-    let mut tiles = Vec::new();
-    for level in std::fs::read_dir(&out).unwrap() {
-        let level = level.unwrap().path();
-        if level.is_dir() {
-            for t in std::fs::read_dir(level).unwrap() {
-                tiles.push(t.unwrap().path());
-            }
-        }
-    }
-    tiles.sort();
-    tiles
+    hevpr_ok(&["tiles", recipe.to_str().unwrap(), "--out", out.to_str().unwrap(), "-q"]);
+    let (index, _) = hevpr::tiles::read_tile_index(&out.join(hevpr::tiles::TILE_INDEX_FILE)).unwrap();
+    index.into_iter().map(|t| out.join(t.path)).collect()
 }
 
 #[test]
@@ -51,7 +41,7 @@ fn bf16_descriptors_stay_within_cosine_0_999_of_f32_on_tiles_and_photos() {
     };
     require_mkl();
     let tmp = tempfile::tempdir().unwrap();
-    let tiles = sample_tiles(tmp.path(), &model);
+    let tiles = cut_tiles(tmp.path(), &upper_levels_recipe(tmp.path(), &model));
     assert!(tiles.len() >= 16, "{} tiles", tiles.len());
     let step = tiles.len() / 16;
     let tiles: Vec<PathBuf> = tiles.into_iter().step_by(step).take(16).collect();
@@ -130,8 +120,8 @@ fn queries_in_either_precision_search_a_bf16_database_alike() {
     require_mkl();
     let tmp = tempfile::tempdir().unwrap();
     let weights = tiny_weights(tmp.path());
-    let tiles = sample_tiles(tmp.path(), &weights);
-    let r = tmp.path().join("sample.toml");
+    let r = upper_levels_recipe(tmp.path(), &weights);
+    let tiles = cut_tiles(tmp.path(), &r);
     let db = tmp.path().join("db");
     hevpr_ok(&[
         "build",

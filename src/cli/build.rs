@@ -5,7 +5,7 @@ use super::CliResult;
 use clap::Args;
 use hevpr::build::{self, BuildOptions, Part};
 use hevpr::database::{self, Manifest};
-use hevpr::encoder::{weights, Encoder, EncoderError, PrecisionChoice};
+use hevpr::encoder::{weights, Encoder, PrecisionChoice};
 use hevpr::recipe::Recipe;
 use hevpr::tiles;
 use std::io::IsTerminal;
@@ -116,11 +116,7 @@ pub fn run_build(a: BuildArgs) -> CliResult {
     };
     let weights = weights::resolve(&recipe.encoder.weights)
         .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?;
-    let precision = a
-        .precision
-        .unwrap_or(recipe.encoder.precision)
-        .resolve()
-        .map_err(EncoderError::Precision)?;
+    let precision = a.precision.unwrap_or(recipe.encoder.precision).resolve()?;
     let encoder = Encoder::load_with(&weights, precision)?;
     let opts = BuildOptions {
         force: a.force,

@@ -4,7 +4,7 @@
 use clap::Args;
 use hevpr::build::BuildError;
 use hevpr::encoder::weights::WeightsError;
-use hevpr::encoder::{EncoderError, PrecisionChoice};
+use hevpr::encoder::PrecisionChoice;
 use hevpr::eval::queries::QueryError;
 use hevpr::search::{Locator, LookupError};
 use hevpr::tiles::TilesError;
@@ -31,7 +31,7 @@ pub struct SearchArgs {
 impl SearchArgs {
     /// Opens the database with the encoder it was built with.
     pub fn open(&self, db: &Path) -> Result<Locator, LookupError> {
-        let precision = self.precision.resolve().map_err(EncoderError::Precision)?;
+        let precision = self.precision.resolve()?;
         Locator::open(db, self.weights.as_deref(), self.memory_budget.as_u64(), precision)
     }
 }

@@ -3,7 +3,7 @@
 use super::common::Failures;
 use super::CliResult;
 use clap::Args;
-use hevpr::encoder::{preprocess, Encoder, EncoderError, PrecisionChoice};
+use hevpr::encoder::{preprocess, Encoder, PrecisionChoice};
 use std::path::PathBuf;
 
 /// Encode images (JPEG, PNG, TIFF; 8 or 16 bit) into height and place descriptors.
@@ -38,7 +38,7 @@ pub fn run(a: EncodeArgs) -> CliResult {
     if a.out.is_none() && !a.json {
         return Err("encode: give --out FILE.parquet or --json".into());
     }
-    let precision = a.precision.resolve().map_err(EncoderError::Precision)?;
+    let precision = a.precision.resolve()?;
     let enc = Encoder::load_with(&a.weights, precision)?;
     let mut failures = Failures::default();
     let mut images = Vec::new();

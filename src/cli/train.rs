@@ -110,11 +110,7 @@ pub fn run(a: TrainArgs) -> CliResult {
     o.eval_queries = a.eval_queries;
     o.dropout = !a.no_dropout;
     o.batch_size = recipe.encoder.batch_size;
-    o.precision = a
-        .precision
-        .unwrap_or(recipe.encoder.precision)
-        .resolve()
-        .map_err(hevpr::encoder::EncoderError::Precision)?;
+    o.precision = a.precision.unwrap_or(recipe.encoder.precision).resolve()?;
     o.progress = !a.quiet;
     let s = train::train(&recipe, &o)?;
     let loss = |l: Option<f32>| l.map_or("-".into(), |v| format!("{v:.4}"));

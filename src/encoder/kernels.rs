@@ -104,7 +104,8 @@ macro_rules! dispatch {
     }};
 }
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+/// The f32 elements of a contiguous CPU tensor, for a custom op named `what`.
+pub(super) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         bail!("{what}: f32 input expected")
     };
@@ -122,7 +123,7 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s, l, "gelu")?;
+        let x = contiguous_f32(s, l, "gelu")?;
         let mut y = vec![0f32; x.len()];
         y.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK))
@@ -139,7 +140,7 @@ impl CustomOp1 for Softmax {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s, l, "softmax")?;
+        let x = contiguous_f32(s, l, "softmax")?;
         let n = *l.shape().dims().last().unwrap_or(&1);
         let mut y = vec![0f32; x.len()];
         let rows = (CHUNK / n.max(1)).max(1) * n;
@@ -190,9 +191,9 @@ impl CustomOp3 for Depthwise {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let p = contiguous(s1, l1, "depthwise")?;
-        let taps = contiguous(s2, l2, "depthwise taps")?;
-        let bias = contiguous(s3, l3, "depthwise bias")?;
+        let p = contiguous_f32(s1, l1, "depthwise")?;
+        let taps = contiguous_f32(s2, l2, "depthwise taps")?;
+        let bias = contiguous_f32(s3, l3, "depthwise bias")?;
         let [_, g, g2, a] = l1.shape().dims() else {
             bail!("depthwise: [B, g, g, A] input expected, got {:?}", l1.shape())
         };

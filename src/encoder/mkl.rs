@@ -7,6 +7,7 @@
 //! scripts/setup.sh installs PyPI's `mkl` wheel into build/venv-mkl. MKL runs sequentially; the row
 //! blocks of one product, and the heads of attention, are spread over rayon's threads like candle's own.
 
+use super::kernels::contiguous_f32;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape};
 use half::bf16;
 use half::slice::HalfFloatSliceExt;
@@ -134,16 +135,6 @@ pub fn to_bf16(x: &[f32]) -> Vec<bf16> {
     out
 }
 
-fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("bf16 {what}: f32 input expected")
-    };
-    match l.contiguous_offsets() {
-        Some((start, end)) => Ok(&v[start..end]),
-        None => bail!("bf16 {what}: contiguous input expected"),
-    }
-}
-
 /// Rows per parallel block: enough blocks for every thread, none so small that MKL's kernels starve.
 fn block_rows(m: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
@@ -179,7 +170,7 @@ impl CustomOp1 for Linear {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "linear")?;
+        let x = contiguous_f32(s, l, "bf16 linear")?;
         let dims = l.shape().dims();
         if dims.last() != Some(&self.in_dim) {
             bail!("bf16 linear: input {:?} does not end in {}", dims, self.in_dim)
@@ -226,7 +217,10 @@ impl CustomOp2 for BatchMatmul {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (contiguous_f32(s1, l1, "matmul")?, contiguous_f32(s2, l2, "matmul")?);
+        let (a, b) = (
+            contiguous_f32(s1, l1, "bf16 matmul")?,
+            contiguous_f32(s2, l2, "bf16 matmul")?,
+        );
         let (da, db) = (l1.shape().dims(), l2.shape().dims());
         if da.len() < 3 || da.len() != db.len() || da[..da.len() - 2] != db[..db.len() - 2] {
             bail!("bf16 matmul: batch shapes {da:?} and {db:?} differ")

@@ -97,7 +97,7 @@ fn drop(d: Option<&Dropout>, x: Tensor, p: impl Fn(&Dropout) -> f32) -> Result<T
 }
 
 /// MKL when the model runs in bf16.
-fn kernels(precision: Precision) -> Result<Option<&'static Mkl>> {
+fn mkl_for(precision: Precision) -> Result<Option<&'static Mkl>> {
     match precision {
         Precision::F32 => Ok(None),
         Precision::Bf16 => mkl::mkl().map(Some).map_err(candle_core::Error::msg),
@@ -612,7 +612,7 @@ impl Branches {
     /// differentiable model (in f32: bf16 weights are converted once, so they would not follow training).
     pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
         let br = vb.pp("branches");
-        let mkl = kernels(precision)?;
+        let mkl = mkl_for(precision)?;
         Ok(Branches {
             he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"), mkl)?,
             vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"), mkl)?,
@@ -655,7 +655,7 @@ impl HeVpr {
     /// bf16 the linear layers' weights are converted here, once.
     pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
         Ok(HeVpr {
-            backbone: Backbone::new(cfg, vb.pp("backbone"), kernels(precision)?)?,
+            backbone: Backbone::new(cfg, vb.pp("backbone"), mkl_for(precision)?)?,
             branches: Branches::new(cfg, vb, precision)?,
         })
     }

@@ -1,6 +1,7 @@
 //! The arithmetic of the encoder's matrix products: f32 (candle's own kernels) or bf16 operands with f32
 //! accumulation (Intel MKL, see [`super::mkl`]), and the run-time choice between them.
 
+use super::EncoderError;
 use serde::{Deserialize, Serialize};
 
 /// What a command asks for: `auto` takes bf16 where the CPU multiplies bf16 natively, else f32.
@@ -75,10 +76,12 @@ impl PrecisionChoice {
     /// The precision to run: `auto` is bf16 when the CPU has AMX or AVX512-BF16 and MKL opens, else f32
     /// (MKL's bf16 emulation elsewhere is slower than f32). An explicit bf16 needs MKL; its error says
     /// where MKL was looked for.
-    pub fn resolve(self) -> Result<Precision, String> {
+    pub fn resolve(self) -> Result<Precision, EncoderError> {
         match self {
             PrecisionChoice::F32 => Ok(Precision::F32),
-            PrecisionChoice::Bf16 => super::mkl::mkl().map(|_| Precision::Bf16),
+            PrecisionChoice::Bf16 => super::mkl::mkl()
+                .map(|_| Precision::Bf16)
+                .map_err(EncoderError::Precision),
             PrecisionChoice::Auto => {
                 let native = Bf16Hardware::detect().native();
                 Ok(if native && super::mkl::mkl().is_ok() {
@@ -94,9 +97,11 @@ impl PrecisionChoice {
     /// one database holds one precision; an explicit choice must equal it.
     pub fn resolve_for_update(self, recorded: Precision) -> Result<Precision, String> {
         let asked = match self {
-            PrecisionChoice::Auto => return PrecisionChoice::from(recorded).resolve(),
-            other => other.resolve()?,
-        };
+            PrecisionChoice::Auto => PrecisionChoice::from(recorded),
+            other => other,
+        }
+        .resolve()
+        .map_err(|e| e.to_string())?;
         if asked != recorded {
             return Err(format!(
                 "the database was built with precision {recorded}; updating it with {asked} would mix \
