@@ -104,38 +104,35 @@ fn mkl_for(precision: Precision) -> Result<Option<&'static Mkl>> {
     }
 }
 
-/// A linear layer: candle's f32 product, or MKL's bf16 one from weights converted once, at load.
-struct Dense {
-    f32: Linear,
-    bf16: Option<mkl::Linear>,
+/// A linear layer: candle's f32 product, or MKL's bf16 one from weights converted once, at load (the
+/// f32 weights are not kept then). Only f32 layers have gradients: training builds its branches in f32.
+enum Dense {
+    F32(Linear),
+    Bf16(mkl::Linear),
 }
 
 impl Dense {
     fn new(f32: Linear, mkl: Option<&'static Mkl>) -> Result<Dense> {
-        let bf16 = match mkl {
-            Some(mkl) => {
-                let (out_dim, in_dim) = f32.weight().dims2()?;
-                let w: Vec<f32> = f32.weight().flatten_all()?.to_vec1()?;
-                let b = f32.bias().map(|b| b.to_vec1()).transpose()?;
-                Some(mkl::Linear::new(mkl, &w, b, out_dim, in_dim))
-            }
-            None => None,
+        let Some(mkl) = mkl else {
+            return Ok(Dense::F32(f32));
         };
-        Ok(Dense { f32, bf16 })
+        let (out_dim, in_dim) = f32.weight().dims2()?;
+        let w: Vec<f32> = f32.weight().flatten_all()?.to_vec1()?;
+        let b = f32.bias().map(|b| b.to_vec1()).transpose()?;
+        Ok(Dense::Bf16(mkl::Linear::new(mkl, &w, b, out_dim, in_dim)))
     }
 
     /// `x @ w.T + b` over the last axis of `x`. The f32 path folds the leading axes into one: candle's
     /// Linear broadcasts the weight, which is slow for 3-D inputs on CPU.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(op) = &self.bf16 {
-            if !x.track_op() {
-                return x.contiguous()?.apply_op1_no_bwd(op);
-            }
-        }
+        let l = match self {
+            Dense::Bf16(op) => return x.contiguous()?.apply_op1_no_bwd(op),
+            Dense::F32(l) => l,
+        };
         let dims = x.dims().to_vec();
         let c = *dims.last().expect("a linear layer's input has an axis");
-        let y = x.reshape((x.elem_count() / c, c))?.matmul(&self.f32.weight().t()?)?;
-        let y = match self.f32.bias() {
+        let y = x.reshape((x.elem_count() / c, c))?.matmul(&l.weight().t()?)?;
+        let y = match l.bias() {
             Some(bias) => (&y + per_channel(bias, &y)?)?,
             None => y,
         };
