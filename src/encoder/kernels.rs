@@ -1,10 +1,11 @@
 //! Fused CPU kernels for the encoder's non-matmul work, where candle runs one scalar, single-threaded
-//! pass per op: GELU (its erf), attention's softmax (its exp) and the adapters' dilated depth-wise 3x3
-//! convolution with its bias and residual. Each splits rows over rayon's threads and runs AVX2 + FMA
-//! code where the CPU has it. They have no backward pass: the model calls them only on tensors that
-//! need no gradient (inference and the frozen backbone) and candle's own ops otherwise.
+//! pass per op: GELU (its erf), softmax (its exp), the layer-scaled residual adds, Mona's input mix
+//! (layer norm and two scales) and residual, and the adapters' dilated depth-wise 3x3 convolution with
+//! its bias and residual. Each splits rows over rayon's threads and runs AVX2 + FMA code where the CPU
+//! has it. They have no backward pass: the model calls them only on tensors that need no gradient
+//! (inference and the frozen backbone) and candle's own ops otherwise.
 
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Elements per parallel work item of the element-wise kernels.
@@ -73,24 +74,69 @@ fn fold8(v: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
     lanes.into_iter().chain(rest.iter().copied()).fold(init, &f)
 }
 
+/// The sum of `(v - mean)^2`, in eight independent lanes.
 #[inline(always)]
-fn softmax_row(x: &[f32], y: &mut [f32]) {
-    let max = fold8(x, f32::NEG_INFINITY, |m, v| if v > m { v } else { m });
-    for (y, x) in y.iter_mut().zip(x) {
-        *y = exp(*x - max);
+fn sum_sq_dev(v: &[f32], mean: f32) -> f32 {
+    let mut lanes = [0f32; 8];
+    let chunks = v.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l += (x - mean) * (x - mean);
+        }
     }
-    let inv = 1.0 / fold8(y, 0.0, |s, v| s + v);
-    y.iter_mut().for_each(|v| *v *= inv);
+    lanes.iter().sum::<f32>() + rest.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>()
 }
 
-/// Runs `f` compiled for AVX2 + FMA where the CPU has them, else for the baseline.
+/// Softmax of every `n`-wide row of `s`, in place.
+pub(super) fn softmax_rows_in_place(s: &mut [f32], n: usize) {
+    fn rows(s: &mut [f32], n: usize) {
+        for row in s.chunks_exact_mut(n) {
+            let max = fold8(row, f32::NEG_INFINITY, |m, v| if v > m { v } else { m });
+            row.iter_mut().for_each(|v| *v = exp(*v - max));
+            let inv = 1.0 / fold8(row, 0.0, |s, v| s + v);
+            row.iter_mut().for_each(|v| *v *= inv);
+        }
+    }
+    dispatch!(rows(s: &mut [f32], n: usize))
+}
+
+/// What a linear layer's output gets after its bias, in the pass that adds the bias.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tail {
+    /// Nothing.
+    None,
+    /// GELU with the exact erf.
+    Gelu,
+}
+
+/// Adds `bias` to every `n`-wide row of `y` and applies `tail`, in one pass over `y`.
+pub(super) fn finish_rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: Tail) {
+    fn rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: Tail) {
+        for row in y.chunks_exact_mut(n) {
+            if let Some(b) = bias {
+                row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+            }
+            if tail == Tail::Gelu {
+                row.iter_mut().for_each(|v| *v = gelu(*v));
+            }
+        }
+    }
+    if bias.is_none() && tail == Tail::None {
+        return;
+    }
+    dispatch!(rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: Tail))
+}
+
+/// Runs `f(args)` compiled for AVX2 + FMA where the CPU has them, else for the baseline; each argument
+/// is written with its type.
 macro_rules! dispatch {
-    ($f:ident ( $($a:expr),* )) => {{
+    ($f:ident ( $($a:ident : $t:ty),* )) => {{
         #[cfg(target_arch = "x86_64")]
         {
             #[target_feature(enable = "avx2,fma")]
-            unsafe fn wide(x: &[f32], y: &mut [f32]) {
-                $f(x, y)
+            unsafe fn wide($($a: $t),*) {
+                $f($($a),*)
             }
             if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                 // SAFETY: the CPU has the features `wide` was compiled for, checked just above.
@@ -103,6 +149,7 @@ macro_rules! dispatch {
         $f($($a),*)
     }};
 }
+pub(super) use dispatch;
 
 /// The f32 elements of a contiguous CPU tensor, for a custom op named `what`.
 pub(super) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -127,28 +174,7 @@ impl CustomOp1 for Gelu {
         let mut y = vec![0f32; x.len()];
         y.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK))
-            .for_each(|(y, x)| dispatch!(gelu_slice(x, y)));
-        Ok((CpuStorage::F32(y), l.shape().clone()))
-    }
-}
-
-struct Softmax;
-
-impl CustomOp1 for Softmax {
-    fn name(&self) -> &'static str {
-        "fused-softmax-last-dim"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "softmax")?;
-        let n = *l.shape().dims().last().unwrap_or(&1);
-        let mut y = vec![0f32; x.len()];
-        let rows = (CHUNK / n.max(1)).max(1) * n;
-        y.par_chunks_mut(rows).zip(x.par_chunks(rows)).for_each(|(y, x)| {
-            for (y, x) in y.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
-                dispatch!(softmax_row(x, y))
-            }
-        });
+            .for_each(|(y, x)| dispatch!(gelu_slice(x: &[f32], y: &mut [f32])));
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 }
@@ -163,14 +189,6 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
         return x.gelu_erf();
     }
     x.contiguous()?.apply_op1_no_bwd(&Gelu)
-}
-
-/// Softmax over the last axis, fused and threaded on the CPU.
-pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.track_op() || !on_cpu(x) {
-        return candle_nn::ops::softmax_last_dim(x);
-    }
-    x.contiguous()?.apply_op1_no_bwd(&Softmax)
 }
 
 struct Depthwise {
@@ -247,6 +265,198 @@ pub fn depthwise_residual(p: &Tensor, taps: &Tensor, bias: &Tensor, dilation: us
         .map(Some)
 }
 
+/// `x + a * gamma` (`gamma` per channel) or `x + a`.
+struct Residual;
+
+impl Residual {
+    fn run(x: &[f32], a: &[f32], gamma: Option<&[f32]>, shape: &Shape) -> Result<(CpuStorage, Shape)> {
+        fn rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [f32]) {
+            match gamma {
+                Some(g) => {
+                    let n = g.len();
+                    for ((y, x), a) in y.chunks_exact_mut(n).zip(x.chunks_exact(n)).zip(a.chunks_exact(n)) {
+                        for (((y, x), a), g) in y.iter_mut().zip(x).zip(a).zip(g) {
+                            *y = x + a * g;
+                        }
+                    }
+                }
+                None => y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| *y = x + a),
+            }
+        }
+        if x.len() != a.len() || gamma.is_some_and(|g| g.is_empty() || x.len() % g.len() != 0) {
+            bail!(
+                "residual: {} values, {} added, {:?} scales",
+                x.len(),
+                a.len(),
+                gamma.map(<[f32]>::len)
+            )
+        }
+        let n = gamma.map_or(1, <[f32]>::len);
+        let chunk = (CHUNK / n).max(1) * n;
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk).zip(a.par_chunks(chunk)))
+            .for_each(|(y, (x, a))| dispatch!(rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [f32])));
+        Ok((CpuStorage::F32(y), shape.clone()))
+    }
+}
+
+impl CustomOp2 for Residual {
+    fn name(&self) -> &'static str {
+        "fused-residual"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, a) = (contiguous_f32(s1, l1, "residual")?, contiguous_f32(s2, l2, "residual")?);
+        Residual::run(x, a, None, l1.shape())
+    }
+}
+
+impl CustomOp3 for Residual {
+    fn name(&self) -> &'static str {
+        "fused-scaled-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "residual")?;
+        let a = contiguous_f32(s2, l2, "residual")?;
+        let g = contiguous_f32(s3, l3, "residual scale")?;
+        Residual::run(x, a, Some(g), l1.shape())
+    }
+}
+
+/// `x + a * gamma` for `x` and `a` of one shape and `gamma` `[C]` over their last axis (DINOv2's layer
+/// scale and residual), or `x + a` without `gamma`: one threaded pass instead of candle's two.
+pub fn residual(x: &Tensor, a: &Tensor, gamma: Option<&Tensor>) -> Result<Tensor> {
+    let tracked = x.track_op() || a.track_op() || gamma.is_some_and(Tensor::track_op);
+    if tracked || !on_cpu(x) || x.shape() != a.shape() {
+        return match gamma {
+            Some(g) => x + a.broadcast_mul(g)?,
+            None => x + a,
+        };
+    }
+    let (x, a) = (x.contiguous()?, a.contiguous()?);
+    match gamma {
+        Some(g) => x.apply_op3_no_bwd(&a, &g.contiguous()?, &Residual),
+        None => x.apply_op2_no_bwd(&a, &Residual),
+    }
+}
+
+/// Mona's input mix of `t` `[B, N, D]`: `LN(p) * gamma + p * gammax` for the patch tokens `p` (rows
+/// 1.. of each image), with `params` `[4, D]` = LN weight, LN bias, gamma, gammax.
+struct MonaMix {
+    eps: f32,
+}
+
+impl CustomOp2 for MonaMix {
+    fn name(&self) -> &'static str {
+        "fused-mona-mix"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn row(t: &[f32], params: &[f32], eps: f32, y: &mut [f32]) {
+            let d = t.len();
+            let (w, rest) = params.split_at(d);
+            let (b, rest) = rest.split_at(d);
+            let (gamma, gammax) = rest.split_at(d);
+            let mean = fold8(t, 0.0, |s, v| s + v) / d as f32;
+            let var = sum_sq_dev(t, mean) / d as f32;
+            let rstd = 1.0 / (var + eps).sqrt();
+            for (i, y) in y.iter_mut().enumerate() {
+                *y = ((t[i] - mean) * rstd * w[i] + b[i]) * gamma[i] + t[i] * gammax[i];
+            }
+        }
+        let t = contiguous_f32(s1, l1, "mona mix")?;
+        let params = contiguous_f32(s2, l2, "mona mix parameters")?;
+        let [b, n, d] = l1.shape().dims() else {
+            bail!("mona mix: [B, N, D] input expected, got {:?}", l1.shape())
+        };
+        let (b, n, d) = (*b, *n, *d);
+        if n < 2 || params.len() != 4 * d {
+            bail!("mona mix: input {:?}, {} parameters", l1.shape(), params.len())
+        }
+        let eps = self.eps;
+        let mut y = vec![0f32; b * (n - 1) * d];
+        y.par_chunks_mut(d).enumerate().for_each(|(r, y)| {
+            let src = (r / (n - 1)) * n + r % (n - 1) + 1;
+            let t = &t[src * d..(src + 1) * d];
+            dispatch!(row(t: &[f32], params: &[f32], eps: f32, y: &mut [f32]))
+        });
+        Ok((CpuStorage::F32(y), Shape::from((b, n - 1, d))))
+    }
+}
+
+/// `LN(p) * gamma + p * gammax` for the patch tokens `p = t[:, 1..]` of `t` `[B, N, D]` (Mona's input,
+/// LN with `weight`, `bias` and `eps`) in one threaded pass; None when a gradient is needed.
+pub fn mona_mix(
+    t: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+    gamma: &Tensor,
+    gammax: &Tensor,
+) -> Result<Option<Tensor>> {
+    let params = [weight, bias, gamma, gammax];
+    if t.track_op() || params.iter().any(|p| p.track_op()) || !on_cpu(t) {
+        return Ok(None);
+    }
+    let params = Tensor::cat(&params, 0)?;
+    t.contiguous()?
+        .apply_op2_no_bwd(&params, &MonaMix { eps: eps as f32 })
+        .map(Some)
+}
+
+/// `[t[:, :1], t[:, 1..] + out]` for `t` `[B, N, D]` and `out` `[B, N - 1, D]`.
+struct MonaOut;
+
+impl CustomOp2 for MonaOut {
+    fn name(&self) -> &'static str {
+        "fused-mona-out"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let t = contiguous_f32(s1, l1, "mona out")?;
+        let out = contiguous_f32(s2, l2, "mona out")?;
+        let [b, n, d] = l1.shape().dims() else {
+            bail!("mona out: [B, N, D] input expected, got {:?}", l1.shape())
+        };
+        let (b, n, d) = (*b, *n, *d);
+        if n < 2 || out.len() != b * (n - 1) * d {
+            bail!("mona out: input {:?}, {} added values", l1.shape(), out.len())
+        }
+        let mut y = vec![0f32; t.len()];
+        y.par_chunks_mut(n * d).enumerate().for_each(|(bi, y)| {
+            let t = &t[bi * n * d..(bi + 1) * n * d];
+            let o = &out[bi * (n - 1) * d..(bi + 1) * (n - 1) * d];
+            let (y0, yp) = y.split_at_mut(d);
+            y0.copy_from_slice(&t[..d]);
+            let (tp, ap) = (&t[d..], o);
+            fn add(x: &[f32], a: &[f32], y: &mut [f32]) {
+                y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| *y = x + a);
+            }
+            dispatch!(add(tp: &[f32], ap: &[f32], yp: &mut [f32]))
+        });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+}
+
+/// `[t[:, :1], t[:, 1..] + out]`: Mona's residual onto the patch tokens, the class token passed through.
+pub fn mona_out(t: &Tensor, out: &Tensor) -> Result<Tensor> {
+    if t.track_op() || out.track_op() || !on_cpu(t) {
+        let n = t.dim(1)?;
+        return Tensor::cat(&[&t.narrow(1, 0, 1)?, &(t.narrow(1, 1, n - 1)? + out)?], 1);
+    }
+    t.contiguous()?.apply_op2_no_bwd(&out.contiguous()?, &MonaOut)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -281,10 +491,32 @@ mod tests {
             assert!(d < 1e-5, "{d}");
         };
         close(&gelu_erf(&x).unwrap(), &x.gelu_erf().unwrap());
+        let mut rows: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        softmax_rows_in_place(&mut rows, 257);
         close(
-            &softmax_last_dim(&x).unwrap(),
+            &Tensor::from_vec(rows, x.shape(), &dev).unwrap(),
             &candle_nn::ops::softmax_last_dim(&x).unwrap(),
         );
+        let y = Tensor::randn(0f32, 1.0, (3, 70, 257), &dev).unwrap();
+        let gamma = Tensor::randn(0f32, 1.0, 257, &dev).unwrap();
+        close(
+            &residual(&x, &y, Some(&gamma)).unwrap(),
+            &(&x + y.broadcast_mul(&gamma).unwrap()).unwrap(),
+        );
+        close(&residual(&x, &y, None).unwrap(), &(&x + &y).unwrap());
+        let n = x.dim(1).unwrap();
+        let patches = x.narrow(1, 1, n - 1).unwrap();
+        let [w, b, gx] = [0, 1, 2].map(|_| Tensor::randn(0f32, 1.0, 257, &dev).unwrap());
+        let normed = candle_nn::ops::layer_norm(&patches.contiguous().unwrap(), &w, &b, 1e-5).unwrap();
+        let want = (normed.broadcast_mul(&gamma).unwrap() + patches.broadcast_mul(&gx).unwrap()).unwrap();
+        close(&mona_mix(&x, &w, &b, 1e-5, &gamma, &gx).unwrap().unwrap(), &want);
+        let out = Tensor::randn(0f32, 1.0, (3, n - 1, 257), &dev).unwrap();
+        let want = Tensor::cat(&[&x.narrow(1, 0, 1).unwrap(), &(&patches + &out).unwrap()], 1).unwrap();
+        close(&mona_out(&x, &out).unwrap(), &want);
+        let tracked = candle_core::Var::from_tensor(&x).unwrap();
+        assert!(mona_mix(tracked.as_tensor(), &w, &b, 1e-5, &gamma, &gx)
+            .unwrap()
+            .is_none());
         let (g, a, d) = (8, 5, 3);
         let p = Tensor::randn(0f32, 1.0, (2, g, g, a), &dev).unwrap();
         let taps = Tensor::randn(0f32, 1.0, (9, a), &dev).unwrap();

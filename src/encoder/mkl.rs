@@ -7,8 +7,8 @@
 //! scripts/setup.sh installs PyPI's `mkl` wheel into build/venv-mkl. MKL runs sequentially; the row
 //! blocks of one product, and the heads of attention, are spread over rayon's threads like candle's own.
 
-use super::kernels::contiguous_f32;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape};
+use super::kernels::{contiguous_f32, finish_rows, Tail};
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape};
 use half::bf16;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
@@ -99,12 +99,24 @@ impl Mkl {
         }
     }
 
-    /// `c[m, n] = a[m, k] @ op(b)` with `op(b) = b^T` for `b` stored `[n, k]` (`b_transposed`), else
-    /// `b` stored `[k, n]`; every matrix row-major and dense.
-    fn gemm(&self, a: &[bf16], b: &[bf16], c: &mut [f32], (m, n, k): (usize, usize, usize), b_transposed: bool) {
-        assert!(a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
-        let (transb, ldb) = if b_transposed { (TRANS, k) } else { (NO_TRANS, n) };
-        // SAFETY: the slices hold the m x k, k x n and m x n matrices the leading dimensions describe.
+    /// `c[m, n] = alpha * a[m, k] @ op(b)` with `op(b) = b^T` for `b` stored `[n, k]` (`b_transposed`),
+    /// else `b` stored `[k, n]`; every matrix row-major, rows `lda`, `ldb` and `ldc` elements apart.
+    ///
+    /// # Safety
+    /// The pointers must hold the matrices the sizes and leading dimensions describe, and `c` must not
+    /// be written by anyone else during the call.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_strided(
+        &self,
+        (m, n, k): (usize, usize, usize),
+        alpha: f32,
+        (a, lda): (*const bf16, usize),
+        (b, ldb): (*const bf16, usize),
+        b_transposed: bool,
+        (c, ldc): (*mut f32, usize),
+    ) {
+        let transb = if b_transposed { TRANS } else { NO_TRANS };
+        // SAFETY: the caller vouches for the matrices.
         unsafe {
             (self.gemm)(
                 ROW_MAJOR,
@@ -113,14 +125,30 @@ impl Mkl {
                 m as i64,
                 n as i64,
                 k as i64,
-                1.0,
-                a.as_ptr().cast(),
-                k as i64,
-                b.as_ptr().cast(),
+                alpha,
+                a.cast(),
+                lda as i64,
+                b.cast(),
                 ldb as i64,
                 0.0,
-                c.as_mut_ptr(),
-                n as i64,
+                c,
+                ldc as i64,
+            )
+        }
+    }
+
+    /// `c[m, n] = a[m, k] @ b[n, k]^T`, every matrix dense and row-major.
+    fn gemm_nt(&self, a: &[bf16], b: &[bf16], c: &mut [f32], (m, n, k): (usize, usize, usize)) {
+        assert!(a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
+        // SAFETY: the slices hold the m x k, n x k and m x n matrices, checked just above.
+        unsafe {
+            self.gemm_strided(
+                (m, n, k),
+                1.0,
+                (a.as_ptr(), k),
+                (b.as_ptr(), k),
+                true,
+                (c.as_mut_ptr(), n),
             )
         }
     }
@@ -142,12 +170,14 @@ fn block_rows(m: usize) -> usize {
 }
 
 /// `x @ w^T + bias` with `w` held in bf16: a linear layer whose weights were converted once, at load.
+/// [`Linear::with_tail`] fuses a [`Tail`] into the pass that adds the bias.
 pub struct Linear {
     mkl: &'static Mkl,
     weight: Arc<Vec<bf16>>,
     bias: Option<Arc<Vec<f32>>>,
     out_dim: usize,
     in_dim: usize,
+    tail: Tail,
 }
 
 impl Linear {
@@ -160,6 +190,19 @@ impl Linear {
             bias: bias.map(Arc::new),
             out_dim,
             in_dim,
+            tail: Tail::None,
+        }
+    }
+
+    /// The same layer (its weights shared) followed by `tail`.
+    pub fn with_tail(&self, tail: Tail) -> Linear {
+        Linear {
+            mkl: self.mkl,
+            weight: Arc::clone(&self.weight),
+            bias: self.bias.clone(),
+            out_dim: self.out_dim,
+            in_dim: self.in_dim,
+            tail,
         }
     }
 }
@@ -184,61 +227,11 @@ impl CustomOp1 for Linear {
             .zip(xb.par_chunks(rows * k))
             .for_each(|(yc, xc)| {
                 let mc = xc.len() / k;
-                self.mkl.gemm(xc, &self.weight, yc, (mc, n, k), true);
-                if let Some(b) = &self.bias {
-                    for row in yc.chunks_exact_mut(n) {
-                        row.iter_mut().zip(b.iter()).for_each(|(v, b)| *v += b);
-                    }
-                }
+                self.mkl.gemm_nt(xc, &self.weight, yc, (mc, n, k));
+                finish_rows(yc, n, self.bias.as_deref().map(Vec::as_slice), self.tail);
             });
         let mut out = dims.to_vec();
         *out.last_mut().expect("checked above") = n;
         Ok((CpuStorage::F32(y), Shape::from(out)))
-    }
-}
-
-/// A batched product of two activations, both rounded to bf16 per call: `[G, M, K] @ [G, N, K]^T` when
-/// `b_transposed`, else `[G, M, K] @ [G, K, N]` (attention's scores and its weighted values).
-pub struct BatchMatmul {
-    mkl: &'static Mkl,
-    b_transposed: bool,
-}
-
-impl BatchMatmul {
-    /// `a @ b^T` (`b_transposed`) or `a @ b`.
-    pub fn new(mkl: &'static Mkl, b_transposed: bool) -> BatchMatmul {
-        BatchMatmul { mkl, b_transposed }
-    }
-}
-
-impl CustomOp2 for BatchMatmul {
-    fn name(&self) -> &'static str {
-        "bf16-batch-matmul"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (
-            contiguous_f32(s1, l1, "bf16 matmul")?,
-            contiguous_f32(s2, l2, "bf16 matmul")?,
-        );
-        let (da, db) = (l1.shape().dims(), l2.shape().dims());
-        if da.len() < 3 || da.len() != db.len() || da[..da.len() - 2] != db[..db.len() - 2] {
-            bail!("bf16 matmul: batch shapes {da:?} and {db:?} differ")
-        }
-        let r = da.len();
-        let (m, k) = (da[r - 2], da[r - 1]);
-        let n = if self.b_transposed { db[r - 2] } else { db[r - 1] };
-        let kb = if self.b_transposed { db[r - 1] } else { db[r - 2] };
-        if kb != k {
-            bail!("bf16 matmul: inner sizes {k} and {kb} differ ({da:?}, {db:?})")
-        }
-        let (ab, bb) = (to_bf16(a), to_bf16(b));
-        let mut c = vec![0f32; a.len() / k * n];
-        c.par_chunks_mut(m * n)
-            .zip(ab.par_chunks(m * k).zip(bb.par_chunks(n * k)))
-            .for_each(|(cg, (ag, bg))| self.mkl.gemm(ag, bg, cg, (m, n, k), self.b_transposed));
-        let mut out = da.to_vec();
-        out[r - 1] = n;
-        Ok((CpuStorage::F32(c), Shape::from(out)))
     }
 }

@@ -12,6 +12,7 @@ pub mod onnx;
 pub mod pos_embed;
 pub mod precision;
 pub mod preprocess;
+mod products;
 pub mod weights;
 
 pub use model::{Branches, Dropout, HeVpr, Trace};

@@ -4,9 +4,10 @@
 //! Meta's DINOv2 names, `branches.<he|vpr>.blocks.<i>.{norm_a,mona_adapter_ffn}.*` and
 //! `branches.<he|vpr>.aggregator.*` the authors' names.
 
-use super::kernels;
+use super::kernels::{self, Tail};
 use super::mkl::{self, Mkl};
 use super::pos_embed::interpolate_dinov2;
+use super::products;
 use super::{Config, Precision};
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
@@ -122,19 +123,32 @@ impl Dense {
         Ok(Dense::Bf16(mkl::Linear::new(mkl, &w, b, out_dim, in_dim)))
     }
 
-    /// `x @ w.T + b` over the last axis of `x`. The f32 path folds the leading axes into one: candle's
-    /// Linear broadcasts the weight, which is slow for 3-D inputs on CPU.
+    /// `x @ w.T + b` over the last axis of `x`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_tail(x, Tail::None)
+    }
+
+    /// `tail(x @ w.T + b)`: fused on the CPU, candle's ops where a gradient is needed. Those fold the
+    /// leading axes into one: candle's Linear broadcasts the weight, which is slow for 3-D inputs.
+    fn forward_tail(&self, x: &Tensor, tail: Tail) -> Result<Tensor> {
         let l = match self {
-            Dense::Bf16(op) => return x.contiguous()?.apply_op1_no_bwd(op),
+            Dense::Bf16(op) if tail == Tail::None => return x.contiguous()?.apply_op1_no_bwd(op),
+            Dense::Bf16(op) => return x.contiguous()?.apply_op1_no_bwd(&op.with_tail(tail)),
             Dense::F32(l) => l,
         };
+        if let Some(y) = products::linear(x, l.weight(), l.bias(), tail)? {
+            return Ok(y);
+        }
         let dims = x.dims().to_vec();
         let c = *dims.last().expect("a linear layer's input has an axis");
         let y = x.reshape((x.elem_count() / c, c))?.matmul(&l.weight().t()?)?;
         let y = match l.bias() {
             Some(bias) => (&y + per_channel(bias, &y)?)?,
             None => y,
+        };
+        let y = match tail {
+            Tail::None => y,
+            Tail::Gelu => y.gelu_erf()?,
         };
         let mut out = dims;
         *out.last_mut().expect("checked above") = y.dim(1)?;
@@ -151,17 +165,6 @@ fn conv1x1_as_dense(cin: usize, cout: usize, vb: VarBuilder, mkl: Option<&'stati
     let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
     let b = vb.get(cout, "bias")?;
     Dense::new(Linear::new(w, Some(b)), mkl)
-}
-
-/// `a @ b^T` (`b_transposed`) or `a @ b` over the last two axes: bf16 through MKL, or candle's f32.
-fn batch_matmul(a: &Tensor, b: &Tensor, b_transposed: bool, mkl: Option<&'static Mkl>) -> Result<Tensor> {
-    match mkl {
-        Some(mkl) if !a.track_op() && !b.track_op() => a
-            .contiguous()?
-            .apply_op2_no_bwd(&b.contiguous()?, &mkl::BatchMatmul::new(mkl, b_transposed)),
-        _ if b_transposed => a.matmul(&b.t()?),
-        _ => a.matmul(b),
-    }
 }
 
 struct Attention {
@@ -188,14 +191,17 @@ impl Attention {
         let hd = c / self.heads;
         let qkv = self.qkv.forward(x)?;
         timer.lap("linear layers");
-        let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let q = (qkv.get(0)?.contiguous()? * self.scale)?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        let attn = kernels::softmax_last_dim(&batch_matmul(&q, &k, true, self.mkl)?)?;
-        let out = batch_matmul(&attn, &v, false, self.mkl)?
-            .transpose(1, 2)?
-            .reshape((b, n, c))?;
+        let out = match products::attention(&qkv, self.heads, self.scale, self.mkl)? {
+            Some(out) => out,
+            None => {
+                let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+                let q = (qkv.get(0)?.contiguous()? * self.scale)?;
+                let k = qkv.get(1)?.contiguous()?;
+                let v = qkv.get(2)?.contiguous()?;
+                let attn = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+                attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?
+            }
+        };
         timer.lap("attention (QK^T, softmax, AV)");
         let out = self.proj.forward(&out)?;
         timer.lap("linear layers");
@@ -232,18 +238,16 @@ impl Block {
         timer.lap("other");
         let n1 = self.norm1.forward(x)?;
         timer.lap("layer norms");
-        let a = self.attn.forward(&n1, timer)?.broadcast_mul(&self.ls1)?;
-        let x = (x + a)?;
+        let a = self.attn.forward(&n1, timer)?;
+        let x = kernels::residual(x, &a, Some(&self.ls1))?;
         timer.lap("other");
         let n2 = self.norm2.forward(&x)?;
         timer.lap("layer norms");
-        let h = self.fc1.forward(&n2)?;
-        timer.lap("linear layers");
-        let h = kernels::gelu_erf(&h)?;
-        timer.lap("gelu");
+        let h = self.fc1.forward_tail(&n2, Tail::Gelu)?;
+        timer.lap("linear layers (fc1 with its GELU)");
         let m = self.fc2.forward(&h)?;
         timer.lap("linear layers");
-        let out = (x + m.broadcast_mul(&self.ls2)?)?;
+        let out = kernels::residual(&x, &m, Some(&self.ls2))?;
         timer.lap("other");
         Ok(out)
     }
@@ -342,11 +346,16 @@ impl Mona {
     fn forward(&self, t: &Tensor, dropout: Option<&Dropout>) -> Result<Tensor> {
         let (b, n, _) = t.dims3()?;
         let g = self.grid;
-        let c = t.narrow(1, 0, 1)?;
-        let identity = t.narrow(1, 1, n - 1)?;
-        let normed = self.norm.forward(&identity)?;
-        let x =
-            ((&normed * per_channel(&self.gamma, &normed)?)? + (&identity * per_channel(&self.gammax, &identity)?)?)?;
+        let nm = &self.norm;
+        let x = match kernels::mona_mix(t, &nm.weight, &nm.bias, nm.eps, &self.gamma, &self.gammax)? {
+            Some(x) => x,
+            None => {
+                let identity = t.narrow(1, 1, n - 1)?;
+                let normed = self.norm.forward(&identity)?;
+                ((&normed * per_channel(&self.gamma, &normed)?)?
+                    + (&identity * per_channel(&self.gammax, &identity)?)?)?
+            }
+        };
         let p = self.project1.forward(&x)?;
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
@@ -354,8 +363,7 @@ impl Mona {
         let zt = (self.projector.forward(&z)? + z)?;
         let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
         let h = drop(dropout, kernels::gelu_erf(&zt)?, |d| d.adapter)?;
-        let out = self.project2.forward(&h)?;
-        Tensor::cat(&[&c, &(identity + out)?], 1)
+        kernels::mona_out(t, &self.project2.forward(&h)?)
     }
 
     /// `p` plus the dilated depth-wise 3x3 convolution of `p` (zero padding = dilation, so the grid keeps
@@ -427,7 +435,7 @@ impl Branch {
     fn forward(&self, inputs: &[Tensor], final_norm: &Norm, dropout: Option<&Dropout>) -> Result<Tensor> {
         let mut b = inputs[0].ones_like()?;
         for (x, m) in inputs.iter().zip(&self.mona) {
-            b = m.forward(&(x + b)?, dropout)?;
+            b = m.forward(&kernels::residual(x, &b, None)?, dropout)?;
         }
         final_norm.forward(&b)
     }

@@ -1,0 +1,376 @@
+//! The encoder's matrix products on the CPU with the work around them fused in, where candle runs a
+//! product and then one single-threaded pass per element-wise op:
+//! - f32 linear layers through the `gemm` crate (candle's own CPU kernels) with the bias and a [`Tail`]
+//!   added while each thread's rows are still in cache;
+//! - attention from the fused `qkv` projection: per image and head, `softmax(scale * q k^T) v` with
+//!   `q`, `k` and `v` read in place and the result written straight into `[B, N, C]`, in f32 through
+//!   `gemm` or in bf16 through MKL. Candle's batched product runs the heads one after another, each
+//!   split over the threads, and needs four copies to lay the heads out and back.
+//!
+//! They have no backward pass: callers take candle's ops where a gradient is needed.
+
+use super::kernels::{contiguous_f32, finish_rows, softmax_rows_in_place, Tail};
+use super::mkl::{self, Mkl};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::{gemm, Parallelism};
+use half::bf16;
+use rayon::prelude::*;
+
+/// A pointer to an output that parallel tasks fill in disjoint parts of.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+
+// SAFETY: every task writes only its own elements (the callers' index arithmetic keeps them apart).
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    /// The pointer itself: a method, so closures capture the whole `Shared` and not its raw field.
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// `y[m, n] = alpha * lhs @ rhs` for strided operands (row stride `rs`, column stride `cs`), on one
+/// thread or split over `threads`.
+///
+/// # Safety
+/// Every pointer must cover the matrix its sizes and strides describe, and no one else may touch `y`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_f32(
+    (m, n, k): (usize, usize, usize),
+    alpha: f32,
+    (lhs, lhs_rs, lhs_cs): (*const f32, usize, usize),
+    (rhs, rhs_rs, rhs_cs): (*const f32, usize, usize),
+    (y, y_rs): (*mut f32, usize),
+    threads: usize,
+) {
+    let parallelism = if threads > 1 {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    };
+    // SAFETY: the caller vouches for the operands; gemm computes y = 0 * y + alpha * lhs @ rhs without
+    // reading y (read_dst = false).
+    unsafe {
+        gemm(
+            m,
+            n,
+            k,
+            y,
+            1,
+            y_rs as isize,
+            false,
+            lhs,
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs,
+            rhs_cs as isize,
+            rhs_rs as isize,
+            0.0,
+            alpha,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
+/// `x @ w^T + bias`, then `tail`: `x` `[.., K]`, `w` `[N, K]`, `bias` `[N]`.
+struct Linear {
+    tail: Tail,
+}
+
+impl Linear {
+    fn run(
+        &self,
+        x: &[f32],
+        dims: &[usize],
+        w: &[f32],
+        w_dims: &[usize],
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let &[n, k] = w_dims else {
+            bail!("linear: [out, in] weight expected, got {w_dims:?}")
+        };
+        if dims.last() != Some(&k) || bias.is_some_and(|b| b.len() != n) {
+            bail!(
+                "linear: input {dims:?}, weight {w_dims:?}, bias {:?}",
+                bias.map(<[f32]>::len)
+            )
+        }
+        let m = x.len() / k;
+        let mut y = vec![0f32; m * n];
+        let threads = rayon::current_num_threads().max(1);
+        let block = |x: &[f32], y: &mut [f32], threads: usize| {
+            // SAFETY: x is m' x k and y m' x n, both dense; w is n x k dense, read as its transpose.
+            unsafe {
+                gemm_f32(
+                    (x.len() / k, n, k),
+                    1.0,
+                    (x.as_ptr(), k, 1),
+                    (w.as_ptr(), 1, k),
+                    (y.as_mut_ptr(), n),
+                    threads,
+                )
+            }
+        };
+        // One block of rows per thread repeats the packing of `w` in each, which pays where there are
+        // many rows or `w` is small; otherwise gemm splits the one product over the threads.
+        if threads > 1 && m >= 2 * threads && (m >= 512 * threads || n * k <= 1 << 16) {
+            let rows = m.div_ceil(threads);
+            y.par_chunks_mut(rows * n)
+                .zip(x.par_chunks(rows * k))
+                .for_each(|(y, x)| {
+                    block(x, y, 1);
+                    finish_rows(y, n, bias, self.tail);
+                });
+        } else {
+            block(x, &mut y, threads);
+            let rows = (16_384 / n).max(1);
+            y.par_chunks_mut(rows * n)
+                .for_each(|y| finish_rows(y, n, bias, self.tail));
+        }
+        let mut out = dims.to_vec();
+        *out.last_mut().expect("checked above") = n;
+        Ok((CpuStorage::F32(y), Shape::from(out)))
+    }
+}
+
+impl CustomOp2 for Linear {
+    fn name(&self) -> &'static str {
+        "fused-linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (
+            contiguous_f32(s1, l1, "linear")?,
+            contiguous_f32(s2, l2, "linear weight")?,
+        );
+        self.run(x, l1.shape().dims(), w, l2.shape().dims(), None)
+    }
+}
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "fused-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "linear")?;
+        let w = contiguous_f32(s2, l2, "linear weight")?;
+        let b = contiguous_f32(s3, l3, "linear bias")?;
+        self.run(x, l1.shape().dims(), w, l2.shape().dims(), Some(b))
+    }
+}
+
+fn on_cpu(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == candle_core::DType::F32
+}
+
+/// `tail(x @ w^T + bias)` over the last axis of `x` (`w` `[N, K]`, `bias` `[N]`) in f32; None when a
+/// gradient is needed or the tensors are not f32 on the CPU.
+pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, tail: Tail) -> Result<Option<Tensor>> {
+    if x.track_op() || w.track_op() || bias.is_some_and(Tensor::track_op) || !on_cpu(x) || !on_cpu(w) {
+        return Ok(None);
+    }
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let op = Linear { tail };
+    match bias {
+        Some(b) => x.apply_op3_no_bwd(&w, &b.contiguous()?, &op),
+        None => x.apply_op2_no_bwd(&w, &op),
+    }
+    .map(Some)
+}
+
+/// Attention of every head from `qkv` `[B, N, 3C]` (per token: q, k, v, each heads x head-dim), to
+/// `[B, N, C]` with the heads side by side, as DINOv2's `(attn @ v).transpose(1, 2).reshape(B, N, C)`.
+struct Attention {
+    heads: usize,
+    scale: f32,
+    mkl: Option<&'static Mkl>,
+}
+
+impl CustomOp1 for Attention {
+    fn name(&self) -> &'static str {
+        "fused-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let qkv = contiguous_f32(s, l, "attention")?;
+        let &[b, n, c3] = l.shape().dims() else {
+            bail!("attention: [B, N, 3C] input expected, got {:?}", l.shape())
+        };
+        if c3 % (3 * self.heads) != 0 {
+            bail!(
+                "attention: {c3} channels do not split into q, k, v of {} heads",
+                self.heads
+            )
+        }
+        let (c, hd) = (c3 / 3, c3 / 3 / self.heads);
+        let mut out = vec![0f32; b * n * c];
+        let dst = Shared(out.as_mut_ptr());
+        let tasks = b * self.heads;
+        // Task t is image t / heads, head t % heads: its q, k and v start `base` into a token's row and
+        // its output is columns h * hd .. (h + 1) * hd of the image's [N, C] block.
+        let base = |t: usize| (t / self.heads) * n * c3 + (t % self.heads) * hd;
+        let out_at = |t: usize| (t / self.heads) * n * c + (t % self.heads) * hd;
+        match self.mkl {
+            None => (0..tasks).into_par_iter().for_each_init(
+                || vec![0f32; n * n],
+                |s, t| {
+                    let (q, o) = (base(t), out_at(t));
+                    // SAFETY: q, k and v are n x hd matrices with rows c3 apart inside qkv; s is n x n;
+                    // the output block is n x hd with rows c apart inside out, written by task t only.
+                    unsafe {
+                        let p = qkv.as_ptr();
+                        gemm_f32(
+                            (n, n, hd),
+                            self.scale,
+                            (p.add(q), c3, 1),
+                            (p.add(q + c), 1, c3),
+                            (s.as_mut_ptr(), n),
+                            1,
+                        );
+                        softmax_rows_in_place(s, n);
+                        gemm_f32(
+                            (n, hd, n),
+                            1.0,
+                            (s.as_ptr(), n, 1),
+                            (p.add(q + 2 * c), c3, 1),
+                            (dst.ptr().add(o), c),
+                            1,
+                        );
+                    }
+                },
+            ),
+            Some(m) => {
+                let qkv = mkl::to_bf16(qkv);
+                (0..tasks).into_par_iter().for_each_init(
+                    || (vec![0f32; n * n], vec![bf16::ZERO; n * n]),
+                    |(s, sb), t| {
+                        let (q, o) = (base(t), out_at(t));
+                        let p = qkv.as_ptr();
+                        // SAFETY: as in the f32 branch, over the bf16 copy of qkv.
+                        unsafe {
+                            m.gemm_strided(
+                                (n, n, hd),
+                                self.scale,
+                                (p.add(q), c3),
+                                (p.add(q + c), c3),
+                                true,
+                                (s.as_mut_ptr(), n),
+                            );
+                            softmax_rows_in_place(s, n);
+                            half::slice::HalfFloatSliceExt::convert_from_f32_slice(sb.as_mut_slice(), s);
+                            m.gemm_strided(
+                                (n, hd, n),
+                                1.0,
+                                (sb.as_ptr(), n),
+                                (p.add(q + 2 * c), c3),
+                                false,
+                                (dst.ptr().add(o), c),
+                            );
+                        }
+                    },
+                )
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
+    }
+}
+
+/// `softmax(scale * q k^T) v` of every head, from `qkv` `[B, N, 3 * heads * hd]` to `[B, N, heads * hd]`:
+/// f32, or bf16 products with f32 accumulation and softmax through `mkl`. None when a gradient is
+/// needed or the input is not f32 on the CPU.
+pub fn attention(qkv: &Tensor, heads: usize, scale: f64, mkl: Option<&'static Mkl>) -> Result<Option<Tensor>> {
+    if qkv.track_op() || !on_cpu(qkv) {
+        return Ok(None);
+    }
+    let op = Attention {
+        heads,
+        scale: scale as f32,
+        mkl,
+    };
+    qkv.contiguous()?.apply_op1_no_bwd(&op).map(Some)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The largest difference relative to the largest value of `want`.
+    fn rel(got: &Tensor, want: &Tensor) -> f32 {
+        let d = (got - want).unwrap().abs().unwrap().max_all().unwrap();
+        let m = want.abs().unwrap().max_all().unwrap();
+        d.to_scalar::<f32>().unwrap() / m.to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn fused_linear_equals_candles_product() {
+        let dev = Device::Cpu;
+        // A few rows (split inside gemm), many rows (a block per thread) and a small weight.
+        for (m, k, n) in [(5, 48, 40), (1100, 64, 96), (300, 32, 16)] {
+            let x = Tensor::randn(0f32, 1.0, (1, m, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let plain = x.matmul(&w.t().unwrap().unsqueeze(0).unwrap()).unwrap();
+            let biased = plain.broadcast_add(&b).unwrap();
+            assert!(rel(&linear(&x, &w, None, Tail::None).unwrap().unwrap(), &plain) < 1e-5);
+            assert!(rel(&linear(&x, &w, Some(&b), Tail::None).unwrap().unwrap(), &biased) < 1e-5);
+            let gelu = linear(&x, &w, Some(&b), Tail::Gelu).unwrap().unwrap();
+            assert!(rel(&gelu, &biased.gelu_erf().unwrap()) < 1e-5);
+            assert_eq!(gelu.dims(), &[1, m, n]);
+        }
+        let x = Tensor::randn(0f32, 1.0, (3, 8), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (4, 7), &dev).unwrap();
+        assert!(linear(&x, &w, None, Tail::None).is_err());
+    }
+
+    /// DINOv2's attention in candle's ops, from `qkv` `[B, N, 3C]`.
+    fn reference(qkv: &Tensor, heads: usize, scale: f64) -> Tensor {
+        let (b, n, c3) = qkv.dims3().unwrap();
+        let (c, hd) = (c3 / 3, c3 / 3 / heads);
+        let qkv = qkv
+            .reshape((b, n, 3, heads, hd))
+            .unwrap()
+            .permute((2, 0, 3, 1, 4))
+            .unwrap();
+        let [q, k, v] = [0, 1, 2].map(|i| qkv.get(i).unwrap().contiguous().unwrap());
+        let s = ((q * scale).unwrap().matmul(&k.t().unwrap())).unwrap();
+        let a = candle_nn::ops::softmax_last_dim(&s).unwrap();
+        a.matmul(&v)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, n, c))
+            .unwrap()
+    }
+
+    #[test]
+    fn fused_attention_equals_candles_ops() {
+        let dev = Device::Cpu;
+        let (b, n, heads, hd) = (2, 17, 3, 8);
+        let qkv = Tensor::randn(0f32, 1.0, (b, n, 3 * heads * hd), &dev).unwrap();
+        let scale = 1.0 / (hd as f64).sqrt();
+        let want = reference(&qkv, heads, scale);
+        let got = attention(&qkv, heads, scale, None).unwrap().unwrap();
+        assert_eq!(got.dims(), &[b, n, heads * hd]);
+        assert!(rel(&got, &want) < 1e-5, "{}", rel(&got, &want));
+        if let Ok(m) = mkl::mkl() {
+            let bf = attention(&qkv, heads, scale, Some(m)).unwrap().unwrap();
+            assert!(rel(&bf, &want) < 2e-2, "bf16: {}", rel(&bf, &want));
+        }
+        assert!(attention(&qkv.narrow(2, 0, 70).unwrap(), heads, scale, None).is_err());
+    }
+}
