@@ -7,6 +7,7 @@
 
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Elements per parallel work item of the element-wise kernels.
 const CHUNK: usize = 1 << 14;
@@ -151,6 +152,34 @@ macro_rules! dispatch {
 }
 pub(super) use dispatch;
 
+/// An output buffer left unzeroed: calloc clears a reused allocation with a full pass, which cost a
+/// tenth of a batch-1 encode. Every element is written before [`assume_init`].
+pub(super) fn output(len: usize) -> Vec<MaybeUninit<f32>> {
+    let mut v = Vec::with_capacity(len);
+    // SAFETY: the capacity is `len`, and MaybeUninit values need no initialisation.
+    unsafe { v.set_len(len) };
+    v
+}
+
+/// The f32 values of a buffer from [`output`].
+///
+/// # Safety
+/// Every element of `v` has been written.
+pub(super) unsafe fn assume_init(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: MaybeUninit<f32> has f32's layout, and the caller vouches that every element is written.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast(), v.len(), v.capacity()) }
+}
+
+/// A written part of a buffer from [`output`], as f32.
+///
+/// # Safety
+/// Every element of `s` has been written.
+pub(super) unsafe fn written(s: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    // SAFETY: as in `assume_init`.
+    unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr().cast(), s.len()) }
+}
+
 /// The f32 elements of a contiguous CPU tensor, for a custom op named `what`.
 pub(super) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
@@ -270,17 +299,19 @@ struct Residual;
 
 impl Residual {
     fn run(x: &[f32], a: &[f32], gamma: Option<&[f32]>, shape: &Shape) -> Result<(CpuStorage, Shape)> {
-        fn rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [f32]) {
+        fn rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [MaybeUninit<f32>]) {
             match gamma {
                 Some(g) => {
                     let n = g.len();
                     for ((y, x), a) in y.chunks_exact_mut(n).zip(x.chunks_exact(n)).zip(a.chunks_exact(n)) {
                         for (((y, x), a), g) in y.iter_mut().zip(x).zip(a).zip(g) {
-                            *y = x + a * g;
+                            y.write(x + a * g);
                         }
                     }
                 }
-                None => y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| *y = x + a),
+                None => y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| {
+                    y.write(x + a);
+                }),
             }
         }
         if x.len() != a.len() || gamma.is_some_and(|g| g.is_empty() || x.len() % g.len() != 0) {
@@ -293,11 +324,12 @@ impl Residual {
         }
         let n = gamma.map_or(1, <[f32]>::len);
         let chunk = (CHUNK / n).max(1) * n;
-        let mut y = vec![0f32; x.len()];
+        let mut y = output(x.len());
         y.par_chunks_mut(chunk)
             .zip(x.par_chunks(chunk).zip(a.par_chunks(chunk)))
-            .for_each(|(y, (x, a))| dispatch!(rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [f32])));
-        Ok((CpuStorage::F32(y), shape.clone()))
+            .for_each(|(y, (x, a))| dispatch!(rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [MaybeUninit<f32>])));
+        // SAFETY: the chunks cover y, and `rows` writes every element of its chunk.
+        Ok((CpuStorage::F32(unsafe { assume_init(y) }), shape.clone()))
     }
 }
 
@@ -362,7 +394,7 @@ impl CustomOp2 for MonaMix {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn row(t: &[f32], params: &[f32], eps: f32, y: &mut [f32]) {
+        fn row(t: &[f32], params: &[f32], eps: f32, y: &mut [MaybeUninit<f32>]) {
             let d = t.len();
             let (w, rest) = params.split_at(d);
             let (b, rest) = rest.split_at(d);
@@ -371,7 +403,7 @@ impl CustomOp2 for MonaMix {
             let var = sum_sq_dev(t, mean) / d as f32;
             let rstd = 1.0 / (var + eps).sqrt();
             for (i, y) in y.iter_mut().enumerate() {
-                *y = ((t[i] - mean) * rstd * w[i] + b[i]) * gamma[i] + t[i] * gammax[i];
+                y.write(((t[i] - mean) * rstd * w[i] + b[i]) * gamma[i] + t[i] * gammax[i]);
             }
         }
         let t = contiguous_f32(s1, l1, "mona mix")?;
@@ -384,13 +416,14 @@ impl CustomOp2 for MonaMix {
             bail!("mona mix: input {:?}, {} parameters", l1.shape(), params.len())
         }
         let eps = self.eps;
-        let mut y = vec![0f32; b * (n - 1) * d];
+        let mut y = output(b * (n - 1) * d);
         y.par_chunks_mut(d).enumerate().for_each(|(r, y)| {
             let src = (r / (n - 1)) * n + r % (n - 1) + 1;
             let t = &t[src * d..(src + 1) * d];
-            dispatch!(row(t: &[f32], params: &[f32], eps: f32, y: &mut [f32]))
+            dispatch!(row(t: &[f32], params: &[f32], eps: f32, y: &mut [MaybeUninit<f32>]))
         });
-        Ok((CpuStorage::F32(y), Shape::from((b, n - 1, d))))
+        // SAFETY: the rows cover y, and `row` writes all of its row.
+        Ok((CpuStorage::F32(unsafe { assume_init(y) }), Shape::from((b, n - 1, d))))
     }
 }
 
@@ -432,19 +465,24 @@ impl CustomOp2 for MonaOut {
         if n < 2 || out.len() != b * (n - 1) * d {
             bail!("mona out: input {:?}, {} added values", l1.shape(), out.len())
         }
-        let mut y = vec![0f32; t.len()];
+        let mut y = output(t.len());
         y.par_chunks_mut(n * d).enumerate().for_each(|(bi, y)| {
             let t = &t[bi * n * d..(bi + 1) * n * d];
             let o = &out[bi * (n - 1) * d..(bi + 1) * (n - 1) * d];
-            let (y0, yp) = y.split_at_mut(d);
-            y0.copy_from_slice(&t[..d]);
-            let (tp, ap) = (&t[d..], o);
-            fn add(x: &[f32], a: &[f32], y: &mut [f32]) {
-                y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| *y = x + a);
+            fn add(x: &[f32], a: &[f32], y: &mut [MaybeUninit<f32>]) {
+                y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| {
+                    y.write(x + a);
+                });
             }
-            dispatch!(add(tp: &[f32], ap: &[f32], yp: &mut [f32]))
+            let (y0, yp) = y.split_at_mut(d);
+            y0.iter_mut().zip(t).for_each(|(y, t)| {
+                y.write(*t);
+            });
+            let tp = &t[d..];
+            dispatch!(add(tp: &[f32], o: &[f32], yp: &mut [MaybeUninit<f32>]))
         });
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        // SAFETY: each image's block is written whole: its class token row, then the rest.
+        Ok((CpuStorage::F32(unsafe { assume_init(y) }), l1.shape().clone()))
     }
 }
 

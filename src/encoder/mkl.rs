@@ -7,7 +7,7 @@
 //! scripts/setup.sh installs PyPI's `mkl` wheel into build/venv-mkl. MKL runs sequentially; the row
 //! blocks of one product, and the heads of attention, are spread over rayon's threads like candle's own.
 
-use super::kernels::{contiguous_f32, finish_rows, Tail};
+use super::kernels::{assume_init, contiguous_f32, finish_rows, output, written, Tail};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape};
 use half::bf16;
 use half::slice::HalfFloatSliceExt;
@@ -136,22 +136,6 @@ impl Mkl {
             )
         }
     }
-
-    /// `c[m, n] = a[m, k] @ b[n, k]^T`, every matrix dense and row-major.
-    fn gemm_nt(&self, a: &[bf16], b: &[bf16], c: &mut [f32], (m, n, k): (usize, usize, usize)) {
-        assert!(a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
-        // SAFETY: the slices hold the m x k, n x k and m x n matrices, checked just above.
-        unsafe {
-            self.gemm_strided(
-                (m, n, k),
-                1.0,
-                (a.as_ptr(), k),
-                (b.as_ptr(), k),
-                true,
-                (c.as_mut_ptr(), n),
-            )
-        }
-    }
 }
 
 /// f32 to bf16, rounding to nearest even.
@@ -219,17 +203,34 @@ impl CustomOp1 for Linear {
             bail!("bf16 linear: input {:?} does not end in {}", dims, self.in_dim)
         }
         let (k, n) = (self.in_dim, self.out_dim);
+        if k == 0 {
+            bail!("bf16 linear: a layer without inputs")
+        }
         let m = x.len() / k;
         let xb = to_bf16(x);
-        let mut y = vec![0f32; m * n];
+        let mut y = output(m * n);
         let rows = block_rows(m);
         y.par_chunks_mut(rows * n)
             .zip(xb.par_chunks(rows * k))
             .for_each(|(yc, xc)| {
                 let mc = xc.len() / k;
-                self.mkl.gemm_nt(xc, &self.weight, yc, (mc, n, k));
+                // SAFETY: xc is mc x k, the weight n x k and yc mc x n, all dense; with beta = 0 MKL
+                // writes every element of yc.
+                let yc = unsafe {
+                    self.mkl.gemm_strided(
+                        (mc, n, k),
+                        1.0,
+                        (xc.as_ptr(), k),
+                        (self.weight.as_ptr(), k),
+                        true,
+                        (yc.as_mut_ptr().cast(), n),
+                    );
+                    written(yc)
+                };
                 finish_rows(yc, n, self.bias.as_deref().map(Vec::as_slice), self.tail);
             });
+        // SAFETY: the blocks cover y, and MKL wrote all of each.
+        let y = unsafe { assume_init(y) };
         let mut out = dims.to_vec();
         *out.last_mut().expect("checked above") = n;
         Ok((CpuStorage::F32(y), Shape::from(out)))

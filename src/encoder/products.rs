@@ -9,12 +9,13 @@
 //!
 //! They have no backward pass: callers take candle's ops where a gradient is needed.
 
-use super::kernels::{contiguous_f32, finish_rows, softmax_rows_in_place, Tail};
+use super::kernels::{assume_init, contiguous_f32, finish_rows, output, softmax_rows_in_place, written, Tail};
 use super::mkl::{self, Mkl};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
 use half::bf16;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// A pointer to an output that parallel tasks fill in disjoint parts of.
 #[derive(Clone, Copy)]
@@ -101,17 +102,23 @@ impl Linear {
             )
         }
         let m = x.len() / k;
-        let mut y = vec![0f32; m * n];
+        if k == 0 {
+            let mut y = vec![0f32; m * n];
+            finish_rows(&mut y, n, bias, self.tail);
+            return Ok((CpuStorage::F32(y), Shape::from(out_dims(dims, n))));
+        }
+        let mut y = output(m * n);
         let threads = rayon::current_num_threads().max(1);
-        let block = |x: &[f32], y: &mut [f32], threads: usize| {
+        let block = |x: &[f32], y: &mut [MaybeUninit<f32>], threads: usize| {
             // SAFETY: x is m' x k and y m' x n, both dense; w is n x k dense, read as its transpose.
+            // With k > 0, gemm writes every element of y.
             unsafe {
                 gemm_f32(
                     (x.len() / k, n, k),
                     1.0,
                     (x.as_ptr(), k, 1),
                     (w.as_ptr(), 1, k),
-                    (y.as_mut_ptr(), n),
+                    (y.as_mut_ptr().cast(), n),
                     threads,
                 )
             }
@@ -124,18 +131,30 @@ impl Linear {
                 .zip(x.par_chunks(rows * k))
                 .for_each(|(y, x)| {
                     block(x, y, 1);
-                    finish_rows(y, n, bias, self.tail);
+                    // SAFETY: gemm wrote all of y.
+                    finish_rows(unsafe { written(y) }, n, bias, self.tail)
                 });
         } else {
             block(x, &mut y, threads);
             let rows = (16_384 / n).max(1);
-            y.par_chunks_mut(rows * n)
+            // SAFETY: gemm wrote all of y.
+            unsafe { written(&mut y) }
+                .par_chunks_mut(rows * n)
                 .for_each(|y| finish_rows(y, n, bias, self.tail));
         }
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("checked above") = n;
-        Ok((CpuStorage::F32(y), Shape::from(out)))
+        // SAFETY: the blocks cover y, and gemm wrote all of each.
+        let y = unsafe { assume_init(y) };
+        Ok((CpuStorage::F32(y), Shape::from(out_dims(dims, n))))
     }
+}
+
+/// `dims` with the last axis `n`.
+fn out_dims(dims: &[usize], n: usize) -> Vec<usize> {
+    let mut out = dims.to_vec();
+    if let Some(last) = out.last_mut() {
+        *last = n;
+    }
+    out
 }
 
 impl CustomOp2 for Linear {
@@ -217,8 +236,8 @@ impl CustomOp1 for Attention {
             )
         }
         let (c, hd) = (c3 / 3, c3 / 3 / self.heads);
-        let mut out = vec![0f32; b * n * c];
-        let dst = Shared(out.as_mut_ptr());
+        let mut out = output(b * n * c);
+        let dst = Shared(out.as_mut_ptr().cast());
         let tasks = b * self.heads;
         // Task t is image t / heads, head t % heads: its q, k and v start `base` into a token's row and
         // its output is columns h * hd .. (h + 1) * hd of the image's [N, C] block.
@@ -285,7 +304,8 @@ impl CustomOp1 for Attention {
                 )
             }
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
+        // SAFETY: the tasks' blocks (every image, every head's columns) cover out, and gemm wrote them.
+        Ok((CpuStorage::F32(unsafe { assume_init(out) }), Shape::from((b, n, c))))
     }
 }
 
