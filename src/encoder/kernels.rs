@@ -327,7 +327,9 @@ impl Residual {
         let mut y = output(x.len());
         y.par_chunks_mut(chunk)
             .zip(x.par_chunks(chunk).zip(a.par_chunks(chunk)))
-            .for_each(|(y, (x, a))| dispatch!(rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [MaybeUninit<f32>])));
+            .for_each(
+                |(y, (x, a))| dispatch!(rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [MaybeUninit<f32>])),
+            );
         // SAFETY: the chunks cover y, and `rows` writes every element of its chunk.
         Ok((CpuStorage::F32(unsafe { assume_init(y) }), shape.clone()))
     }
