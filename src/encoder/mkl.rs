@@ -154,7 +154,7 @@ fn block_rows(m: usize) -> usize {
 }
 
 /// `x @ w^T + bias` with `w` held in bf16: a linear layer whose weights were converted once, at load.
-/// [`Linear::with_tail`] fuses a [`Tail`] into the pass that adds the bias.
+/// Its `with_tail` fuses a GELU into the pass that adds the bias.
 pub struct Linear {
     mkl: &'static Mkl,
     weight: Arc<Vec<bf16>>,
@@ -179,7 +179,7 @@ impl Linear {
     }
 
     /// The same layer (its weights shared) followed by `tail`.
-    pub fn with_tail(&self, tail: Tail) -> Linear {
+    pub(super) fn with_tail(&self, tail: Tail) -> Linear {
         Linear {
             mkl: self.mkl,
             weight: Arc::clone(&self.weight),
