@@ -1,11 +1,11 @@
 //! Fused CPU kernels for the encoder's non-matmul work, where candle runs one scalar, single-threaded
-//! pass per op: GELU (its erf), softmax (its exp), the layer-scaled residual adds, Mona's input mix
-//! (layer norm and two scales) and residual, and the adapters' dilated depth-wise 3x3 convolution with
-//! its bias and residual. Each splits rows over rayon's threads and runs AVX2 + FMA code where the CPU
+//! pass per op: softmax (its exp), the layer-scaled residual adds, Mona's input mix (layer norm and two
+//! scales) and residual, the adapters' dilated depth-wise 3x3 convolution with its bias and residual,
+//! and their 1x1 projection's residual, centre mask and GELU (its erf). Each splits rows over rayon's threads and runs AVX2 + FMA code where the CPU
 //! has it. They have no backward pass: the model calls them only on tensors that need no gradient
 //! (inference and the frozen backbone) and candle's own ops otherwise.
 
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -53,11 +53,6 @@ fn erf(x: f32) -> f32 {
 #[inline(always)]
 fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
-}
-
-#[inline(always)]
-fn gelu_slice(x: &[f32], y: &mut [f32]) {
-    y.iter_mut().zip(x).for_each(|(y, x)| *y = gelu(*x));
 }
 
 /// Folds `v` in eight independent lanes, so the compiler may vectorise a reduction it must otherwise
@@ -191,33 +186,8 @@ pub(super) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> R
     }
 }
 
-struct Gelu;
-
-impl CustomOp1 for Gelu {
-    fn name(&self) -> &'static str {
-        "fused-gelu-erf"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "gelu")?;
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks(CHUNK))
-            .for_each(|(y, x)| dispatch!(gelu_slice(x: &[f32], y: &mut [f32])));
-        Ok((CpuStorage::F32(y), l.shape().clone()))
-    }
-}
-
 fn on_cpu(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == candle_core::DType::F32
-}
-
-/// GELU with the exact erf (PyTorch's default), fused and threaded on the CPU.
-pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
-    if x.track_op() || !on_cpu(x) {
-        return x.gelu_erf();
-    }
-    x.contiguous()?.apply_op1_no_bwd(&Gelu)
 }
 
 struct Depthwise {
@@ -384,6 +354,95 @@ pub fn residual(x: &Tensor, a: &Tensor, gamma: Option<&Tensor>) -> Result<Tensor
     }
 }
 
+/// `gelu(mask(a + z))` per image of `[B, g*g, A]` maps, `mask` being the centre mask or nothing.
+struct AdapterMid {
+    grid: usize,
+    centre_mask: bool,
+}
+
+impl CustomOp2 for AdapterMid {
+    fn name(&self) -> &'static str {
+        "fused-adapter-mid"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn image(a: &[f32], z: &[f32], d2: Option<&[f32]>, y: &mut [f32]) {
+            y.iter_mut().zip(a).zip(z).for_each(|((y, a), z)| *y = a + z);
+            if let Some(d2) = d2 {
+                let c = y.len() / d2.len();
+                let t = d2.len() as f32;
+                let mut mean = vec![0f32; c];
+                for row in y.chunks_exact(c) {
+                    mean.iter_mut().zip(row).for_each(|(m, v)| *m += v);
+                }
+                mean.iter_mut().for_each(|m| *m /= t);
+                let mut var = vec![0f32; c];
+                for row in y.chunks_exact(c) {
+                    var.iter_mut()
+                        .zip(row)
+                        .zip(&mean)
+                        .for_each(|((s, v), m)| *s += (v - m) * (v - m));
+                }
+                var.iter_mut().for_each(|s| *s /= t);
+                for (row, d) in y.chunks_exact_mut(c).zip(d2) {
+                    row.iter_mut().zip(&var).for_each(|(v, s)| *v *= exp(-d * s));
+                }
+            }
+            y.iter_mut().for_each(|v| *v = gelu(*v));
+        }
+        let a = contiguous_f32(s1, l1, "adapter")?;
+        let z = contiguous_f32(s2, l2, "adapter")?;
+        let g = self.grid;
+        let [b, t, c] = l1.shape().dims() else {
+            bail!("adapter: [B, g*g, A] input expected, got {:?}", l1.shape())
+        };
+        if *t != g * g || a.len() != z.len() {
+            bail!(
+                "adapter: inputs {:?} and {:?} on a {g} x {g} grid",
+                l1.shape(),
+                l2.shape()
+            )
+        }
+        let d2 = self.centre_mask.then(|| centre_distances(g));
+        let mut y = vec![0f32; a.len()];
+        let per = t * c;
+        if per > 0 {
+            y.par_chunks_mut(per)
+                .zip(a.par_chunks(per).zip(z.par_chunks(per)))
+                .for_each(|(y, (a, z))| {
+                    let d2 = d2.as_deref();
+                    dispatch!(image(a: &[f32], z: &[f32], d2: Option<&[f32]>, y: &mut [f32]))
+                });
+        }
+        Ok((CpuStorage::F32(y), Shape::from((*b, *t, *c))))
+    }
+}
+
+/// Per cell of a `g x g` grid, its squared distance from cell (g/2, g/2) over `2 (g/2)^2`: the centre
+/// mask's exponent per unit of variance (shared/MODEL-SPEC.md; the centre is cell 8 of 16).
+pub fn centre_distances(g: usize) -> Vec<f32> {
+    let centre = (g / 2) as f32;
+    let denom = 2.0 * (g as f32 / 2.0).powi(2);
+    (0..g * g)
+        .map(|k| {
+            let (i, j) = ((k / g) as f32, (k % g) as f32);
+            ((i - centre).powi(2) + (j - centre).powi(2)) / denom
+        })
+        .collect()
+}
+
+/// `gelu(mask(a + z))` for channels-last `[B, g*g, A]` maps: the adapter's 1x1 projection `a` plus its
+/// input `z`, the centre mask when `centre_mask`, then GELU (erf), in one threaded pass per image. None
+/// when a gradient is needed.
+pub fn adapter_mid(a: &Tensor, z: &Tensor, grid: usize, centre_mask: bool) -> Result<Option<Tensor>> {
+    if a.track_op() || z.track_op() || !on_cpu(a) || a.shape() != z.shape() {
+        return Ok(None);
+    }
+    a.contiguous()?
+        .apply_op2_no_bwd(&z.contiguous()?, &AdapterMid { grid, centre_mask })
+        .map(Some)
+}
+
 /// Mona's input mix of `t` `[B, N, D]`: `LN(p) * gamma + p * gammax` for the patch tokens `p` (rows
 /// 1.. of each image), with `params` `[4, D]` = LN weight, LN bias, gamma, gammax.
 struct MonaMix {
@@ -530,7 +589,27 @@ mod tests {
                 .unwrap();
             assert!(d < 1e-5, "{d}");
         };
-        close(&gelu_erf(&x).unwrap(), &x.gelu_erf().unwrap());
+        let (g, a) = (6, 5);
+        let pz = Tensor::randn(0f32, 1.0, (2, g * g, a), &dev).unwrap();
+        let z = Tensor::randn(0f32, 1.0, (2, g * g, a), &dev).unwrap();
+        let s = (&pz + &z).unwrap();
+        let var = s
+            .broadcast_sub(&s.mean_keepdim(1).unwrap())
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_keepdim(1)
+            .unwrap();
+        let d2 = Tensor::from_vec(centre_distances(g), (1, g * g, 1), &dev).unwrap();
+        let mask = d2.broadcast_mul(&var).unwrap().neg().unwrap().exp().unwrap();
+        let masked = (&s * mask).unwrap().gelu_erf().unwrap();
+        close(&adapter_mid(&pz, &z, g, true).unwrap().unwrap(), &masked);
+        close(
+            &adapter_mid(&pz, &z, g, false).unwrap().unwrap(),
+            &s.gelu_erf().unwrap(),
+        );
+        assert_eq!(centre_distances(16)[8 * 16 + 8], 0.0);
+        assert_eq!(centre_distances(16)[0], 128.0 / 128.0);
         let mut rows: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
         softmax_rows_in_place(&mut rows, 257);
         close(

@@ -360,9 +360,16 @@ impl Mona {
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
         let z = self.depthwise_residual(&p)?.reshape((b, g * g, a))?;
-        let zt = (self.projector.forward(&z)? + z)?;
-        let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
-        let h = drop(dropout, kernels::gelu_erf(&zt)?, |d| d.adapter)?;
+        let pz = self.projector.forward(&z)?;
+        let h = match kernels::adapter_mid(&pz, &z, g, self.centre_mask)? {
+            Some(h) => h,
+            None => {
+                let zt = (pz + z)?;
+                let zt = if self.centre_mask { centre_mask(&zt, g)? } else { zt };
+                zt.gelu_erf()?
+            }
+        };
+        let h = drop(dropout, h, |d| d.adapter)?;
         kernels::mona_out(t, &self.project2.forward(&h)?)
     }
 
@@ -395,15 +402,7 @@ impl Mona {
 fn centre_mask(z: &Tensor, g: usize) -> Result<Tensor> {
     let mean = z.mean_keepdim(1)?;
     let var = z.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?; // [B, 1, C]
-    let centre = (g / 2) as f32;
-    let denom = 2.0 * (g as f32 / 2.0).powi(2);
-    let d2: Vec<f32> = (0..g * g)
-        .map(|k| {
-            let (i, j) = ((k / g) as f32, (k % g) as f32);
-            ((i - centre).powi(2) + (j - centre).powi(2)) / denom
-        })
-        .collect();
-    let d2 = Tensor::from_vec(d2, (1, g * g, 1), z.device())?;
+    let d2 = Tensor::from_vec(kernels::centre_distances(g), (1, g * g, 1), z.device())?;
     let mask = d2.broadcast_mul(&var)?.neg()?.exp()?;
     z * mask
 }
