@@ -101,8 +101,8 @@ impl Linear {
                 bias.map(<[f32]>::len)
             )
         }
-        let m = x.len() / k;
-        if k == 0 {
+        let m: usize = dims[..dims.len() - 1].iter().product();
+        if k == 0 || m == 0 {
             let mut y = vec![0f32; m * n];
             finish_rows(&mut y, n, bias, self.tail);
             return Ok((CpuStorage::F32(y), Shape::from(out_dims(dims, n))));
@@ -355,6 +355,8 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (3, 8), &dev).unwrap();
         let w = Tensor::randn(0f32, 1.0, (4, 7), &dev).unwrap();
         assert!(linear(&x, &w, None, Tail::None).is_err());
+        let none = Tensor::zeros((0, 7), candle_core::DType::F32, &dev).unwrap();
+        assert_eq!(linear(&none, &w, None, Tail::None).unwrap().unwrap().dims(), &[0, 4]);
     }
 
     /// DINOv2's attention in candle's ops, from `qkv` `[B, N, 3C]`.
