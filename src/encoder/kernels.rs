@@ -186,7 +186,8 @@ pub(super) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> R
     }
 }
 
-fn on_cpu(x: &Tensor) -> bool {
+/// Whether `x` is f32 on the CPU, where the fused ops run.
+pub(super) fn on_cpu(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == candle_core::DType::F32
 }
 

@@ -132,7 +132,6 @@ impl Dense {
     /// leading axes into one: candle's Linear broadcasts the weight, which is slow for 3-D inputs.
     fn forward_tail(&self, x: &Tensor, tail: Tail) -> Result<Tensor> {
         let l = match self {
-            Dense::Bf16(op) if tail == Tail::None => return x.contiguous()?.apply_op1_no_bwd(op),
             Dense::Bf16(op) => return x.contiguous()?.apply_op1_no_bwd(&op.with_tail(tail)),
             Dense::F32(l) => l,
         };

@@ -9,7 +9,7 @@
 //!
 //! They have no backward pass: callers take candle's ops where a gradient is needed.
 
-use super::kernels::{assume_init, contiguous_f32, finish_rows, output, softmax_rows_in_place, written, Tail};
+use super::kernels::{assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Tail};
 use super::mkl::{self, Mkl};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
@@ -190,10 +190,6 @@ impl CustomOp3 for Linear {
         let b = contiguous_f32(s3, l3, "linear bias")?;
         self.run(x, l1.shape().dims(), w, l2.shape().dims(), Some(b))
     }
-}
-
-fn on_cpu(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == candle_core::DType::F32
 }
 
 /// `tail(x @ w^T + bias)` over the last axis of `x` (`w` `[N, K]`, `bias` `[N]`) in f32; None when a
