@@ -1,8 +1,8 @@
 //! Encoder throughput: images per second for ViT-S/14 and ViT-B/14 at batch 1 and 16 in f32 and, where
 //! MKL opens, bf16 (weights of the right shapes; speed does not depend on their values), the machine's
-//! f32 and bf16 matmul rates through the same paths, the fraction of them the encoder reaches, and where
-//! the time goes. Run with `cargo bench --bench encoder`; benches/encoder.sh runs the PyTorch peer in the
-//! same run.
+//! f32 and bf16 matmul rates through the same paths, the fraction of them the encoder reaches, the f32
+//! rate of each of a block's linear layers at batch 16, and where the time goes. Run with `cargo bench
+//! --bench encoder`; benches/encoder.sh runs the PyTorch peer and MKL's sgemm in the same run.
 
 use candle_core::{Device, Tensor};
 use hevpr::encoder::weights::{expected_tensors, Identity, Weights};
@@ -33,6 +33,19 @@ fn model(cfg: &Config, precision: Precision) -> Encoder {
         precision,
     )
     .unwrap()
+}
+
+/// The products of one backbone block's linear layers at `batch` images: name, rows, outputs, inputs
+/// (benches/mkl_sgemm.py times MKL's on the same shapes).
+fn linear_shapes(cfg: &Config, batch: usize) -> [(&'static str, usize, usize, usize); 4] {
+    let m = batch * (cfg.grid() * cfg.grid() + 1);
+    let (d, mlp) = (cfg.hidden, cfg.hidden * cfg.mlp_ratio);
+    [
+        ("qkv", m, 3 * d, d),
+        ("proj", m, d, d),
+        ("fc1", m, mlp, d),
+        ("fc2", m, d, mlp),
+    ]
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -81,6 +94,15 @@ fn main() {
     for cfg in [Config::vits14(), Config::vitb14()] {
         if only.as_ref().is_some_and(|o| *o != cfg.architecture) {
             continue;
+        }
+        for (name, m, n, k) in linear_shapes(&cfg, 16) {
+            let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap().t().unwrap();
+            let rate = 2.0 * (m * n * k) as f64 / seconds(5, || drop(a.matmul(&w).unwrap())) / 1e9;
+            println!(
+                "candle matmul f32 {} batch=16 {name} {m}x{n}x{k}: {rate:.1} GFLOP/s",
+                cfg.architecture
+            );
         }
         for &(precision, rate) in &precisions {
             let enc = model(&cfg, precision);
