@@ -255,6 +255,9 @@ impl Block {
 /// The frozen DINOv2 ViT backbone up to its last block (its final norm ends each branch, in [`Branches`]).
 struct Backbone {
     patch: Conv2d,
+    /// The patch embedding's kernel as a `[C, 3 * patch * patch]` matrix, for the CPU's fused product.
+    patch_matrix: Tensor,
+    patch_size: usize,
     cls_token: Tensor,
     pos_embed: Tensor,
     blocks: Vec<Block>,
@@ -282,6 +285,8 @@ impl Backbone {
             Tensor::cat(&[&cls, &interp], 1)?
         };
         Ok(Backbone {
+            patch_matrix: w.flatten_from(1)?,
+            patch_size: cfg.patch,
             patch: Conv2d::new(w, Some(b), conv),
             cls_token: vb.get((1, 1, d), "cls_token")?,
             pos_embed,
@@ -291,10 +296,31 @@ impl Backbone {
         })
     }
 
+    /// The patch tokens `[B, g * g, C]`: on the CPU one product over the patches laid out as rows
+    /// (the convolution's stride equals its kernel, so each output is a patch times the kernel), where
+    /// candle's convolution copies the image into columns and multiplies on one thread per image.
+    fn embed_patches(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = images.dims4()?;
+        let p = self.patch_size;
+        let (gh, gw) = (h / p, w / p);
+        if !images.track_op() && kernels::on_cpu(images) {
+            let rows = images
+                .narrow(2, 0, gh * p)?
+                .narrow(3, 0, gw * p)?
+                .reshape((b, c, gh, p, gw, p))?
+                .permute((0, 2, 4, 1, 3, 5))?
+                .reshape((b, gh * gw, c * p * p))?;
+            if let Some(x) = products::linear(&rows, &self.patch_matrix, self.patch.bias(), Tail::None)? {
+                return Ok(x);
+            }
+        }
+        self.patch.forward(images)?.flatten_from(2)?.transpose(1, 2)
+    }
+
     /// Every block's output, x_1 ..= x_depth.
     fn blocks(&self, images: &Tensor, timer: &mut Timer) -> Result<Vec<Tensor>> {
         let b = images.dim(0)?;
-        let x = self.patch.forward(images)?.flatten_from(2)?.transpose(1, 2)?;
+        let x = self.embed_patches(images)?;
         let cls = self.cls_token.broadcast_as((b, 1, self.cls_token.dim(2)?))?;
         let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_embed)?;
         let mut outs = Vec::with_capacity(self.blocks.len());
@@ -714,5 +740,61 @@ impl HeVpr {
         let height = br.height(&br.he_inputs(&blocks)?, None)?;
         let place = br.place(&br.vpr_inputs(&blocks)?, None)?;
         Ok((height, place))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use std::collections::HashMap;
+
+    #[test]
+    fn patch_product_equals_the_convolution_on_sizes_the_patch_does_not_divide() {
+        let cfg = Config {
+            depth: 0,
+            ..Config::tiny()
+        };
+        let (d, p, dev) = (cfg.hidden, cfg.patch, Device::Cpu);
+        let m = cfg.pos_grid;
+        let tensors = HashMap::from([
+            (
+                "patch_embed.proj.weight".to_string(),
+                Tensor::randn(0f32, 1.0, (d, 3, p, p), &dev).unwrap(),
+            ),
+            (
+                "patch_embed.proj.bias".to_string(),
+                Tensor::randn(0f32, 1.0, d, &dev).unwrap(),
+            ),
+            (
+                "pos_embed".to_string(),
+                Tensor::zeros((1, 1 + m * m, d), DType::F32, &dev).unwrap(),
+            ),
+            (
+                "cls_token".to_string(),
+                Tensor::zeros((1, 1, d), DType::F32, &dev).unwrap(),
+            ),
+        ]);
+        let backbone = Backbone::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &dev), None).unwrap();
+        let images = Tensor::randn(0f32, 1.0, (2, 3, 3 * p + 5, 2 * p + 13), &dev).unwrap();
+        let got = backbone.embed_patches(&images).unwrap();
+        let want = backbone
+            .patch
+            .forward(&images)
+            .unwrap()
+            .flatten_from(2)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap();
+        assert_eq!(got.dims(), &[2, 6, d]);
+        let diff = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-4, "largest difference {diff}");
     }
 }
