@@ -298,7 +298,7 @@ impl Backbone {
 
     /// The patch tokens `[B, g * g, C]`: on the CPU one product over the patches laid out as rows
     /// (the convolution's stride equals its kernel, so each output is a patch times the kernel), where
-    /// candle's convolution copies the image into columns and multiplies on one thread per image.
+    /// candle's convolution lays the image out channels-last and multiplies it one tile at a time.
     fn embed_patches(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
         let p = self.patch_size;
