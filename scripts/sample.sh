@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job on the bundled sample: system packages, the default encoder, the plan, the database of
-# recipes/sample.toml (2,837 tiles in 10 levels; about 7-9 minutes on 2 cores), its summary, and one lookup
+# recipes/sample.toml (2,837 tiles in 10 levels; about 6-9 minutes on 2 cores), its summary, and one lookup
 # of a tile of the 275 m level used as a query photo, from the command line, in SQL over the shards and
 # over HTTP (hevpr serve), and an evaluation of the bundled simulated queries (build/sample-eval).
 set -euo pipefail
