@@ -1,8 +1,8 @@
 //! Fused CPU kernels for the encoder's non-matmul work, where candle runs one scalar, single-threaded
 //! pass per op: softmax (its exp), the layer-scaled residual adds, Mona's input mix (layer norm and two
 //! scales) and residual, the adapters' dilated depth-wise 3x3 convolution with its bias and residual,
-//! and their 1x1 projection's residual, centre mask and GELU (its erf). Each splits rows over rayon's threads and runs AVX2 + FMA code where the CPU
-//! has it. They have no backward pass: the model calls them only on tensors that need no gradient
+//! and their 1x1 projection's residual, centre mask and GELU (its erf). Each splits rows over rayon's
+//! threads and runs AVX2 + FMA code where the CPU has it. They have no backward pass: the model calls them only on tensors that need no gradient
 //! (inference and the frozen backbone) and candle's own ops otherwise.
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
@@ -557,6 +557,19 @@ pub fn mona_out(t: &Tensor, out: &Tensor) -> Result<Tensor> {
     t.contiguous()?.apply_op2_no_bwd(&out.contiguous()?, &MonaOut)
 }
 
+/// The largest element-wise difference of two tensors of one shape, for the fused ops' tests.
+#[cfg(test)]
+pub(super) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -580,14 +593,7 @@ mod tests {
         let dev = candle_core::Device::Cpu;
         let x = Tensor::randn(0f32, 2.0, (3, 70, 257), &dev).unwrap();
         let close = |a: &Tensor, b: &Tensor| {
-            let d = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_abs_diff(a, b);
             assert!(d < 1e-5, "{d}");
         };
         let (g, a) = (6, 5);

@@ -257,7 +257,6 @@ struct Backbone {
     patch: Conv2d,
     /// The patch embedding's kernel as a `[C, 3 * patch * patch]` matrix, for the CPU's fused product.
     patch_matrix: Tensor,
-    patch_size: usize,
     cls_token: Tensor,
     pos_embed: Tensor,
     blocks: Vec<Block>,
@@ -286,7 +285,6 @@ impl Backbone {
         };
         Ok(Backbone {
             patch_matrix: w.flatten_from(1)?,
-            patch_size: cfg.patch,
             patch: Conv2d::new(w, Some(b), conv),
             cls_token: vb.get((1, 1, d), "cls_token")?,
             pos_embed,
@@ -301,7 +299,7 @@ impl Backbone {
     /// candle's convolution lays the image out channels-last and multiplies it one tile at a time.
     fn embed_patches(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
-        let p = self.patch_size;
+        let p = self.patch.config().stride;
         let (gh, gw) = (h / p, w / p);
         if !images.track_op() && kernels::on_cpu(images) {
             let rows = images
@@ -787,14 +785,7 @@ mod tests {
             .transpose(1, 2)
             .unwrap();
         assert_eq!(got.dims(), &[2, 6, d]);
-        let diff = (got - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = kernels::max_abs_diff(&got, &want);
         assert!(diff < 1e-4, "largest difference {diff}");
     }
 }

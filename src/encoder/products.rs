@@ -322,14 +322,14 @@ pub fn attention(qkv: &Tensor, heads: usize, scale: f64, mkl: Option<&'static Mk
 
 #[cfg(test)]
 mod tests {
+    use super::super::kernels::max_abs_diff;
     use super::*;
     use candle_core::Device;
 
     /// The largest difference relative to the largest value of `want`.
     fn rel(got: &Tensor, want: &Tensor) -> f32 {
-        let d = (got - want).unwrap().abs().unwrap().max_all().unwrap();
         let m = want.abs().unwrap().max_all().unwrap();
-        d.to_scalar::<f32>().unwrap() / m.to_scalar::<f32>().unwrap()
+        max_abs_diff(got, want) / m.to_scalar::<f32>().unwrap()
     }
 
     #[test]
