@@ -118,18 +118,26 @@ fn main() {
                     100.0 * achieved / rate
                 );
             }
-            let x = Tensor::randn(0f32, 1.0, (16, 3, 224, 224), &dev).unwrap();
-            let prof = enc.model().profile(&x).unwrap();
-            let total: f64 = prof.iter().map(|(_, d)| d.as_secs_f64()).sum();
-            let parts: Vec<String> = prof
-                .iter()
-                .map(|(n, d)| format!("{n} {:.0}%", 100.0 * d.as_secs_f64() / total))
-                .collect();
-            println!(
-                "candle {} {precision} batch=16 profile: {}",
-                cfg.architecture,
-                parts.join(", ")
-            );
+            for (batch, reps) in [(1usize, 8usize), (16, 1)] {
+                let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev).unwrap();
+                let mut prof = enc.model().profile(&x).unwrap();
+                for _ in 1..reps {
+                    for ((_, sum), (_, d)) in prof.iter_mut().zip(enc.model().profile(&x).unwrap()) {
+                        *sum += d;
+                    }
+                }
+                let total: f64 = prof.iter().map(|(_, d)| d.as_secs_f64()).sum();
+                let parts: Vec<String> = prof
+                    .iter()
+                    .map(|(n, d)| format!("{n} {:.0}%", 100.0 * d.as_secs_f64() / total))
+                    .collect();
+                println!(
+                    "candle {} {precision} batch={batch} profile ({:.1} ms per pass): {}",
+                    cfg.architecture,
+                    1e3 * total / reps as f64,
+                    parts.join(", ")
+                );
+            }
         }
     }
 }

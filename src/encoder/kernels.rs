@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 /// Elements per parallel work item of the element-wise kernels.
-const CHUNK: usize = 1 << 14;
+pub(super) const CHUNK: usize = 1 << 14;
 
 /// e^x to about 2 ulp: Cephes' `expf` range reduction and polynomial, without branches so it vectorises.
 #[inline(always)]
@@ -82,6 +82,28 @@ fn sum_sq_dev(v: &[f32], mean: f32) -> f32 {
         }
     }
     lanes.iter().sum::<f32>() + rest.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>()
+}
+
+/// The mean and (biased) variance of a row, in two passes for accuracy.
+#[inline(always)]
+pub(super) fn row_moments(v: &[f32]) -> (f32, f32) {
+    let mean = fold8(v, 0.0, |s, x| s + x) / v.len() as f32;
+    (mean, sum_sq_dev(v, mean) / v.len() as f32)
+}
+
+/// A pointer to an output that parallel tasks fill in disjoint parts of.
+#[derive(Clone, Copy)]
+pub(super) struct Shared(pub(super) *mut f32);
+
+// SAFETY: every task writes only its own elements (the callers' index arithmetic keeps them apart).
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    /// The pointer itself: a method, so closures capture the whole `Shared` and not its raw field.
+    pub(super) fn ptr(self) -> *mut f32 {
+        self.0
+    }
 }
 
 /// Softmax of every `n`-wide row of `s`, in place.
@@ -461,8 +483,7 @@ impl CustomOp2 for MonaMix {
             let (w, rest) = params.split_at(d);
             let (b, rest) = rest.split_at(d);
             let (gamma, gammax) = rest.split_at(d);
-            let mean = fold8(t, 0.0, |s, v| s + v) / d as f32;
-            let var = sum_sq_dev(t, mean) / d as f32;
+            let (mean, var) = row_moments(t);
             let rstd = 1.0 / (var + eps).sqrt();
             for (i, y) in y.iter_mut().enumerate() {
                 y.write(((t[i] - mean) * rstd * w[i] + b[i]) * gamma[i] + t[i] * gammax[i]);

@@ -8,6 +8,7 @@ pub mod import;
 mod kernels;
 pub mod mkl;
 mod model;
+mod norms;
 pub mod onnx;
 pub mod pos_embed;
 pub mod precision;

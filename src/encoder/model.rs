@@ -6,6 +6,7 @@
 
 use super::kernels::{self, Tail};
 use super::mkl::{self, Mkl};
+use super::norms::{self, BranchEntry, NormParams};
 use super::pos_embed::interpolate_dinov2;
 use super::products;
 use super::{Config, Precision};
@@ -32,6 +33,14 @@ impl Norm {
         let std = (centred.sqr()?.mean_keepdim(D::Minus1)? + self.eps)?.sqrt()?;
         let normed = centred.broadcast_div(&std)?;
         (&normed * per_channel(&self.weight, &normed)?)? + per_channel(&self.bias, &normed)?
+    }
+
+    fn params(&self) -> NormParams<'_> {
+        NormParams {
+            weight: &self.weight,
+            bias: &self.bias,
+            eps: self.eps,
+        }
     }
 }
 
@@ -233,22 +242,37 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, timer: &mut Timer) -> Result<Tensor> {
-        timer.lap("other");
-        let n1 = self.norm1.forward(x)?;
-        timer.lap("layer norms");
-        let a = self.attn.forward(&n1, timer)?;
-        let x = kernels::residual(x, &a, Some(&self.ls1))?;
-        timer.lap("other");
-        let n2 = self.norm2.forward(&x)?;
-        timer.lap("layer norms");
-        let h = self.fc1.forward_tail(&n2, Tail::Gelu)?;
+    /// The attention half from the block's input `x` and its first norm `n1`: `x + ls1 * attn(n1)` and
+    /// that sum's second norm, the two fused on the CPU.
+    fn attend(&self, x: &Tensor, n1: &Tensor, timer: &mut Timer) -> Result<(Tensor, Tensor)> {
+        let a = self.attn.forward(n1, timer)?;
+        let out = match norms::residual_norms(x, &a, &self.ls1, Some(self.norm2.params()), &[])? {
+            Some(f) => (f.sum, f.norm.expect("a norm was asked for")),
+            None => {
+                let x = kernels::residual(x, &a, Some(&self.ls1))?;
+                let n2 = self.norm2.forward(&x)?;
+                (x, n2)
+            }
+        };
+        timer.lap("residuals and layer norms");
+        Ok(out)
+    }
+
+    /// The MLP's output from the second norm, before its layer scale.
+    fn mlp(&self, n2: &Tensor, timer: &mut Timer) -> Result<Tensor> {
+        let h = self.fc1.forward_tail(n2, Tail::Gelu)?;
         timer.lap("linear layers (fc1 with its GELU)");
         let m = self.fc2.forward(&h)?;
         timer.lap("linear layers");
-        let out = kernels::residual(&x, &m, Some(&self.ls2))?;
-        timer.lap("other");
-        Ok(out)
+        Ok(m)
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let timer = &mut Timer::off();
+        let n1 = self.norm1.forward(x)?;
+        let (x, n2) = self.attend(x, &n1, timer)?;
+        let m = self.mlp(&n2, timer)?;
+        kernels::residual(&x, &m, Some(&self.ls2))
     }
 }
 
@@ -315,16 +339,20 @@ impl Backbone {
         self.patch.forward(images)?.flatten_from(2)?.transpose(1, 2)
     }
 
-    /// Every block's output, x_1 ..= x_depth.
-    fn blocks(&self, images: &Tensor, timer: &mut Timer) -> Result<Vec<Tensor>> {
+    /// The tokens x_0 the first block reads: the class token and the patch tokens, with positions.
+    fn embed(&self, images: &Tensor) -> Result<Tensor> {
         let b = images.dim(0)?;
         let x = self.embed_patches(images)?;
         let cls = self.cls_token.broadcast_as((b, 1, self.cls_token.dim(2)?))?;
-        let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_embed)?;
+        Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_embed)
+    }
+
+    /// Every block's output, x_1 ..= x_depth.
+    fn blocks(&self, images: &Tensor) -> Result<Vec<Tensor>> {
+        let mut x = self.embed(images)?;
         let mut outs = Vec::with_capacity(self.blocks.len());
-        timer.lap("patch embedding");
         for blk in &self.blocks {
-            x = blk.forward(&x, timer)?;
+            x = blk.forward(&x)?;
             outs.push(x.clone());
         }
         Ok(outs)
@@ -367,23 +395,32 @@ impl Mona {
     }
 
     fn forward(&self, t: &Tensor, dropout: Option<&Dropout>) -> Result<Tensor> {
-        let (b, n, _) = t.dims3()?;
-        let g = self.grid;
+        self.adapt(t, &self.mix(t)?, dropout, &mut Timer::off())
+    }
+
+    /// The input mix `LN(p) * gamma + p * gammax` of the patch tokens `p` of `t`.
+    fn mix(&self, t: &Tensor) -> Result<Tensor> {
         let nm = &self.norm;
-        let x = match kernels::mona_mix(t, &nm.weight, &nm.bias, nm.eps, &self.gamma, &self.gammax)? {
-            Some(x) => x,
-            None => {
-                let identity = t.narrow(1, 1, n - 1)?;
-                let normed = self.norm.forward(&identity)?;
-                ((&normed * per_channel(&self.gamma, &normed)?)?
-                    + (&identity * per_channel(&self.gammax, &identity)?)?)?
-            }
-        };
-        let p = self.project1.forward(&x)?;
+        if let Some(x) = kernels::mona_mix(t, &nm.weight, &nm.bias, nm.eps, &self.gamma, &self.gammax)? {
+            return Ok(x);
+        }
+        let identity = t.narrow(1, 1, t.dim(1)? - 1)?;
+        let normed = self.norm.forward(&identity)?;
+        (&normed * per_channel(&self.gamma, &normed)?)? + (&identity * per_channel(&self.gammax, &identity)?)?
+    }
+
+    /// The adapter's output on `t`, from `t`'s input mix `x`.
+    fn adapt(&self, t: &Tensor, x: &Tensor, dropout: Option<&Dropout>, timer: &mut Timer) -> Result<Tensor> {
+        let (b, _, _) = t.dims3()?;
+        let g = self.grid;
+        let p = self.project1.forward(x)?;
+        timer.lap("branches: products");
         let a = p.dim(2)?;
         let p = p.reshape((b, g, g, a))?;
         let z = self.depthwise_residual(&p)?.reshape((b, g * g, a))?;
+        timer.lap("branches: depth-wise, mask, GELU, residuals");
         let pz = self.projector.forward(&z)?;
+        timer.lap("branches: products");
         let h = match kernels::adapter_mid(&pz, &z, g, self.centre_mask)? {
             Some(h) => h,
             None => {
@@ -393,7 +430,12 @@ impl Mona {
             }
         };
         let h = drop(dropout, h, |d| d.adapter)?;
-        kernels::mona_out(t, &self.project2.forward(&h)?)
+        timer.lap("branches: depth-wise, mask, GELU, residuals");
+        let o = self.project2.forward(&h)?;
+        timer.lap("branches: products");
+        let out = kernels::mona_out(t, &o)?;
+        timer.lap("branches: depth-wise, mask, GELU, residuals");
+        Ok(out)
     }
 
     /// `p` plus the dilated depth-wise 3x3 convolution of `p` (zero padding = dilation, so the grid keeps
@@ -451,6 +493,18 @@ impl Branch {
     /// LN_a(x_l) of every block output: what the adapters read, and what training caches.
     fn inputs(&self, blocks: &[Tensor]) -> Result<Vec<Tensor>> {
         blocks.iter().zip(&self.norm_a).map(|(x, n)| n.forward(x)).collect()
+    }
+
+    /// What block `l`'s fused exit computes for this branch, whose running tensor is `running`.
+    fn entry<'a>(&'a self, l: usize, running: &'a Tensor) -> BranchEntry<'a> {
+        let m = &self.mona[l];
+        BranchEntry {
+            norm_a: self.norm_a[l].params(),
+            running,
+            mix_norm: m.norm.params(),
+            gamma: &m.gamma,
+            gammax: &m.gammax,
+        }
     }
 
     /// b_12 after the backbone's final norm, from [`Branch::inputs`].
@@ -671,6 +725,13 @@ impl Branches {
     }
 }
 
+/// The block outputs (where kept) and both branches' outputs after the final norm.
+struct Pass {
+    blocks: Vec<Tensor>,
+    he: Tensor,
+    vpr: Tensor,
+}
+
 /// The whole HE-VPR encoder.
 pub struct HeVpr {
     backbone: Backbone,
@@ -689,7 +750,7 @@ impl HeVpr {
 
     /// The frozen backbone's block outputs x_1 ..= x_depth for `[B, 3, S, S]` normalised images.
     pub fn blocks(&self, images: &Tensor) -> Result<Vec<Tensor>> {
-        self.backbone.blocks(images, &mut Timer::off())
+        self.backbone.blocks(images)
     }
 
     /// The branches and heads.
@@ -697,47 +758,105 @@ impl HeVpr {
         &self.branches
     }
 
-    /// One backbone pass for `[B, 3, S, S]` normalised images; both branches read its block outputs.
-    pub fn trace(&self, images: &Tensor) -> Result<Trace> {
+    /// One backbone pass with both branches advanced block by block, each block's exit fused with every
+    /// norm that reads it (norms.rs), so no block output outlives the next block unless `keep_blocks`.
+    /// None where the fused kernels do not apply: off the CPU, or with gradients.
+    fn stream(&self, images: &Tensor, keep_blocks: bool, timer: &mut Timer) -> Result<Option<Pass>> {
+        let (bb, br) = (&self.backbone, &self.branches);
+        let Some(first) = bb.blocks.first() else {
+            return Ok(None);
+        };
+        if !kernels::on_cpu(images) {
+            return Ok(None);
+        }
+        let mut x = bb.embed(images)?;
+        timer.lap("patch embedding");
+        let mut n1 = first.norm1.forward(&x)?;
+        timer.lap("residuals and layer norms");
+        let mut running = [x.ones_like()?, x.ones_like()?];
+        let mut blocks = Vec::new();
+        for (l, blk) in bb.blocks.iter().enumerate() {
+            let (sum, n2) = blk.attend(&x, &n1, timer)?;
+            let m = blk.mlp(&n2, timer)?;
+            let next = bb.blocks.get(l + 1).map(|b| b.norm1.params());
+            let entries = [br.he.entry(l, &running[0]), br.vpr.entry(l, &running[1])];
+            let Some(exit) = norms::residual_norms(&sum, &m, &blk.ls2, next, &entries)? else {
+                return Ok(None);
+            };
+            timer.lap("residuals and layer norms");
+            x = exit.sum;
+            if let Some(n) = exit.norm {
+                n1 = n;
+            }
+            if keep_blocks {
+                blocks.push(x.clone());
+            }
+            for ((t, mix), (branch, r)) in exit
+                .branches
+                .iter()
+                .zip([&br.he, &br.vpr].into_iter().zip(&mut running))
+            {
+                *r = branch.mona[l].adapt(t, mix, None, timer)?;
+            }
+        }
+        let [he, vpr] = running;
+        let pass = Pass {
+            blocks,
+            he: br.norm.forward(&he)?,
+            vpr: br.norm.forward(&vpr)?,
+        };
+        timer.lap("final norms");
+        Ok(Some(pass))
+    }
+
+    /// The same pass from candle's ops and the kernels that apply, block outputs kept.
+    fn composed(&self, images: &Tensor) -> Result<Pass> {
         let br = &self.branches;
         let blocks = self.blocks(images)?;
         let he = br.he.forward(&br.he.inputs(&blocks)?, &br.norm, None)?;
         let vpr = br.vpr.forward(&br.vpr.inputs(&blocks)?, &br.norm, None)?;
-        let height = br.gem.forward(&he)?;
-        let place = br.salad.forward(&vpr, None)?;
+        Ok(Pass { blocks, he, vpr })
+    }
+
+    fn pass(&self, images: &Tensor, keep_blocks: bool, timer: &mut Timer) -> Result<Pass> {
+        match self.stream(images, keep_blocks, timer)? {
+            Some(pass) => Ok(pass),
+            None => self.composed(images),
+        }
+    }
+
+    /// One backbone pass for `[B, 3, S, S]` normalised images; both branches read its block outputs.
+    pub fn trace(&self, images: &Tensor) -> Result<Trace> {
+        let br = &self.branches;
+        let pass = self.pass(images, true, &mut Timer::off())?;
         Ok(Trace {
-            blocks,
-            he,
-            vpr,
-            height,
-            place,
+            height: br.gem.forward(&pass.he)?,
+            place: br.salad.forward(&pass.vpr, None)?,
+            blocks: pass.blocks,
+            he: pass.he,
+            vpr: pass.vpr,
         })
     }
 
-    /// Wall time of each part of one forward pass: the backbone's layer norms, linear layers, attention
-    /// and GELU, then each branch and head. CPU ops run synchronously, so laps time them.
+    /// Wall time of each part of one forward pass: the backbone's products, attention and fused
+    /// residuals and norms, the branches' products and element-wise work, then each head. CPU ops run
+    /// synchronously, so laps time them.
     pub fn profile(&self, images: &Tensor) -> Result<Vec<(&'static str, std::time::Duration)>> {
         let br = &self.branches;
         let mut timer = Timer::on();
-        let blocks = self.backbone.blocks(images, &mut timer)?;
-        let he = br.he.forward(&br.he.inputs(&blocks)?, &br.norm, None)?;
-        timer.lap("he branch");
-        let vpr = br.vpr.forward(&br.vpr.inputs(&blocks)?, &br.norm, None)?;
-        timer.lap("vpr branch");
-        br.gem.forward(&he)?;
+        let pass = self.pass(images, false, &mut timer)?;
+        br.gem.forward(&pass.he)?;
         timer.lap("gem head");
-        br.salad.forward(&vpr, None)?;
+        br.salad.forward(&pass.vpr, None)?;
         timer.lap("salad head");
         Ok(timer.spans)
     }
 
     /// Height and place descriptors of `[B, 3, S, S]` normalised images.
     pub fn forward(&self, images: &Tensor) -> Result<(Tensor, Tensor)> {
-        let blocks = self.blocks(images)?;
         let br = &self.branches;
-        let height = br.height(&br.he_inputs(&blocks)?, None)?;
-        let place = br.place(&br.vpr_inputs(&blocks)?, None)?;
-        Ok((height, place))
+        let pass = self.pass(images, false, &mut Timer::off())?;
+        Ok((br.gem.forward(&pass.he)?, br.salad.forward(&pass.vpr, None)?))
     }
 }
 

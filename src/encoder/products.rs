@@ -9,28 +9,15 @@
 //!
 //! They have no backward pass: callers take candle's ops where a gradient is needed.
 
-use super::kernels::{assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Tail};
+use super::kernels::{
+    assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Shared, Tail,
+};
 use super::mkl::{self, Mkl};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
 use half::bf16;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
-
-/// A pointer to an output that parallel tasks fill in disjoint parts of.
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-
-// SAFETY: every task writes only its own elements (the callers' index arithmetic keeps them apart).
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    /// The pointer itself: a method, so closures capture the whole `Shared` and not its raw field.
-    fn ptr(self) -> *mut f32 {
-        self.0
-    }
-}
 
 /// `y[m, n] = alpha * lhs @ rhs` for strided operands (row stride `rs`, column stride `cs`), on one
 /// thread or split over `threads`.
