@@ -4,6 +4,7 @@
 //! Make the default model, then encode: `bash scripts/default-model.sh && hevpr encode --weights
 //! models/default.safetensors tile.png --json`.
 
+mod heads;
 pub mod import;
 mod kernels;
 pub mod mkl;

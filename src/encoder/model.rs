@@ -4,6 +4,7 @@
 //! Meta's DINOv2 names, `branches.<he|vpr>.blocks.<i>.{norm_a,mona_adapter_ffn}.*` and
 //! `branches.<he|vpr>.aggregator.*` the authors' names.
 
+use super::heads;
 use super::kernels::{self, Tail};
 use super::mkl::{self, Mkl};
 use super::norms::{self, BranchEntry, NormParams};
@@ -580,7 +581,7 @@ impl Salad {
     }
 
     fn forward(&self, out: &Tensor, dropout: Option<&Dropout>) -> Result<Tensor> {
-        let (b, n, _) = out.dims3()?;
+        let n = out.dim(1)?;
         let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
         let patches = out.narrow(1, 1, n - 1)?;
         let t = self.token2.forward(&self.token1.forward(&cls)?.relu()?)?;
@@ -588,18 +589,29 @@ impl Salad {
             let h = drop(dropout, first.forward(&patches)?, |d| d.salad)?;
             second.forward(&h.relu()?)
         };
-        // Channels-last [B, T, C]; transposed to [B, C, T] to match the paper's conv layout.
-        let f = mlp(&self.cluster1, &self.cluster2)?.transpose(1, 2)?;
-        let s = mlp(&self.score1, &self.score2)?.transpose(1, 2)?;
-        let (m, tokens) = (s.dim(1)?, s.dim(2)?);
-        let dust = self.dust_bin.reshape((1, 1, 1))?.broadcast_as((b, 1, tokens))?;
-        let scores = Tensor::cat(&[&s.contiguous()?, &dust.contiguous()?], 1)?; // [B, m+1, T]
-        let p = sinkhorn(&scores, m, tokens)?.narrow(1, 0, m)?; // [B, m, T]
-        let v = f.contiguous()?.matmul(&p.t()?.contiguous()?)?; // [B, cluster_dim, m]
-        let v = l2_normalize(&v, 1)?.flatten_from(1)?;
-        let desc = Tensor::cat(&[&l2_normalize(&t, 1)?, &v], 1)?;
-        l2_normalize(&desc, 1)
+        // Channels-last [B, T, C].
+        let f = mlp(&self.cluster1, &self.cluster2)?;
+        let s = mlp(&self.score1, &self.score2)?;
+        match heads::salad_aggregate(&f, &s, &t, &self.dust_bin)? {
+            Some(desc) => Ok(desc),
+            None => salad_aggregate(&f, &s, &t, &self.dust_bin),
+        }
     }
+}
+
+/// SALAD's aggregation in candle's ops (differentiable): from the patch tokens' cluster features `f`
+/// and scores `s` (channels-last `[B, T, C]`), the global token `t` and the dustbin score.
+fn salad_aggregate(f: &Tensor, s: &Tensor, t: &Tensor, dust_bin: &Tensor) -> Result<Tensor> {
+    // Transposed to [B, C, T] to match the paper's conv layout.
+    let (f, s) = (f.transpose(1, 2)?, s.transpose(1, 2)?);
+    let (b, m, tokens) = s.dims3()?;
+    let dust = dust_bin.reshape((1, 1, 1))?.broadcast_as((b, 1, tokens))?;
+    let scores = Tensor::cat(&[&s.contiguous()?, &dust.contiguous()?], 1)?; // [B, m+1, T]
+    let p = sinkhorn(&scores, m, tokens)?.narrow(1, 0, m)?; // [B, m, T]
+    let v = f.contiguous()?.matmul(&p.t()?.contiguous()?)?; // [B, cluster_dim, m]
+    let v = l2_normalize(&v, 1)?.flatten_from(1)?;
+    let desc = Tensor::cat(&[&l2_normalize(t, 1)?, &v], 1)?;
+    l2_normalize(&desc, 1)
 }
 
 /// Three log-domain Sinkhorn iterations (reg 1) with a dustbin row, as SALAD's `get_matching_probs`.
@@ -865,6 +877,23 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
     use std::collections::HashMap;
+
+    #[test]
+    fn fused_salad_aggregation_equals_candles_ops() {
+        let dev = Device::Cpu;
+        let (b, t, cd, m, td) = (3, 40, 12, 7, 9);
+        let f = Tensor::randn(0f32, 1.0, (b, t, cd), &dev).unwrap();
+        let s = Tensor::randn(0f32, 2.0, (b, t, m), &dev).unwrap();
+        let token = Tensor::randn(0f32, 1.0, (b, td), &dev).unwrap();
+        let dust = Tensor::new(0.7f32, &dev).unwrap();
+        let got = heads::salad_aggregate(&f, &s, &token, &dust).unwrap().unwrap();
+        let want = salad_aggregate(&f, &s, &token, &dust).unwrap();
+        assert_eq!(got.dims(), &[b, td + cd * m]);
+        let d = kernels::max_abs_diff(&got, &want);
+        assert!(d < 1e-6, "{d}");
+        let few_tokens = s.narrow(1, 0, m).unwrap();
+        assert!(heads::salad_aggregate(&f.narrow(1, 0, m).unwrap(), &few_tokens, &token, &dust).is_err());
+    }
 
     #[test]
     fn patch_product_equals_the_convolution_on_sizes_the_patch_does_not_divide() {

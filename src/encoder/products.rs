@@ -25,7 +25,7 @@ use std::mem::MaybeUninit;
 /// # Safety
 /// Every pointer must cover the matrix its sizes and strides describe, and no one else may touch `y`.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_f32(
+pub(super) unsafe fn gemm_f32(
     (m, n, k): (usize, usize, usize),
     alpha: f32,
     (lhs, lhs_rs, lhs_cs): (*const f32, usize, usize),
