@@ -36,7 +36,14 @@ fn image(f: &[f32], s: &[f32], token: &[f32], dust: f32, (tn, m): (usize, usize)
         }
     }
     let norm = -((tn + m) as f32).ln();
-    let log_a = |i: usize| if i == m { norm + ((tn - m) as f32).ln() } else { norm };
+    // The dustbin's mass is T - m; with as many clusters as tokens its log is -inf and it takes none.
+    let log_a = |i: usize| {
+        if i == m {
+            norm + (tn as f32 - m as f32).ln()
+        } else {
+            norm
+        }
+    };
     let (mut u, mut v) = (vec![0f32; rows], vec![0f32; tn]);
     for _ in 0..3 {
         for (i, ui) in u.iter_mut().enumerate() {
@@ -91,9 +98,9 @@ pub fn salad_aggregate(f: &Tensor, s: &Tensor, token: &Tensor, dust: &Tensor) ->
     let (b, tn, cd) = f.dims3()?;
     let (sb, stn, m) = s.dims3()?;
     let (tb, td) = token.dims2()?;
-    if sb != b || tb != b || stn != tn || m == 0 || tn <= m || cd == 0 {
+    if sb != b || tb != b || stn != tn || m == 0 || tn == 0 || cd == 0 {
         bail!(
-            "salad: features {:?}, scores {:?}, token {:?}: one batch, the same tokens, more tokens than clusters",
+            "salad: features {:?}, scores {:?}, token {:?}: one batch, the same tokens, none empty",
             f.dims(),
             s.dims(),
             token.dims()

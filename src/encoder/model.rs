@@ -879,6 +879,32 @@ mod tests {
     use std::collections::HashMap;
 
     #[test]
+    fn streamed_pass_equals_the_composed_one() {
+        let dev = Device::Cpu;
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny.safetensors");
+        let w = crate::encoder::weights::load(&path, &dev).unwrap();
+        let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &dev);
+        let m = HeVpr::new(&w.config, vb, Precision::F32).unwrap();
+        let size = w.config.image_size;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, size, size), &dev).unwrap();
+        let streamed = m.stream(&x, true, &mut Timer::off()).unwrap().unwrap();
+        let composed = m.composed(&x).unwrap();
+        assert_eq!(streamed.blocks.len(), w.config.depth);
+        let pairs = streamed.blocks.iter().zip(&composed.blocks);
+        for (a, b) in pairs.chain([(&streamed.he, &composed.he), (&streamed.vpr, &composed.vpr)]) {
+            assert_eq!(a.dims(), b.dims());
+            let d = kernels::max_abs_diff(a, b);
+            assert!(d < 1e-4, "{d}");
+        }
+        assert!(m
+            .stream(&x, false, &mut Timer::off())
+            .unwrap()
+            .unwrap()
+            .blocks
+            .is_empty());
+    }
+
+    #[test]
     fn fused_salad_aggregation_equals_candles_ops() {
         let dev = Device::Cpu;
         let (b, t, cd, m, td) = (3, 40, 12, 7, 9);
@@ -891,8 +917,12 @@ mod tests {
         assert_eq!(got.dims(), &[b, td + cd * m]);
         let d = kernels::max_abs_diff(&got, &want);
         assert!(d < 1e-6, "{d}");
-        let few_tokens = s.narrow(1, 0, m).unwrap();
-        assert!(heads::salad_aggregate(&f.narrow(1, 0, m).unwrap(), &few_tokens, &token, &dust).is_err());
+        // As many tokens as clusters: the dustbin takes no mass.
+        let (f, s) = (f.narrow(1, 0, m).unwrap(), s.narrow(1, 0, m).unwrap());
+        let got = heads::salad_aggregate(&f, &s, &token, &dust).unwrap().unwrap();
+        let d = kernels::max_abs_diff(&got, &salad_aggregate(&f, &s, &token, &dust).unwrap());
+        assert!(d < 1e-6, "{d}");
+        assert!(heads::salad_aggregate(&f, &s.narrow(1, 0, 1).unwrap(), &token, &dust).is_err());
     }
 
     #[test]
