@@ -6,8 +6,8 @@
 //! stays in the core's cache from the add to the last output. No backward pass: None where a gradient
 //! is needed or the tensors are not f32 on the CPU, and the caller composes its own ops then.
 
-use super::kernels::{assume_init, dispatch, on_cpu, output, row_moments, Shared, CHUNK};
-use candle_core::{bail, Device, Layout, Result, Storage, Tensor};
+use super::kernels::{assume_init, contiguous_f32, dispatch, on_cpu, output, row_moments, Shared, CHUNK};
+use candle_core::{bail, Device, Result, Storage, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -40,24 +40,6 @@ pub struct Fused {
     pub norm: Option<Tensor>,
     /// Per branch entry: `t` `[B, N, D]` and its mix `[B, N - 1, D]`.
     pub branches: Vec<(Tensor, Tensor)>,
-}
-
-/// Read access to contiguous f32 CPU tensors, held for as long as a kernel reads them.
-struct Slices<'a> {
-    tensors: Vec<(candle_core::StorageRef<'a>, &'a Layout)>,
-}
-
-impl<'a> Slices<'a> {
-    fn get(&self, i: usize) -> Result<&[f32]> {
-        let (storage, layout) = &self.tensors[i];
-        let Storage::Cpu(candle_core::CpuStorage::F32(v)) = &**storage else {
-            bail!("fused norms: f32 CPU tensors expected")
-        };
-        match layout.contiguous_offsets() {
-            Some((start, end)) => Ok(&v[start..end]),
-            None => bail!("fused norms: contiguous tensors expected"),
-        }
-    }
 }
 
 /// Everything a row task reads and writes.
@@ -150,15 +132,12 @@ pub fn residual_norms(
     // Every tensor the kernel reads, in the order `Job` takes them, and whether it is an activation
     // `[B, N, D]` rather than a per-channel `[D]` parameter.
     let mut all = vec![(x, true), (a, true), (gamma, false)];
-    let mut epsilons = Vec::new();
     if let Some(n) = norm {
         all.extend([(n.weight, false), (n.bias, false)]);
-        epsilons.push(n.eps);
     }
     for e in entries {
         all.extend([(e.norm_a.weight, false), (e.norm_a.bias, false), (e.running, true)]);
         all.extend([e.mix_norm.weight, e.mix_norm.bias, e.gamma, e.gammax].map(|p| (p, false)));
-        epsilons.extend([e.norm_a.eps, e.mix_norm.eps]);
     }
     if all.iter().any(|(t, _)| t.track_op() || !on_cpu(t)) {
         return Ok(None);
@@ -174,9 +153,16 @@ pub fn residual_norms(
         )
     }
     let owned: Vec<Tensor> = all.iter().map(|(t, _)| t.contiguous()).collect::<Result<_>>()?;
-    let slices = Slices {
-        tensors: owned.iter().map(Tensor::storage_and_layout).collect(),
-    };
+    let guards: Vec<_> = owned.iter().map(Tensor::storage_and_layout).collect();
+    let views = guards
+        .iter()
+        .map(|(storage, layout)| match &**storage {
+            Storage::Cpu(s) => contiguous_f32(s, layout, "fused norms"),
+            _ => bail!("fused norms: CPU tensors expected"),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut views = views.into_iter();
+    let mut take = || views.next().expect("one view per tensor in `all`");
     let rows_total = b * n;
     let mut sum_out = output(rows_total * d);
     let mut norm_out = output(if norm.is_some() { rows_total * d } else { 0 });
@@ -184,39 +170,27 @@ pub fn residual_norms(
         .iter()
         .map(|_| [output(rows_total * d), output(b * (n - 1) * d)])
         .collect();
-    let mut next = 3;
-    let mut eps = epsilons.into_iter().map(|e| e as f32);
-    let norm_params = match norm {
-        Some(_) => {
-            next += 2;
-            Some((
-                slices.get(3)?,
-                slices.get(4)?,
-                eps.next().expect("one epsilon per norm"),
-            ))
-        }
-        None => None,
-    };
-    let mut entry_jobs = Vec::with_capacity(entries.len());
-    for [t, mix] in outs.iter_mut() {
-        let s = |i: usize| slices.get(next + i);
-        entry_jobs.push(EntryJob {
-            norm_a: (s(0)?, s(1)?, eps.next().expect("one epsilon per norm")),
-            running: s(2)?,
-            mix_norm: (s(3)?, s(4)?, eps.next().expect("one epsilon per norm")),
-            gamma: s(5)?,
-            gammax: s(6)?,
+    let (x, a, gamma) = (take(), take(), take());
+    let norm_params = norm.map(|p| (take(), take(), p.eps as f32));
+    let entry_jobs = entries
+        .iter()
+        .zip(outs.iter_mut())
+        .map(|(e, [t, mix])| EntryJob {
+            norm_a: (take(), take(), e.norm_a.eps as f32),
+            running: take(),
+            mix_norm: (take(), take(), e.mix_norm.eps as f32),
+            gamma: take(),
+            gammax: take(),
             t_out: Shared(t.as_mut_ptr().cast()),
             mix_out: Shared(mix.as_mut_ptr().cast()),
-        });
-        next += 7;
-    }
+        })
+        .collect();
     let job = Job {
         d,
         tokens: n,
-        x: slices.get(0)?,
-        a: slices.get(1)?,
-        gamma: slices.get(2)?,
+        x,
+        a,
+        gamma,
         norm: norm_params,
         norm_out: Shared(norm_out.as_mut_ptr().cast()),
         sum_out: Shared(sum_out.as_mut_ptr().cast()),
@@ -228,8 +202,6 @@ pub fn residual_norms(
         let job = &job;
         dispatch!(rows(job: &Job, r0: usize, r1: usize))
     });
-    drop(job);
-    drop(slices);
     let dev = Device::Cpu;
     // SAFETY: the tasks cover every row, and `rows` writes each output's part of every row: the sum and
     // the norm whole, each `t` whole and each mix for the rows of patch tokens, which are all its rows.
