@@ -594,14 +594,14 @@ impl Salad {
         let s = mlp(&self.score1, &self.score2)?;
         match heads::salad_aggregate(&f, &s, &t, &self.dust_bin)? {
             Some(desc) => Ok(desc),
-            None => salad_aggregate(&f, &s, &t, &self.dust_bin),
+            None => composed_salad_aggregate(&f, &s, &t, &self.dust_bin),
         }
     }
 }
 
 /// SALAD's aggregation in candle's ops (differentiable): from the patch tokens' cluster features `f`
 /// and scores `s` (channels-last `[B, T, C]`), the global token `t` and the dustbin score.
-fn salad_aggregate(f: &Tensor, s: &Tensor, t: &Tensor, dust_bin: &Tensor) -> Result<Tensor> {
+fn composed_salad_aggregate(f: &Tensor, s: &Tensor, t: &Tensor, dust_bin: &Tensor) -> Result<Tensor> {
     // Transposed to [B, C, T] to match the paper's conv layout.
     let (f, s) = (f.transpose(1, 2)?, s.transpose(1, 2)?);
     let (b, m, tokens) = s.dims3()?;
@@ -913,14 +913,14 @@ mod tests {
         let token = Tensor::randn(0f32, 1.0, (b, td), &dev).unwrap();
         let dust = Tensor::new(0.7f32, &dev).unwrap();
         let got = heads::salad_aggregate(&f, &s, &token, &dust).unwrap().unwrap();
-        let want = salad_aggregate(&f, &s, &token, &dust).unwrap();
+        let want = composed_salad_aggregate(&f, &s, &token, &dust).unwrap();
         assert_eq!(got.dims(), &[b, td + cd * m]);
         let d = kernels::max_abs_diff(&got, &want);
         assert!(d < 1e-6, "{d}");
         // As many tokens as clusters: the dustbin takes no mass.
         let (f, s) = (f.narrow(1, 0, m).unwrap(), s.narrow(1, 0, m).unwrap());
         let got = heads::salad_aggregate(&f, &s, &token, &dust).unwrap().unwrap();
-        let d = kernels::max_abs_diff(&got, &salad_aggregate(&f, &s, &token, &dust).unwrap());
+        let d = kernels::max_abs_diff(&got, &composed_salad_aggregate(&f, &s, &token, &dust).unwrap());
         assert!(d < 1e-6, "{d}");
         assert!(heads::salad_aggregate(&f, &s.narrow(1, 0, 1).unwrap(), &token, &dust).is_err());
     }
