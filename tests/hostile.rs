@@ -371,6 +371,93 @@ fn weights_resolve_from_any_directory() {
     assert!(run(&[]).status.success());
 }
 
+/// `weights` with its header's `config.<field>` (a dotted path) set to `value`, written to `out`.
+fn with_config_field(weights: &Path, field: &str, value: serde_json::Value, out: &Path) {
+    let bytes = std::fs::read(weights).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut json: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let text = json["__metadata__"]["hevpr"].as_str().unwrap();
+    let mut header: serde_json::Value = serde_json::from_str(text).unwrap();
+    let mut at = &mut header["config"];
+    for key in field.split('.') {
+        at = &mut at[key];
+    }
+    *at = value;
+    json["__metadata__"]["hevpr"] = header.to_string().into();
+    let mut head = json.to_string().into_bytes();
+    head.resize(head.len().div_ceil(8) * 8, b' ');
+    let mut file = (head.len() as u64).to_le_bytes().to_vec();
+    file.extend(head);
+    file.extend(&bytes[8 + n..]);
+    std::fs::write(out, file).unwrap();
+}
+
+#[test]
+fn weights_headers_that_make_no_network_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let w = tiny_weights(d);
+    let img = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/preprocess_input.png");
+    let bad = d.join("bad.safetensors");
+    let (bads, imgs) = (bad.to_str().unwrap(), img.to_str().unwrap());
+    // The unchanged header encodes; each change below once panicked, aborted on a huge allocation or
+    // wrote NaN place descriptors (more clusters than tokens).
+    with_config_field(&w, "heads", 4.into(), &bad);
+    hevpr_ok(&["encode", "--weights", bads, imgs, "--json"]);
+    for (field, value, says) in [
+        ("heads", 0.into(), "`heads` is 0; it must be 1 to"),
+        ("heads", 5.into(), "`heads` is 5, which does not divide `hidden` (48)"),
+        ("depth", 0.into(), "`depth` is 0"),
+        (
+            "image_size",
+            56.into(),
+            "`salad.clusters` is 64, more than the 16 patch tokens",
+        ),
+        (
+            "image_size",
+            100.into(),
+            "`image_size` is 100 px, not a multiple of `patch` (14 px)",
+        ),
+        ("image_size", 100_002.into(), "`image_size` is 100002; it must be 1 to"),
+        ("image_size", 1_400.into(), "a 100-patch grid side"),
+        ("salad.clusters", 65.into(), "`salad.clusters` is 65"),
+        ("ln_eps", (-1.0).into(), "`ln_eps` is -1"),
+        ("adapter_dilation", 0.into(), "`adapter_dilation` is 0"),
+    ] {
+        with_config_field(&w, field, value, &bad);
+        for args in [
+            &["encode", "--weights", bads, imgs, "--json"][..],
+            &["weights", "inspect", bads],
+        ] {
+            let err = hevpr_err(args);
+            assert!(
+                err.contains("bad.safetensors: header `hevpr`: config field") && err.contains(says),
+                "{field}: {err}"
+            );
+        }
+    }
+    // An import that would write such a header is refused, naming its flags.
+    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
+    let out = d.join("odd.safetensors");
+    let err = hevpr_err(&[
+        "weights",
+        "import",
+        "--backbone",
+        pth.to_str().unwrap(),
+        "--heads",
+        "4",
+        "--image-size",
+        "100",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("not a multiple of `patch`") && err.contains("--image-size"),
+        "{err}"
+    );
+    assert!(!out.exists());
+}
+
 #[test]
 fn a_closed_pipe_ends_quietly() {
     let tmp = tempfile::tempdir().unwrap();

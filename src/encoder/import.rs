@@ -76,6 +76,12 @@ pub fn import(o: &ImportOptions) -> Result<Weights, WeightsError> {
     tensors.retain(|k, _| format == Format::Native || k.starts_with("backbone.") || format == Format::Ckpt);
     let mut cfg = config_of(&o.backbone, format, &tensors, o.heads)?;
     cfg.image_size = o.image_size;
+    cfg.check().map_err(|e| {
+        WeightsError::file(
+            &o.backbone,
+            format!("{e} (in the config this import would write, with --image-size and --heads)"),
+        )
+    })?;
     let mut source = vec![format!("backbone: {} [{format:?}]", file_label(&o.backbone)?)];
     for (branch, ckpt) in [("he", &o.he_ckpt), ("vpr", &o.vpr_ckpt)] {
         if let Some(path) = ckpt {

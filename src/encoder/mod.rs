@@ -26,6 +26,11 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use weights::WeightsError;
 
+/// The largest size any configuration field may take: products of sizes stay far inside `usize`.
+const MAX_SIZE: usize = 1 << 16;
+/// The largest patch grid side: 4,096 tokens, whose attention scores take 64 MiB per head at a time.
+const MAX_GRID: usize = 64;
+
 /// SALAD head sizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SaladConfig {
@@ -131,6 +136,66 @@ impl Config {
             768 => Some(Config::vitb14()),
             _ => None,
         }
+    }
+
+    /// Why these sizes make no network, naming the field; `Ok` when they make one. Every file's header is
+    /// checked with it, so that a hostile header is refused before anything is sized from it.
+    pub fn check(&self) -> Result<(), String> {
+        let s = &self.salad;
+        let sizes = [
+            ("hidden", self.hidden),
+            ("depth", self.depth),
+            ("heads", self.heads),
+            ("patch", self.patch),
+            ("mlp_ratio", self.mlp_ratio),
+            ("pos_grid", self.pos_grid),
+            ("image_size", self.image_size),
+            ("adapter_dim", self.adapter_dim),
+            ("adapter_dilation", self.adapter_dilation),
+            ("height_dim", self.height_dim),
+            ("salad.clusters", s.clusters),
+            ("salad.cluster_dim", s.cluster_dim),
+            ("salad.token_dim", s.token_dim),
+            ("salad.hidden", s.hidden),
+        ];
+        for (field, v) in sizes {
+            if !(1..=MAX_SIZE).contains(&v) {
+                return Err(format!("config field `{field}` is {v}; it must be 1 to {MAX_SIZE}"));
+            }
+        }
+        if self.hidden % self.heads != 0 {
+            return Err(format!(
+                "config field `heads` is {}, which does not divide `hidden` ({})",
+                self.heads, self.hidden
+            ));
+        }
+        if self.image_size % self.patch != 0 {
+            return Err(format!(
+                "config field `image_size` is {} px, not a multiple of `patch` ({} px), as DINOv2's patch embedding needs",
+                self.image_size, self.patch
+            ));
+        }
+        if self.grid() > MAX_GRID {
+            return Err(format!(
+                "config field `image_size` is {} px: a {}-patch grid side, more than {MAX_GRID}",
+                self.image_size,
+                self.grid()
+            ));
+        }
+        let tokens = self.grid() * self.grid();
+        if tokens < s.clusters {
+            return Err(format!(
+                "config field `salad.clusters` is {}, more than the {tokens} patch tokens of a {} px image (SALAD's dustbin holds tokens - clusters)",
+                s.clusters, self.image_size
+            ));
+        }
+        if !(self.ln_eps.is_finite() && self.ln_eps > 0.0) {
+            return Err(format!(
+                "config field `ln_eps` is {}; it must be a positive number",
+                self.ln_eps
+            ));
+        }
+        Ok(())
     }
 
     /// Side of the patch grid.
@@ -340,6 +405,35 @@ mod tests {
         // ViT-B/14 at 224 is about 46 GFLOP (shared/DEPENDENCIES.md).
         let g = Config::vitb14().flops_per_image() / 1e9;
         assert!((40.0..50.0).contains(&g), "{g}");
+        for cfg in [Config::vits14(), Config::vitb14(), Config::tiny()] {
+            assert_eq!(cfg.check(), Ok(()), "{}", cfg.architecture);
+        }
+    }
+
+    #[test]
+    fn sizes_that_make_no_network_are_refused_by_field() {
+        type Edit = fn(&mut Config);
+        let edits: [(Edit, &str); 4] = [
+            (
+                |c| c.salad.clusters = 65,
+                "`salad.clusters` is 65, more than the 64 patch tokens",
+            ),
+            (
+                |c| c.image_size = 110,
+                "`image_size` is 110 px, not a multiple of `patch` (14 px)",
+            ),
+            (|c| c.ln_eps = f64::NAN, "`ln_eps` is NaN"),
+            (|c| c.mlp_ratio = 0, "`mlp_ratio` is 0"),
+        ];
+        for (edit, says) in edits {
+            let mut cfg = Config::tiny();
+            edit(&mut cfg);
+            let err = cfg.check().unwrap_err();
+            assert!(err.contains(says), "{err}");
+            let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
+            let err = HeVpr::new(&cfg, vb, Precision::F32).err().expect("refused").to_string();
+            assert!(err.contains(says), "the model refuses it too: {err}");
+        }
     }
 
     #[test]

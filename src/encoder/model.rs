@@ -619,7 +619,8 @@ fn sinkhorn(scores: &Tensor, m: usize, n: usize) -> Result<Tensor> {
     let (b, rows, _) = scores.dims3()?;
     let norm = -((n + m) as f64).ln();
     let mut log_a = vec![norm as f32; rows];
-    log_a[rows - 1] += ((n - m) as f64).ln() as f32;
+    // The dustbin's mass is n - m (`Config::check` keeps n >= m); with n = m its log is -inf.
+    log_a[rows - 1] += (n as f64 - m as f64).ln() as f32;
     let dev = scores.device();
     let log_a = Tensor::from_vec(log_a, (1, rows), dev)?.broadcast_as((b, rows))?;
     let log_b = Tensor::full(norm as f32, (b, n), dev)?;
@@ -704,6 +705,7 @@ impl Branches {
     /// Reads `branches.*` and `backbone.norm.*` through `vb`; a VarBuilder over trained variables gives a
     /// differentiable model (in f32: bf16 weights are converted once, so they would not follow training).
     pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
+        cfg.check().map_err(candle_core::Error::msg)?;
         let br = vb.pp("branches");
         let mkl = mkl_for(precision)?;
         Ok(Branches {
@@ -754,6 +756,7 @@ impl HeVpr {
     /// Builds the model; every tensor is read through `vb` under the project's checkpoint names. In
     /// bf16 the linear layers' weights are converted here, once.
     pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
+        cfg.check().map_err(candle_core::Error::msg)?;
         Ok(HeVpr {
             backbone: Backbone::new(cfg, vb.pp("backbone"), mkl_for(precision)?)?,
             branches: Branches::new(cfg, vb, precision)?,

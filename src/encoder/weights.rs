@@ -285,11 +285,16 @@ pub fn read_header(path: &Path) -> Result<(Header, Vec<u8>), WeightsError> {
             format!("weights format {} is not {FORMAT_VERSION}", header.format_version),
         ));
     }
+    header
+        .config
+        .check()
+        .map_err(|e| WeightsError::file(path, format!("header `{HEADER_KEY}`: {e}")))?;
     Ok((header, bytes))
 }
 
-/// The configuration in a project weights file, read from its header alone (the tensors are not read).
-pub fn read_config(path: &Path) -> Result<Config, WeightsError> {
+/// The text under [`HEADER_KEY`] of a safetensors file, read from its header alone (the tensors are
+/// not read); None when the file has no such entry.
+fn header_text(path: &Path) -> Result<Option<String>, WeightsError> {
     use std::io::Read;
     let mut f = std::fs::File::open(path).at(path)?;
     let mut len = [0u8; 8];
@@ -307,13 +312,23 @@ pub fn read_config(path: &Path) -> Result<Config, WeightsError> {
         .map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
     let json: serde_json::Value = serde_json::from_slice(&header)
         .map_err(|e| WeightsError::file(path, format!("not a safetensors file: {e}")))?;
-    let text = json
+    Ok(json
         .get("__metadata__")
         .and_then(|m| m.get(HEADER_KEY))
         .and_then(|h| h.as_str())
+        .map(str::to_string))
+}
+
+/// The configuration in a project weights file, read from its header alone (the tensors are not read).
+pub fn read_config(path: &Path) -> Result<Config, WeightsError> {
+    let text = header_text(path)?
         .ok_or_else(|| WeightsError::file(path, format!("no `{HEADER_KEY}` header: not an hevpr weights file")))?;
     let header: Header =
-        serde_json::from_str(text).map_err(|e| WeightsError::file(path, format!("header `{HEADER_KEY}`: {e}")))?;
+        serde_json::from_str(&text).map_err(|e| WeightsError::file(path, format!("header `{HEADER_KEY}`: {e}")))?;
+    header
+        .config
+        .check()
+        .map_err(|e| WeightsError::file(path, format!("header `{HEADER_KEY}`: {e}")))?;
     Ok(header.config)
 }
 
@@ -499,7 +514,9 @@ impl Format {
             "ckpt" => Format::Ckpt,
             "onnx" => Format::Onnx,
             "safetensors" => {
-                if read_header(path).is_ok() {
+                // A project file is one with the project's header, even a damaged one, whose reading
+                // then names what is wrong with it.
+                if matches!(header_text(path), Ok(Some(_))) {
                     Format::Native
                 } else {
                     Format::Hf
@@ -690,13 +707,13 @@ pub fn infer_config(
         cfg.patch = w.dims().get(2).copied().unwrap_or(cfg.patch);
     }
     if let Some(w) = tensors.get("backbone.blocks.0.mlp.fc1.weight") {
-        cfg.mlp_ratio = w.dims()[0] / hidden.max(1);
+        cfg.mlp_ratio = w.dims().first().copied().unwrap_or(0) / hidden.max(1);
     }
     cfg.depth = (0..)
         .take_while(|i| tensors.contains_key(&format!("backbone.blocks.{i}.norm1.weight")))
         .count();
     if let Some(pe) = tensors.get("backbone.pos_embed") {
-        let n = pe.dims().get(1).copied().unwrap_or(1) - 1;
+        let n = pe.dims().get(1).copied().unwrap_or(1).saturating_sub(1);
         cfg.pos_grid = (n as f64).sqrt().round() as usize;
     }
     Ok(cfg)
