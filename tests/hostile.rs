@@ -182,6 +182,26 @@ fn damaged_databases_are_refused_on_open() {
     )
     .unwrap();
     assert!(hevpr_err(&["info", dbs]).contains("not a valid manifest"));
+    // Heights, footprints and the camera that lookups and evaluations would report as they are.
+    let value: serde_json::Value = serde_json::from_str(&good).unwrap();
+    for (edit, says) in [
+        ("/levels/1/centre_m", "levels[1]: centre_m 1000 lies outside"),
+        ("/levels/0/min_m", "levels[0]: min_m 1000 and max_m"),
+        ("/levels/1/footprint_m", "levels[1]: footprint_m is -1"),
+        ("/camera/focal_px", "camera.focal_px is -1"),
+    ] {
+        let mut m = value.clone();
+        *m.pointer_mut(edit).unwrap() = if says.contains("-1") {
+            (-1.0).into()
+        } else {
+            1000.0.into()
+        };
+        std::fs::write(db.join("manifest.json"), m.to_string()).unwrap();
+        for args in [&["info", dbs][..], &["query", dbs, imgs]] {
+            let err = hevpr_err(args);
+            assert!(err.contains("manifest.json") && err.contains(says), "{edit}: {err}");
+        }
+    }
     std::fs::write(db.join("manifest.json"), &good).unwrap();
 
     // One level's shard copied over another's: served without complaint before, refused now.

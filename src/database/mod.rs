@@ -139,7 +139,12 @@ pub struct Manifest {
 impl Manifest {
     /// Reads and checks `DB/manifest.json`.
     pub fn load(db: &Path) -> Result<Manifest, DatabaseError> {
-        let path = db.join(MANIFEST);
+        Manifest::read(&db.join(MANIFEST))
+    }
+
+    /// Reads and checks a manifest file: the live one or a snapshot's.
+    fn read(path: &Path) -> Result<Manifest, DatabaseError> {
+        let path = path.to_path_buf();
         let text = std::fs::read_to_string(&path).at(&path)?;
         let m: Manifest = serde_json::from_str(&text)
             .map_err(|e| DatabaseError::file(&path, format!("not a valid manifest: {e}")))?;
@@ -163,6 +168,9 @@ impl Manifest {
                 &path,
                 format!("levels[{i}]: index is {}, not {i}", l.index),
             ));
+        }
+        if let Some(problem) = m.geometry_problem() {
+            return Err(DatabaseError::file(&path, problem));
         }
         if m.shards.iter().filter(|s| s.kind == ShardKind::Height).count() != 1 {
             return Err(DatabaseError::file(&path, "shards: must list exactly one height shard"));
@@ -206,6 +214,51 @@ impl Manifest {
             }
         }
         Ok(m)
+    }
+
+    /// What is wrong with the camera, the levels' heights and footprints or the area's bounds, naming
+    /// the field: lookups and evaluations report these numbers, so a damaged one is refused, not echoed.
+    fn geometry_problem(&self) -> Option<String> {
+        let c = &self.camera;
+        for (field, v) in [
+            ("width_px", c.width_px.0),
+            ("height_px", c.height_px.0),
+            ("focal_px", c.focal_px.0),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Some(format!("camera.{field} is {v}; it must be a positive number"));
+            }
+        }
+        for (i, l) in self.levels.iter().enumerate() {
+            let heights = [l.min_m, l.centre_m, l.max_m];
+            if !(heights.iter().all(|h| h.is_finite()) && 0.0 <= l.min_m && l.min_m < l.max_m) {
+                return Some(format!(
+                    "levels[{i}]: min_m {} and max_m {} must be finite with 0 <= min_m < max_m",
+                    l.min_m, l.max_m
+                ));
+            }
+            if !(l.min_m..=l.max_m).contains(&l.centre_m) {
+                return Some(format!(
+                    "levels[{i}]: centre_m {} lies outside min_m {} .. max_m {}",
+                    l.centre_m, l.min_m, l.max_m
+                ));
+            }
+            if !(l.footprint_m.is_finite() && l.footprint_m > 0.0) {
+                return Some(format!(
+                    "levels[{i}]: footprint_m is {}; it must be a positive number",
+                    l.footprint_m
+                ));
+            }
+        }
+        if let Some([x0, y0, x1, y1]) = self.area_bounds_m {
+            if ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) || x0 > x1 || y0 > y1 {
+                return Some(format!(
+                    "area_bounds_m {:?} is not [min x, min y, max x, max y] in metres",
+                    [x0, y0, x1, y1]
+                ));
+            }
+        }
+        None
     }
 
     /// Writes the manifest aside and renames it over `DB/manifest.json`.

@@ -38,9 +38,7 @@ pub struct SnapshotInfo {
 }
 
 fn load_snapshot(db: &Path, n: u64) -> Result<Manifest, DatabaseError> {
-    let path = snapshot_path(db, n);
-    let text = std::fs::read_to_string(&path).at(&path)?;
-    serde_json::from_str(&text).map_err(|e| DatabaseError::file(&path, format!("not a valid manifest: {e}")))
+    Manifest::read(&snapshot_path(db, n))
 }
 
 /// Snapshot numbers in the history, ascending.
