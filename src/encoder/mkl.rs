@@ -61,6 +61,8 @@ pub fn mkl() -> std::result::Result<&'static Mkl, String> {
 }
 
 fn open() -> std::result::Result<Mkl, String> {
+    // Detection asks Linux for AMX's tile data before MKL first looks for it.
+    super::precision::Bf16Hardware::detect();
     let candidates: Vec<String> = match std::env::var(ENV) {
         Ok(p) if !p.is_empty() => vec![p],
         _ => vec!["libmkl_rt.so.3".into(), "libmkl_rt.so.2".into()],
