@@ -1,12 +1,84 @@
-//! SALAD's aggregation on the CPU as one pass per image: the dustbin row, three log-domain Sinkhorn
-//! iterations, the assignment-weighted sum of the cluster features, and the three L2 normalisations,
-//! where candle runs some forty small ops per batch. No backward pass: None where a gradient is needed
-//! or the tensors are not f32 on the CPU, and the model composes candle's ops then.
+//! The heads' pooling on the CPU, each one pass where candle runs a chain of small ops per batch:
+//! - GeM over the patch tokens plus the class token, the height head's input;
+//! - SALAD's aggregation per image: the dustbin row, three log-domain Sinkhorn iterations, the
+//!   assignment-weighted sum of the cluster features, and the three L2 normalisations.
+//!
+//! No backward pass: None where a gradient is needed or the tensors are not f32 on the CPU, and the model
+//! composes candle's ops then.
 
-use super::kernels::on_cpu;
+use super::kernels::{contiguous_f32, on_cpu};
 use super::products::gemm_f32;
-use candle_core::{bail, Device, Result, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+
+/// Patch-token rows per parallel work item of GeM: several items per image, so one image spreads over
+/// the threads.
+const GEM_ROWS: usize = 32;
+
+/// `(mean_t max(x_t, 1e-6)^p)^(1/p) + cls` per channel, from `[B, N, D]` (the class token first) to
+/// `[B, D]`, with `x^p` as `exp(p ln x)` like the composed head.
+struct GemPool {
+    p: f32,
+}
+
+impl CustomOp1 for GemPool {
+    fn name(&self) -> &'static str {
+        "gem-pool"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "gem pool")?;
+        let &[b, n, d] = l.shape().dims() else {
+            bail!("gem pool: [B, N, D] input expected, got {:?}", l.shape())
+        };
+        if n < 2 || d == 0 {
+            bail!("gem pool: a class token and patch tokens expected, got {:?}", l.shape())
+        }
+        let p = self.p;
+        let mut out = vec![0f32; b * d];
+        out.par_chunks_mut(d).zip(x.par_chunks(n * d)).for_each(|(o, image)| {
+            let (cls, patches) = image.split_at(d);
+            let sums = patches
+                .par_chunks(GEM_ROWS * d)
+                .map(|rows| {
+                    let mut acc = vec![0f32; d];
+                    for row in rows.chunks_exact(d) {
+                        acc.iter_mut()
+                            .zip(row)
+                            .for_each(|(a, &v)| *a += (p * v.max(1e-6).ln()).exp());
+                    }
+                    acc
+                })
+                .reduce(
+                    || vec![0f32; d],
+                    |mut a, b| {
+                        a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                        a
+                    },
+                );
+            let tokens = (n - 1) as f32;
+            o.iter_mut()
+                .zip(&sums)
+                .zip(cls)
+                .for_each(|((o, s), c)| *o = ((s / tokens).ln() / p).exp() + c);
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, d))))
+    }
+}
+
+/// GeM's pooled patch tokens plus the class token, `[B, D]`, from a branch's output `[B, N, D]` and
+/// the learnt exponent `p` (`[1]`). None where a gradient is needed or the tensors are not f32 on the
+/// CPU.
+pub fn gem_pool(out: &Tensor, p: &Tensor) -> Result<Option<Tensor>> {
+    if [out, p].iter().any(|t| t.track_op() || !on_cpu(t)) {
+        return Ok(None);
+    }
+    let p = p.flatten_all()?.to_vec1::<f32>()?;
+    let &[p] = p.as_slice() else {
+        bail!("gem pool: one exponent expected, got {}", p.len())
+    };
+    out.contiguous()?.apply_op1_no_bwd(&GemPool { p }).map(Some)
+}
 
 /// `ln(sum(exp(x)))` over `x`, shifted by its maximum.
 fn log_sum_exp(x: impl Iterator<Item = f32> + Clone) -> f32 {

@@ -540,17 +540,21 @@ impl Gem {
 
     /// `x^p` as `exp(p ln x)`, since `powf` takes a constant exponent and p is learnt.
     fn forward(&self, out: &Tensor) -> Result<Tensor> {
-        let n = out.dim(1)?;
-        let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
-        let patches = out.narrow(1, 1, n - 1)?;
-        let powered = patches
-            .clamp(1e-6, f64::INFINITY)?
-            .log()?
-            .broadcast_mul(&self.p)?
-            .exp()?;
-        let pooled = powered.mean(1)?.log()?.broadcast_div(&self.p)?.exp()?;
-        l2_normalize(&self.fc.forward(&(pooled + cls)?)?, 1)
+        let pooled = match heads::gem_pool(out, &self.p)? {
+            Some(pooled) => pooled,
+            None => composed_gem_pool(out, &self.p)?,
+        };
+        l2_normalize(&self.fc.forward(&pooled)?, 1)
     }
+}
+
+/// GeM's pooled patch tokens plus the class token in candle's ops (differentiable in `out` and `p`).
+fn composed_gem_pool(out: &Tensor, p: &Tensor) -> Result<Tensor> {
+    let n = out.dim(1)?;
+    let cls = out.narrow(1, 0, 1)?.squeeze(1)?;
+    let patches = out.narrow(1, 1, n - 1)?;
+    let powered = patches.clamp(1e-6, f64::INFINITY)?.log()?.broadcast_mul(p)?.exp()?;
+    powered.mean(1)?.log()?.broadcast_div(p)?.exp()? + cls
 }
 
 /// SALAD: optimal-transport assignment of patch features to clusters with a dustbin, plus a global token.
@@ -926,6 +930,31 @@ mod tests {
         let d = kernels::max_abs_diff(&got, &composed_salad_aggregate(&f, &s, &token, &dust).unwrap());
         assert!(d < 1e-6, "{d}");
         assert!(heads::salad_aggregate(&f, &s.narrow(1, 0, 1).unwrap(), &token, &dust).is_err());
+    }
+
+    #[test]
+    fn fused_gem_pooling_equals_candles_ops() {
+        let dev = Device::Cpu;
+        // 70 patch tokens: two full row blocks and a partial one; some values below the clamp.
+        let out = Tensor::randn(0.5f32, 1.0, (3, 71, 10), &dev).unwrap();
+        for p in [3.0f32, 1.0, 4.7] {
+            let p = Tensor::new(&[p], &dev).unwrap();
+            let got = heads::gem_pool(&out, &p).unwrap().unwrap();
+            let want = composed_gem_pool(&out, &p).unwrap();
+            assert_eq!(got.dims(), &[3, 10]);
+            let d = kernels::max_abs_diff(&got, &want);
+            assert!(d < 1e-5, "{d}");
+        }
+        let p = Tensor::new(&[3.0f32], &dev).unwrap();
+        assert!(
+            heads::gem_pool(&out.narrow(1, 0, 1).unwrap(), &p).is_err(),
+            "no patch tokens"
+        );
+        let tracked = candle_core::Var::from_tensor(&p).unwrap();
+        assert!(
+            heads::gem_pool(&out, tracked.as_tensor()).unwrap().is_none(),
+            "a gradient is needed"
+        );
     }
 
     #[test]
