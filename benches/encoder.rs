@@ -1,12 +1,12 @@
 //! Encoder throughput: images per second for ViT-S/14 and ViT-B/14 at batch 1 and 16 in f32 and, where
-//! MKL opens, bf16 (weights of the right shapes; speed does not depend on their values), the machine's
+//! bf16 kernels load, bf16 (`$HEVPR_BF16_KERNELS` picks them; weights of the right shapes; speed does not depend on their values), the machine's
 //! f32 and bf16 matmul rates through the same paths, the fraction of them the encoder reaches, the f32
 //! rate of each of a block's linear layers at batch 16, and where the time goes. Run with `cargo bench
 //! --bench encoder`; benches/encoder.sh runs the PyTorch peer and MKL's sgemm in the same run.
 
 use candle_core::{Device, Tensor};
 use hevpr::encoder::weights::{expected_tensors, Identity, Weights};
-use hevpr::encoder::{mkl, Bf16Hardware, Config, Encoder, Precision};
+use hevpr::encoder::{bf16, Bf16Hardware, Config, Encoder, Precision};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -76,14 +76,14 @@ fn main() {
     println!("candle matmul f32 {n}x{n}x{n}: {f32_rate:.1} GFLOP/s");
     let hw = Bf16Hardware::detect();
     let mut precisions = vec![(Precision::F32, f32_rate)];
-    match mkl::mkl() {
-        Ok(m) => {
+    match bf16::kernels() {
+        Ok(k) => {
             let w: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-            let op = mkl::Linear::new(m, &w, None, n, n);
+            let op = bf16::Linear::new(k, &w, None, n, n);
             let rate = flops / seconds(5, || drop(a.apply_op1_no_bwd(&op).unwrap())) / 1e9;
             println!(
-                "mkl matmul bf16 {n}x{n}x{n}: {rate:.1} GFLOP/s (AMX {}, AVX512-BF16 {}; {})",
-                hw.amx, hw.avx512_bf16, m.path
+                "bf16 matmul {n}x{n}x{n}: {rate:.1} GFLOP/s (AMX {}, AVX512-BF16 {}; {k})",
+                hw.amx, hw.avx512_bf16
             );
             precisions.push((Precision::Bf16, rate));
         }

@@ -1,17 +1,19 @@
-//! The bf16 encoder (Intel MKL's bf16 products, from PyPI's `mkl` wheel that scripts/setup.sh installs
-//! and `HEVPR_MKL` names) against f32: its descriptors of real tiles and photos, the precision a database
-//! records, and the refusals around it.
+//! The bf16 encoder against f32: its descriptors of real tiles and photos, the two bf16 kernels against
+//! each other, the precision a database records, and the refusals around it. The kernels are hevpr's
+//! AVX512-BF16 one where the CPU has it without AMX, else Intel MKL's bf16 products (PyPI's `mkl` wheel,
+//! which scripts/setup.sh installs and `HEVPR_MKL` names).
 
 mod common;
 
 use common::{bin, default_model, hevpr_err, hevpr_ok, sample, tiny_weights, upper_levels_recipe};
-use hevpr::encoder::{mkl, preprocess, Encoder, Precision};
+use hevpr::encoder::{bf16, mkl, preprocess, Encoder, Precision};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-/// MKL as the tests find it; a missing library fails the test, naming the fix.
-fn require_mkl() {
-    if let Err(e) = mkl::mkl() {
+/// The bf16 kernels as the tests find them; a missing MKL, where it is needed, fails the test, naming
+/// the fix.
+fn require_bf16() {
+    if let Err(e) = bf16::kernels() {
         panic!(
             "{e} (scripts/test.sh exports {}=build/venv-mkl/lib/libmkl_rt.so.3)",
             mkl::ENV
@@ -39,7 +41,7 @@ fn bf16_descriptors_stay_within_cosine_0_999_of_f32_on_tiles_and_photos() {
     let Some(model) = default_model() else {
         return;
     };
-    require_mkl();
+    require_bf16();
     let tmp = tempfile::tempdir().unwrap();
     let tiles = cut_tiles(tmp.path(), &upper_levels_recipe(tmp.path(), &model));
     assert!(tiles.len() >= 16, "{} tiles", tiles.len());
@@ -82,7 +84,7 @@ fn manifest(db: &Path) -> serde_json::Value {
 
 #[test]
 fn a_database_records_its_precision_and_refuses_another_without_a_rebuild() {
-    require_mkl();
+    require_bf16();
     let tmp = tempfile::tempdir().unwrap();
     let weights = tiny_weights(tmp.path());
     let r = upper_levels_recipe(tmp.path(), &weights);
@@ -117,7 +119,7 @@ fn a_database_records_its_precision_and_refuses_another_without_a_rebuild() {
 
 #[test]
 fn queries_in_either_precision_search_a_bf16_database_alike() {
-    require_mkl();
+    require_bf16();
     let tmp = tempfile::tempdir().unwrap();
     let weights = tiny_weights(tmp.path());
     let r = upper_levels_recipe(tmp.path(), &weights);
@@ -174,6 +176,7 @@ fn bf16_without_mkl_is_a_clear_error_and_auto_falls_back_to_f32() {
     let run = |precision: &str| {
         Command::new(bin())
             .env(mkl::ENV, "/nonexistent/libmkl_rt.so.3")
+            .env(bf16::ENV, "mkl")
             .args([
                 "encode",
                 "--weights",
@@ -201,4 +204,83 @@ fn bf16_without_mkl_is_a_clear_error_and_auto_falls_back_to_f32() {
     assert!(auto.status.success(), "{}", String::from_utf8_lossy(&auto.stderr));
     let v: serde_json::Value = serde_json::from_slice(&auto.stdout).unwrap();
     assert_eq!(v["precision"], "f32");
+}
+
+/// `hevpr encode --json` of `photos` in bf16 through the kernels `kernels` names: (height, place) rows.
+fn encode_bf16_through(kernels: &str, weights: &Path, photos: &[PathBuf]) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let out = Command::new(bin())
+        .env(bf16::ENV, kernels)
+        .args([
+            "encode",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--json",
+            "--precision",
+            "bf16",
+        ])
+        .args(photos)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{kernels}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["precision"], "bf16");
+    let floats = |x: &serde_json::Value| -> Vec<f32> {
+        x.as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f.as_f64().unwrap() as f32)
+            .collect()
+    };
+    v["descriptors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| (floats(&d["height"]), floats(&d["place"])))
+        .collect()
+}
+
+#[test]
+fn both_bf16_kernels_give_the_same_descriptors_and_need_no_mkl_on_avx512_bf16() {
+    if !std::arch::is_x86_feature_detected!("avx512bf16") {
+        eprintln!("skipped: this CPU has no AVX512-BF16, so only MKL runs bf16 here");
+        return;
+    }
+    let Some(model) = default_model() else {
+        return;
+    };
+    let photos: Vec<PathBuf> = (0..4).map(|i| sample(&format!("queries/q000{i}.jpg"))).collect();
+    let own = encode_bf16_through("avx512bf16", &model, &photos);
+    assert_eq!(own.len(), photos.len());
+    // Without MKL (a missing library named), hevpr's kernel still runs bf16.
+    let out = Command::new(bin())
+        .env(mkl::ENV, "/nonexistent/libmkl_rt.so.3")
+        .env(bf16::ENV, "avx512bf16")
+        .args([
+            "encode",
+            "--weights",
+            model.to_str().unwrap(),
+            "--json",
+            "--precision",
+            "bf16",
+        ])
+        .arg(&photos[0])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    require_bf16();
+    if mkl::mkl().is_err() {
+        return;
+    }
+    let theirs = encode_bf16_through("mkl", &model, &photos);
+    for (i, ((h1, p1), (h2, p2))) in own.iter().zip(&theirs).enumerate() {
+        let (ch, cp) = (cosine(h1, h2), cosine(p1, p2));
+        assert!(
+            ch >= 0.9999 && cp >= 0.9999,
+            "photo {i}: height cosine {ch}, place {cp}"
+        );
+    }
 }

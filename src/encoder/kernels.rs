@@ -16,9 +16,12 @@ pub(super) const CHUNK: usize = 1 << 14;
 #[inline(always)]
 fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.3, 88.7);
-    // Round x * log2(e) to the nearest integer by the 1.5 * 2^23 trick (no libm call, SSE2 only).
+    // Round x * log2(e) to the nearest integer by the 1.5 * 2^23 trick (no libm call, SSE2 only); the
+    // sum's low mantissa bits then hold that integer, which makes 2^n without a float-to-int cast (Rust's
+    // saturating `as` kept the loop scalar).
     let magic = 12_582_912.0f32;
-    let n = (x * std::f32::consts::LOG2_E + magic) - magic;
+    let shifted = x * std::f32::consts::LOG2_E + magic;
+    let n = shifted - magic;
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let mut p = 1.987_569_1e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -27,7 +30,7 @@ fn exp(x: f32) -> f32 {
     p = p * r + 0.166_666_65;
     p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    e * f32::from_bits(shifted.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23)
 }
 
 /// erf(x) to a few ulp: the rational approximation of Eigen's `generic_fast_erf_float` on [-4, 4].
@@ -108,6 +111,7 @@ impl Shared {
 
 /// Softmax of every `n`-wide row of `s`, in place.
 pub(super) fn softmax_rows_in_place(s: &mut [f32], n: usize) {
+    #[inline(always)]
     fn rows(s: &mut [f32], n: usize) {
         for row in s.chunks_exact_mut(n) {
             let max = fold8(row, f32::NEG_INFINITY, |m, v| if v > m { v } else { m });
@@ -130,6 +134,7 @@ pub enum Tail {
 
 /// Adds `bias` to every `n`-wide row of `y` and applies `tail`, in one pass over `y`.
 pub(super) fn finish_rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: Tail) {
+    #[inline(always)]
     fn rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: Tail) {
         for row in y.chunks_exact_mut(n) {
             if let Some(b) = bias {
@@ -146,18 +151,27 @@ pub(super) fn finish_rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: T
     dispatch!(rows(y: &mut [f32], n: usize, bias: Option<&[f32]>, tail: Tail))
 }
 
-/// Runs `f(args)` compiled for AVX2 + FMA where the CPU has them, else for the baseline; each argument
-/// is written with its type.
+/// Runs `f(args)` compiled for AVX-512 where the CPU has it, else for AVX2 + FMA, else for the baseline;
+/// each argument is written with its type. `f` must be `#[inline(always)]`: a call that is not inlined
+/// runs baseline code whatever the caller was compiled for.
 macro_rules! dispatch {
     ($f:ident ( $($a:ident : $t:ty),* )) => {{
         #[cfg(target_arch = "x86_64")]
         {
+            #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+            unsafe fn widest($($a: $t),*) {
+                $f($($a),*)
+            }
             #[target_feature(enable = "avx2,fma")]
             unsafe fn wide($($a: $t),*) {
                 $f($($a),*)
             }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU has the features `wide` was compiled for, checked just above.
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx512bw") && has!("avx512dq") && has!("avx512vl") {
+                // SAFETY: the CPU has the features `widest` was compiled for, checked just above.
+                unsafe { widest($($a),*) }
+            } else if has!("avx2") && has!("fma") {
+                // SAFETY: as above, for `wide`.
                 unsafe { wide($($a),*) }
             } else {
                 $f($($a),*)
@@ -292,6 +306,7 @@ struct Residual;
 
 impl Residual {
     fn run(x: &[f32], a: &[f32], gamma: Option<&[f32]>, shape: &Shape) -> Result<(CpuStorage, Shape)> {
+        #[inline(always)]
         fn rows(x: &[f32], a: &[f32], gamma: Option<&[f32]>, y: &mut [MaybeUninit<f32>]) {
             match gamma {
                 Some(g) => {
@@ -307,7 +322,7 @@ impl Residual {
                 }),
             }
         }
-        if x.len() != a.len() || gamma.is_some_and(|g| g.is_empty() || x.len() % g.len() != 0) {
+        if x.len() != a.len() || gamma.is_some_and(|g| g.is_empty() || !x.len().is_multiple_of(g.len())) {
             bail!(
                 "residual: {} values, {} added, {:?} scales",
                 x.len(),
@@ -389,6 +404,7 @@ impl CustomOp2 for AdapterMid {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        #[inline(always)]
         fn image(a: &[f32], z: &[f32], d2: Option<&[f32]>, y: &mut [f32]) {
             y.iter_mut().zip(a).zip(z).for_each(|((y, a), z)| *y = a + z);
             if let Some(d2) = d2 {
@@ -478,6 +494,7 @@ impl CustomOp2 for MonaMix {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        #[inline(always)]
         fn row(t: &[f32], params: &[f32], eps: f32, y: &mut [MaybeUninit<f32>]) {
             let d = t.len();
             let (w, rest) = params.split_at(d);
@@ -552,6 +569,7 @@ impl CustomOp2 for MonaOut {
         y.par_chunks_mut(n * d).enumerate().for_each(|(bi, y)| {
             let t = &t[bi * n * d..(bi + 1) * n * d];
             let o = &out[bi * (n - 1) * d..(bi + 1) * (n - 1) * d];
+            #[inline(always)]
             fn add(x: &[f32], a: &[f32], y: &mut [MaybeUninit<f32>]) {
                 y.iter_mut().zip(x).zip(a).for_each(|((y, x), a)| {
                     y.write(x + a);

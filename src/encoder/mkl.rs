@@ -5,15 +5,12 @@
 //! The library is opened at run time (`$HEVPR_MKL`, else `libmkl_rt.so.3` or `.so.2` on the loader's
 //! path): a build needs nothing from MKL, and a machine without it keeps the f32 path.
 //! scripts/setup.sh installs PyPI's `mkl` wheel into build/venv-mkl. MKL runs sequentially; the row
-//! blocks of one product, and the heads of attention, are spread over rayon's threads like candle's own.
+//! blocks of one product, and the heads of attention, are spread over rayon's threads (see
+//! [`super::bf16`]).
 
-use super::kernels::{assume_init, contiguous_f32, finish_rows, output, written, Tail};
-use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape};
 use half::bf16;
-use half::slice::HalfFloatSliceExt;
-use rayon::prelude::*;
 use std::ffi::c_int;
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 /// The environment variable naming MKL's runtime library (`libmkl_rt.so.*`).
 pub const ENV: &str = "HEVPR_MKL";
@@ -137,104 +134,5 @@ impl Mkl {
                 ldc as i64,
             )
         }
-    }
-}
-
-/// f32 to bf16, rounding to nearest even.
-pub fn to_bf16(x: &[f32]) -> Vec<bf16> {
-    let mut out = vec![bf16::ZERO; x.len()];
-    out.par_chunks_mut(1 << 14)
-        .zip(x.par_chunks(1 << 14))
-        .for_each(|(o, i)| o.convert_from_f32_slice(i));
-    out
-}
-
-/// Rows per parallel block: enough blocks for every thread, none so small that MKL's kernels starve.
-fn block_rows(m: usize) -> usize {
-    let threads = rayon::current_num_threads().max(1);
-    m.div_ceil(threads * 2).max(32)
-}
-
-/// `x @ w^T + bias` with `w` held in bf16: a linear layer whose weights were converted once, at load.
-/// Its `with_tail` fuses a GELU into the pass that adds the bias.
-pub struct Linear {
-    mkl: &'static Mkl,
-    weight: Arc<Vec<bf16>>,
-    bias: Option<Arc<Vec<f32>>>,
-    out_dim: usize,
-    in_dim: usize,
-    tail: Tail,
-}
-
-impl Linear {
-    /// The layer of `weight` (`[out, in]`, row-major) and `bias` (`[out]`).
-    pub fn new(mkl: &'static Mkl, weight: &[f32], bias: Option<Vec<f32>>, out_dim: usize, in_dim: usize) -> Linear {
-        assert_eq!(weight.len(), out_dim * in_dim);
-        Linear {
-            mkl,
-            weight: Arc::new(to_bf16(weight)),
-            bias: bias.map(Arc::new),
-            out_dim,
-            in_dim,
-            tail: Tail::None,
-        }
-    }
-
-    /// The same layer (its weights shared) followed by `tail`.
-    pub(super) fn with_tail(&self, tail: Tail) -> Linear {
-        Linear {
-            mkl: self.mkl,
-            weight: Arc::clone(&self.weight),
-            bias: self.bias.clone(),
-            out_dim: self.out_dim,
-            in_dim: self.in_dim,
-            tail,
-        }
-    }
-}
-
-impl CustomOp1 for Linear {
-    fn name(&self) -> &'static str {
-        "bf16-linear"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "bf16 linear")?;
-        let dims = l.shape().dims();
-        if dims.last() != Some(&self.in_dim) {
-            bail!("bf16 linear: input {:?} does not end in {}", dims, self.in_dim)
-        }
-        let (k, n) = (self.in_dim, self.out_dim);
-        if k == 0 {
-            bail!("bf16 linear: a layer without inputs")
-        }
-        let m = x.len() / k;
-        let xb = to_bf16(x);
-        let mut y = output(m * n);
-        let rows = block_rows(m);
-        y.par_chunks_mut(rows * n)
-            .zip(xb.par_chunks(rows * k))
-            .for_each(|(yc, xc)| {
-                let mc = xc.len() / k;
-                // SAFETY: xc is mc x k, the weight n x k and yc mc x n, all dense; with beta = 0 MKL
-                // writes every element of yc.
-                let yc = unsafe {
-                    self.mkl.gemm_strided(
-                        (mc, n, k),
-                        1.0,
-                        (xc.as_ptr(), k),
-                        (self.weight.as_ptr(), k),
-                        true,
-                        (yc.as_mut_ptr().cast(), n),
-                    );
-                    written(yc)
-                };
-                finish_rows(yc, n, self.bias.as_deref().map(Vec::as_slice), self.tail);
-            });
-        // SAFETY: the blocks cover y, and MKL wrote all of each.
-        let y = unsafe { assume_init(y) };
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("checked above") = n;
-        Ok((CpuStorage::F32(y), Shape::from(out)))
     }
 }

@@ -4,6 +4,9 @@
 //! Make the default model, then encode: `bash scripts/default-model.sh && hevpr encode --weights
 //! models/default.safetensors tile.png --json`.
 
+pub mod bf16;
+#[cfg(target_arch = "x86_64")]
+mod dpbf16;
 mod heads;
 pub mod import;
 mod kernels;
@@ -163,13 +166,13 @@ impl Config {
                 return Err(format!("config field `{field}` is {v}; it must be 1 to {MAX_SIZE}"));
             }
         }
-        if self.hidden % self.heads != 0 {
+        if !self.hidden.is_multiple_of(self.heads) {
             return Err(format!(
                 "config field `heads` is {}, which does not divide `hidden` ({})",
                 self.heads, self.hidden
             ));
         }
-        if self.image_size % self.patch != 0 {
+        if !self.image_size.is_multiple_of(self.patch) {
             return Err(format!(
                 "config field `image_size` is {} px, not a multiple of `patch` ({} px), as DINOv2's patch embedding needs",
                 self.image_size, self.patch
@@ -324,7 +327,7 @@ impl Encoder {
     /// Builds the model from loaded weights.
     pub fn from_weights(w: weights::Weights, device: Device, precision: Precision) -> Result<Encoder, EncoderError> {
         if precision == Precision::Bf16 {
-            mkl::mkl().map_err(EncoderError::Precision)?;
+            bf16::kernels().map_err(EncoderError::Precision)?;
         }
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &device);
         let model = HeVpr::new(&w.config, vb, precision)?;

@@ -4,9 +4,9 @@
 //! Meta's DINOv2 names, `branches.<he|vpr>.blocks.<i>.{norm_a,mona_adapter_ffn}.*` and
 //! `branches.<he|vpr>.aggregator.*` the authors' names.
 
+use super::bf16::{self, Kernels};
 use super::heads;
 use super::kernels::{self, Tail};
-use super::mkl::{self, Mkl};
 use super::norms::{self, BranchEntry, NormParams};
 use super::pos_embed::interpolate_dinov2;
 use super::products;
@@ -107,30 +107,30 @@ fn drop(d: Option<&Dropout>, x: Tensor, p: impl Fn(&Dropout) -> f32) -> Result<T
     }
 }
 
-/// MKL when the model runs in bf16.
-fn mkl_for(precision: Precision) -> Result<Option<&'static Mkl>> {
+/// The bf16 kernels when the model runs in bf16.
+fn kernels_for(precision: Precision) -> Result<Option<&'static Kernels>> {
     match precision {
         Precision::F32 => Ok(None),
-        Precision::Bf16 => mkl::mkl().map(Some).map_err(candle_core::Error::msg),
+        Precision::Bf16 => bf16::kernels().map(Some).map_err(candle_core::Error::msg),
     }
 }
 
-/// A linear layer: candle's f32 product, or MKL's bf16 one from weights converted once, at load (the
+/// A linear layer: candle's f32 product, or a bf16 one (see [`bf16`]) from weights converted once, at load (the
 /// f32 weights are not kept then). Only f32 layers have gradients: training builds its branches in f32.
 enum Dense {
     F32(Linear),
-    Bf16(mkl::Linear),
+    Bf16(bf16::Linear),
 }
 
 impl Dense {
-    fn new(f32: Linear, mkl: Option<&'static Mkl>) -> Result<Dense> {
-        let Some(mkl) = mkl else {
+    fn new(f32: Linear, kernels: Option<&'static Kernels>) -> Result<Dense> {
+        let Some(kernels) = kernels else {
             return Ok(Dense::F32(f32));
         };
         let (out_dim, in_dim) = f32.weight().dims2()?;
         let w: Vec<f32> = f32.weight().flatten_all()?.to_vec1()?;
         let b = f32.bias().map(|b| b.to_vec1()).transpose()?;
-        Ok(Dense::Bf16(mkl::Linear::new(mkl, &w, b, out_dim, in_dim)))
+        Ok(Dense::Bf16(bf16::Linear::new(kernels, &w, b, out_dim, in_dim)))
     }
 
     /// `x @ w.T + b` over the last axis of `x`.
@@ -165,15 +165,15 @@ impl Dense {
     }
 }
 
-fn dense(cin: usize, cout: usize, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Dense> {
-    Dense::new(candle_nn::linear(cin, cout, vb)?, mkl)
+fn dense(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
+    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels)
 }
 
 /// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
-fn conv1x1_as_dense(cin: usize, cout: usize, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Dense> {
+fn conv1x1_as_dense(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
     let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
     let b = vb.get(cout, "bias")?;
-    Dense::new(Linear::new(w, Some(b)), mkl)
+    Dense::new(Linear::new(w, Some(b)), kernels)
 }
 
 struct Attention {
@@ -181,17 +181,17 @@ struct Attention {
     proj: Dense,
     heads: usize,
     scale: f64,
-    mkl: Option<&'static Mkl>,
+    kernels: Option<&'static Kernels>,
 }
 
 impl Attention {
-    fn new(dim: usize, heads: usize, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(dim: usize, heads: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         Ok(Attention {
-            qkv: dense(dim, dim * 3, vb.pp("qkv"), mkl)?,
-            proj: dense(dim, dim, vb.pp("proj"), mkl)?,
+            qkv: dense(dim, dim * 3, vb.pp("qkv"), kernels)?,
+            proj: dense(dim, dim, vb.pp("proj"), kernels)?,
             heads,
             scale: 1.0 / ((dim / heads) as f64).sqrt(),
-            mkl,
+            kernels,
         })
     }
 
@@ -200,7 +200,7 @@ impl Attention {
         let hd = c / self.heads;
         let qkv = self.qkv.forward(x)?;
         timer.lap("linear layers");
-        let out = match products::attention(&qkv, self.heads, self.scale, self.mkl)? {
+        let out = match products::attention(&qkv, self.heads, self.scale, self.kernels)? {
             Some(out) => out,
             None => {
                 let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
@@ -229,16 +229,16 @@ struct Block {
 }
 
 impl Block {
-    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         let d = cfg.hidden;
         let hidden = d * cfg.mlp_ratio;
         Ok(Block {
             norm1: ln(d, cfg.ln_eps, vb.pp("norm1"))?,
-            attn: Attention::new(d, cfg.heads, vb.pp("attn"), mkl)?,
+            attn: Attention::new(d, cfg.heads, vb.pp("attn"), kernels)?,
             ls1: vb.get(d, "ls1.gamma")?,
             norm2: ln(d, cfg.ln_eps, vb.pp("norm2"))?,
-            fc1: dense(d, hidden, vb.pp("mlp.fc1"), mkl)?,
-            fc2: dense(hidden, d, vb.pp("mlp.fc2"), mkl)?,
+            fc1: dense(d, hidden, vb.pp("mlp.fc1"), kernels)?,
+            fc2: dense(hidden, d, vb.pp("mlp.fc2"), kernels)?,
             ls2: vb.get(d, "ls2.gamma")?,
         })
     }
@@ -288,7 +288,7 @@ struct Backbone {
 }
 
 impl Backbone {
-    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         let d = cfg.hidden;
         let conv = Conv2dConfig {
             stride: cfg.patch,
@@ -314,7 +314,7 @@ impl Backbone {
             cls_token: vb.get((1, 1, d), "cls_token")?,
             pos_embed,
             blocks: (0..cfg.depth)
-                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")), mkl))
+                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")), kernels))
                 .collect::<Result<_>>()?,
         })
     }
@@ -377,19 +377,19 @@ struct Mona {
 }
 
 impl Mona {
-    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         let (d, a) = (cfg.hidden, cfg.adapter_dim);
         let cv = vb.pp("adapter_conv.conv");
         Ok(Mona {
             norm: ln(d, 1e-5, vb.pp("norm"))?,
             gamma: vb.get(d, "gamma")?,
             gammax: vb.get(d, "gammax")?,
-            project1: dense(d, a, vb.pp("project1"), mkl)?,
+            project1: dense(d, a, vb.pp("project1"), kernels)?,
             dw_weight: cv.get((a, 1, 3, 3), "weight")?,
             dw_bias: cv.get(a, "bias")?,
             dilation: cfg.adapter_dilation,
-            projector: conv1x1_as_dense(a, a, vb.pp("adapter_conv.projector"), mkl)?,
-            project2: dense(a, d, vb.pp("project2"), mkl)?,
+            projector: conv1x1_as_dense(a, a, vb.pp("adapter_conv.projector"), kernels)?,
+            project2: dense(a, d, vb.pp("project2"), kernels)?,
             centre_mask,
             grid: cfg.grid(),
         })
@@ -480,13 +480,13 @@ struct Branch {
 }
 
 impl Branch {
-    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(cfg: &Config, centre_mask: bool, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         let mut norm_a = Vec::new();
         let mut mona = Vec::new();
         for i in 0..cfg.depth {
             let vb = vb.pp(format!("blocks.{i}"));
             norm_a.push(ln(cfg.hidden, cfg.ln_eps, vb.pp("norm_a"))?);
-            mona.push(Mona::new(cfg, centre_mask, vb.pp("mona_adapter_ffn"), mkl)?);
+            mona.push(Mona::new(cfg, centre_mask, vb.pp("mona_adapter_ffn"), kernels)?);
         }
         Ok(Branch { norm_a, mona })
     }
@@ -531,10 +531,10 @@ struct Gem {
 }
 
 impl Gem {
-    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         Ok(Gem {
             p: vb.get(1, "p")?,
-            fc: dense(cfg.hidden, cfg.height_dim, vb.pp("fc"), mkl)?,
+            fc: dense(cfg.hidden, cfg.height_dim, vb.pp("fc"), kernels)?,
         })
     }
 
@@ -570,16 +570,16 @@ struct Salad {
 }
 
 impl Salad {
-    fn new(cfg: &Config, vb: VarBuilder, mkl: Option<&'static Mkl>) -> Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         let s = &cfg.salad;
         let d = cfg.hidden;
         Ok(Salad {
-            token1: dense(d, s.hidden, vb.pp("token_features.0"), mkl)?,
-            token2: dense(s.hidden, s.token_dim, vb.pp("token_features.2"), mkl)?,
-            cluster1: conv1x1_as_dense(d, s.hidden, vb.pp("cluster_features.0"), mkl)?,
-            cluster2: conv1x1_as_dense(s.hidden, s.cluster_dim, vb.pp("cluster_features.3"), mkl)?,
-            score1: conv1x1_as_dense(d, s.hidden, vb.pp("score.0"), mkl)?,
-            score2: conv1x1_as_dense(s.hidden, s.clusters, vb.pp("score.3"), mkl)?,
+            token1: dense(d, s.hidden, vb.pp("token_features.0"), kernels)?,
+            token2: dense(s.hidden, s.token_dim, vb.pp("token_features.2"), kernels)?,
+            cluster1: conv1x1_as_dense(d, s.hidden, vb.pp("cluster_features.0"), kernels)?,
+            cluster2: conv1x1_as_dense(s.hidden, s.cluster_dim, vb.pp("cluster_features.3"), kernels)?,
+            score1: conv1x1_as_dense(d, s.hidden, vb.pp("score.0"), kernels)?,
+            score2: conv1x1_as_dense(s.hidden, s.clusters, vb.pp("score.3"), kernels)?,
             dust_bin: vb.get((), "dust_bin")?,
         })
     }
@@ -711,12 +711,12 @@ impl Branches {
     pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
         cfg.check().map_err(candle_core::Error::msg)?;
         let br = vb.pp("branches");
-        let mkl = mkl_for(precision)?;
+        let kernels = kernels_for(precision)?;
         Ok(Branches {
-            he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"), mkl)?,
-            vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"), mkl)?,
-            gem: Gem::new(cfg, br.pp("he.aggregator"), mkl)?,
-            salad: Salad::new(cfg, br.pp("vpr.aggregator"), mkl)?,
+            he: Branch::new(cfg, cfg.he_centre_mask, br.pp("he"), kernels)?,
+            vpr: Branch::new(cfg, cfg.vpr_centre_mask, br.pp("vpr"), kernels)?,
+            gem: Gem::new(cfg, br.pp("he.aggregator"), kernels)?,
+            salad: Salad::new(cfg, br.pp("vpr.aggregator"), kernels)?,
             norm: ln(cfg.hidden, cfg.ln_eps, vb.pp("backbone.norm"))?,
         })
     }
@@ -762,7 +762,7 @@ impl HeVpr {
     pub fn new(cfg: &Config, vb: VarBuilder, precision: Precision) -> Result<Self> {
         cfg.check().map_err(candle_core::Error::msg)?;
         Ok(HeVpr {
-            backbone: Backbone::new(cfg, vb.pp("backbone"), mkl_for(precision)?)?,
+            backbone: Backbone::new(cfg, vb.pp("backbone"), kernels_for(precision)?)?,
             branches: Branches::new(cfg, vb, precision)?,
         })
     }

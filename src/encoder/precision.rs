@@ -1,5 +1,6 @@
 //! The arithmetic of the encoder's matrix products: f32 (candle's own kernels) or bf16 operands with f32
-//! accumulation (Intel MKL, see [`super::mkl`]), and the run-time choice between them.
+//! accumulation (hevpr's AVX512-BF16 kernel or Intel MKL, see [`super::bf16`]), and the run-time choice
+//! between them.
 
 use super::EncoderError;
 use serde::{Deserialize, Serialize};
@@ -34,7 +35,7 @@ impl std::fmt::Display for Precision {
     }
 }
 
-/// The bf16 units of this CPU that MKL uses.
+/// The bf16 units of this CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Bf16Hardware {
     /// AMX tiles with bf16 that this process may use: the CPU has them (CPUID.7.0:EDX bits 22 and 24),
@@ -100,18 +101,18 @@ fn tile_data_granted() -> bool {
 }
 
 impl PrecisionChoice {
-    /// The precision to run: `auto` is bf16 when the CPU has AMX or AVX512-BF16 and MKL opens, else f32
-    /// (MKL's bf16 emulation elsewhere is slower than f32). An explicit bf16 needs MKL; its error says
-    /// where MKL was looked for.
+    /// The precision to run: `auto` is bf16 when the CPU has AMX or AVX512-BF16 and its kernels load
+    /// (MKL for AMX), else f32 (MKL's bf16 emulation elsewhere is slower than f32). An explicit bf16 needs
+    /// the kernels; the error says what was looked for.
     pub fn resolve(self) -> Result<Precision, EncoderError> {
         match self {
             PrecisionChoice::F32 => Ok(Precision::F32),
-            PrecisionChoice::Bf16 => super::mkl::mkl()
+            PrecisionChoice::Bf16 => super::bf16::kernels()
                 .map(|_| Precision::Bf16)
                 .map_err(EncoderError::Precision),
             PrecisionChoice::Auto => {
                 let native = Bf16Hardware::detect().native();
-                Ok(if native && super::mkl::mkl().is_ok() {
+                Ok(if native && super::bf16::kernels().is_ok() {
                     Precision::Bf16
                 } else {
                     Precision::F32
@@ -186,7 +187,7 @@ mod tests {
             PrecisionChoice::Auto.resolve_for_update(Precision::F32).unwrap(),
             Precision::F32
         );
-        if super::super::mkl::mkl().is_ok() {
+        if super::super::bf16::kernels().is_ok() {
             let e = PrecisionChoice::Bf16.resolve_for_update(Precision::F32).unwrap_err();
             assert!(
                 e.contains("built with precision f32") && e.contains("--precision bf16"),

@@ -4,15 +4,15 @@
 //!   added while each thread's rows are still in cache;
 //! - attention from the fused `qkv` projection: per image and head, `softmax(scale * q k^T) v` with
 //!   `q`, `k` and `v` read in place and the result written straight into `[B, N, C]`, in f32 through
-//!   `gemm` or in bf16 through MKL. Candle's batched product runs the heads one after another, each
+//!   `gemm` or in bf16 through [`super::bf16`]'s kernels. Candle's batched product runs the heads one after another, each
 //!   split over the threads, and needs four copies to lay the heads out and back.
 //!
 //! They have no backward pass: callers take candle's ops where a gradient is needed.
 
+use super::bf16::{convert, to_bf16, Kernels};
 use super::kernels::{
     assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Shared, Tail,
 };
-use super::mkl::{self, Mkl};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
 use half::bf16;
@@ -199,7 +199,7 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, tail: Tail) -> Resu
 struct Attention {
     heads: usize,
     scale: f32,
-    mkl: Option<&'static Mkl>,
+    kernels: Option<&'static Kernels>,
 }
 
 impl CustomOp1 for Attention {
@@ -226,7 +226,7 @@ impl CustomOp1 for Attention {
         // its output is columns h * hd .. (h + 1) * hd of the image's [N, C] block.
         let base = |t: usize| (t / self.heads) * n * c3 + (t % self.heads) * hd;
         let out_at = |t: usize| (t / self.heads) * n * c + (t % self.heads) * hd;
-        match self.mkl {
+        match self.kernels {
             None => (0..tasks).into_par_iter().for_each_init(
                 || vec![0f32; n * n],
                 |s, t| {
@@ -255,8 +255,8 @@ impl CustomOp1 for Attention {
                     }
                 },
             ),
-            Some(m) => {
-                let qkv = mkl::to_bf16(qkv);
+            Some(Kernels::Mkl(m)) => {
+                let qkv = to_bf16(qkv);
                 (0..tasks).into_par_iter().for_each_init(
                     || (vec![0f32; n * n], vec![bf16::ZERO; n * n]),
                     |(s, sb), t| {
@@ -273,7 +273,7 @@ impl CustomOp1 for Attention {
                                 (s.as_mut_ptr(), n),
                             );
                             softmax_rows_in_place(s, n);
-                            half::slice::HalfFloatSliceExt::convert_from_f32_slice(sb.as_mut_slice(), s);
+                            convert(s, sb);
                             m.gemm_strided(
                                 (n, hd, n),
                                 1.0,
@@ -286,6 +286,27 @@ impl CustomOp1 for Attention {
                     },
                 )
             }
+            #[cfg(target_arch = "x86_64")]
+            Some(Kernels::Dpbf16) => {
+                use super::dpbf16::{gemm as gemm_bf16, Packed};
+                let qkv = to_bf16(qkv);
+                (0..tasks).into_par_iter().for_each_init(
+                    || (vec![0f32; n * n], vec![bf16::ZERO; n * n], Packed::default()),
+                    |(s, sb, packed), t| {
+                        let (q, o) = (base(t), out_at(t));
+                        // k^T (hd x n) and then v (n x hd), packed in turn from the token rows.
+                        packed.pack_columns(&qkv[q + c..], c3, hd, n);
+                        // SAFETY: the kernel is chosen only where it runs; q is n x hd with rows c3
+                        // apart, s n x n, and the output block n x hd with rows c apart, task t's only.
+                        unsafe { gemm_bf16(n, self.scale, (qkv.as_ptr().add(q), c3), packed, (s.as_mut_ptr(), n)) };
+                        softmax_rows_in_place(s, n);
+                        convert(s, sb);
+                        packed.pack_rows(&qkv[q + 2 * c..], c3, n, hd);
+                        // SAFETY: as above, with sb n x n.
+                        unsafe { gemm_bf16(n, 1.0, (sb.as_ptr(), n), packed, (dst.ptr().add(o), c)) };
+                    },
+                )
+            }
         }
         // SAFETY: the tasks' blocks (every image, every head's columns) cover out, and gemm wrote them.
         Ok((CpuStorage::F32(unsafe { assume_init(out) }), Shape::from((b, n, c))))
@@ -293,16 +314,16 @@ impl CustomOp1 for Attention {
 }
 
 /// `softmax(scale * q k^T) v` of every head, from `qkv` `[B, N, 3 * heads * hd]` to `[B, N, heads * hd]`:
-/// f32, or bf16 products with f32 accumulation and softmax through `mkl`. None when a gradient is
+/// f32, or bf16 products with f32 accumulation and softmax through `kernels`. None when a gradient is
 /// needed or the input is not f32 on the CPU.
-pub fn attention(qkv: &Tensor, heads: usize, scale: f64, mkl: Option<&'static Mkl>) -> Result<Option<Tensor>> {
+pub fn attention(qkv: &Tensor, heads: usize, scale: f64, kernels: Option<&'static Kernels>) -> Result<Option<Tensor>> {
     if qkv.track_op() || !on_cpu(qkv) {
         return Ok(None);
     }
     let op = Attention {
         heads,
         scale: scale as f32,
-        mkl,
+        kernels,
     };
     qkv.contiguous()?.apply_op1_no_bwd(&op).map(Some)
 }
@@ -372,9 +393,17 @@ mod tests {
         let got = attention(&qkv, heads, scale, None).unwrap().unwrap();
         assert_eq!(got.dims(), &[b, n, heads * hd]);
         assert!(rel(&got, &want) < 1e-5, "{}", rel(&got, &want));
-        if let Ok(m) = mkl::mkl() {
-            let bf = attention(&qkv, heads, scale, Some(m)).unwrap().unwrap();
-            assert!(rel(&bf, &want) < 2e-2, "bf16: {}", rel(&bf, &want));
+        let mut found: Vec<&'static Kernels> = Vec::new();
+        if let Ok(m) = super::super::mkl::mkl() {
+            found.push(Box::leak(Box::new(Kernels::Mkl(m))));
+        }
+        #[cfg(target_arch = "x86_64")]
+        if super::super::dpbf16::available() {
+            found.push(&Kernels::Dpbf16);
+        }
+        for k in found {
+            let bf = attention(&qkv, heads, scale, Some(k)).unwrap().unwrap();
+            assert!(rel(&bf, &want) < 2e-2, "bf16 through {k}: {}", rel(&bf, &want));
         }
         assert!(attention(&qkv.narrow(2, 0, 70).unwrap(), heads, scale, None).is_err());
     }

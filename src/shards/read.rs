@@ -241,7 +241,7 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
             }
         }
     }
-    if rows == 0 || bytes.len() % (rows * width) != 0 {
+    if rows == 0 || !bytes.len().is_multiple_of(rows * width) {
         return Ok(None);
     }
     let dims = bytes.len() / width / rows;

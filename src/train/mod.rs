@@ -907,11 +907,11 @@ fn run(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary, TrainError>
         }
         meta.step = step;
         meta.history.push(log);
-        if step % o.val_every.max(1) == 0 || step == o.steps {
+        if step.is_multiple_of(o.val_every.max(1)) || step == o.steps {
             meta.validation
                 .push(validate(&trainee, &val_set, stream_of, o.branch, step)?);
         }
-        if step % o.checkpoint_every.max(1) == 0 || step == o.steps {
+        if step.is_multiple_of(o.checkpoint_every.max(1)) || step == o.steps {
             save_checkpoint(&ckpt, &trainee, &opt, &meta)?;
         }
         let last = meta.history.last().expect("logged");
