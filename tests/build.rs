@@ -6,7 +6,7 @@ mod common;
 
 use common::*;
 use hevpr::database::Manifest;
-use hevpr::encoder::Encoder;
+use hevpr::encoder::{Encoder, Precision};
 use hevpr::imagery::Mosaic;
 use hevpr::recipe::Recipe;
 use hevpr::shards::{read_descriptors, read_place_rows};
@@ -84,7 +84,8 @@ fn built_shards_match_the_plan_and_the_encoder() {
         let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
         assert_eq!(m.levels.len(), 2);
         assert_eq!(summary["summary"]["height_samples"], 8);
-        let enc = Encoder::load(&w).unwrap();
+        // The build's `auto` precision: bf16 on CPUs with native bf16.
+        let enc = Encoder::load_with(&w, m.encoder.precision).unwrap();
         let mut reader = mosaic.reader().unwrap();
         for (lp, entry) in plan.levels.iter().zip(&m.levels) {
             let shard = m.shards.iter().find(|s| s.level == Some(lp.level.index)).unwrap();
@@ -115,7 +116,13 @@ fn built_shards_match_the_plan_and_the_encoder() {
             for i in [0, rows.len() / 2, rows.len() - 1] {
                 let d = encode_window(&mut reader, &enc, &lp.tiles[i].window);
                 let got = m_desc.row_f32(i);
-                let tol = if dtype == "f16" { 2e-3 } else { 1e-5 };
+                // In bf16 a batch's f32 parts (summed in another order, ~1e-7 apart) can round an
+                // activation to the next bf16, which moves descriptors by ~1e-4.
+                let tol = match (dtype, m.encoder.precision) {
+                    ("f16", _) => 2e-3,
+                    (_, Precision::Bf16) => 5e-4,
+                    _ => 1e-5,
+                };
                 let worst = got
                     .iter()
                     .zip(&d.place)
@@ -329,7 +336,7 @@ fn sample_builds_with_the_default_model() {
     let recipe = Recipe::load(&r).unwrap();
     let mosaic = Mosaic::open(&recipe).unwrap();
     let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();
-    let enc = Encoder::load(&model).unwrap();
+    let enc = Encoder::load_with(&model, m.encoder.precision).unwrap();
     let mut reader = mosaic.reader().unwrap();
     for lp in &plan.levels {
         let shard = m.shards.iter().find(|s| s.level == Some(lp.level.index)).unwrap();

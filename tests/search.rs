@@ -28,7 +28,7 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
     let db = tmp.path().join("db");
     hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
     let s = Searcher::open(&db).unwrap();
-    let enc = Encoder::load(&w).unwrap();
+    let enc = Encoder::load_with(&w, s.manifest.encoder.precision).unwrap();
     let recipe = Recipe::load(&r).unwrap();
     let mosaic = Mosaic::open(&recipe).unwrap();
     let plan = hevpr::tiles::plan(&recipe, &mosaic, hevpr::tiles::DEFAULT_MAX_TILES).unwrap();

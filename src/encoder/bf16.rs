@@ -1,8 +1,9 @@
 //! The encoder's bf16 products (bf16 operands, f32 accumulation and output) and the kernels that run
-//! them: hevpr's own AVX512-BF16 kernel ([`super::dpbf16`]) on CPUs that have it without AMX, Intel MKL
+//! them: hevpr's own AVX512-BF16 kernel (src/encoder/dpbf16.rs) on CPUs that have it without AMX, Intel MKL
 //! ([`super::mkl`]) elsewhere, AMX included (its tiles are far faster than AVX512-BF16's dot products) and
-//! MKL's f32 emulation where the CPU has neither. Operands are rounded to nearest even the same way on
-//! every path; the summation order differs.
+//! MKL's f32 emulation where the CPU has neither. Operands are rounded to nearest even on every path
+//! (f32 inputs below the normal range become zero where the CPU converts them); the summation order
+//! differs.
 
 use super::kernels::{assume_init, contiguous_f32, finish_rows, output, written, Tail};
 use super::mkl::{self, Mkl};
