@@ -19,20 +19,7 @@ fn import_inspect_and_encode() {
     let pth = fixture("tiny_meta.pth");
     let err = hevpr_err(&["weights", "import", "--backbone", pth.to_str().unwrap(), "--out", o]);
     assert!(err.contains("backbone width 48 matches no preset"), "{err}");
-    let args = [
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
-        "--image-size",
-        "112",
-        "--seed",
-        "3",
-        "--out",
-        o,
-    ];
+    let args = import_tiny(&["--image-size", "112", "--seed", "3", "--out", o]);
     hevpr_ok(&args);
     let first = std::fs::read(&out).unwrap();
     hevpr_ok(&args);

@@ -457,20 +457,8 @@ fn weights_headers_that_make_no_network_are_refused() {
         }
     }
     // An import that would write such a header is refused, naming its flags.
-    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
     let out = d.join("odd.safetensors");
-    let err = hevpr_err(&[
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
-        "--image-size",
-        "100",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let err = hevpr_err(&import_tiny(&["--image-size", "100", "--out", out.to_str().unwrap()]));
     assert!(
         err.contains("not a multiple of `patch`") && err.contains("--image-size"),
         "{err}"

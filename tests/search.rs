@@ -9,13 +9,11 @@ use hevpr::encoder::Encoder;
 use hevpr::imagery::Mosaic;
 use hevpr::recipe::Recipe;
 use hevpr::search::{LookupOptions, Searcher};
-use std::path::Path;
 
 #[test]
 fn tiles_find_themselves_and_two_stage_covers_full() {
     let tmp = tempfile::tempdir().unwrap();
     let w = tiny_weights(tmp.path());
-    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
     let r = sample_recipe(
         tmp.path(),
         &w,
@@ -136,18 +134,7 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
         );
     }
     let other = tmp.path().join("other.safetensors");
-    hevpr_ok(&[
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
-        "--seed",
-        "9",
-        "--out",
-        other.to_str().unwrap(),
-    ]);
+    hevpr_ok(&import_tiny(&["--seed", "9", "--out", other.to_str().unwrap()]));
     let err = hevpr_err(&[
         "query",
         db.to_str().unwrap(),

@@ -14,12 +14,12 @@ pub fn sample(name: &str) -> PathBuf {
 }
 
 /// Runs `hevpr` with `args`; returns the output.
-pub fn hevpr(args: &[&str]) -> Output {
+pub fn hevpr<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> Output {
     Command::new(bin()).args(args).output().expect("run hevpr")
 }
 
 /// Runs `hevpr` and asserts success, returning stdout.
-pub fn hevpr_ok(args: &[&str]) -> String {
+pub fn hevpr_ok<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String {
     let out = hevpr(args);
     assert!(
         out.status.success(),
@@ -32,7 +32,7 @@ pub fn hevpr_ok(args: &[&str]) -> String {
 }
 
 /// Runs `hevpr`, asserts it fails cleanly (exit 2, one `hevpr:` line, no panic), and returns stderr.
-pub fn hevpr_err(args: &[&str]) -> String {
+pub fn hevpr_err<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String {
     let out = hevpr(args);
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert_eq!(
@@ -99,22 +99,23 @@ pub fn tiny_weights_seeded(dir: &Path, seed: u64) -> PathBuf {
     } else {
         format!("tiny-{seed}.safetensors")
     });
-    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
-    hevpr_ok(&[
-        "weights",
-        "import",
-        "--backbone",
-        pth.to_str().unwrap(),
-        "--heads",
-        "4",
+    hevpr_ok(&import_tiny(&[
         "--image-size",
         "112",
         "--seed",
         &seed.to_string(),
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ]));
     out
+}
+
+/// `hevpr weights import` of the tiny random backbone (tests/fixtures/encoder/tiny_meta.pth, 48 wide) with
+/// 4 heads, followed by `rest`: the arguments every tiny import shares.
+pub fn import_tiny(rest: &[&str]) -> Vec<String> {
+    let pth = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder/tiny_meta.pth");
+    let head = ["weights", "import", "--backbone", pth.to_str().unwrap(), "--heads", "4"];
+    head.iter().chain(rest).map(|a| a.to_string()).collect()
 }
 
 /// The sample recipe's tile grid and height database, and what the tests use instead: tiles a side apart
