@@ -8,7 +8,7 @@ mod common;
 use common::{bin, default_model, hevpr_err, hevpr_ok, sample, tiny_weights, upper_levels_recipe};
 use hevpr::encoder::{bf16, mkl, preprocess, Encoder, Precision};
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Output};
 
 /// The bf16 kernels as the tests find them; a missing MKL, where it is needed, fails the test, naming
 /// the fix.
@@ -173,22 +173,8 @@ fn bf16_without_mkl_is_a_clear_error_and_auto_falls_back_to_f32() {
     let tmp = tempfile::tempdir().unwrap();
     let weights = tiny_weights(tmp.path());
     let photo = sample("queries/q0000.jpg");
-    let run = |precision: &str| {
-        Command::new(bin())
-            .env(mkl::ENV, "/nonexistent/libmkl_rt.so.3")
-            .env(bf16::ENV, "mkl")
-            .args([
-                "encode",
-                "--weights",
-                weights.to_str().unwrap(),
-                "--json",
-                "--precision",
-                precision,
-            ])
-            .arg(&photo)
-            .output()
-            .unwrap()
-    };
+    let no_mkl = [(mkl::ENV, "/nonexistent/libmkl_rt.so.3"), (bf16::ENV, "mkl")];
+    let run = |precision: &str| encode_json(&no_mkl, &weights, precision, std::slice::from_ref(&photo));
     let bad = run("bf16");
     let err = String::from_utf8_lossy(&bad.stderr);
     assert_eq!(bad.status.code(), Some(2), "{err}");
@@ -206,21 +192,26 @@ fn bf16_without_mkl_is_a_clear_error_and_auto_falls_back_to_f32() {
     assert_eq!(v["precision"], "f32");
 }
 
-/// `hevpr encode --json` of `photos` in bf16 through the kernels `kernels` names: (height, place) rows.
-fn encode_bf16_through(kernels: &str, weights: &Path, photos: &[PathBuf]) -> Vec<(Vec<f32>, Vec<f32>)> {
-    let out = Command::new(bin())
-        .env(bf16::ENV, kernels)
+/// `hevpr encode --json --precision <precision>` of `photos`, with `env` set.
+fn encode_json(env: &[(&str, &str)], weights: &Path, precision: &str, photos: &[PathBuf]) -> Output {
+    Command::new(bin())
+        .envs(env.iter().copied())
         .args([
             "encode",
             "--weights",
             weights.to_str().unwrap(),
             "--json",
             "--precision",
-            "bf16",
+            precision,
         ])
         .args(photos)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// `hevpr encode --json` of `photos` in bf16 through the kernels `kernels` names: (height, place) rows.
+fn encode_bf16_through(kernels: &str, weights: &Path, photos: &[PathBuf]) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let out = encode_json(&[(bf16::ENV, kernels)], weights, "bf16", photos);
     assert!(
         out.status.success(),
         "{kernels}: {}",
@@ -256,20 +247,8 @@ fn both_bf16_kernels_give_the_same_descriptors_and_need_no_mkl_on_avx512_bf16() 
     let own = encode_bf16_through("avx512bf16", &model, &photos);
     assert_eq!(own.len(), photos.len());
     // Without MKL (a missing library named), hevpr's kernel still runs bf16.
-    let out = Command::new(bin())
-        .env(mkl::ENV, "/nonexistent/libmkl_rt.so.3")
-        .env(bf16::ENV, "avx512bf16")
-        .args([
-            "encode",
-            "--weights",
-            model.to_str().unwrap(),
-            "--json",
-            "--precision",
-            "bf16",
-        ])
-        .arg(&photos[0])
-        .output()
-        .unwrap();
+    let no_mkl = [(mkl::ENV, "/nonexistent/libmkl_rt.so.3"), (bf16::ENV, "avx512bf16")];
+    let out = encode_json(&no_mkl, &model, "bf16", &photos[..1]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     require_bf16();
     if mkl::mkl().is_err() {
