@@ -36,6 +36,68 @@ impl std::fmt::Display for Kernels {
     }
 }
 
+/// What a product whose right operand is not packed at load needs between calls: the packing, for
+/// hevpr's kernel.
+#[derive(Default)]
+pub(super) struct Scratch {
+    #[cfg(target_arch = "x86_64")]
+    packed: super::dpbf16::Packed,
+}
+
+impl Kernels {
+    /// `c[m, n] = alpha * a[m, k] @ b` with `a`'s rows `lda` apart and `c`'s `ldc` apart; `b` is given by
+    /// its columns (`b_by_columns`: column j is `b[j * ldb..][..k]`) or by its rows (row t is
+    /// `b[t * ldb..][..n]`). hevpr's kernel packs `b` into `scratch` first.
+    ///
+    /// # Safety
+    /// `a` must hold `m` rows of `k` and `c` `m` rows of `n`, `c` written by no one else during the call.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_strided(
+        &self,
+        (m, n, k): (usize, usize, usize),
+        alpha: f32,
+        (a, lda): (*const bf16, usize),
+        (b, ldb): (&[bf16], usize),
+        b_by_columns: bool,
+        (c, ldc): (*mut f32, usize),
+        scratch: &mut Scratch,
+    ) {
+        match self {
+            // SAFETY: the caller vouches for a and c; b is a slice that holds its rows or columns.
+            Kernels::Mkl(mkl) => unsafe {
+                mkl.gemm_strided((m, n, k), alpha, (a, lda), (b.as_ptr(), ldb), b_by_columns, (c, ldc))
+            },
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Dpbf16 => {
+                let packed = &mut scratch.packed;
+                if b_by_columns {
+                    packed.pack_columns(b, ldb, k, n);
+                } else {
+                    packed.pack_rows(b, ldb, k, n);
+                }
+                // SAFETY: the kernel is chosen only where it runs; the caller vouches for a and c.
+                unsafe { super::dpbf16::gemm(m, alpha, (a, lda), packed, (c, ldc)) }
+            }
+        }
+    }
+}
+
+/// Every kernel this machine runs, for tests that hold each to the same result.
+#[cfg(test)]
+pub(super) fn every_kernel() -> Vec<&'static Kernels> {
+    let mut found: Vec<&'static Kernels> = Vec::new();
+    if let Ok(m) = mkl::mkl() {
+        found.push(Box::leak(Box::new(Kernels::Mkl(m))));
+    }
+    if let Some(k) = own_kernel() {
+        found.push(Box::leak(Box::new(k)));
+    }
+    if found.is_empty() {
+        eprintln!("skipped: neither MKL nor AVX512-BF16 here");
+    }
+    found
+}
+
 static KERNELS: OnceLock<std::result::Result<Kernels, String>> = OnceLock::new();
 
 /// The kernels of this process, chosen on first use; the error says what was looked for.
@@ -119,10 +181,15 @@ impl Linear {
         in_dim: usize,
     ) -> Linear {
         assert_eq!(weight.len(), out_dim * in_dim);
+        let weight = to_bf16(weight);
         let weight = match kernels {
-            Kernels::Mkl(m) => Weight::Rows(m, to_bf16(weight)),
+            Kernels::Mkl(m) => Weight::Rows(m, weight),
             #[cfg(target_arch = "x86_64")]
-            Kernels::Dpbf16 => Weight::Packed(super::dpbf16::Packed::from_weight(weight, out_dim, in_dim)),
+            Kernels::Dpbf16 => {
+                let mut packed = super::dpbf16::Packed::default();
+                packed.pack_columns(&weight, in_dim, in_dim, out_dim);
+                Weight::Packed(packed)
+            }
         };
         Linear {
             weight: Arc::new(weight),
@@ -230,17 +297,7 @@ mod tests {
             .broadcast_add(&Tensor::new(b.as_slice(), &dev).unwrap())
             .unwrap();
         let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
-        let mut found: Vec<&'static Kernels> = Vec::new();
-        if let Ok(m) = mkl::mkl() {
-            found.push(Box::leak(Box::new(Kernels::Mkl(m))));
-        }
-        if let Some(k) = own_kernel() {
-            found.push(Box::leak(Box::new(k)));
-        }
-        if found.is_empty() {
-            eprintln!("skipped: neither MKL nor AVX512-BF16 here");
-        }
-        for kernels in found {
+        for kernels in every_kernel() {
             let op = Linear::new(kernels, &wv, Some(b.clone()), n, k);
             let got = x.apply_op1_no_bwd(&op).unwrap();
             let diff = super::super::kernels::max_abs_diff(&got, &want);

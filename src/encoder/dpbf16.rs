@@ -75,15 +75,6 @@ impl Packed {
             }
         }
     }
-
-    /// A linear layer's weight `w` (`[n, k]`, row-major f32) as the right operand of `x @ w^T`.
-    pub fn from_weight(w: &[f32], n: usize, k: usize) -> Packed {
-        assert_eq!(w.len(), n * k, "a {n} x {k} weight");
-        let w: Vec<bf16> = w.iter().map(|&x| bf16::from_f32(x)).collect();
-        let mut p = Packed::default();
-        p.pack_columns(&w, k, k, n);
-        p
-    }
 }
 
 /// `dst = src` rounded to bf16 (nearest even), 32 at a time by `VCVTNE2PS2BF16`, which also takes
@@ -189,6 +180,21 @@ struct Block {
 }
 
 impl Block {
+    /// Adds pair `q` of every row (`pair(r)`, two bf16 in one i32) times the panel's pair `q`.
+    #[inline(always)]
+    unsafe fn step<const R: usize>(&self, acc: &mut [[__m512; 2]; R], q: usize, pair: impl Fn(usize) -> i32) {
+        // SAFETY: the panel holds pair q of its NR columns.
+        unsafe {
+            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(self.panel.add(q * NR).cast()));
+            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(self.panel.add(q * NR + 16).cast()));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair(r)));
+                acc[0] = _mm512_dpbf16_ps(acc[0], av, b0);
+                acc[1] = _mm512_dpbf16_ps(acc[1], av, b1);
+            }
+        }
+    }
+
     #[inline(always)]
     unsafe fn run<const R: usize>(&self) {
         // SAFETY (whole body): the caller's bounds; a row's last pair when k is odd is read as one
@@ -197,25 +203,12 @@ impl Block {
             let mut acc = [[_mm512_setzero_ps(); 2]; R];
             let full = self.k / 2;
             for q in 0..full {
-                let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(self.panel.add(q * NR).cast()));
-                let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(self.panel.add(q * NR + 16).cast()));
-                for (r, acc) in acc.iter_mut().enumerate() {
-                    let pair = self.a.add(r * self.lda + 2 * q).cast::<i32>().read_unaligned();
-                    let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
-                    acc[0] = _mm512_dpbf16_ps(acc[0], av, b0);
-                    acc[1] = _mm512_dpbf16_ps(acc[1], av, b1);
-                }
+                self.step(&mut acc, q, |r| {
+                    self.a.add(r * self.lda + 2 * q).cast::<i32>().read_unaligned()
+                });
             }
             if self.k % 2 == 1 {
-                let q = full;
-                let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(self.panel.add(q * NR).cast()));
-                let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(self.panel.add(q * NR + 16).cast()));
-                for (r, acc) in acc.iter_mut().enumerate() {
-                    let last = *self.a.add(r * self.lda + 2 * q) as i32;
-                    let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(last));
-                    acc[0] = _mm512_dpbf16_ps(acc[0], av, b0);
-                    acc[1] = _mm512_dpbf16_ps(acc[1], av, b1);
-                }
+                self.step(&mut acc, full, |r| *self.a.add(r * self.lda + 2 * full) as i32);
             }
             for (r, acc) in acc.iter().enumerate() {
                 let row = self.c.add(r * self.ldc);
@@ -310,8 +303,9 @@ mod tests {
 
     #[test]
     fn a_weight_packs_as_its_transpose() {
-        let w: Vec<f32> = (0..15).map(|v| v as f32).collect();
-        let p = Packed::from_weight(&w, 3, 5);
+        let w: Vec<bf16> = (0..15).map(|v| bf16::from_f32(v as f32)).collect();
+        let mut p = Packed::default();
+        p.pack_columns(&w, 5, 5, 3);
         assert_eq!((p.n, p.k), (3, 5));
         // Pair 1 of column 2 holds w[2][2] and w[2][3]; pair 2 w[2][4] and a zero past k.
         let at = |q: usize, j: usize| p.data[q * NR + j];

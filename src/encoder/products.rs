@@ -9,7 +9,7 @@
 //!
 //! They have no backward pass: callers take candle's ops where a gradient is needed.
 
-use super::bf16::{convert, to_bf16, Kernels};
+use super::bf16::{convert, to_bf16, Kernels, Scratch};
 use super::kernels::{
     assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Shared, Tail,
 };
@@ -255,55 +255,37 @@ impl CustomOp1 for Attention {
                     }
                 },
             ),
-            Some(Kernels::Mkl(m)) => {
+            Some(kernels) => {
                 let qkv = to_bf16(qkv);
                 (0..tasks).into_par_iter().for_each_init(
-                    || (vec![0f32; n * n], vec![bf16::ZERO; n * n]),
-                    |(s, sb), t| {
+                    || (vec![0f32; n * n], vec![bf16::ZERO; n * n], Scratch::default()),
+                    |(s, sb, scratch), t| {
                         let (q, o) = (base(t), out_at(t));
                         let p = qkv.as_ptr();
-                        // SAFETY: as in the f32 branch, over the bf16 copy of qkv.
+                        // SAFETY: as in the f32 branch, over the bf16 copy of qkv: k^T is given by its
+                        // columns (the key rows) and v by its rows.
                         unsafe {
-                            m.gemm_strided(
+                            kernels.gemm_strided(
                                 (n, n, hd),
                                 self.scale,
                                 (p.add(q), c3),
-                                (p.add(q + c), c3),
+                                (&qkv[q + c..], c3),
                                 true,
                                 (s.as_mut_ptr(), n),
+                                scratch,
                             );
                             softmax_rows_in_place(s, n);
                             convert(s, sb);
-                            m.gemm_strided(
+                            kernels.gemm_strided(
                                 (n, hd, n),
                                 1.0,
                                 (sb.as_ptr(), n),
-                                (p.add(q + 2 * c), c3),
+                                (&qkv[q + 2 * c..], c3),
                                 false,
                                 (dst.ptr().add(o), c),
+                                scratch,
                             );
                         }
-                    },
-                )
-            }
-            #[cfg(target_arch = "x86_64")]
-            Some(Kernels::Dpbf16) => {
-                use super::dpbf16::{gemm as gemm_bf16, Packed};
-                let qkv = to_bf16(qkv);
-                (0..tasks).into_par_iter().for_each_init(
-                    || (vec![0f32; n * n], vec![bf16::ZERO; n * n], Packed::default()),
-                    |(s, sb, packed), t| {
-                        let (q, o) = (base(t), out_at(t));
-                        // k^T (hd x n) and then v (n x hd), packed in turn from the token rows.
-                        packed.pack_columns(&qkv[q + c..], c3, hd, n);
-                        // SAFETY: the kernel is chosen only where it runs; q is n x hd with rows c3
-                        // apart, s n x n, and the output block n x hd with rows c apart, task t's only.
-                        unsafe { gemm_bf16(n, self.scale, (qkv.as_ptr().add(q), c3), packed, (s.as_mut_ptr(), n)) };
-                        softmax_rows_in_place(s, n);
-                        convert(s, sb);
-                        packed.pack_rows(&qkv[q + 2 * c..], c3, n, hd);
-                        // SAFETY: as above, with sb n x n.
-                        unsafe { gemm_bf16(n, 1.0, (sb.as_ptr(), n), packed, (dst.ptr().add(o), c)) };
                     },
                 )
             }
@@ -393,15 +375,7 @@ mod tests {
         let got = attention(&qkv, heads, scale, None).unwrap().unwrap();
         assert_eq!(got.dims(), &[b, n, heads * hd]);
         assert!(rel(&got, &want) < 1e-5, "{}", rel(&got, &want));
-        let mut found: Vec<&'static Kernels> = Vec::new();
-        if let Ok(m) = super::super::mkl::mkl() {
-            found.push(Box::leak(Box::new(Kernels::Mkl(m))));
-        }
-        #[cfg(target_arch = "x86_64")]
-        if super::super::dpbf16::available() {
-            found.push(&Kernels::Dpbf16);
-        }
-        for k in found {
+        for k in super::super::bf16::every_kernel() {
             let bf = attention(&qkv, heads, scale, Some(k)).unwrap().unwrap();
             assert!(rel(&bf, &want) < 2e-2, "bf16 through {k}: {}", rel(&bf, &want));
         }
