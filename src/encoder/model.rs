@@ -995,7 +995,13 @@ mod tests {
             .transpose(1, 2)
             .unwrap();
         assert_eq!(got.dims(), &[2, 6, d]);
+        // Relative to the largest output (sums of 588 products of normal values): an absolute 1e-4 failed
+        // about once in fifty runs on f32 summation order alone.
+        let scale = want.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         let diff = kernels::max_abs_diff(&got, &want);
-        assert!(diff < 1e-4, "largest difference {diff}");
+        assert!(
+            diff < 1e-5 * scale,
+            "largest difference {diff} of outputs up to {scale}"
+        );
     }
 }
