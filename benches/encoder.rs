@@ -1,12 +1,13 @@
 //! Encoder throughput: images per second for ViT-S/14 and ViT-B/14 at batch 1 and 16 in f32 and, where
 //! bf16 kernels load, bf16 (`$HEVPR_BF16_KERNELS` picks them; weights of the right shapes; speed does not depend on their values), the machine's
-//! f32 and bf16 matmul rates through the same paths, the fraction of them the encoder reaches, the f32
-//! rate of each of a block's linear layers at batch 16, and where the time goes. Run with `cargo bench
+//! f32 and bf16 matmul rates through the same paths, the fraction of them the encoder reaches, the rate
+//! of each of a block's linear layers at batch 1 and 16 (candle's f32 product, hevpr's f32 layer where
+//! the CPU has AVX-512, its bf16 layer), and where the time goes. Run with `cargo bench
 //! --bench encoder`; benches/encoder.sh runs the PyTorch peer and MKL's sgemm in the same run.
 
 use candle_core::{Device, Tensor};
 use hevpr::encoder::weights::{expected_tensors, Identity, Weights};
-use hevpr::encoder::{bf16, Bf16Hardware, Config, Encoder, Precision};
+use hevpr::encoder::{bf16, linear, Bf16Hardware, Config, Encoder, Precision};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -36,7 +37,7 @@ fn model(cfg: &Config, precision: Precision) -> Encoder {
 }
 
 /// The products of one backbone block's linear layers at `batch` images: name, rows, outputs, inputs
-/// (benches/mkl_sgemm.py times MKL's on the same shapes).
+/// (benches/mkl_sgemm.py times MKL's on the same shapes at batch 16).
 fn linear_shapes(cfg: &Config, batch: usize) -> [(&'static str, usize, usize, usize); 4] {
     let m = batch * (cfg.grid() * cfg.grid() + 1);
     let (d, mlp) = (cfg.hidden, cfg.hidden * cfg.mlp_ratio);
@@ -79,7 +80,7 @@ fn main() {
     match bf16::kernels() {
         Ok(k) => {
             let w: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-            let op = bf16::Linear::new(k, &w, None, n, n);
+            let op = linear::Linear::bf16(k, &w, None, n, n);
             let rate = flops / seconds(5, || drop(a.apply_op1_no_bwd(&op).unwrap())) / 1e9;
             println!(
                 "bf16 matmul {n}x{n}x{n}: {rate:.1} GFLOP/s (AMX {}, AVX512-BF16 {}; {k})",
@@ -95,14 +96,33 @@ fn main() {
         if only.as_ref().is_some_and(|o| *o != cfg.architecture) {
             continue;
         }
-        for (name, m, n, k) in linear_shapes(&cfg, 16) {
-            let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
-            let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap().t().unwrap();
-            let rate = 2.0 * (m * n * k) as f64 / seconds(5, || drop(a.matmul(&w).unwrap())) / 1e9;
-            println!(
-                "candle matmul f32 {} batch=16 {name} {m}x{n}x{k}: {rate:.1} GFLOP/s",
-                cfg.architecture
-            );
+        for batch in [1, 16] {
+            for (name, m, n, k) in linear_shapes(&cfg, batch) {
+                let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+                let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+                let flop = 2.0 * (m * n * k) as f64;
+                let wt = w.t().unwrap();
+                let mut rates = vec![format!(
+                    "candle {:.1}",
+                    flop / seconds(5, || drop(a.matmul(&wt).unwrap())) / 1e9
+                )];
+                let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
+                let mut layers = vec![("hevpr f32", linear::Linear::f32(&wv, None, n, k))];
+                if let Ok(kernels) = bf16::kernels() {
+                    layers.push(("hevpr bf16", Some(linear::Linear::bf16(kernels, &wv, None, n, k))));
+                }
+                for (what, layer) in layers {
+                    if let Some(op) = layer {
+                        let s = seconds(5, || drop(a.apply_op1_no_bwd(&op).unwrap()));
+                        rates.push(format!("{what} {:.1}", flop / s / 1e9));
+                    }
+                }
+                println!(
+                    "linear {} batch={batch} {name} {m}x{n}x{k} GFLOP/s: {}",
+                    cfg.architecture,
+                    rates.join(", ")
+                );
+            }
         }
         for &(precision, rate) in &precisions {
             let enc = model(&cfg, precision);

@@ -10,7 +10,7 @@ PY=${PY:-.venv/bin/python}
 export HEVPR_MKL=${HEVPR_MKL:-$PWD/build/venv-mkl/lib/libmkl_rt.so.3}
 echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
 for arch in vits14 vitb14; do
-  cargo bench --bench encoder -- "$arch" 2>/dev/null | grep -E '^(candle|mkl|bf16)'
+  cargo bench --bench encoder -- "$arch" 2>/dev/null | grep -E '^(candle|linear|mkl|bf16)'
   THREADS=$(nproc) "$PY" benches/encoder_torch.py "$arch" 2>/dev/null
   # MKL's own sgemm on the same linear shapes, where scripts/setup.sh installed MKL.
   if [ -e "$HEVPR_MKL" ]; then THREADS=$(nproc) "$PY" benches/mkl_sgemm.py "$arch"; fi

@@ -1,18 +1,16 @@
 //! The encoder's bf16 products (bf16 operands, f32 accumulation and output) and the kernels that run
-//! them: hevpr's own AVX512-BF16 kernel (src/encoder/dpbf16.rs) on CPUs that have it without AMX, Intel MKL
+//! them: hevpr's own AVX512-BF16 kernel (src/encoder/avx512.rs) on CPUs that have it without AMX, Intel MKL
 //! ([`super::mkl`]) elsewhere, AMX included (its tiles are far faster than AVX512-BF16's dot products) and
 //! MKL's f32 emulation where the CPU has neither. Operands are rounded to nearest even on every path
 //! (f32 inputs below the normal range become zero where the CPU converts them); the summation order
 //! differs.
 
-use super::kernels::{assume_init, contiguous_f32, finish_rows, output, written, Tail};
 use super::mkl::{self, Mkl};
 use super::precision::Bf16Hardware;
-use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape};
 use half::bf16;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 /// The environment variable that picks the kernels: `mkl` or `avx512bf16` (unset: by the CPU).
 pub const ENV: &str = "HEVPR_BF16_KERNELS";
@@ -37,11 +35,13 @@ impl std::fmt::Display for Kernels {
 }
 
 /// What a product whose right operand is not packed at load needs between calls: the packing, for
-/// hevpr's kernel.
+/// hevpr's kernels.
 #[derive(Default)]
 pub(super) struct Scratch {
     #[cfg(target_arch = "x86_64")]
-    packed: super::dpbf16::Packed,
+    pub(super) bf16: super::avx512::Packed<bf16>,
+    #[cfg(target_arch = "x86_64")]
+    pub(super) f32: super::avx512::Packed<f32>,
 }
 
 impl Kernels {
@@ -67,17 +67,19 @@ impl Kernels {
             Kernels::Mkl(mkl) => unsafe {
                 mkl.gemm_strided((m, n, k), alpha, (a, lda), (b.as_ptr(), ldb), b_by_columns, (c, ldc))
             },
+            // SAFETY: the kernel is chosen only where it runs; the caller vouches for a and c.
             #[cfg(target_arch = "x86_64")]
-            Kernels::Dpbf16 => {
-                let packed = &mut scratch.packed;
-                if b_by_columns {
-                    packed.pack_columns(b, ldb, k, n);
-                } else {
-                    packed.pack_rows(b, ldb, k, n);
-                }
-                // SAFETY: the kernel is chosen only where it runs; the caller vouches for a and c.
-                unsafe { super::dpbf16::gemm(m, alpha, (a, lda), packed, (c, ldc)) }
-            }
+            Kernels::Dpbf16 => unsafe {
+                super::avx512::gemm_packing(
+                    (m, n, k),
+                    alpha,
+                    (a, lda),
+                    (b, ldb),
+                    b_by_columns,
+                    (c, ldc),
+                    &mut scratch.bf16,
+                )
+            },
         }
     }
 }
@@ -120,7 +122,7 @@ fn choose() -> std::result::Result<Kernels, String> {
 /// hevpr's kernel, where this CPU runs it.
 fn own_kernel() -> Option<Kernels> {
     #[cfg(target_arch = "x86_64")]
-    if super::dpbf16::available() {
+    if <bf16 as super::avx512::Operand>::available() {
         return Some(Kernels::Dpbf16);
     }
     None
@@ -139,169 +141,9 @@ pub fn to_bf16(x: &[f32]) -> Vec<bf16> {
 /// takes inputs below f32's normal range as zero, as the bf16 products do), else the `half` crate's.
 pub(super) fn convert(src: &[f32], dst: &mut [bf16]) {
     #[cfg(target_arch = "x86_64")]
-    if super::dpbf16::available() {
+    if <bf16 as super::avx512::Operand>::available() {
         // SAFETY: the CPU has AVX512-BF16, checked just above.
-        return unsafe { super::dpbf16::convert(src, dst) };
+        return unsafe { super::avx512::convert(src, dst) };
     }
     dst.convert_from_f32_slice(src)
-}
-
-/// Rows per parallel block: enough blocks for every thread, none so small that the kernels starve.
-fn block_rows(m: usize) -> usize {
-    let threads = rayon::current_num_threads().max(1);
-    m.div_ceil(threads * 2).max(32)
-}
-
-/// A weight in the form its kernels read.
-enum Weight {
-    /// `[out, in]` row-major, for MKL.
-    Rows(&'static Mkl, Vec<bf16>),
-    /// Packed panels, for hevpr's kernel.
-    #[cfg(target_arch = "x86_64")]
-    Packed(super::dpbf16::Packed),
-}
-
-/// `x @ w^T + bias` with `w` held in bf16: a linear layer whose weights were converted once, at load.
-/// Its `with_tail` fuses a GELU into the pass that adds the bias.
-pub struct Linear {
-    weight: Arc<Weight>,
-    bias: Option<Arc<Vec<f32>>>,
-    out_dim: usize,
-    in_dim: usize,
-    tail: Tail,
-}
-
-impl Linear {
-    /// The layer of `weight` (`[out, in]`, row-major) and `bias` (`[out]`).
-    pub fn new(
-        kernels: &'static Kernels,
-        weight: &[f32],
-        bias: Option<Vec<f32>>,
-        out_dim: usize,
-        in_dim: usize,
-    ) -> Linear {
-        assert_eq!(weight.len(), out_dim * in_dim);
-        let weight = to_bf16(weight);
-        let weight = match kernels {
-            Kernels::Mkl(m) => Weight::Rows(m, weight),
-            #[cfg(target_arch = "x86_64")]
-            Kernels::Dpbf16 => {
-                let mut packed = super::dpbf16::Packed::default();
-                packed.pack_columns(&weight, in_dim, in_dim, out_dim);
-                Weight::Packed(packed)
-            }
-        };
-        Linear {
-            weight: Arc::new(weight),
-            bias: bias.map(Arc::new),
-            out_dim,
-            in_dim,
-            tail: Tail::None,
-        }
-    }
-
-    /// The same layer (its weights shared) followed by `tail`.
-    pub(super) fn with_tail(&self, tail: Tail) -> Linear {
-        Linear {
-            weight: Arc::clone(&self.weight),
-            bias: self.bias.clone(),
-            out_dim: self.out_dim,
-            in_dim: self.in_dim,
-            tail,
-        }
-    }
-
-    /// `y = x @ w^T` for `x` `mc` x k and `y` `mc` x n, both dense.
-    fn product(&self, x: &[bf16], y: &mut [f32]) {
-        let (k, n) = (self.in_dim, self.out_dim);
-        let mc = x.len() / k;
-        match &*self.weight {
-            // SAFETY: x is mc x k, the weight n x k and y mc x n; with beta = 0 MKL writes all of y.
-            Weight::Rows(m, w) => unsafe {
-                m.gemm_strided(
-                    (mc, n, k),
-                    1.0,
-                    (x.as_ptr(), k),
-                    (w.as_ptr(), k),
-                    true,
-                    (y.as_mut_ptr(), n),
-                )
-            },
-            // SAFETY: the kernel exists only where `available()`; x is mc x k and y mc x n.
-            #[cfg(target_arch = "x86_64")]
-            Weight::Packed(w) => unsafe { super::dpbf16::gemm(mc, 1.0, (x.as_ptr(), k), w, (y.as_mut_ptr(), n)) },
-        }
-    }
-}
-
-impl CustomOp1 for Linear {
-    fn name(&self) -> &'static str {
-        "bf16-linear"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "bf16 linear")?;
-        let dims = l.shape().dims();
-        if dims.last() != Some(&self.in_dim) {
-            bail!("bf16 linear: input {:?} does not end in {}", dims, self.in_dim)
-        }
-        let (k, n) = (self.in_dim, self.out_dim);
-        if k == 0 {
-            bail!("bf16 linear: a layer without inputs")
-        }
-        let m = x.len() / k;
-        let xb = to_bf16(x);
-        let mut y = output(m * n);
-        let rows = block_rows(m);
-        y.par_chunks_mut(rows * n)
-            .zip(xb.par_chunks(rows * k))
-            .for_each(|(yc, xc)| {
-                // SAFETY: `product` writes every element of its block.
-                let yc = unsafe {
-                    let yc = written(yc);
-                    self.product(xc, yc);
-                    yc
-                };
-                finish_rows(yc, n, self.bias.as_deref().map(Vec::as_slice), self.tail);
-            });
-        // SAFETY: the blocks cover y, and each was written whole.
-        let y = unsafe { assume_init(y) };
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("checked above") = n;
-        Ok((CpuStorage::F32(y), Shape::from(out)))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{Device, Tensor};
-
-    /// Each kernel this machine has against candle's f32 product of the rounded operands.
-    #[test]
-    fn every_available_kernel_makes_the_same_layer() {
-        let dev = Device::Cpu;
-        let (m, k, n) = (301, 70, 45);
-        let round = |t: &Tensor| {
-            t.to_dtype(candle_core::DType::BF16)
-                .unwrap()
-                .to_dtype(candle_core::DType::F32)
-                .unwrap()
-        };
-        let x = round(&Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap());
-        let w = round(&Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap());
-        let b: Vec<f32> = (0..n).map(|j| j as f32 / 10.0).collect();
-        let want = x
-            .matmul(&w.t().unwrap())
-            .unwrap()
-            .broadcast_add(&Tensor::new(b.as_slice(), &dev).unwrap())
-            .unwrap();
-        let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
-        for kernels in every_kernel() {
-            let op = Linear::new(kernels, &wv, Some(b.clone()), n, k);
-            let got = x.apply_op1_no_bwd(&op).unwrap();
-            let diff = super::super::kernels::max_abs_diff(&got, &want);
-            assert!(diff < 1e-4, "{kernels}: {diff}");
-        }
-    }
 }

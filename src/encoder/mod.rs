@@ -4,12 +4,13 @@
 //! Make the default model, then encode: `bash scripts/default-model.sh && hevpr encode --weights
 //! models/default.safetensors tile.png --json`.
 
-pub mod bf16;
 #[cfg(target_arch = "x86_64")]
-mod dpbf16;
+mod avx512;
+pub mod bf16;
 mod heads;
 pub mod import;
 mod kernels;
+pub mod linear;
 pub mod mkl;
 mod model;
 mod norms;

@@ -7,11 +7,12 @@
 use super::bf16::{self, Kernels};
 use super::heads;
 use super::kernels::{self, Tail};
+use super::linear;
 use super::norms::{self, BranchEntry, NormParams};
 use super::pos_embed::interpolate_dinov2;
 use super::products;
 use super::{Config, Precision};
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{bail, DType, Module, Result, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -115,22 +116,31 @@ fn kernels_for(precision: Precision) -> Result<Option<&'static Kernels>> {
     }
 }
 
-/// A linear layer: candle's f32 product, or a bf16 one (see [`bf16`]) from weights converted once, at load (the
-/// f32 weights are not kept then). Only f32 layers have gradients: training builds its branches in f32.
+/// A linear layer: candle's f32 product, or one of [`linear::Linear`]'s from weights laid out once, at
+/// load (the f32 weights are not kept then): bf16, or f32 on hevpr's AVX-512 kernel for a frozen layer.
+/// Only candle's layers have gradients: training builds its branches in f32, and the backbone needs none.
 enum Dense {
     F32(Linear),
-    Bf16(bf16::Linear),
+    Frozen(linear::Linear),
 }
 
 impl Dense {
-    fn new(f32: Linear, kernels: Option<&'static Kernels>) -> Result<Dense> {
-        let Some(kernels) = kernels else {
+    /// The layer `f32` in the model's precision (`kernels` for bf16); `frozen` where it never needs a
+    /// gradient, so that f32 may leave candle's product for hevpr's kernel on a CPU with AVX-512.
+    fn new(f32: Linear, kernels: Option<&'static Kernels>, frozen: bool) -> Result<Dense> {
+        if kernels.is_none() && !(frozen && f32.weight().device().is_cpu()) {
             return Ok(Dense::F32(f32));
-        };
+        }
         let (out_dim, in_dim) = f32.weight().dims2()?;
         let w: Vec<f32> = f32.weight().flatten_all()?.to_vec1()?;
         let b = f32.bias().map(|b| b.to_vec1()).transpose()?;
-        Ok(Dense::Bf16(bf16::Linear::new(kernels, &w, b, out_dim, in_dim)))
+        Ok(match kernels {
+            Some(kernels) => Dense::Frozen(linear::Linear::bf16(kernels, &w, b, out_dim, in_dim)),
+            None => match linear::Linear::f32(&w, b, out_dim, in_dim) {
+                Some(l) => Dense::Frozen(l),
+                None => Dense::F32(f32),
+            },
+        })
     }
 
     /// `x @ w.T + b` over the last axis of `x`.
@@ -142,7 +152,8 @@ impl Dense {
     /// leading axes into one: candle's Linear broadcasts the weight, which is slow for 3-D inputs.
     fn forward_tail(&self, x: &Tensor, tail: Tail) -> Result<Tensor> {
         let l = match self {
-            Dense::Bf16(op) => return x.contiguous()?.apply_op1_no_bwd(&op.with_tail(tail)),
+            Dense::Frozen(_) if x.track_op() => bail!("a frozen linear layer has no gradient"),
+            Dense::Frozen(op) => return x.contiguous()?.apply_op1_no_bwd(&op.with_tail(tail)),
             Dense::F32(l) => l,
         };
         if let Some(y) = products::linear(x, l.weight(), l.bias(), tail)? {
@@ -165,15 +176,21 @@ impl Dense {
     }
 }
 
+/// A branch's layer (trained, so f32 layers stay candle's).
 fn dense(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
-    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels)
+    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels, false)
+}
+
+/// A frozen backbone's layer.
+fn frozen(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
+    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels, true)
 }
 
 /// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
 fn conv1x1_as_dense(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
     let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
     let b = vb.get(cout, "bias")?;
-    Dense::new(Linear::new(w, Some(b)), kernels)
+    Dense::new(Linear::new(w, Some(b)), kernels, false)
 }
 
 struct Attention {
@@ -187,8 +204,8 @@ struct Attention {
 impl Attention {
     fn new(dim: usize, heads: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         Ok(Attention {
-            qkv: dense(dim, dim * 3, vb.pp("qkv"), kernels)?,
-            proj: dense(dim, dim, vb.pp("proj"), kernels)?,
+            qkv: frozen(dim, dim * 3, vb.pp("qkv"), kernels)?,
+            proj: frozen(dim, dim, vb.pp("proj"), kernels)?,
             heads,
             scale: 1.0 / ((dim / heads) as f64).sqrt(),
             kernels,
@@ -237,8 +254,8 @@ impl Block {
             attn: Attention::new(d, cfg.heads, vb.pp("attn"), kernels)?,
             ls1: vb.get(d, "ls1.gamma")?,
             norm2: ln(d, cfg.ln_eps, vb.pp("norm2"))?,
-            fc1: dense(d, hidden, vb.pp("mlp.fc1"), kernels)?,
-            fc2: dense(hidden, d, vb.pp("mlp.fc2"), kernels)?,
+            fc1: frozen(d, hidden, vb.pp("mlp.fc1"), kernels)?,
+            fc2: frozen(hidden, d, vb.pp("mlp.fc2"), kernels)?,
             ls2: vb.get(d, "ls2.gamma")?,
         })
     }

@@ -65,6 +65,42 @@ pub(super) unsafe fn gemm_f32(
     }
 }
 
+/// `c[m, n] = alpha * a[m, k] @ b` in f32 on this thread, `b` given by its columns or its rows as in
+/// [`Kernels::gemm_strided`]: hevpr's AVX-512 kernel where the CPU has it (packing `b` into `scratch`),
+/// else `gemm`.
+///
+/// # Safety
+/// `a` must hold `m` rows of `k` and `c` `m` rows of `n`, `c` written by no one else during the call.
+#[allow(clippy::too_many_arguments)]
+unsafe fn product_f32(
+    (m, n, k): (usize, usize, usize),
+    alpha: f32,
+    (a, lda): (*const f32, usize),
+    (b, ldb): (&[f32], usize),
+    b_by_columns: bool,
+    (c, ldc): (*mut f32, usize),
+    scratch: &mut Scratch,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if <f32 as super::avx512::Operand>::available() {
+        // SAFETY: the CPU runs the kernel; the caller vouches for a and c.
+        return unsafe {
+            super::avx512::gemm_packing(
+                (m, n, k),
+                alpha,
+                (a, lda),
+                (b, ldb),
+                b_by_columns,
+                (c, ldc),
+                &mut scratch.f32,
+            )
+        };
+    }
+    let (rs, cs) = if b_by_columns { (1, ldb) } else { (ldb, 1) };
+    // SAFETY: the caller vouches for a and c; b's strides stay inside the slice that holds it.
+    unsafe { gemm_f32((m, n, k), alpha, (a, lda, 1), (b.as_ptr(), rs, cs), (c, ldc), 1) }
+}
+
 /// `x @ w^T + bias`, then `tail`: `x` `[.., K]`, `w` `[N, K]`, `bias` `[N]`.
 struct Linear {
     tail: Tail,
@@ -228,29 +264,32 @@ impl CustomOp1 for Attention {
         let out_at = |t: usize| (t / self.heads) * n * c + (t % self.heads) * hd;
         match self.kernels {
             None => (0..tasks).into_par_iter().for_each_init(
-                || vec![0f32; n * n],
-                |s, t| {
+                || (vec![0f32; n * n], Scratch::default()),
+                |(s, scratch), t| {
                     let (q, o) = (base(t), out_at(t));
-                    // SAFETY: q, k and v are n x hd matrices with rows c3 apart inside qkv; s is n x n;
-                    // the output block is n x hd with rows c apart inside out, written by task t only.
+                    // SAFETY: q, k and v are n x hd matrices with rows c3 apart inside qkv (k^T given by
+                    // its columns, the key rows, and v by its rows); s is n x n; the output block is
+                    // n x hd with rows c apart inside out, written by task t only.
                     unsafe {
                         let p = qkv.as_ptr();
-                        gemm_f32(
+                        product_f32(
                             (n, n, hd),
                             self.scale,
-                            (p.add(q), c3, 1),
-                            (p.add(q + c), 1, c3),
+                            (p.add(q), c3),
+                            (&qkv[q + c..], c3),
+                            true,
                             (s.as_mut_ptr(), n),
-                            1,
+                            scratch,
                         );
                         softmax_rows_in_place(s, n);
-                        gemm_f32(
+                        product_f32(
                             (n, hd, n),
                             1.0,
-                            (s.as_ptr(), n, 1),
-                            (p.add(q + 2 * c), c3, 1),
+                            (s.as_ptr(), n),
+                            (&qkv[q + 2 * c..], c3),
+                            false,
                             (dst.ptr().add(o), c),
-                            1,
+                            scratch,
                         );
                     }
                 },
@@ -290,7 +329,8 @@ impl CustomOp1 for Attention {
                 )
             }
         }
-        // SAFETY: the tasks' blocks (every image, every head's columns) cover out, and gemm wrote them.
+        // SAFETY: the tasks' blocks (every image, every head's columns) cover out, and the products wrote
+        // them.
         Ok((CpuStorage::F32(unsafe { assume_init(out) }), Shape::from((b, n, c))))
     }
 }
