@@ -118,16 +118,18 @@ fn kernels_for(precision: Precision) -> Result<Option<&'static Kernels>> {
 
 /// A linear layer: candle's f32 product, or one of [`linear::Linear`]'s from weights laid out once, at
 /// load (the f32 weights are not kept then): bf16, or f32 on hevpr's AVX-512 kernel for a frozen layer.
-/// Only candle's layers have gradients: training builds its branches in f32, and the backbone needs none.
+/// Only candle's layers have gradients: training builds its branches in f32 with variables for what it
+/// trains, and nothing upstream of a frozen layer is trained (the branches run beside the backbone).
 enum Dense {
     F32(Linear),
     Frozen(linear::Linear),
 }
 
 impl Dense {
-    /// The layer `f32` in the model's precision (`kernels` for bf16); `frozen` where it never needs a
-    /// gradient, so that f32 may leave candle's product for hevpr's kernel on a CPU with AVX-512.
-    fn new(f32: Linear, kernels: Option<&'static Kernels>, frozen: bool) -> Result<Dense> {
+    /// The layer `f32` in the model's precision (`kernels` for bf16). In f32 a layer whose weights are
+    /// not variables (frozen) leaves candle's product for hevpr's kernel on a CPU with AVX-512.
+    fn new(f32: Linear, kernels: Option<&'static Kernels>) -> Result<Dense> {
+        let frozen = !f32.weight().is_variable() && !f32.bias().is_some_and(Tensor::is_variable);
         if kernels.is_none() && !(frozen && f32.weight().device().is_cpu()) {
             return Ok(Dense::F32(f32));
         }
@@ -176,21 +178,15 @@ impl Dense {
     }
 }
 
-/// A branch's layer (trained, so f32 layers stay candle's).
 fn dense(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
-    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels, false)
-}
-
-/// A frozen backbone's layer.
-fn frozen(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
-    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels, true)
+    Dense::new(candle_nn::linear(cin, cout, vb)?, kernels)
 }
 
 /// A 1x1 convolution stored as `[out, in, 1, 1]`, applied to channels-last tokens as a linear map.
 fn conv1x1_as_dense(cin: usize, cout: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Dense> {
     let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
     let b = vb.get(cout, "bias")?;
-    Dense::new(Linear::new(w, Some(b)), kernels, false)
+    Dense::new(Linear::new(w, Some(b)), kernels)
 }
 
 struct Attention {
@@ -204,8 +200,8 @@ struct Attention {
 impl Attention {
     fn new(dim: usize, heads: usize, vb: VarBuilder, kernels: Option<&'static Kernels>) -> Result<Self> {
         Ok(Attention {
-            qkv: frozen(dim, dim * 3, vb.pp("qkv"), kernels)?,
-            proj: frozen(dim, dim, vb.pp("proj"), kernels)?,
+            qkv: dense(dim, dim * 3, vb.pp("qkv"), kernels)?,
+            proj: dense(dim, dim, vb.pp("proj"), kernels)?,
             heads,
             scale: 1.0 / ((dim / heads) as f64).sqrt(),
             kernels,
@@ -254,8 +250,8 @@ impl Block {
             attn: Attention::new(d, cfg.heads, vb.pp("attn"), kernels)?,
             ls1: vb.get(d, "ls1.gamma")?,
             norm2: ln(d, cfg.ln_eps, vb.pp("norm2"))?,
-            fc1: frozen(d, hidden, vb.pp("mlp.fc1"), kernels)?,
-            fc2: frozen(hidden, d, vb.pp("mlp.fc2"), kernels)?,
+            fc1: dense(d, hidden, vb.pp("mlp.fc1"), kernels)?,
+            fc2: dense(hidden, d, vb.pp("mlp.fc2"), kernels)?,
             ls2: vb.get(d, "ls2.gamma")?,
         })
     }
