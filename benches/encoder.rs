@@ -69,7 +69,8 @@ fn seconds(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() {
     let dev = Device::Cpu;
-    let n = 2048;
+    // Not 2048: rows 4 KiB apart alias in the cache, which understated hevpr's kernels.
+    let n = 2000;
     let flops = 2.0 * (n as f64).powi(3);
     let a = Tensor::randn(0f32, 1.0, (n, n), &dev).unwrap();
     let b = Tensor::randn(0f32, 1.0, (n, n), &dev).unwrap();

@@ -9,7 +9,8 @@
 //! head): panels of [`NR`] columns, each a run of k words: one f32, or a pair of bf16
 //! `(b[2p][j], b[2p + 1][j])`, so one 512-bit load holds 16 columns' words. The left operand is read in
 //! place, a word of a row broadcast per step; an [`MR`] x [`NR`] block of the output stays in registers
-//! for the whole of k. Products are sequential: callers spread row blocks over threads.
+//! for a whole depth slice of k ([`KC`] words). Products are sequential: callers spread row blocks over
+//! threads.
 
 use half::bf16;
 use std::arch::x86_64::*;
@@ -19,8 +20,12 @@ pub const NR: usize = 32;
 /// Output rows per register block: 2 x 12 accumulators, 2 panel loads and a broadcast fit the 32
 /// registers.
 pub const MR: usize = 12;
-/// Rows of the left operand per cache block: their words stay in L2 while every panel passes over them.
+/// Rows of the left operand per cache block: their words of one depth slice stay in L2 while every
+/// panel passes over them.
 const MC: usize = MR * 8;
+/// Words of k per depth slice: a panel's slice (48 KiB) stays near while the cache block's rows pass
+/// over it, and the block's slice (144 KiB) in L2; slices after the first add into the output.
+const KC: usize = 384;
 
 /// An element type the kernels multiply.
 pub trait Operand: Copy + Default + Send + Sync + 'static {
@@ -238,38 +243,43 @@ unsafe fn blocks<T: Operand>(
         let alpha = _mm512_set1_ps(alpha);
         for i0 in (0..m).step_by(MC) {
             let rows = (m - i0).min(MC);
-            for p in 0..n.div_ceil(NR) {
-                let cols = (n - p * NR).min(NR);
-                let mask = [lanes(cols), lanes(cols.saturating_sub(16))];
-                let panel = b.data.as_ptr().add(p * words * NR);
-                let mut i = 0;
-                while i < rows {
-                    let r = (rows - i).min(MR);
-                    let block = Block {
-                        a: a.add((i0 + i) * lda),
-                        lda,
-                        k,
-                        panel,
-                        c: c.add((i0 + i) * ldc + p * NR),
-                        ldc,
-                        mask,
-                        alpha,
-                    };
-                    match r {
-                        12 => block.run::<12>(),
-                        11 => block.run::<11>(),
-                        10 => block.run::<10>(),
-                        9 => block.run::<9>(),
-                        8 => block.run::<8>(),
-                        7 => block.run::<7>(),
-                        6 => block.run::<6>(),
-                        5 => block.run::<5>(),
-                        4 => block.run::<4>(),
-                        3 => block.run::<3>(),
-                        2 => block.run::<2>(),
-                        _ => block.run::<1>(),
+            for w0 in (0..words).step_by(KC) {
+                let (t0, added) = (w0 * T::PER_WORD, w0 > 0);
+                let depth = (k - t0).min(KC * T::PER_WORD);
+                for p in 0..n.div_ceil(NR) {
+                    let cols = (n - p * NR).min(NR);
+                    let mask = [lanes(cols), lanes(cols.saturating_sub(16))];
+                    let panel = b.data.as_ptr().add((p * words + w0) * NR);
+                    let mut i = 0;
+                    while i < rows {
+                        let r = (rows - i).min(MR);
+                        let block = Block {
+                            a: a.add((i0 + i) * lda + t0),
+                            lda,
+                            k: depth,
+                            panel,
+                            c: c.add((i0 + i) * ldc + p * NR),
+                            ldc,
+                            mask,
+                            alpha,
+                            added,
+                        };
+                        match r {
+                            12 => block.run::<12>(),
+                            11 => block.run::<11>(),
+                            10 => block.run::<10>(),
+                            9 => block.run::<9>(),
+                            8 => block.run::<8>(),
+                            7 => block.run::<7>(),
+                            6 => block.run::<6>(),
+                            5 => block.run::<5>(),
+                            4 => block.run::<4>(),
+                            3 => block.run::<3>(),
+                            2 => block.run::<2>(),
+                            _ => block.run::<1>(),
+                        }
+                        i += r;
                     }
-                    i += r;
                 }
             }
         }
@@ -285,7 +295,8 @@ fn lanes(count: usize) -> u16 {
     }
 }
 
-/// One register block of the output: up to MR rows of `a` against one panel.
+/// One register block of the output: up to MR rows of `a` against one panel, over one depth slice of
+/// `k` elements.
 struct Block<T> {
     a: *const T,
     lda: usize,
@@ -295,6 +306,8 @@ struct Block<T> {
     ldc: usize,
     mask: [u16; 2],
     alpha: __m512,
+    /// Whether the block adds to the output (an earlier slice wrote it) rather than writing it.
+    added: bool,
 }
 
 impl<T: Operand> Block<T> {
@@ -337,9 +350,17 @@ impl<T: Operand> Block<T> {
             }
             for (r, acc) in acc.iter().enumerate() {
                 let row = self.c.add(r * self.ldc);
-                _mm512_mask_storeu_ps(row, self.mask[0], _mm512_mul_ps(acc[0], self.alpha));
-                if self.mask[1] != 0 {
-                    _mm512_mask_storeu_ps(row.add(16), self.mask[1], _mm512_mul_ps(acc[1], self.alpha));
+                for (h, acc) in acc.iter().enumerate() {
+                    let (at, mask) = (row.add(16 * h), self.mask[h]);
+                    if mask == 0 {
+                        continue;
+                    }
+                    let v = if self.added {
+                        _mm512_fmadd_ps(*acc, self.alpha, _mm512_maskz_loadu_ps(mask, at))
+                    } else {
+                        _mm512_mul_ps(*acc, self.alpha)
+                    };
+                    _mm512_mask_storeu_ps(at, mask, v);
                 }
             }
         }
@@ -393,6 +414,7 @@ mod tests {
             (13, 33, 7, 9, 40),
             (197, 64, 197, 200, 70),
             (250, 96, 384, 384, 96),
+            (30, 40, 1001, 1003, 41),
         ] {
             let a: Vec<T> = (0..m * lda).map(|_| T::from_f32(rnd())).collect();
             let rows: Vec<T> = (0..k * n).map(|_| T::from_f32(rnd())).collect();
