@@ -49,9 +49,15 @@ fn linear_shapes(cfg: &Config, batch: usize) -> [(&'static str, usize, usize, us
     ]
 }
 
+/// The median, as Python's `statistics.median` takes it (the mean of the middle two of an even count).
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    let h = v.len() / 2;
+    if v.len().is_multiple_of(2) {
+        (v[h - 1] + v[h]) / 2.0
+    } else {
+        v[h]
+    }
 }
 
 fn seconds(reps: usize, mut f: impl FnMut()) -> f64 {
@@ -91,10 +97,27 @@ fn main() {
         }
         Err(e) => println!("bf16 skipped: {e}"),
     }
-    // `cargo bench --bench encoder -- vits14` measures one architecture (cargo passes `--bench` too).
-    let only: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with("--"));
+    // `cargo bench --bench encoder -- vits14` measures one architecture (cargo passes `--bench` too);
+    // `-- vits14 16` only its encodes at batch 16, for benches/paired.sh.
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let only = args.first();
+    let one_batch: Option<usize> = args.get(1).map(|b| b.parse().expect("a batch size"));
     for cfg in [Config::vits14(), Config::vitb14()] {
-        if only.as_ref().is_some_and(|o| *o != cfg.architecture) {
+        if only.is_some_and(|o| *o != cfg.architecture) {
+            continue;
+        }
+        if let Some(batch) = one_batch {
+            for &(precision, _) in &precisions {
+                let enc = model(&cfg, precision);
+                let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev).unwrap();
+                let reps = if batch == 1 { 5 } else { 2 };
+                let s = seconds(reps, || drop(enc.encode_tensor(&x).unwrap()));
+                let ips = batch as f64 / s;
+                println!(
+                    "candle {} {precision} batch={batch} images_per_s={ips:.2}",
+                    cfg.architecture
+                );
+            }
             continue;
         }
         for batch in [1, 16] {

@@ -18,13 +18,15 @@ presets = {
                    height_dim=128, salad={"clusters": 64, "cluster_dim": 128, "token_dim": 256, "hidden": 512}),
 }
 presets["vitb14"] = dict(presets["vits14"], architecture="vitb14", hidden=768, heads=12)
-# `encoder_torch.py vits14` measures one architecture, as `cargo bench --bench encoder -- vits14` does.
+# `encoder_torch.py vits14` measures one architecture, as `cargo bench --bench encoder -- vits14` does;
+# `vits14 16` only at batch 16.
 only = sys.argv[1] if len(sys.argv) > 1 else None
+batches = (int(sys.argv[2]),) if len(sys.argv) > 2 else (1, 16)
 for name, cfg in presets.items():
     if only is not None and name != only:
         continue
     model = g.HeVprRef(cfg).eval()
-    for batch in (1, 16):
+    for batch in batches:
         x = torch.randn(batch, 3, 224, 224)
         for mode in ("fp32", "bf16"):
             def run():
