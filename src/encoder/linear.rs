@@ -1,5 +1,5 @@
 //! A frozen linear layer whose weights are laid out once, at load, for the kernel that runs it: hevpr's
-//! AVX-512 f32 kernel ([`super::avx512`]), its AVX512-BF16 kernel or MKL's bf16 product (both through
+//! AVX-512 f32 kernel (src/encoder/avx512.rs), its AVX512-BF16 kernel or MKL's bf16 product (both through
 //! [`super::bf16`]'s choice). The f32 weights are not kept, and there is no backward pass: the frozen
 //! backbone and inference use it, training's layers are candle's.
 
