@@ -12,11 +12,12 @@
 //! for a whole depth slice of k ([`KC`] words). Products are sequential: callers spread row blocks over
 //! threads.
 
+use super::kernels::Strided;
 use half::bf16;
 use std::arch::x86_64::*;
 
 /// Output columns per packed panel: two 512-bit registers of f32.
-pub const NR: usize = 32;
+const NR: usize = 32;
 /// Output rows per register block: 2 x 12 accumulators, 2 panel loads and a broadcast fit the 32
 /// registers.
 pub const MR: usize = 12;
@@ -188,29 +189,19 @@ pub unsafe fn gemm<T: Operand>(m: usize, alpha: f32, a: (*const T, usize), b: &P
     unsafe { T::gemm(m, alpha, a, b, c) }
 }
 
-/// [`gemm`] with `b` (`k` x `n`) packed into `packed` first from its columns (`b_by_columns`: column j is
-/// `b[j * ldb..][..k]`) or its rows (row t is `b[t * ldb..][..n]`): a product whose right operand changes
-/// at every call, as attention's.
+/// The product `p` through [`gemm`], with its `b` packed into `packed` first: a product whose right
+/// operand changes at every call, as attention's.
 ///
 /// # Safety
-/// As [`gemm`].
-#[allow(clippy::too_many_arguments)]
-pub unsafe fn gemm_packing<T: Operand>(
-    (m, n, k): (usize, usize, usize),
-    alpha: f32,
-    a: (*const T, usize),
-    (b, ldb): (&[T], usize),
-    b_by_columns: bool,
-    c: (*mut f32, usize),
-    packed: &mut Packed<T>,
-) {
-    if b_by_columns {
-        packed.pack_columns(b, ldb, k, n);
+/// As [`gemm`], for `p`'s `a` and `c`.
+pub unsafe fn gemm_packing<T: Operand>(p: &Strided<T>, packed: &mut Packed<T>) {
+    if p.b_by_columns {
+        packed.pack_columns(p.b, p.ldb, p.k, p.n);
     } else {
-        packed.pack_rows(b, ldb, k, n);
+        packed.pack_rows(p.b, p.ldb, p.k, p.n);
     }
     // SAFETY: the caller vouches for the CPU, a and c; b is packed.
-    unsafe { gemm(m, alpha, a, packed, c) }
+    unsafe { gemm(p.m, p.alpha, (p.a, p.lda), packed, (p.c, p.ldc)) }
 }
 
 #[target_feature(enable = "avx512f")]

@@ -5,6 +5,7 @@
 //! (f32 inputs below the normal range become zero where the CPU converts them); the summation order
 //! differs.
 
+use super::kernels::Strided;
 use super::mkl::{self, Mkl};
 use super::precision::Bf16Hardware;
 use half::bf16;
@@ -45,41 +46,18 @@ pub(super) struct Scratch {
 }
 
 impl Kernels {
-    /// `c[m, n] = alpha * a[m, k] @ b` with `a`'s rows `lda` apart and `c`'s `ldc` apart; `b` is given by
-    /// its columns (`b_by_columns`: column j is `b[j * ldb..][..k]`) or by its rows (row t is
-    /// `b[t * ldb..][..n]`). hevpr's kernel packs `b` into `scratch` first.
+    /// The product `p`; hevpr's kernel packs its `b` into `scratch` first.
     ///
     /// # Safety
-    /// `a` must hold `m` rows of `k` and `c` `m` rows of `n`, `c` written by no one else during the call.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn gemm_strided(
-        &self,
-        (m, n, k): (usize, usize, usize),
-        alpha: f32,
-        (a, lda): (*const bf16, usize),
-        (b, ldb): (&[bf16], usize),
-        b_by_columns: bool,
-        (c, ldc): (*mut f32, usize),
-        scratch: &mut Scratch,
-    ) {
+    /// `p`'s `a` and `c` must hold the matrices its sizes and strides describe, `c` written by no one
+    /// else during the call.
+    pub(super) unsafe fn gemm_strided(&self, p: &Strided<bf16>, scratch: &mut Scratch) {
         match self {
             // SAFETY: the caller vouches for a and c; b is a slice that holds its rows or columns.
-            Kernels::Mkl(mkl) => unsafe {
-                mkl.gemm_strided((m, n, k), alpha, (a, lda), (b.as_ptr(), ldb), b_by_columns, (c, ldc))
-            },
+            Kernels::Mkl(mkl) => unsafe { mkl.gemm_strided(p) },
             // SAFETY: the kernel is chosen only where it runs; the caller vouches for a and c.
             #[cfg(target_arch = "x86_64")]
-            Kernels::Dpbf16 => unsafe {
-                super::avx512::gemm_packing(
-                    (m, n, k),
-                    alpha,
-                    (a, lda),
-                    (b, ldb),
-                    b_by_columns,
-                    (c, ldc),
-                    &mut scratch.bf16,
-                )
-            },
+            Kernels::Dpbf16 => unsafe { super::avx512::gemm_packing(p, &mut scratch.bf16) },
         }
     }
 }

@@ -183,6 +183,24 @@ macro_rules! dispatch {
 }
 pub(super) use dispatch;
 
+/// One matrix product `c[m, n] = alpha * a[m, k] @ b` of operands read where they lie: `a`'s rows `lda`
+/// elements apart, `c`'s `ldc` apart, and `b` given by its columns (`b_by_columns`: column j is
+/// `b[j * ldb..][..k]`, as a linear layer's weight rows or attention's keys) or by its rows (row t is
+/// `b[t * ldb..][..n]`, as attention's values).
+pub(super) struct Strided<'a, T> {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub alpha: f32,
+    pub a: *const T,
+    pub lda: usize,
+    pub b: &'a [T],
+    pub ldb: usize,
+    pub b_by_columns: bool,
+    pub c: *mut f32,
+    pub ldc: usize,
+}
+
 /// An output buffer left unzeroed: calloc clears a reused allocation with a full pass, which cost a
 /// tenth of a batch-1 encode. Every element is written before [`assume_init`].
 pub(super) fn output(len: usize) -> Vec<MaybeUninit<f32>> {

@@ -4,7 +4,7 @@
 //! backbone and inference use it, training's layers are candle's.
 
 use super::bf16::{to_bf16, Kernels};
-use super::kernels::{assume_init, contiguous_f32, finish_rows, output, written, Tail};
+use super::kernels::{assume_init, contiguous_f32, finish_rows, output, written, Strided, Tail};
 use super::mkl::Mkl;
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape};
 use half::bf16;
@@ -106,11 +106,17 @@ impl Linear {
     }
 }
 
+/// Rows per register block of hevpr's kernels.
+#[cfg(target_arch = "x86_64")]
+const WHOLE: usize = super::avx512::MR;
+#[cfg(not(target_arch = "x86_64"))]
+const WHOLE: usize = 1;
+
 /// Rows per parallel block: enough blocks for every thread, none so small that the kernels starve, and
 /// whole register blocks of hevpr's kernels.
 fn block_rows(m: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
-    m.div_ceil(threads * 2).max(32).next_multiple_of(12)
+    m.div_ceil(threads * 2).max(32).next_multiple_of(WHOLE)
 }
 
 impl CustomOp1 for Linear {
@@ -133,14 +139,19 @@ impl CustomOp1 for Linear {
         match &*self.weight {
             // SAFETY: xc is mc x k, the weight n x k and yc mc x n; with beta = 0 MKL writes all of yc.
             Weight::Mkl(mkl, w) => self.rows(&to_bf16(x), &mut y, |xc, yc| unsafe {
-                mkl.gemm_strided(
-                    (xc.len() / k, n, k),
-                    1.0,
-                    (xc.as_ptr(), k),
-                    (w.as_ptr(), k),
-                    true,
-                    (yc.as_mut_ptr(), n),
-                )
+                mkl.gemm_strided(&Strided {
+                    m: xc.len() / k,
+                    n,
+                    k,
+                    alpha: 1.0,
+                    a: xc.as_ptr(),
+                    lda: k,
+                    b: w,
+                    ldb: k,
+                    b_by_columns: true,
+                    c: yc.as_mut_ptr(),
+                    ldc: n,
+                })
             }),
             // SAFETY (both arms): the weight exists only where its kernel is available; xc is mc x k and
             // yc mc x n.

@@ -8,6 +8,7 @@
 //! blocks of one product, and the heads of attention, are spread over rayon's threads (see
 //! [`super::bf16`]).
 
+use super::kernels::Strided;
 use half::bf16;
 use std::ffi::c_int;
 use std::sync::OnceLock;
@@ -98,40 +99,31 @@ impl Mkl {
         }
     }
 
-    /// `c[m, n] = alpha * a[m, k] @ op(b)` with `op(b) = b^T` for `b` stored `[n, k]` (`b_transposed`),
-    /// else `b` stored `[k, n]`; every matrix row-major, rows `lda`, `ldb` and `ldc` elements apart.
+    /// The product `p` (`cblas_gemm_bf16bf16f32`, row-major; `b` given by its columns is `b^T` stored
+    /// `[n, k]`).
     ///
     /// # Safety
-    /// The pointers must hold the matrices the sizes and leading dimensions describe, and `c` must not
-    /// be written by anyone else during the call.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn gemm_strided(
-        &self,
-        (m, n, k): (usize, usize, usize),
-        alpha: f32,
-        (a, lda): (*const bf16, usize),
-        (b, ldb): (*const bf16, usize),
-        b_transposed: bool,
-        (c, ldc): (*mut f32, usize),
-    ) {
-        let transb = if b_transposed { TRANS } else { NO_TRANS };
+    /// `p`'s `a` and `c` must hold the matrices its sizes and strides describe, and `c` must not be
+    /// written by anyone else during the call.
+    pub(super) unsafe fn gemm_strided(&self, p: &Strided<bf16>) {
+        let transb = if p.b_by_columns { TRANS } else { NO_TRANS };
         // SAFETY: the caller vouches for the matrices.
         unsafe {
             (self.gemm)(
                 ROW_MAJOR,
                 NO_TRANS,
                 transb,
-                m as i64,
-                n as i64,
-                k as i64,
-                alpha,
-                a.cast(),
-                lda as i64,
-                b.cast(),
-                ldb as i64,
+                p.m as i64,
+                p.n as i64,
+                p.k as i64,
+                p.alpha,
+                p.a.cast(),
+                p.lda as i64,
+                p.b.as_ptr().cast(),
+                p.ldb as i64,
                 0.0,
-                c,
-                ldc as i64,
+                p.c,
+                p.ldc as i64,
             )
         }
     }

@@ -11,7 +11,7 @@
 
 use super::bf16::{convert, to_bf16, Kernels, Scratch};
 use super::kernels::{
-    assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Shared, Tail,
+    assume_init, contiguous_f32, finish_rows, on_cpu, output, softmax_rows_in_place, written, Shared, Strided, Tail,
 };
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
@@ -65,40 +65,30 @@ pub(super) unsafe fn gemm_f32(
     }
 }
 
-/// `c[m, n] = alpha * a[m, k] @ b` in f32 on this thread, `b` given by its columns or its rows as in
-/// [`Kernels::gemm_strided`]: hevpr's AVX-512 kernel where the CPU has it (packing `b` into `scratch`),
-/// else `gemm`.
+/// The product `p` in f32 on this thread: hevpr's AVX-512 kernel where the CPU has it (packing `b` into
+/// `scratch`), else `gemm`.
 ///
 /// # Safety
-/// `a` must hold `m` rows of `k` and `c` `m` rows of `n`, `c` written by no one else during the call.
-#[allow(clippy::too_many_arguments)]
-unsafe fn product_f32(
-    (m, n, k): (usize, usize, usize),
-    alpha: f32,
-    (a, lda): (*const f32, usize),
-    (b, ldb): (&[f32], usize),
-    b_by_columns: bool,
-    (c, ldc): (*mut f32, usize),
-    scratch: &mut Scratch,
-) {
+/// `p`'s `a` and `c` must hold the matrices its sizes and strides describe, `c` written by no one else
+/// during the call.
+unsafe fn product_f32(p: &Strided<f32>, scratch: &mut Scratch) {
     #[cfg(target_arch = "x86_64")]
     if <f32 as super::avx512::Operand>::available() {
         // SAFETY: the CPU runs the kernel; the caller vouches for a and c.
-        return unsafe {
-            super::avx512::gemm_packing(
-                (m, n, k),
-                alpha,
-                (a, lda),
-                (b, ldb),
-                b_by_columns,
-                (c, ldc),
-                &mut scratch.f32,
-            )
-        };
+        return unsafe { super::avx512::gemm_packing(p, &mut scratch.f32) };
     }
-    let (rs, cs) = if b_by_columns { (1, ldb) } else { (ldb, 1) };
+    let (rs, cs) = if p.b_by_columns { (1, p.ldb) } else { (p.ldb, 1) };
     // SAFETY: the caller vouches for a and c; b's strides stay inside the slice that holds it.
-    unsafe { gemm_f32((m, n, k), alpha, (a, lda, 1), (b.as_ptr(), rs, cs), (c, ldc), 1) }
+    unsafe {
+        gemm_f32(
+            (p.m, p.n, p.k),
+            p.alpha,
+            (p.a, p.lda, 1),
+            (p.b.as_ptr(), rs, cs),
+            (p.c, p.ldc),
+            1,
+        )
+    }
 }
 
 /// `x @ w^T + bias`, then `tail`: `x` `[.., K]`, `w` `[N, K]`, `bias` `[N]`.
@@ -238,6 +228,63 @@ struct Attention {
     kernels: Option<&'static Kernels>,
 }
 
+/// Where each attention task's operands lie: task t is image t / heads, head t % heads, whose q, k and v
+/// are `n` x `hd` matrices with rows 3C apart inside `qkv` `[B, N, 3C]`, and whose output is columns
+/// h * hd .. (h + 1) * hd of the image's `[N, C]` block.
+struct Heads {
+    heads: usize,
+    n: usize,
+    c: usize,
+    hd: usize,
+    scale: f32,
+}
+
+impl Heads {
+    /// Task t's q within a token's row of `qkv`.
+    fn base(&self, t: usize) -> usize {
+        (t / self.heads) * self.n * 3 * self.c + (t % self.heads) * self.hd
+    }
+
+    /// `s = scale * q k^T` of task t (`s` `n` x `n`; k^T given by its columns, the key rows).
+    fn scores<'a, T>(&self, qkv: &'a [T], t: usize, s: &mut [f32]) -> Strided<'a, T> {
+        let q = self.base(t);
+        Strided {
+            m: self.n,
+            n: self.n,
+            k: self.hd,
+            alpha: self.scale,
+            a: qkv[q..].as_ptr(),
+            lda: 3 * self.c,
+            b: &qkv[q + self.c..],
+            ldb: 3 * self.c,
+            b_by_columns: true,
+            c: s.as_mut_ptr(),
+            ldc: self.n,
+        }
+    }
+
+    /// `out = p v` of task t, from its probabilities `p` (`n` x `n`) into its block of `out` `[B, N, C]`
+    /// (v given by its rows).
+    fn mix<'a, T>(&self, qkv: &'a [T], t: usize, p: *const T, out: *mut f32) -> Strided<'a, T> {
+        let at = (t / self.heads) * self.n * self.c + (t % self.heads) * self.hd;
+        Strided {
+            m: self.n,
+            n: self.hd,
+            k: self.n,
+            alpha: 1.0,
+            a: p,
+            lda: self.n,
+            b: &qkv[self.base(t) + 2 * self.c..],
+            ldb: 3 * self.c,
+            b_by_columns: false,
+            // The offset stays inside `out`, which holds every task's block; wrapping_add keeps this
+            // safe code.
+            c: out.wrapping_add(at),
+            ldc: self.c,
+        }
+    }
+}
+
 impl CustomOp1 for Attention {
     fn name(&self) -> &'static str {
         "fused-attention"
@@ -257,40 +304,24 @@ impl CustomOp1 for Attention {
         let (c, hd) = (c3 / 3, c3 / 3 / self.heads);
         let mut out = output(b * n * c);
         let dst = Shared(out.as_mut_ptr().cast());
+        let heads = Heads {
+            heads: self.heads,
+            n,
+            c,
+            hd,
+            scale: self.scale,
+        };
         let tasks = b * self.heads;
-        // Task t is image t / heads, head t % heads: its q, k and v start `base` into a token's row and
-        // its output is columns h * hd .. (h + 1) * hd of the image's [N, C] block.
-        let base = |t: usize| (t / self.heads) * n * c3 + (t % self.heads) * hd;
-        let out_at = |t: usize| (t / self.heads) * n * c + (t % self.heads) * hd;
         match self.kernels {
             None => (0..tasks).into_par_iter().for_each_init(
                 || (vec![0f32; n * n], Scratch::default()),
                 |(s, scratch), t| {
-                    let (q, o) = (base(t), out_at(t));
-                    // SAFETY: q, k and v are n x hd matrices with rows c3 apart inside qkv (k^T given by
-                    // its columns, the key rows, and v by its rows); s is n x n; the output block is
-                    // n x hd with rows c apart inside out, written by task t only.
+                    // SAFETY: `Heads` keeps both products inside qkv, s and task t's output block,
+                    // which only task t writes.
                     unsafe {
-                        let p = qkv.as_ptr();
-                        product_f32(
-                            (n, n, hd),
-                            self.scale,
-                            (p.add(q), c3),
-                            (&qkv[q + c..], c3),
-                            true,
-                            (s.as_mut_ptr(), n),
-                            scratch,
-                        );
+                        product_f32(&heads.scores(qkv, t, s), scratch);
                         softmax_rows_in_place(s, n);
-                        product_f32(
-                            (n, hd, n),
-                            1.0,
-                            (s.as_ptr(), n),
-                            (&qkv[q + 2 * c..], c3),
-                            false,
-                            (dst.ptr().add(o), c),
-                            scratch,
-                        );
+                        product_f32(&heads.mix(qkv, t, s.as_ptr(), dst.ptr()), scratch);
                     }
                 },
             ),
@@ -299,31 +330,12 @@ impl CustomOp1 for Attention {
                 (0..tasks).into_par_iter().for_each_init(
                     || (vec![0f32; n * n], vec![bf16::ZERO; n * n], Scratch::default()),
                     |(s, sb, scratch), t| {
-                        let (q, o) = (base(t), out_at(t));
-                        let p = qkv.as_ptr();
-                        // SAFETY: as in the f32 branch, over the bf16 copy of qkv: k^T is given by its
-                        // columns (the key rows) and v by its rows.
+                        // SAFETY: as in the f32 branch, over the bf16 copy of qkv.
                         unsafe {
-                            kernels.gemm_strided(
-                                (n, n, hd),
-                                self.scale,
-                                (p.add(q), c3),
-                                (&qkv[q + c..], c3),
-                                true,
-                                (s.as_mut_ptr(), n),
-                                scratch,
-                            );
+                            kernels.gemm_strided(&heads.scores(&qkv, t, s), scratch);
                             softmax_rows_in_place(s, n);
                             convert(s, sb);
-                            kernels.gemm_strided(
-                                (n, hd, n),
-                                1.0,
-                                (sb.as_ptr(), n),
-                                (&qkv[q + 2 * c..], c3),
-                                false,
-                                (dst.ptr().add(o), c),
-                                scratch,
-                            );
+                            kernels.gemm_strided(&heads.mix(&qkv, t, sb.as_ptr(), dst.ptr()), scratch);
                         }
                     },
                 )
