@@ -125,6 +125,13 @@ impl<T: Operand> Packed<T> {
         words
     }
 
+    /// A linear layer's `weight` (`[out, in]`, row-major) packed as the right operand of `x @ weight^T`.
+    pub fn weight(weight: &[T], out_dim: usize, in_dim: usize) -> Packed<T> {
+        let mut packed = Packed::default();
+        packed.pack_columns(weight, in_dim, in_dim, out_dim);
+        packed
+    }
+
     /// Packs the `k` x `n` operand given by its columns: column j is `bt[j * ldb..][..k]` (a linear
     /// layer's weight rows, attention's keys), reusing this buffer.
     pub fn pack_columns(&mut self, bt: &[T], ldb: usize, k: usize, n: usize) {

@@ -48,22 +48,25 @@ impl Linear {
         let weight = match kernels {
             Kernels::Mkl(m) => Weight::Mkl(m, weight),
             #[cfg(target_arch = "x86_64")]
-            Kernels::Dpbf16 => {
-                let mut packed = super::avx512::Packed::default();
-                packed.pack_columns(&weight, in_dim, in_dim, out_dim);
-                Weight::Bf16(packed)
-            }
+            Kernels::Dpbf16 => Weight::Bf16(super::avx512::Packed::weight(&weight, out_dim, in_dim)),
         };
         Linear::of(weight, bias, out_dim, in_dim)
+    }
+
+    /// Whether this CPU runs [`Linear::f32`]'s kernel (AVX-512).
+    pub fn f32_runs() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return <f32 as super::avx512::Operand>::available();
+        #[cfg(not(target_arch = "x86_64"))]
+        false
     }
 
     /// The same layer in f32 on hevpr's AVX-512 kernel; None where this CPU has no AVX-512.
     pub fn f32(weight: &[f32], bias: Option<Vec<f32>>, out_dim: usize, in_dim: usize) -> Option<Linear> {
         assert_eq!(weight.len(), out_dim * in_dim);
         #[cfg(target_arch = "x86_64")]
-        if <f32 as super::avx512::Operand>::available() {
-            let mut packed = super::avx512::Packed::default();
-            packed.pack_columns(weight, in_dim, in_dim, out_dim);
+        if Linear::f32_runs() {
+            let packed = super::avx512::Packed::weight(weight, out_dim, in_dim);
             return Some(Linear::of(Weight::F32(packed), bias, out_dim, in_dim));
         }
         None

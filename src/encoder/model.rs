@@ -130,7 +130,7 @@ impl Dense {
     /// not variables (frozen) leaves candle's product for hevpr's kernel on a CPU with AVX-512.
     fn new(f32: Linear, kernels: Option<&'static Kernels>) -> Result<Dense> {
         let frozen = !f32.weight().is_variable() && !f32.bias().is_some_and(Tensor::is_variable);
-        if kernels.is_none() && !(frozen && f32.weight().device().is_cpu()) {
+        if kernels.is_none() && !(frozen && f32.weight().device().is_cpu() && linear::Linear::f32_runs()) {
             return Ok(Dense::F32(f32));
         }
         let (out_dim, in_dim) = f32.weight().dims2()?;
