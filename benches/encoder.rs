@@ -98,7 +98,7 @@ fn main() {
         Err(e) => println!("bf16 skipped: {e}"),
     }
     // `cargo bench --bench encoder -- vits14` measures one architecture (cargo passes `--bench` too);
-    // `-- vits14 16` only its encodes at batch 16, for benches/paired.sh.
+    // `-- vits14 16` only its encodes at batch 16 (no layer rates, no profile), for benches/paired.sh.
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let only = args.first();
     let one_batch: Option<usize> = args.get(1).map(|b| b.parse().expect("a batch size"));
@@ -106,21 +106,9 @@ fn main() {
         if only.is_some_and(|o| *o != cfg.architecture) {
             continue;
         }
-        if let Some(batch) = one_batch {
-            for &(precision, _) in &precisions {
-                let enc = model(&cfg, precision);
-                let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev).unwrap();
-                let reps = if batch == 1 { 5 } else { 2 };
-                let s = seconds(reps, || drop(enc.encode_tensor(&x).unwrap()));
-                let ips = batch as f64 / s;
-                println!(
-                    "candle {} {precision} batch={batch} images_per_s={ips:.2}",
-                    cfg.architecture
-                );
-            }
-            continue;
-        }
-        for batch in [1, 16] {
+        let batches = one_batch.map_or(vec![1, 16], |b| vec![b]);
+        let layer_batches: &[usize] = if one_batch.is_some() { &[] } else { &[1, 16] };
+        for &batch in layer_batches {
             for (name, m, n, k) in linear_shapes(&cfg, batch) {
                 let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
                 let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
@@ -150,7 +138,7 @@ fn main() {
         }
         for &(precision, rate) in &precisions {
             let enc = model(&cfg, precision);
-            for batch in [1usize, 16] {
+            for &batch in &batches {
                 let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev).unwrap();
                 let reps = if batch == 1 { 5 } else { 2 };
                 let s = seconds(reps, || drop(enc.encode_tensor(&x).unwrap()));
@@ -161,6 +149,9 @@ fn main() {
                     cfg.architecture,
                     100.0 * achieved / rate
                 );
+            }
+            if one_batch.is_some() {
+                continue;
             }
             for (batch, reps) in [(1usize, 8usize), (16, 1)] {
                 let x = Tensor::randn(0f32, 1.0, (batch, 3, 224, 224), &dev).unwrap();
