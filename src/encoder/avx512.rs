@@ -8,9 +8,11 @@
 //! The right operand is packed once (a linear layer's weights at load, attention's keys and values per
 //! head): panels of [`NR`] columns, each a run of k words: one f32, or a pair of bf16
 //! `(b[2p][j], b[2p + 1][j])`, so one 512-bit load holds 16 columns' words. The left operand is read in
-//! place, a word of a row broadcast per step; an [`MR`] x [`NR`] block of the output stays in registers
-//! for a whole depth slice of k ([`KC`] words). Products are sequential: callers spread row blocks over
-//! threads.
+//! place, a word of a row broadcast per step, except where its rows are a multiple of 4 KiB apart: there
+//! they all fall into one set of the L1 cache and evict each other (ViT-B's fc2 in f32, 3072 inputs), so
+//! each cache block is first packed into register blocks. An [`MR`] x [`NR`] block of the output stays
+//! in registers for a whole depth slice of k ([`KC`] words). Products are sequential: callers spread
+//! row blocks over threads.
 
 use super::kernels::Strided;
 use half::bf16;
@@ -235,6 +237,15 @@ unsafe fn blocks<T: Operand>(
 ) {
     let (n, k) = (b.n, b.k);
     let words = k.div_ceil(T::PER_WORD);
+    let packing = m > 1 && (lda * std::mem::size_of::<T>()).is_multiple_of(4096);
+    let mut packed_a = vec![
+        0u32;
+        if packing {
+            m.min(MC).next_multiple_of(MR) * words.min(KC)
+        } else {
+            0
+        }
+    ];
     // SAFETY (whole body): the caller vouches for the CPU; panel p has `words` runs of NR, and the blocks
     // below stay inside a's and c's rows.
     unsafe {
@@ -244,6 +255,10 @@ unsafe fn blocks<T: Operand>(
             for w0 in (0..words).step_by(KC) {
                 let (t0, added) = (w0 * T::PER_WORD, w0 > 0);
                 let depth = (k - t0).min(KC * T::PER_WORD);
+                let slice = depth.div_ceil(T::PER_WORD);
+                if packing {
+                    pack_a(a.add(i0 * lda + t0), lda, rows, depth, &mut packed_a);
+                }
                 for p in 0..n.div_ceil(NR) {
                     let cols = (n - p * NR).min(NR);
                     let mask = [lanes(cols), lanes(cols.saturating_sub(16))];
@@ -252,9 +267,13 @@ unsafe fn blocks<T: Operand>(
                     while i < rows {
                         let r = (rows - i).min(MR);
                         let block = Block {
-                            a: a.add((i0 + i) * lda + t0),
+                            a: if packing {
+                                packed_a.as_ptr().add(i * slice).cast()
+                            } else {
+                                a.add((i0 + i) * lda + t0)
+                            },
                             lda,
-                            k: depth,
+                            k: if packing { slice * T::PER_WORD } else { depth },
                             panel,
                             c: c.add((i0 + i) * ldc + p * NR),
                             ldc,
@@ -262,23 +281,39 @@ unsafe fn blocks<T: Operand>(
                             alpha,
                             added,
                         };
-                        match r {
-                            12 => block.run::<12>(),
-                            11 => block.run::<11>(),
-                            10 => block.run::<10>(),
-                            9 => block.run::<9>(),
-                            8 => block.run::<8>(),
-                            7 => block.run::<7>(),
-                            6 => block.run::<6>(),
-                            5 => block.run::<5>(),
-                            4 => block.run::<4>(),
-                            3 => block.run::<3>(),
-                            2 => block.run::<2>(),
-                            _ => block.run::<1>(),
+                        if packing {
+                            block.run_rows::<true>(r)
+                        } else {
+                            block.run_rows::<false>(r)
                         }
                         i += r;
                     }
                 }
+            }
+        }
+    }
+}
+
+/// Packs `depth` elements of `rows` rows of `a` (`lda` apart) into `dst` as register blocks: block b,
+/// word q, row r at `(b * words + q) * MR + r`, a row's last word zero past `depth`.
+///
+/// # Safety
+/// `a` must hold the rows, and `dst` whole register blocks of them.
+#[inline(always)]
+unsafe fn pack_a<T: Operand>(a: *const T, lda: usize, rows: usize, depth: usize, dst: &mut [u32]) {
+    let words = depth.div_ceil(T::PER_WORD);
+    let full = depth / T::PER_WORD;
+    for r in 0..rows {
+        // SAFETY: row r holds `depth` elements, read a word (PER_WORD elements, 4 bytes) at a time.
+        unsafe {
+            let row = a.add(r * lda);
+            let mut at = dst[(r / MR) * words * MR + r % MR..].iter_mut().step_by(MR);
+            for (q, d) in at.by_ref().take(full).enumerate() {
+                *d = row.add(q * T::PER_WORD).cast::<u32>().read_unaligned();
+            }
+            if full < words {
+                let tail = std::slice::from_raw_parts(row.add(full * T::PER_WORD), depth - full * T::PER_WORD);
+                *at.next().expect("a register block holds every word") = T::word(tail);
             }
         }
     }
@@ -296,6 +331,8 @@ fn lanes(count: usize) -> u16 {
 /// One register block of the output: up to MR rows of `a` against one panel, over one depth slice of
 /// `k` elements.
 struct Block<T> {
+    /// The first row: in `a` itself, rows `lda` elements apart, or packed by [`pack_a`] (its register
+    /// block, `k` a whole number of words).
     a: *const T,
     lda: usize,
     k: usize,
@@ -324,8 +361,30 @@ impl<T: Operand> Block<T> {
         }
     }
 
+    /// [`Block::run`] for `r` rows, read in place or `PACKED`.
     #[inline(always)]
-    unsafe fn run<const R: usize>(&self) {
+    unsafe fn run_rows<const PACKED: bool>(&self, r: usize) {
+        // SAFETY: the caller's.
+        unsafe {
+            match r {
+                12 => self.run::<12, PACKED>(),
+                11 => self.run::<11, PACKED>(),
+                10 => self.run::<10, PACKED>(),
+                9 => self.run::<9, PACKED>(),
+                8 => self.run::<8, PACKED>(),
+                7 => self.run::<7, PACKED>(),
+                6 => self.run::<6, PACKED>(),
+                5 => self.run::<5, PACKED>(),
+                4 => self.run::<4, PACKED>(),
+                3 => self.run::<3, PACKED>(),
+                2 => self.run::<2, PACKED>(),
+                _ => self.run::<1, PACKED>(),
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn run<const R: usize, const PACKED: bool>(&self) {
         // SAFETY (whole body): the caller's bounds; a row's last word when k leaves it short is read
         // element by element, so nothing past a row is touched.
         unsafe {
@@ -333,10 +392,14 @@ impl<T: Operand> Block<T> {
             let full = self.k / T::PER_WORD;
             for q in 0..full {
                 self.step(&mut acc, q, |r| {
-                    self.a
-                        .add(r * self.lda + T::PER_WORD * q)
-                        .cast::<i32>()
-                        .read_unaligned()
+                    if PACKED {
+                        self.a.cast::<u32>().add(q * MR + r).read() as i32
+                    } else {
+                        self.a
+                            .add(r * self.lda + T::PER_WORD * q)
+                            .cast::<i32>()
+                            .read_unaligned()
+                    }
                 });
             }
             let rest = self.k - full * T::PER_WORD;
@@ -394,7 +457,8 @@ mod tests {
     }
 
     /// The product in f64 of the operands as the kernel holds them, against the kernel's, over shapes
-    /// that leave partial register blocks, partial panels, odd k, several cache blocks and strided rows.
+    /// that leave partial register blocks, partial panels, odd k, several cache blocks and strided rows,
+    /// read in place and packed.
     fn the_kernel_multiplies<T: Exact>() {
         if !T::available() {
             eprintln!("skipped: this CPU has no {}", std::any::type_name::<T>());
@@ -413,6 +477,8 @@ mod tests {
             (197, 64, 197, 200, 70),
             (250, 96, 384, 384, 96),
             (30, 40, 1001, 1003, 41),
+            // Rows 8 KiB (f32) or 4 KiB (bf16) apart are packed first, here over several cache blocks.
+            (130, 70, 1001, 2048, 75),
         ] {
             let a: Vec<T> = (0..m * lda).map(|_| T::from_f32(rnd())).collect();
             let rows: Vec<T> = (0..k * n).map(|_| T::from_f32(rnd())).collect();
