@@ -97,15 +97,20 @@ impl Linear {
     /// threads; `product` writes a block's `x @ w^T` whole.
     fn rows<T: Sync>(&self, x: &[T], y: &mut [MaybeUninit<f32>], product: impl Fn(&[T], &mut [f32]) + Sync) {
         let (k, n) = (self.in_dim, self.out_dim);
-        let rows = block_rows(x.len() / k);
-        y.par_chunks_mut(rows * n)
-            .zip(x.par_chunks(rows * k))
-            .for_each(|(yc, xc)| {
-                // SAFETY: `product` writes every element of its block.
-                let yc = unsafe { written(yc) };
-                product(xc, yc);
-                finish_rows(yc, n, self.bias.as_deref().map(Vec::as_slice), self.tail);
-            });
+        let (mut x, mut y) = (x, y);
+        let mut blocks = Vec::new();
+        for rows in block_rows(x.len() / k) {
+            let (xc, xr) = x.split_at(rows * k);
+            let (yc, yr) = std::mem::take(&mut y).split_at_mut(rows * n);
+            blocks.push((xc, yc));
+            (x, y) = (xr, yr);
+        }
+        blocks.into_par_iter().for_each(|(xc, yc)| {
+            // SAFETY: `product` writes every element of its block.
+            let yc = unsafe { written(yc) };
+            product(xc, yc);
+            finish_rows(yc, n, self.bias.as_deref().map(Vec::as_slice), self.tail);
+        });
     }
 }
 
@@ -115,11 +120,16 @@ const WHOLE: usize = super::avx512::MR;
 #[cfg(not(target_arch = "x86_64"))]
 const WHOLE: usize = 1;
 
-/// Rows per parallel block: enough blocks for every thread, none so small that the kernels starve, and
-/// whole register blocks of hevpr's kernels.
-fn block_rows(m: usize) -> usize {
+/// The rows of each parallel block, in order: two blocks per thread where each keeps 32 rows, in whole
+/// register blocks of hevpr's kernels shared out evenly, so that each half of the blocks (rayon's first
+/// split) holds half the rows. ViT-B's 257 rows at batch 1 were 72 + 72 | 72 + 41 on two threads; they
+/// are 60 + 72 | 60 + 65.
+fn block_rows(m: usize) -> impl Iterator<Item = usize> {
     let threads = rayon::current_num_threads().max(1);
-    m.div_ceil(threads * 2).max(32).next_multiple_of(WHOLE)
+    let whole = m.div_ceil(WHOLE);
+    let blocks = (2 * threads).min(m / 32).max(1).min(whole);
+    let end = move |b: usize| (b * whole / blocks * WHOLE).min(m);
+    (0..blocks).map(move |b| end(b + 1) - end(b))
 }
 
 impl CustomOp1 for Linear {
@@ -212,6 +222,22 @@ mod tests {
             let got = x.apply_op1_no_bwd(&op).unwrap();
             let diff = super::super::kernels::max_abs_diff(&got, &want);
             assert!(diff < 1e-4, "{kernels}: {diff}");
+        }
+    }
+
+    /// The blocks cover the rows in whole register blocks, and each half of them (rayon's first split)
+    /// holds half the rows, to within a register block.
+    #[test]
+    fn row_blocks_share_the_rows_evenly() {
+        assert_eq!(block_rows(0).count(), 0);
+        assert_eq!(block_rows(20).collect::<Vec<_>>(), [20]);
+        for m in [1, 31, 64, 257, 301, 4112] {
+            let rows: Vec<usize> = block_rows(m).collect();
+            assert_eq!(rows.iter().sum::<usize>(), m, "{m}: {rows:?}");
+            assert!(rows[..rows.len() - 1].iter().all(|r| r % WHOLE == 0), "{m}: {rows:?}");
+            let (first, second) = rows.split_at(rows.len() / 2);
+            let (a, b) = (first.iter().sum::<usize>(), second.iter().sum::<usize>());
+            assert!(a.abs_diff(b) <= WHOLE || rows.len() == 1, "{m}: {rows:?}");
         }
     }
 
