@@ -237,15 +237,14 @@ unsafe fn blocks<T: Operand>(
 ) {
     let (n, k) = (b.n, b.k);
     let words = k.div_ceil(T::PER_WORD);
+    // Rows a multiple of 4 KiB apart share one L1 set (the module's doc).
     let packing = m > 1 && (lda * std::mem::size_of::<T>()).is_multiple_of(4096);
-    let mut packed_a = vec![
-        0u32;
-        if packing {
-            m.min(MC).next_multiple_of(MR) * words.min(KC)
-        } else {
-            0
-        }
-    ];
+    let packed_words = if packing {
+        m.min(MC).next_multiple_of(MR) * words.min(KC)
+    } else {
+        0
+    };
+    let mut packed_a = vec![0u32; packed_words];
     // SAFETY (whole body): the caller vouches for the CPU; panel p has `words` runs of NR, and the blocks
     // below stay inside a's and c's rows.
     unsafe {
