@@ -226,9 +226,23 @@ unsafe fn gemm_bf16(m: usize, alpha: f32, a: (*const bf16, usize), b: &Packed<bf
 }
 
 /// The cache and register blocks of [`gemm`], inlined into the entry of each type, which compiles it
-/// for that type's instructions.
+/// for that type's instructions: `a` read in place, or packed where its rows are a multiple of 4 KiB
+/// apart and so share one L1 set (the module's doc).
 #[inline(always)]
-unsafe fn blocks<T: Operand>(
+unsafe fn blocks<T: Operand>(m: usize, alpha: f32, a: (*const T, usize), b: &Packed<T>, c: (*mut f32, usize)) {
+    // SAFETY: the caller's.
+    unsafe {
+        if m > 1 && (a.1 * std::mem::size_of::<T>()).is_multiple_of(4096) {
+            cache_blocks::<T, true>(m, alpha, a, b, c)
+        } else {
+            cache_blocks::<T, false>(m, alpha, a, b, c)
+        }
+    }
+}
+
+/// [`blocks`] with `a` read in place or `PACKED` by [`pack_a`] per cache block and depth slice.
+#[inline(always)]
+unsafe fn cache_blocks<T: Operand, const PACKED: bool>(
     m: usize,
     alpha: f32,
     (a, lda): (*const T, usize),
@@ -237,14 +251,11 @@ unsafe fn blocks<T: Operand>(
 ) {
     let (n, k) = (b.n, b.k);
     let words = k.div_ceil(T::PER_WORD);
-    // Rows a multiple of 4 KiB apart share one L1 set (the module's doc).
-    let packing = m > 1 && (lda * std::mem::size_of::<T>()).is_multiple_of(4096);
-    let packed_words = if packing {
-        m.min(MC).next_multiple_of(MR) * words.min(KC)
+    let mut packed_a = if PACKED {
+        vec![0u32; m.min(MC).next_multiple_of(MR) * words.min(KC)]
     } else {
-        0
+        Vec::new()
     };
-    let mut packed_a = vec![0u32; packed_words];
     // SAFETY (whole body): the caller vouches for the CPU; panel p has `words` runs of NR, and the blocks
     // below stay inside a's and c's rows.
     unsafe {
@@ -255,7 +266,7 @@ unsafe fn blocks<T: Operand>(
                 let (t0, added) = (w0 * T::PER_WORD, w0 > 0);
                 let depth = (k - t0).min(KC * T::PER_WORD);
                 let slice = depth.div_ceil(T::PER_WORD);
-                if packing {
+                if PACKED {
                     pack_a(a.add(i0 * lda + t0), lda, rows, depth, &mut packed_a);
                 }
                 for p in 0..n.div_ceil(NR) {
@@ -266,13 +277,13 @@ unsafe fn blocks<T: Operand>(
                     while i < rows {
                         let r = (rows - i).min(MR);
                         let block = Block {
-                            a: if packing {
+                            a: if PACKED {
                                 packed_a.as_ptr().add(i * slice).cast()
                             } else {
                                 a.add((i0 + i) * lda + t0)
                             },
                             lda,
-                            k: if packing { slice * T::PER_WORD } else { depth },
+                            k: if PACKED { slice * T::PER_WORD } else { depth },
                             panel,
                             c: c.add((i0 + i) * ldc + p * NR),
                             ldc,
@@ -280,10 +291,19 @@ unsafe fn blocks<T: Operand>(
                             alpha,
                             added,
                         };
-                        if packing {
-                            block.run_rows::<true>(r)
-                        } else {
-                            block.run_rows::<false>(r)
+                        match r {
+                            12 => block.run::<12, PACKED>(),
+                            11 => block.run::<11, PACKED>(),
+                            10 => block.run::<10, PACKED>(),
+                            9 => block.run::<9, PACKED>(),
+                            8 => block.run::<8, PACKED>(),
+                            7 => block.run::<7, PACKED>(),
+                            6 => block.run::<6, PACKED>(),
+                            5 => block.run::<5, PACKED>(),
+                            4 => block.run::<4, PACKED>(),
+                            3 => block.run::<3, PACKED>(),
+                            2 => block.run::<2, PACKED>(),
+                            _ => block.run::<1, PACKED>(),
                         }
                         i += r;
                     }
@@ -356,28 +376,6 @@ impl<T: Operand> Block<T> {
                 let a = word(r);
                 acc[0] = T::multiply_add(acc[0], a, b0);
                 acc[1] = T::multiply_add(acc[1], a, b1);
-            }
-        }
-    }
-
-    /// [`Block::run`] for `r` rows, read in place or `PACKED`.
-    #[inline(always)]
-    unsafe fn run_rows<const PACKED: bool>(&self, r: usize) {
-        // SAFETY: the caller's.
-        unsafe {
-            match r {
-                12 => self.run::<12, PACKED>(),
-                11 => self.run::<11, PACKED>(),
-                10 => self.run::<10, PACKED>(),
-                9 => self.run::<9, PACKED>(),
-                8 => self.run::<8, PACKED>(),
-                7 => self.run::<7, PACKED>(),
-                6 => self.run::<6, PACKED>(),
-                5 => self.run::<5, PACKED>(),
-                4 => self.run::<4, PACKED>(),
-                3 => self.run::<3, PACKED>(),
-                2 => self.run::<2, PACKED>(),
-                _ => self.run::<1, PACKED>(),
             }
         }
     }
