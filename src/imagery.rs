@@ -44,6 +44,8 @@ pub enum ImageryError {
         to: String,
         message: String,
     },
+    #[error("{}: georeferencing: {problem}", path.display())]
+    Georeference { path: PathBuf, problem: String },
     #[error("{}: reading pixels: {message}", path.display())]
     Read { path: PathBuf, message: String },
     #[error("{}: no valid pixels to compute the percentile stretch of band {band} from", path.display())]
@@ -258,6 +260,35 @@ pub fn pixel_to_world(gt: &GeoTransform, col: f64, row: f64) -> (f64, f64) {
     (gt[0] + col * gt[1] + row * gt[2], gt[3] + col * gt[4] + row * gt[5])
 }
 
+/// The farthest a footprint may lie from its planning CRS's origin: 100 000 km, over twice the largest
+/// false easting in use (China's 3-degree Gauss-Krüger zones put the zone number in front: up to
+/// 45 500 km). Only broken georeferencing goes beyond it, and polygon operations on such coordinates
+/// panic.
+pub const MAX_COORDINATE_M: Metres = Metres(1e8);
+
+/// What is wrong with a source whose `footprint` (planning CRS `epsg`) and pixel size came from its
+/// georeferencing, if anything.
+fn georeference_problem(footprint: &Polygon, pixel_size_m: Metres, epsg: Epsg) -> Option<String> {
+    let corners = &footprint.exterior().0;
+    if !corners
+        .iter()
+        .all(|c| c.x.abs() <= MAX_COORDINATE_M.0 && c.y.abs() <= MAX_COORDINATE_M.0)
+    {
+        let far = corners
+            .iter()
+            .map(|c| c.x.abs().max(c.y.abs()))
+            .fold(f64::NAN, f64::max);
+        return Some(format!(
+            "its footprint reaches {far:e} m in {epsg}, beyond the {:e} m of any projected CRS",
+            MAX_COORDINATE_M.0
+        ));
+    }
+    if !(pixel_size_m.0.is_finite() && pixel_size_m.0 > 0.0) {
+        return Some(format!("its pixels are {} m across in {epsg}", pixel_size_m.0));
+    }
+    None
+}
+
 /// The raster's outline in its own CRS, densified.
 fn outline(gt: &GeoTransform, width: usize, height: usize) -> (Vec<f64>, Vec<f64>) {
     let (w, h) = (width as f64, height as f64);
@@ -400,6 +431,10 @@ impl Mosaic {
             transform(&ct, &mut xs, &mut ys, &path, &from, &epsg.to_string())?;
             let dx = ((xs[1] - xs[0]).powi(2) + (ys[1] - ys[0]).powi(2)).sqrt();
             let dy = ((xs[2] - xs[0]).powi(2) + (ys[2] - ys[0]).powi(2)).sqrt();
+            let pixel_size_m = Metres((dx * dy).sqrt());
+            if let Some(problem) = georeference_problem(&footprint, pixel_size_m, epsg) {
+                return Err(ImageryError::Georeference { path, problem });
+            }
 
             let stretch = initial_stretch(o.spec.scaling.as_ref(), o.data_type, o.bands.len());
             sources.push(Source {
@@ -411,7 +446,7 @@ impl Mosaic {
                 width_px: o.width,
                 height_px: o.height,
                 crs: from,
-                pixel_size_m: Metres((dx * dy).sqrt()),
+                pixel_size_m,
                 footprint,
                 stretch,
             });

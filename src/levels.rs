@@ -5,6 +5,14 @@ use crate::camera::Camera;
 use crate::units::Metres;
 use serde::{Deserialize, Serialize};
 
+/// The highest flight height hevpr plans levels for, reads from a manifest or takes as a query's label:
+/// 100 km, the edge of space, far above any aircraft that photographs the ground to navigate.
+pub const MAX_HEIGHT_M: Metres = Metres(100_000.0);
+
+/// The widest tile side hevpr cuts: 1000 km, about the width over which one projected CRS maps the ground
+/// without gross distortion (a UTM zone is 668 km wide at the equator).
+pub const MAX_FOOTPRINT_M: Metres = Metres(1_000_000.0);
+
 /// One height level: flights in [min, max) are served by tiles of side `footprint`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Level {

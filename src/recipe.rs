@@ -4,7 +4,7 @@
 
 use crate::camera::Camera;
 use crate::encoder::PrecisionChoice;
-use crate::levels::{plan_levels, Level};
+use crate::levels::{plan_levels, Level, MAX_FOOTPRINT_M, MAX_HEIGHT_M};
 use crate::shards::DescriptorDtype;
 use crate::units::{Degrees, Epsg, Metres, Pixels};
 use serde::{Deserialize, Serialize};
@@ -464,6 +464,30 @@ impl Recipe {
                 ),
             ));
         }
+        if let Some(top) = self.levels().last() {
+            if top.max_m > MAX_HEIGHT_M {
+                return Err(self.invalid(
+                    "levels.max_height_m",
+                    format!(
+                        "the levels reach {} m in whole intervals of {} m, above the {} m hevpr plans for",
+                        top.max_m.0, lv.interval_m, MAX_HEIGHT_M.0
+                    ),
+                ));
+            }
+            if top.footprint_m.0.is_nan() || top.footprint_m > MAX_FOOTPRINT_M {
+                let key = match cam.focal_px {
+                    Some(_) => "camera.focal_px",
+                    None => "camera.hfov_deg",
+                };
+                return Err(self.invalid(
+                    key,
+                    format!(
+                        "tiles at {} m would be {:.0} m across, wider than the {} m hevpr cuts",
+                        top.centre_m.0, top.footprint_m.0, MAX_FOOTPRINT_M.0
+                    ),
+                ));
+            }
+        }
         let t = &self.tiles;
         match (t.stride_m, t.stride_fraction) {
             (Some(_), Some(_)) => {
@@ -751,6 +775,20 @@ stride_fraction = 0.5
                 "camera.focal_px: must be a positive number, not -3",
             ),
             (GOOD.replace("hfov_deg = 70", ""), "camera.focal_px: missing"),
+            (
+                GOOD.replace("[levels]", "[levels]\ninterval_m = 1e199")
+                    .replace("max_height_m = 600", "max_height_m = 1e200"),
+                "levels.max_height_m: the levels reach 1",
+            ),
+            (
+                GOOD.replace("[levels]", "[levels]\ninterval_m = 500")
+                    .replace("max_height_m = 600", "max_height_m = 99990"),
+                "levels.max_height_m: the levels reach 100100 m in whole intervals of 500 m, above the 100000 m",
+            ),
+            (
+                GOOD.replace("hfov_deg = 70", "focal_px = 0.001"),
+                "camera.focal_px: tiles at 575 m would be 1725000000 m across, wider than the 1000000 m",
+            ),
             (
                 GOOD.replace("bands = [1, 2, 3]", "bands = [1, 2]"),
                 "imagery[0].bands: must list 3 bands",

@@ -184,18 +184,18 @@ fn damaged_databases_are_refused_on_open() {
     assert!(hevpr_err(&["info", dbs]).contains("not a valid manifest"));
     // Heights, footprints and the camera that lookups and evaluations would report as they are.
     let value: serde_json::Value = serde_json::from_str(&good).unwrap();
-    for (edit, says) in [
-        ("/levels/1/centre_m", "levels[1]: centre_m 1000 lies outside"),
-        ("/levels/0/min_m", "levels[0]: min_m 1000 and max_m"),
-        ("/levels/1/footprint_m", "levels[1]: footprint_m is -1"),
-        ("/camera/focal_px", "camera.focal_px is -1"),
+    let last = m.levels.len() - 1;
+    for (edit, to, says) in [
+        ("/levels/1/centre_m", 1000.0, "levels[1]: centre_m 1000 lies outside"),
+        ("/levels/0/min_m", 1000.0, "levels[0]: min_m 1000 and max_m"),
+        ("/levels/1/footprint_m", -1.0, "levels[1]: footprint_m is -1"),
+        ("/levels/1/footprint_m", 1e300, "levels[1]: footprint_m is 1000000000"),
+        (&format!("/levels/{last}/max_m"), 1e300, "max_m 1000000000"),
+        ("/area_bounds_m/2", 1e300, "area_bounds_m [7"),
+        ("/camera/focal_px", -1.0, "camera.focal_px is -1"),
     ] {
         let mut m = value.clone();
-        *m.pointer_mut(edit).unwrap() = if says.contains("-1") {
-            (-1.0).into()
-        } else {
-            1000.0.into()
-        };
+        *m.pointer_mut(edit).unwrap() = to.into();
         std::fs::write(db.join("manifest.json"), m.to_string()).unwrap();
         for args in [&["info", dbs][..], &["query", dbs, imgs]] {
             let err = hevpr_err(args);
@@ -341,6 +341,58 @@ fn recipe_sizes_are_checked_before_anything_is_allocated() {
         "-q",
     ]);
     assert!(t.elapsed().as_secs() < 120, "built in {:?}", t.elapsed());
+}
+
+/// Heights, fields of view and georeferencing that put tiles beyond the Earth: the polygon operations of
+/// planning panicked on such coordinates.
+#[test]
+fn sizes_beyond_the_earth_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let w = tiny_weights(d);
+    for (edits, says) in [
+        (
+            &[
+                ("max_height_m = 600", "max_height_m = 1e200"),
+                ("interval_m = 50", "interval_m = 1e199"),
+            ][..],
+            "levels.max_height_m: the levels reach 1",
+        ),
+        (
+            &[("hfov_deg = 70", "focal_px = 0.001")],
+            "camera.focal_px: tiles at 575 m would be 1725000000 m across",
+        ),
+    ] {
+        let r = sample_recipe(d, &w, edits);
+        let err = hevpr_err(&["plan", r.to_str().unwrap()]);
+        assert!(err.contains("sample.toml") && err.contains(says), "{err}");
+    }
+
+    // The sample under a geotransform of 10^197 m pixels.
+    let vrt = d.join("far.vrt");
+    let band = |b: u32| {
+        format!(
+            r#"<VRTRasterBand dataType="Byte" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">{}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"#,
+            sample("haiti_rgbn_5m.tif").display()
+        )
+    };
+    std::fs::write(
+        &vrt,
+        format!(
+            r#"<VRTDataset rasterXSize="515" rasterYSize="403"><SRS>EPSG:32618</SRS><GeoTransform>0, 1e197, 0, 0, 0, -1e197</GeoTransform>{}{}{}</VRTDataset>"#,
+            band(1),
+            band(2),
+            band(3)
+        ),
+    )
+    .unwrap();
+    let r = sample_recipe(d, &w, &[("crs = \"auto\"", "crs = \"EPSG:32618\"")]);
+    point_at(&r, &vrt);
+    let err = hevpr_err(&["plan", r.to_str().unwrap()]);
+    assert!(
+        err.contains("far.vrt: georeferencing: its footprint reaches 5.15e199 m in EPSG:32618"),
+        "{err}"
+    );
 }
 
 #[test]

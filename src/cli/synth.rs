@@ -3,6 +3,7 @@
 use super::CliResult;
 use clap::Args;
 use hevpr::eval::synth::{synth_queries, SynthOptions};
+use hevpr::levels::MAX_HEIGHT_M;
 use hevpr::recipe::Recipe;
 use hevpr::units::{Degrees, Metres};
 use std::path::PathBuf;
@@ -58,8 +59,8 @@ pub struct SynthArgs {
 }
 
 pub fn run(a: SynthArgs) -> CliResult {
-    if a.heights.iter().any(|h| !(h.is_finite() && *h > 0.0)) {
-        return Err("--heights: heights must be positive metres".into());
+    if a.heights.iter().any(|&h| !(h > 0.0 && Metres(h) <= MAX_HEIGHT_M)) {
+        return Err(format!("--heights: heights must be positive metres up to {}", MAX_HEIGHT_M).into());
     }
     if !(0.0..=1.0).contains(&a.jitter) || !(0.0..=1.0).contains(&a.min_valid_fraction) {
         return Err("--jitter and --min-valid-fraction must lie in [0, 1]".into());

@@ -14,6 +14,8 @@ use crate::camera::Camera;
 use crate::checksum::sha256_hex;
 use crate::encoder::Precision;
 use crate::error::{AtPath, FileError, FileProblem};
+use crate::imagery::MAX_COORDINATE_M;
+use crate::levels::{MAX_FOOTPRINT_M, MAX_HEIGHT_M};
 use crate::shards::{self, col, DescriptorDtype};
 use serde::{Deserialize, Serialize};
 use std::path::{Component, Path};
@@ -237,24 +239,31 @@ impl Manifest {
                     l.min_m, l.max_m
                 ));
             }
+            if l.max_m > MAX_HEIGHT_M.0 {
+                return Some(format!(
+                    "levels[{i}]: max_m {} is above the {} m hevpr plans for",
+                    l.max_m, MAX_HEIGHT_M.0
+                ));
+            }
             if !(l.min_m..=l.max_m).contains(&l.centre_m) {
                 return Some(format!(
                     "levels[{i}]: centre_m {} lies outside min_m {} .. max_m {}",
                     l.centre_m, l.min_m, l.max_m
                 ));
             }
-            if !(l.footprint_m.is_finite() && l.footprint_m > 0.0) {
+            if !(l.footprint_m > 0.0 && l.footprint_m <= MAX_FOOTPRINT_M.0) {
                 return Some(format!(
-                    "levels[{i}]: footprint_m is {}; it must be a positive number",
-                    l.footprint_m
+                    "levels[{i}]: footprint_m is {}; it must be a positive number up to {} m",
+                    l.footprint_m, MAX_FOOTPRINT_M.0
                 ));
             }
         }
         if let Some([x0, y0, x1, y1]) = self.area_bounds_m {
-            if ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) || x0 > x1 || y0 > y1 {
+            if ![x0, y0, x1, y1].iter().all(|v| v.abs() <= MAX_COORDINATE_M.0) || x0 > x1 || y0 > y1 {
                 return Some(format!(
-                    "area_bounds_m {:?} is not [min x, min y, max x, max y] in metres",
-                    [x0, y0, x1, y1]
+                    "area_bounds_m {:?} is not [min x, min y, max x, max y] in metres within {:e} m",
+                    [x0, y0, x1, y1],
+                    MAX_COORDINATE_M.0
                 ));
             }
         }

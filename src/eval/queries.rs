@@ -3,6 +3,7 @@
 //! (GEStudio, MHFlight) and UAV-VisLoc's CSV.
 
 use crate::error::{FileError, FileProblem};
+use crate::levels::MAX_HEIGHT_M;
 use crate::units::{Degrees, Epsg, Metres};
 use std::path::{Path, PathBuf};
 
@@ -187,7 +188,7 @@ impl Rows {
 const LAT: (f64, f64) = (-90.0, 90.0);
 const LON: (f64, f64) = (-180.0, 180.0);
 const ANY: (f64, f64) = (f64::MIN, f64::MAX);
-const HEIGHT: (f64, f64) = (0.0, 100_000.0);
+const HEIGHT: (f64, f64) = (0.0, MAX_HEIGHT_M.0);
 
 fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     let rows = Rows::open(path)?;
