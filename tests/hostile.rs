@@ -50,6 +50,27 @@ fn all_nodata(path: &Path) {
     }
 }
 
+/// A VRT of `size` x `size` pixels of `data_type` over the sample's bands, in EPSG:32618 at the north-up
+/// geotransform `[west, pixel width, north, pixel height]`.
+fn sample_vrt(path: &Path, size: usize, data_type: &str, [x, dx, y, dy]: [f64; 4]) {
+    let band = |b: u32| {
+        format!(
+            r#"<VRTRasterBand dataType="{data_type}" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">{}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"#,
+            sample("haiti_rgbn_5m.tif").display()
+        )
+    };
+    std::fs::write(
+        path,
+        format!(
+            r#"<VRTDataset rasterXSize="{size}" rasterYSize="{size}"><SRS>EPSG:32618</SRS><GeoTransform>{x}, {dx}, 0, {y}, 0, {dy}</GeoTransform>{}{}{}</VRTDataset>"#,
+            band(1),
+            band(2),
+            band(3)
+        ),
+    )
+    .unwrap();
+}
+
 /// A tile image of the sample's 525 m level, for queries, and its centre (lon, lat).
 fn a_tile_at(dir: &Path, r: &Path) -> (PathBuf, f64, f64) {
     let tiles = dir.join("tiles");
@@ -283,26 +304,7 @@ fn recipe_sizes_are_checked_before_anything_is_allocated() {
     let src = Dataset::open(sample("haiti_rgbn_5m.tif")).unwrap();
     let gt = src.geo_transform().unwrap();
     let vrt = d.join("huge.vrt");
-    let band = |b: u32| {
-        format!(
-            r#"<VRTRasterBand dataType="UInt16" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">{}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"#,
-            sample("haiti_rgbn_5m.tif").display()
-        )
-    };
-    std::fs::write(
-        &vrt,
-        format!(
-            r#"<VRTDataset rasterXSize="1000000" rasterYSize="1000000"><SRS>EPSG:32618</SRS><GeoTransform>{}, {}, 0, {}, 0, {}</GeoTransform>{}{}{}</VRTDataset>"#,
-            gt[0],
-            gt[1],
-            gt[3],
-            gt[5],
-            band(1),
-            band(2),
-            band(3)
-        ),
-    )
-    .unwrap();
+    sample_vrt(&vrt, 1_000_000, "UInt16", [gt[0], gt[1], gt[3], gt[5]]);
     let huge = sample_recipe(d, &w, &[]);
     point_at(&huge, &vrt);
     let t = std::time::Instant::now();
@@ -370,22 +372,7 @@ fn sizes_beyond_the_earth_are_refused() {
 
     // The sample under a geotransform of 10^197 m pixels.
     let vrt = d.join("far.vrt");
-    let band = |b: u32| {
-        format!(
-            r#"<VRTRasterBand dataType="Byte" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">{}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"#,
-            sample("haiti_rgbn_5m.tif").display()
-        )
-    };
-    std::fs::write(
-        &vrt,
-        format!(
-            r#"<VRTDataset rasterXSize="515" rasterYSize="403"><SRS>EPSG:32618</SRS><GeoTransform>0, 1e197, 0, 0, 0, -1e197</GeoTransform>{}{}{}</VRTDataset>"#,
-            band(1),
-            band(2),
-            band(3)
-        ),
-    )
-    .unwrap();
+    sample_vrt(&vrt, 515, "Byte", [0.0, 1e197, 0.0, -1e197]);
     let r = sample_recipe(d, &w, &[("crs = \"auto\"", "crs = \"EPSG:32618\"")]);
     point_at(&r, &vrt);
     let err = hevpr_err(&["plan", r.to_str().unwrap()]);
