@@ -73,7 +73,58 @@ fn seconds(reps: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
+/// 12 independent chains of 512-bit f32 multiply-adds (a register block's accumulators), `iters` steps
+/// each, nothing loaded or stored.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn multiply_adds(iters: usize) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_setzero_ps(); 12];
+    let (a, b) = (_mm512_set1_ps(1.000_000_1), _mm512_set1_ps(0.999_999_9));
+    for _ in 0..iters {
+        for x in acc.iter_mut() {
+            *x = _mm512_fmadd_ps(*x, a, b);
+        }
+    }
+    acc.iter().map(|&x| _mm512_reduce_add_ps(x)).sum()
+}
+
+/// The f32 multiply-add peak (GFLOP/s) on one thread and on `threads` at once, measured now: on a
+/// shared host the second core gives anything from a tenth of a core to a whole one within a minute
+/// (benches/README.md), which moves every ratio taken against a peer that scales otherwise.
+fn fma_peak(threads: usize) -> Option<(f64, f64)> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        let iters = 20_000_000;
+        let rate = |threads: usize| {
+            let t = Instant::now();
+            std::thread::scope(|s| {
+                for _ in 0..threads {
+                    // SAFETY: the CPU has AVX-512F, checked above.
+                    s.spawn(|| std::hint::black_box(unsafe { multiply_adds(iters) }));
+                }
+            });
+            (threads * iters * 12 * 32) as f64 / t.elapsed().as_secs_f64() / 1e9
+        };
+        return Some((rate(1), rate(threads)));
+    }
+    None
+}
+
 fn main() {
+    let threads = rayon::current_num_threads();
+    match fma_peak(threads) {
+        Some((one, all)) => println!(
+            "machine f32 FMA peak: 1 thread {one:.1} GFLOP/s, {threads} threads {all:.1} GFLOP/s ({:.2}x)",
+            all / one
+        ),
+        None => println!("machine f32 FMA peak skipped: no AVX-512"),
+    }
+    // `cargo bench --bench encoder -- peak` measures only that, for benches/paired.sh.
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    if args.first().is_some_and(|a| a == "peak") {
+        return;
+    }
     let dev = Device::Cpu;
     // Not 2048: rows 4 KiB apart alias in the cache, which understated hevpr's kernels.
     let n = 2000;
@@ -99,7 +150,6 @@ fn main() {
     }
     // `cargo bench --bench encoder -- vits14` measures one architecture (cargo passes `--bench` too);
     // `-- vits14 16` only its encodes at batch 16 (no layer rates, no profile), for benches/paired.sh.
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let only = args.first();
     let one_batch: Option<usize> = args.get(1).map(|b| b.parse().expect("a batch size"));
     for cfg in [Config::vits14(), Config::vitb14()] {
