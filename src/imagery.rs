@@ -7,7 +7,7 @@ use crate::units::{Degrees, Epsg, Metres};
 use gdal::raster::GdalDataType;
 use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
 use gdal::{Dataset, DriverManager, GeoTransform};
-use geo::{Area, BooleanOps, BoundingRect, Coord, LineString, MultiPolygon, Polygon, Rect};
+use geo::{Area, BooleanOps, BoundingRect, Coord, LineString, MultiPolygon, Polygon, Rect, Validation};
 use serde::Serialize;
 use std::ffi::{c_char, c_int, CString};
 use std::path::{Path, PathBuf};
@@ -281,6 +281,12 @@ fn georeference_problem(footprint: &Polygon, pixel_size_m: Metres, epsg: Epsg) -
         return Some(format!(
             "its footprint reaches {far:e} m in {epsg}, beyond the {:e} m of any projected CRS",
             MAX_COORDINATE_M.0
+        ));
+    }
+    if let Err(e) = footprint.check_validation() {
+        return Some(format!(
+            "its footprint in {epsg} is not a valid polygon ({e}): it spans more of the Earth than that CRS \
+             projects in one piece"
         ));
     }
     if !(pixel_size_m.0.is_finite() && pixel_size_m.0 > 0.0) {

@@ -50,9 +50,9 @@ fn all_nodata(path: &Path) {
     }
 }
 
-/// A VRT of `size` x `size` pixels of `data_type` over the sample's bands, in EPSG:32618 at the north-up
+/// A VRT of `size` x `size` pixels of `data_type` over the sample's bands, in `srs` at the north-up
 /// geotransform `[west, pixel width, north, pixel height]`.
-fn sample_vrt(path: &Path, size: usize, data_type: &str, [x, dx, y, dy]: [f64; 4]) {
+fn sample_vrt(path: &Path, size: usize, data_type: &str, srs: &str, [x, dx, y, dy]: [f64; 4]) {
     let band = |b: u32| {
         format!(
             r#"<VRTRasterBand dataType="{data_type}" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">{}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"#,
@@ -62,7 +62,7 @@ fn sample_vrt(path: &Path, size: usize, data_type: &str, [x, dx, y, dy]: [f64; 4
     std::fs::write(
         path,
         format!(
-            r#"<VRTDataset rasterXSize="{size}" rasterYSize="{size}"><SRS>EPSG:32618</SRS><GeoTransform>{x}, {dx}, 0, {y}, 0, {dy}</GeoTransform>{}{}{}</VRTDataset>"#,
+            r#"<VRTDataset rasterXSize="{size}" rasterYSize="{size}"><SRS>{srs}</SRS><GeoTransform>{x}, {dx}, 0, {y}, 0, {dy}</GeoTransform>{}{}{}</VRTDataset>"#,
             band(1),
             band(2),
             band(3)
@@ -304,7 +304,7 @@ fn recipe_sizes_are_checked_before_anything_is_allocated() {
     let src = Dataset::open(sample("haiti_rgbn_5m.tif")).unwrap();
     let gt = src.geo_transform().unwrap();
     let vrt = d.join("huge.vrt");
-    sample_vrt(&vrt, 1_000_000, "UInt16", [gt[0], gt[1], gt[3], gt[5]]);
+    sample_vrt(&vrt, 1_000_000, "UInt16", "EPSG:32618", [gt[0], gt[1], gt[3], gt[5]]);
     let huge = sample_recipe(d, &w, &[]);
     point_at(&huge, &vrt);
     let t = std::time::Instant::now();
@@ -372,12 +372,30 @@ fn sizes_beyond_the_earth_are_refused() {
 
     // The sample under a geotransform of 10^197 m pixels.
     let vrt = d.join("far.vrt");
-    sample_vrt(&vrt, 515, "Byte", [0.0, 1e197, 0.0, -1e197]);
+    sample_vrt(&vrt, 515, "Byte", "EPSG:32618", [0.0, 1e197, 0.0, -1e197]);
     let r = sample_recipe(d, &w, &[("crs = \"auto\"", "crs = \"EPSG:32618\"")]);
     point_at(&r, &vrt);
     let err = hevpr_err(&["plan", r.to_str().unwrap()]);
     assert!(
         err.contains("far.vrt: georeferencing: its footprint reaches 5.15e199 m in EPSG:32618"),
+        "{err}"
+    );
+
+    // The whole globe in longitude and latitude folds over itself in any UTM zone, the planning CRS
+    // `auto` picks.
+    let vrt = d.join("globe.vrt");
+    sample_vrt(
+        &vrt,
+        515,
+        "Byte",
+        "EPSG:4326",
+        [-180.0, 360.0 / 515.0, 90.0, -180.0 / 515.0],
+    );
+    let r = sample_recipe(d, &w, &[]);
+    point_at(&r, &vrt);
+    let err = hevpr_err(&["plan", r.to_str().unwrap()]);
+    assert!(
+        err.contains("globe.vrt: georeferencing: its footprint in EPSG:326") && err.contains("not a valid polygon"),
         "{err}"
     );
 }
