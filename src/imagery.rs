@@ -269,15 +269,14 @@ pub const MAX_COORDINATE_M: Metres = Metres(1e8);
 /// What is wrong with a source whose `footprint` (planning CRS `epsg`) and pixel size came from its
 /// georeferencing, if anything.
 fn georeference_problem(footprint: &Polygon, pixel_size_m: Metres, epsg: Epsg) -> Option<String> {
-    let corners = &footprint.exterior().0;
-    if !corners
-        .iter()
-        .all(|c| c.x.abs() <= MAX_COORDINATE_M.0 && c.y.abs() <= MAX_COORDINATE_M.0)
-    {
-        let far = corners
-            .iter()
-            .map(|c| c.x.abs().max(c.y.abs()))
-            .fold(f64::NAN, f64::max);
+    // total_cmp ranks NaN above infinity, so a NaN coordinate is the farthest.
+    let far = footprint
+        .exterior()
+        .coords()
+        .flat_map(|c| [c.x.abs(), c.y.abs()])
+        .max_by(f64::total_cmp)
+        .unwrap_or(0.0);
+    if far.is_nan() || far > MAX_COORDINATE_M.0 {
         return Some(format!(
             "its footprint reaches {far:e} m in {epsg}, beyond the {:e} m of any projected CRS",
             MAX_COORDINATE_M.0
