@@ -282,14 +282,14 @@ fn georeference_problem(footprint: &Polygon, pixel_size_m: Metres, epsg: Epsg) -
             MAX_COORDINATE_M.0
         ));
     }
+    if !(pixel_size_m.0.is_finite() && pixel_size_m.0 > 0.0) {
+        return Some(format!("its pixels are {} m across in {epsg}", pixel_size_m.0));
+    }
     if let Err(e) = footprint.check_validation() {
         return Some(format!(
             "its footprint in {epsg} is not a valid polygon ({e}): it spans more of the Earth than that CRS \
              projects in one piece"
         ));
-    }
-    if !(pixel_size_m.0.is_finite() && pixel_size_m.0 > 0.0) {
-        return Some(format!("its pixels are {} m across in {epsg}", pixel_size_m.0));
     }
     None
 }

@@ -381,6 +381,17 @@ fn sizes_beyond_the_earth_are_refused() {
         "{err}"
     );
 
+    // A geotransform of zero-sized pixels.
+    let vrt = d.join("point.vrt");
+    sample_vrt(&vrt, 515, "Byte", "EPSG:32618", [792988.0, 0.0, 2050382.0, 0.0]);
+    let r = sample_recipe(d, &w, &[("crs = \"auto\"", "crs = \"EPSG:32618\"")]);
+    point_at(&r, &vrt);
+    let err = hevpr_err(&["plan", r.to_str().unwrap()]);
+    assert!(
+        err.contains("point.vrt: georeferencing: its pixels are 0 m across in EPSG:32618"),
+        "{err}"
+    );
+
     // The whole globe in longitude and latitude folds over itself in any UTM zone, the planning CRS
     // `auto` picks.
     let vrt = d.join("globe.vrt");
