@@ -370,45 +370,39 @@ fn sizes_beyond_the_earth_are_refused() {
         assert!(err.contains("sample.toml") && err.contains(says), "{err}");
     }
 
-    // The sample under a geotransform of 10^197 m pixels.
-    let vrt = d.join("far.vrt");
-    sample_vrt(&vrt, 515, "Byte", "EPSG:32618", [0.0, 1e197, 0.0, -1e197]);
-    let r = sample_recipe(d, &w, &[("crs = \"auto\"", "crs = \"EPSG:32618\"")]);
-    point_at(&r, &vrt);
-    let err = hevpr_err(&["plan", r.to_str().unwrap()]);
-    assert!(
-        err.contains("far.vrt: georeferencing: its footprint reaches 5.15e199 m in EPSG:32618"),
-        "{err}"
-    );
-
-    // A geotransform of zero-sized pixels.
-    let vrt = d.join("point.vrt");
-    sample_vrt(&vrt, 515, "Byte", "EPSG:32618", [792988.0, 0.0, 2050382.0, 0.0]);
-    let r = sample_recipe(d, &w, &[("crs = \"auto\"", "crs = \"EPSG:32618\"")]);
-    point_at(&r, &vrt);
-    let err = hevpr_err(&["plan", r.to_str().unwrap()]);
-    assert!(
-        err.contains("point.vrt: georeferencing: its pixels are 0 m across in EPSG:32618"),
-        "{err}"
-    );
-
-    // The whole globe in longitude and latitude folds over itself in any UTM zone, the planning CRS
-    // `auto` picks.
-    let vrt = d.join("globe.vrt");
-    sample_vrt(
-        &vrt,
-        515,
-        "Byte",
-        "EPSG:4326",
-        [-180.0, 360.0 / 515.0, 90.0, -180.0 / 515.0],
-    );
-    let r = sample_recipe(d, &w, &[]);
-    point_at(&r, &vrt);
-    let err = hevpr_err(&["plan", r.to_str().unwrap()]);
-    assert!(
-        err.contains("globe.vrt: georeferencing: its footprint in EPSG:326") && err.contains("not a valid polygon"),
-        "{err}"
-    );
+    // Georeferencing that puts the sample's pixels 10^197 m across, 0 m across, or over the whole globe
+    // in longitude and latitude, which folds over itself in any UTM zone, the planning CRS `auto` picks.
+    for (name, srs, transform, crs, says) in [
+        (
+            "far.vrt",
+            "EPSG:32618",
+            [0.0, 1e197, 0.0, -1e197],
+            "EPSG:32618",
+            &["its footprint reaches 5.15e199 m in EPSG:32618"][..],
+        ),
+        (
+            "point.vrt",
+            "EPSG:32618",
+            [792988.0, 0.0, 2050382.0, 0.0],
+            "EPSG:32618",
+            &["its pixels are 0 m across in EPSG:32618"],
+        ),
+        (
+            "globe.vrt",
+            "EPSG:4326",
+            [-180.0, 360.0 / 515.0, 90.0, -180.0 / 515.0],
+            "auto",
+            &["its footprint in EPSG:326", "not a valid polygon"],
+        ),
+    ] {
+        let vrt = d.join(name);
+        sample_vrt(&vrt, 515, "Byte", srs, transform);
+        let r = sample_recipe(d, &w, &[("crs = \"auto\"", &format!("crs = \"{crs}\""))]);
+        point_at(&r, &vrt);
+        let err = hevpr_err(&["plan", r.to_str().unwrap()]);
+        assert!(err.contains(&format!("{name}: georeferencing: {}", says[0])), "{err}");
+        assert!(says.iter().all(|s| err.contains(s)), "{err}");
+    }
 }
 
 #[test]
