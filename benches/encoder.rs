@@ -6,8 +6,9 @@
 //! --bench encoder`; benches/encoder.sh runs the PyTorch peer and MKL's sgemm in the same run.
 
 use candle_core::{Device, Tensor};
+use hevpr::encoder::cpu::{bf16, packed::PackedLinear};
 use hevpr::encoder::weights::{expected_tensors, Identity, Weights};
-use hevpr::encoder::{bf16, linear, Bf16Hardware, Config, Encoder, Precision};
+use hevpr::encoder::{Bf16Hardware, Config, Encoder, Precision};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -138,7 +139,7 @@ fn main() {
     match bf16::kernels() {
         Ok(k) => {
             let w: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-            let op = linear::Linear::bf16(k, &w, None, n, n);
+            let op = PackedLinear::bf16(k, &w, None, n, n);
             let rate = flops / seconds(5, || drop(a.apply_op1_no_bwd(&op).unwrap())) / 1e9;
             println!(
                 "bf16 matmul {n}x{n}x{n}: {rate:.1} GFLOP/s (AMX {}, AVX512-BF16 {}; {k})",
@@ -169,9 +170,9 @@ fn main() {
                     flop / seconds(5, || drop(a.matmul(&wt).unwrap())) / 1e9
                 )];
                 let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
-                let mut layers = vec![("hevpr f32", linear::Linear::f32(&wv, None, n, k))];
+                let mut layers = vec![("hevpr f32", PackedLinear::f32(&wv, None, n, k))];
                 if let Ok(kernels) = bf16::kernels() {
-                    layers.push(("hevpr bf16", Some(linear::Linear::bf16(kernels, &wv, None, n, k))));
+                    layers.push(("hevpr bf16", Some(PackedLinear::bf16(kernels, &wv, None, n, k))));
                 }
                 for (what, layer) in layers {
                     if let Some(op) = layer {

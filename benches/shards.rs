@@ -2,8 +2,8 @@
 //! decoding of the same file, for a 2,600-tile level of 8448-D descriptors in f16 and f32, and the bytes
 //! per tile on disk. Run with `cargo bench --bench shards`.
 
-use hevpr::shards::DescriptorDtype;
 use hevpr::shards::{read_descriptors, read_descriptors_arrow, shard_metadata, write_place_shard, PlaceRecord};
+use hevpr::shards::{DescriptorColumn, DescriptorDtype};
 use std::time::Instant;
 
 fn main() {
@@ -41,9 +41,11 @@ fn main() {
             dir.path(),
             &format!("part-{dtype:?}"),
             &records,
-            &desc,
-            dims,
-            dtype,
+            DescriptorColumn {
+                values: &desc,
+                dims,
+                dtype,
+            },
             kv,
             projjson,
         )

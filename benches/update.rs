@@ -4,8 +4,8 @@
 //! (HEVPR_BENCH_WEIGHTS picks other weights; the default is models/default.safetensors).
 
 use gdal::raster::Buffer;
-use hevpr::build::{build, update, BuildOptions, ChangePolicy};
 use hevpr::encoder::Encoder;
+use hevpr::indexer::{build, update, BuildOptions, ChangePolicy};
 use hevpr::recipe::Recipe;
 use std::path::Path;
 use std::time::Instant;

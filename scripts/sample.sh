@@ -1,30 +1,25 @@
 #!/usr/bin/env bash
 # The main job on the bundled sample: system packages, the default encoder, the plan, the database of
-# recipes/sample.toml (2,837 tiles in 10 levels; about 6-9 minutes on 2 cores), its summary, and one lookup
-# of a tile of the 275 m level used as a query photo, from the command line, in SQL over the shards and
-# over HTTP (hevpr serve), and an evaluation of the bundled simulated queries (build/sample-eval).
+# recipes/sample.toml (2,837 tiles in 10 levels; about 3 minutes on 2 cores after a 10-minute compile),
+# its summary, and one lookup of a tile of the 275 m level used as a query photo, from the command line
+# and over HTTP (hevpr serve), and an evaluation of the bundled simulated queries (build/sample-eval).
+# SQL over the shards (`hevpr sql`) is the hevpr-sql binary, which this script does not build: README.md
+# says how.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export HEVPR_MKL=$PWD/build/venv-mkl/lib/libmkl_rt.so.3
 bash scripts/default-model.sh
-cargo run --release --quiet -- plan recipes/sample.toml
+cargo run --release --quiet -p hevpr -- plan recipes/sample.toml
 # --force: build/sample-db is this script's own; a database of an earlier sample recipe is rebuilt, this
 # recipe's is reused as it is.
-cargo run --release --quiet -- build recipes/sample.toml --force
-cargo run --release --quiet -- info build/sample-db --verify
-cargo run --release --quiet -- tiles recipes/sample.toml --out build/sample-tiles --levels 275 -q
-cargo run --release --quiet -- query build/sample-db build/sample-tiles/centre_m=275/h0275-r0002-c0003.png --top 3
-
-# The same tile's nearest tiles of the 225-325 m levels in SQL over the shards (hevpr sql).
-cargo run --release --quiet -- encode build/sample-tiles/centre_m=275/h0275-r0002-c0003.png \
-  --weights models/default.safetensors --out build/sample-query.parquet
-cargo run --release --quiet -- sql build/sample-db --table q=build/sample-query.parquet \
-  "SELECT p.tile_id, l.centre_m, hevpr_ip(p.descriptor, q.place) AS score FROM place p JOIN levels l ON p.level = l.level
-   CROSS JOIN q WHERE l.centre_m BETWEEN 225 AND 325 ORDER BY score DESC LIMIT 3"
+cargo run --release --quiet -p hevpr -- build recipes/sample.toml --force
+cargo run --release --quiet -p hevpr -- info build/sample-db --verify
+cargo run --release --quiet -p hevpr -- tiles recipes/sample.toml --out build/sample-tiles --levels 275 -q
+cargo run --release --quiet -p hevpr -- query build/sample-db build/sample-tiles/centre_m=275/h0275-r0002-c0003.png --top 3
 
 # The sample's simulated queries through full and two-stage search: build/sample-eval/report.md.
-cargo run --release --quiet -- eval build/sample-db samples/queries/queries.csv --recipe recipes/sample.toml \
+cargo run --release --quiet -p hevpr -- eval build/sample-db samples/queries/queries.csv --recipe recipes/sample.toml \
   --out build/sample-eval -q
 
 # The same lookup over HTTP: serve on a free loopback port, post the tile, stop with SIGTERM.

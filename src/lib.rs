@@ -2,27 +2,31 @@
 //!
 //! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
 //! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] (the format on disk) ->
-//! [`build`] (the pipeline that writes it) -> [`search`] (lookups, images in and answers out) ->
-//! [`serve`], [`eval`] and [`sql`] -> [`train`] (branches trained from the map's own imagery, evaluated on
-//! held-out ground). [`error`], [`staging`], [`checksum`], [`names`] and [`units`] serve them all.
+//! [`indexer`] (the pipeline that writes it: build, update, parts) -> [`search`] (lookups, images in and
+//! answers out) -> [`serve`] and [`eval`] -> [`train`] (branches trained from the map's own imagery,
+//! evaluated on held-out ground). [`heading`] reads a photo's heading; [`render`] simulates photos from
+//! the imagery for [`eval`] and [`train`]; [`error`], [`progress`], [`staging`], [`checksum`],
+//! [`choice`], [`names`] and [`units`] serve them all. SQL over the shards is the
+//! `hevpr-sql` crate beside this one.
 
-pub mod build;
 pub mod camera;
 pub mod checksum;
+pub mod choice;
 pub mod database;
 pub mod encoder;
 pub mod error;
 pub mod eval;
 pub mod heading;
 pub mod imagery;
+pub mod indexer;
 pub mod levels;
 pub mod names;
+pub mod progress;
 pub mod recipe;
+pub mod render;
 pub mod search;
 pub mod serve;
 pub mod shards;
-#[cfg(feature = "sql")]
-pub mod sql;
 pub mod staging;
 pub mod tiles;
 pub mod train;

@@ -1,11 +1,12 @@
 //! `hevpr build` and `hevpr info`.
 
+use super::common::choice;
 use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
-use hevpr::build::{self, BuildOptions, Part};
 use hevpr::database::{self, Manifest};
 use hevpr::encoder::{weights, Encoder, PrecisionChoice};
+use hevpr::indexer::{self, BuildOptions, Part};
 use hevpr::recipe::Recipe;
 use hevpr::tiles;
 use std::io::IsTerminal;
@@ -40,7 +41,7 @@ pub struct BuildArgs {
     pub part: Option<Part>,
     /// The encoder's arithmetic (default: the recipe's encoder.precision, else auto: bf16 on CPUs with
     /// AMX or AVX512-BF16). The database records it.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice::<PrecisionChoice>())]
     pub precision: Option<PrecisionChoice>,
 }
 
@@ -62,7 +63,7 @@ pub struct AssembleArgs {
 }
 
 pub fn run_assemble(a: AssembleArgs) -> CliResult {
-    let (m, s) = build::assemble(&a.parts, &a.out)?;
+    let (m, s) = indexer::assemble(&a.parts, &a.out)?;
     if a.json {
         println!(
             "{}",
@@ -126,7 +127,7 @@ pub fn run_build(a: BuildArgs) -> CliResult {
         part: a.part,
         ..BuildOptions::new(&out)
     };
-    let (manifest, s) = build::build(&recipe, &encoder, &opts)?;
+    let (manifest, s) = indexer::build(&recipe, &encoder, &opts)?;
     if a.json {
         println!(
             "{}",

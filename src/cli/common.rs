@@ -1,16 +1,29 @@
 //! What several commands share: the database-opening flags, byte counts for people, the flags a library
 //! error's remedy needs, and reporting images that failed in a batch.
 
+use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 use clap::Args;
-use hevpr::build::BuildError;
+use hevpr::choice::Choice;
+
 use hevpr::encoder::weights::WeightsError;
+use hevpr::encoder::EncoderError;
 use hevpr::encoder::PrecisionChoice;
+use hevpr::error::{Remedy, Setting};
 use hevpr::eval::queries::QueryError;
+use hevpr::eval::EvalError;
+use hevpr::indexer::BuildError;
 use hevpr::search::{Locator, LookupError};
 use hevpr::tiles::TilesError;
+use hevpr::train::TrainError;
 use std::error::Error;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+/// The parser of a library [`Choice`]: its names, each with its help, as clap's possible values.
+pub fn choice<T: Choice + Send + Sync>() -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(T::ALL.iter().map(|c| PossibleValue::new(c.name()).help(c.help())))
+        .try_map(|name| T::from_name(&name).ok_or_else(|| format!("unknown value '{name}'")))
+}
 
 /// Options shared by the commands that search a database.
 #[derive(Args, Debug, Clone)]
@@ -24,7 +37,7 @@ pub struct SearchArgs {
     pub memory_budget: bytesize::ByteSize,
     /// The queries' encoder arithmetic: auto takes bf16 on CPUs with AMX or AVX512-BF16. It may differ
     /// from the database's.
-    #[arg(long, value_enum, default_value_t = PrecisionChoice::Auto)]
+    #[arg(long, value_parser = choice::<PrecisionChoice>(), default_value_t = PrecisionChoice::Auto)]
     pub precision: PrecisionChoice,
 }
 
@@ -52,43 +65,58 @@ pub fn human_bytes(b: u64) -> String {
     }
 }
 
-/// The flag that a library error's remedy is, said after its message: the library names no flags.
-pub fn with_flag_hint(e: Box<dyn Error>) -> Box<dyn Error> {
-    let hint = if let Some(b) = e.downcast_ref::<BuildError>() {
-        match b {
-            BuildError::OtherDatabase { .. } => Some("pass --force to build over it"),
-            BuildError::NeedsRebuild { .. } => Some("hevpr build --force does"),
-            BuildError::Refused { .. } => Some("--allow-changes accepts it (or --max-drop raises the share)"),
-            BuildError::Tiles(TilesError::TooManyTiles { .. }) => Some("--max-tiles N raises the limit"),
-            _ => None,
-        }
-    } else if let Some(t) = e.downcast_ref::<TilesError>() {
-        match t {
-            TilesError::TooManyTiles { .. } => Some("--max-tiles N raises the limit"),
-            _ => None,
-        }
-    } else if let Some(w) = e.downcast_ref::<WeightsError>() {
-        match w {
-            WeightsError::UnknownFormat { .. } => Some("with --format"),
-            _ => None,
-        }
-    } else if let Some(q) = e.downcast_ref::<QueryError>() {
-        match q {
-            QueryError::NoZone { .. } => Some("with --zone (e.g. 18N)"),
-            _ => None,
-        }
-    } else if let Some(l) = e.downcast_ref::<LookupError>() {
-        match l {
-            LookupError::WrongEncoder { .. } | LookupError::WrongDims { .. } | LookupError::NoWeights { .. } => {
-                Some("give it with --weights")
-            }
-            _ => None,
-        }
+/// The library's remedy for `e`, if it is one of the library's errors that has one.
+fn remedy(e: &(dyn Error + 'static)) -> Option<Remedy> {
+    if let Some(e) = e.downcast_ref::<BuildError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<TilesError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<WeightsError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<EncoderError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<QueryError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<LookupError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<EvalError>() {
+        e.remedy()
+    } else if let Some(e) = e.downcast_ref::<TrainError>() {
+        e.remedy()
     } else {
         None
-    };
-    match hint {
-        Some(h) => format!("{e}; {h}").into(),
+    }
+}
+
+/// A remedy in the command line's terms: the flag that does it.
+fn flag_text(r: Remedy) -> &'static str {
+    match r {
+        Remedy::Overwrite => "pass --force to build over it",
+        Remedy::Rebuild => "hevpr build --force does",
+        Remedy::AcceptChanges => "--allow-changes accepts it (or --max-drop raises the share)",
+        Remedy::StartAfresh => "leave out --resume to start afresh",
+        Remedy::Set(s) => match s {
+            Setting::MaxTiles => "--max-tiles N raises the limit",
+            Setting::WeightsFormat => "with --format",
+            Setting::Weights => "give it with --weights",
+            Setting::Zone => "with --zone (e.g. 18N)",
+            Setting::Precision => "--precision f32 (or auto) runs without it",
+            Setting::ImageSize | Setting::Heads => "--image-size and --heads set it",
+            Setting::Holdout => "--holdout sets it",
+            Setting::PlacesPerBatch => "--places-per-batch sets it",
+            Setting::Views => "--views sets it",
+            Setting::Steps => "--steps sets it",
+            Setting::LearningRate => "--lr sets it",
+            Setting::PhotosPerPlace => "--photos-per-place sets it",
+            Setting::WorkFolder => "--work sets it",
+        },
+    }
+}
+
+/// The flag that a library error's remedy is, said after its message: the library names no flags.
+pub fn with_flag_hint(e: Box<dyn Error>) -> Box<dyn Error> {
+    match remedy(e.as_ref()) {
+        Some(r) => format!("{e}; {}", flag_text(r)).into(),
         None => e,
     }
 }

@@ -1,5 +1,6 @@
 //! `hevpr encode`: height and place descriptors of any images, to Parquet or JSON.
 
+use super::common::choice;
 use super::common::Failures;
 use super::CliResult;
 use clap::Args;
@@ -30,7 +31,7 @@ pub struct EncodeArgs {
     #[arg(long)]
     pub fail_fast: bool,
     /// The encoder's arithmetic: auto takes bf16 (Intel MKL) on CPUs with AMX or AVX512-BF16.
-    #[arg(long, value_enum, default_value_t = PrecisionChoice::Auto)]
+    #[arg(long, value_parser = choice::<PrecisionChoice>(), default_value_t = PrecisionChoice::Auto)]
     pub precision: PrecisionChoice,
 }
 

@@ -1,9 +1,11 @@
 //! `hevpr eval`: offline evaluation of a labelled query set.
 
+use super::common::choice;
 use super::common::SearchArgs;
 use super::CliResult;
 use clap::Args;
 use hevpr::eval::{evaluate, queries, EvalOptions, HeadingMode, QueryFormat};
+use hevpr::search::{DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use hevpr::units::Epsg;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -19,7 +21,7 @@ pub struct EvalArgs {
     /// The query set: a CSV file (hevpr's columns or UAV-VisLoc's) or a folder of named images.
     pub queries: PathBuf,
     /// The query set's layout.
-    #[arg(long, value_enum, default_value = "auto")]
+    #[arg(long, value_parser = choice::<QueryFormat>(), default_value_t = QueryFormat::Auto)]
     pub format: QueryFormat,
     /// UTM zone of VPR-methods-evaluation names (e.g. 18N, 33S or EPSG:32618), when the names lack it.
     #[arg(long, value_parser = parse_zone)]
@@ -53,10 +55,10 @@ pub struct EvalArgs {
     /// How the set's headings are used, each its own rows of the report: known (the photo turned
     /// north-up by its heading) and unknown (a rotation search). Default: both when the set has
     /// headings, else unknown.
-    #[arg(long, value_enum, value_delimiter = ',')]
+    #[arg(long, value_parser = choice::<HeadingMode>(), value_delimiter = ',')]
     pub heading: Vec<HeadingMode>,
     /// Rotations searched for a photo whose heading is unknown (1: as taken).
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u16).range(1..=36))]
+    #[arg(long, default_value_t = DEFAULT_ROTATIONS as u16, value_parser = clap::value_parser!(u16).range(1..=MAX_ROTATIONS as i64))]
     pub rotations: u16,
 }
 

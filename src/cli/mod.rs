@@ -7,7 +7,6 @@ mod eval;
 mod plan;
 mod query;
 mod serve;
-#[cfg(feature = "sql")]
 mod sql;
 mod synth;
 mod tiles;
@@ -49,7 +48,6 @@ pub enum Command {
     Train(train::TrainArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
-    #[cfg(feature = "sql")]
     Sql(sql::SqlArgs),
 }
 
@@ -117,7 +115,6 @@ fn dispatch(command: Command) -> CliResult {
         Command::SynthQueries(a) => synth::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
-        #[cfg(feature = "sql")]
         Command::Sql(a) => sql::run(a),
     }
 }

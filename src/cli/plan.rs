@@ -133,15 +133,8 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
     }
 }
 
-pub fn run(args: PlanArgs) -> CliResult {
-    let recipe = Recipe::load(&args.recipe)?;
-    let mosaic = Mosaic::open(&recipe)?;
-    let plan = tiles::plan(&recipe, &mosaic, args.max_tiles)?;
-    let rep = report(&recipe, &mosaic, &plan);
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&rep)?);
-        return Ok(ExitCode::SUCCESS);
-    }
+/// The recipe, area, camera and imagery lines of the plan.
+fn print_sources(recipe: &Recipe, rep: &PlanReport<'_>) {
     let [x0, y0, x1, y1] = rep.area_bbox_m;
     println!("recipe   {}", recipe.path.display());
     println!(
@@ -175,6 +168,18 @@ pub fn run(args: PlanArgs) -> CliResult {
             }
         );
     }
+}
+
+pub fn run(args: PlanArgs) -> CliResult {
+    let recipe = Recipe::load(&args.recipe)?;
+    let mosaic = Mosaic::open(&recipe)?;
+    let plan = tiles::plan(&recipe, &mosaic, args.max_tiles)?;
+    let rep = report(&recipe, &mosaic, &plan);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    print_sources(&recipe, &rep);
     println!();
     println!(
         "{:>5} {:>9} {:>11} {:>11} {:>9} {:>8} {:>7} {:>6} {:>6} {:>7} {:>10} {:>10}",

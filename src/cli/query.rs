@@ -5,7 +5,7 @@ use super::CliResult;
 use clap::Args;
 use hevpr::encoder::preprocess;
 use hevpr::heading::{self, Heading, HeadingSource};
-use hevpr::search::{LookupOptions, QueryBatch, QueryPhoto, Searcher};
+use hevpr::search::{LookupOptions, QueryBatch, QueryPhoto, Searcher, DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use hevpr::units::Degrees;
 use std::path::PathBuf;
 
@@ -22,10 +22,10 @@ pub struct QueryArgs {
     #[command(flatten)]
     pub search: SearchArgs,
     /// Height hits whose distinct levels are searched (K).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = LookupOptions::DEFAULT.heights_top)]
     pub heights_top: usize,
     /// Place hits returned (N).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = LookupOptions::DEFAULT.top)]
     pub top: usize,
     /// Search every level.
     #[arg(long)]
@@ -44,7 +44,7 @@ pub struct QueryArgs {
     #[arg(long, value_name = "DEG", allow_negative_numbers = true, value_parser = parse_heading)]
     pub yaw_deg: Option<Degrees>,
     /// Rotations searched when a photo's heading is unknown (1: search it as it is).
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u16).range(1..=36))]
+    #[arg(long, default_value_t = DEFAULT_ROTATIONS as u16, value_parser = clap::value_parser!(u16).range(1..=MAX_ROTATIONS as i64))]
     pub rotations: u16,
 }
 
@@ -91,7 +91,7 @@ pub fn run(a: QueryArgs) -> CliResult {
             if !a.json {
                 print_table(searcher, path, &ans);
             }
-            let mut v = ans.to_json(&searcher.manifest);
+            let mut v = serde_json::to_value(ans.view(&searcher.manifest))?;
             v["image"] = serde_json::json!(path);
             answers.push(v);
         }

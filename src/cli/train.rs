@@ -1,10 +1,11 @@
 //! `hevpr train`: the branches trained for a mission area from its own imagery.
 
+use super::common::choice;
 use super::CliResult;
 use clap::Args;
 use hevpr::recipe::Recipe;
 use hevpr::tiles::Region;
-use hevpr::train::{self, BranchChoice, TrainOptions};
+use hevpr::train::{self, BranchChoice, Sampling, Schedule, TrainOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -14,6 +15,7 @@ use std::process::ExitCode;
 ///
 /// Example: hevpr train recipes/sample.toml --out models/sample-trained.safetensors --holdout east
 #[derive(Args, Debug)]
+#[command(next_help_heading = "Run")]
 pub struct TrainArgs {
     /// The recipe whose imagery, camera and levels give the views.
     pub recipe: PathBuf,
@@ -24,56 +26,56 @@ pub struct TrainArgs {
     #[arg(long)]
     pub init: Option<PathBuf>,
     /// Branches to train.
-    #[arg(long, value_enum, default_value = "both")]
+    #[arg(long, value_parser = choice::<BranchChoice>(), default_value_t = BranchChoice::Both)]
     pub branch: BranchChoice,
     /// Ground held out: east, west, north, south (halves of the mission area) or MIN_X,MIN_Y,MAX_X,MAX_Y in
     /// metres in the planning CRS.
     #[arg(long, default_value = "east", value_parser = clap::value_parser!(Region))]
     pub holdout: Region,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.steps, help_heading = "Schedule")]
     pub steps: usize,
     /// P: places per batch.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.places_per_batch, help_heading = "Schedule")]
     pub places_per_batch: usize,
     /// K: views per place (its tile and K - 1 photos).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.views, help_heading = "Schedule")]
     pub views: usize,
     /// AdamW learning rate.
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.lr, help_heading = "Schedule")]
     pub lr: f64,
     /// AdamW weight decay.
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.weight_decay, help_heading = "Schedule")]
     pub weight_decay: f64,
     /// Seed of the places, views, batches and dropout masks.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.seed, help_heading = "Schedule")]
     pub seed: u64,
     /// Continue from the work folder's last checkpoint (same recipe, weights and options).
     #[arg(long)]
     pub resume: bool,
     /// Photos as of a known heading (turned north-up, 10 degrees of error) or of an unknown one (any).
-    #[arg(long, value_enum, default_value = "known")]
+    #[arg(long, value_parser = choice::<hevpr::eval::HeadingMode>(), default_value_t = hevpr::eval::HeadingMode::Known, help_heading = "Sampling")]
     pub heading: hevpr::eval::HeadingMode,
     /// Training places drawn per level.
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, default_value_t = Sampling::DEFAULT.places_per_level, help_heading = "Sampling")]
     pub places_per_level: usize,
     /// Photos cached per training place.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = Sampling::DEFAULT.photos_per_place, help_heading = "Sampling")]
     pub photos_per_place: usize,
     /// Validation places per level, inside the holdout.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = Sampling::DEFAULT.val_places_per_level, help_heading = "Sampling")]
     pub val_places_per_level: usize,
     /// Steps between checkpoints.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.checkpoint_every, help_heading = "Schedule")]
     pub checkpoint_every: usize,
     /// Steps between validations on the holdout's cached views.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = Schedule::DEFAULT.val_every, help_heading = "Schedule")]
     pub val_every: usize,
     /// Simulated queries of the final evaluation inside the holdout (0: none).
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = Sampling::DEFAULT.eval_queries, help_heading = "Sampling")]
     pub eval_queries: usize,
     /// Train without dropout.
-    #[arg(long)]
+    #[arg(long, help_heading = "Schedule")]
     pub no_dropout: bool,
     /// Cache and checkpoints [default: <stem>.work beside --out].
     #[arg(long)]
@@ -83,7 +85,7 @@ pub struct TrainArgs {
     pub quiet: bool,
     /// The arithmetic of the frozen backbone's pass for the cache and of the final evaluation (default:
     /// the recipe's encoder.precision, else auto). The branches train in f32.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice::<hevpr::encoder::PrecisionChoice>())]
     pub precision: Option<hevpr::encoder::PrecisionChoice>,
 }
 
@@ -94,21 +96,26 @@ pub fn run(a: TrainArgs) -> CliResult {
     o.init = a.init.clone();
     o.branch = a.branch;
     o.holdout = a.holdout;
-    o.steps = a.steps;
-    o.places_per_batch = a.places_per_batch;
-    o.views = a.views;
-    o.lr = a.lr;
-    o.weight_decay = a.weight_decay;
-    o.seed = a.seed;
+    o.schedule = Schedule {
+        steps: a.steps,
+        places_per_batch: a.places_per_batch,
+        views: a.views,
+        lr: a.lr,
+        weight_decay: a.weight_decay,
+        seed: a.seed,
+        checkpoint_every: a.checkpoint_every,
+        val_every: a.val_every,
+        dropout: !a.no_dropout,
+    };
+    o.sampling = Sampling {
+        places_per_level: a.places_per_level,
+        photos_per_place: a.photos_per_place,
+        val_places_per_level: a.val_places_per_level,
+        eval_queries: a.eval_queries,
+        heading_known: a.heading == hevpr::eval::HeadingMode::Known,
+    };
     o.resume = a.resume;
-    o.heading_known = a.heading == hevpr::eval::HeadingMode::Known;
-    o.places_per_level = a.places_per_level;
-    o.photos_per_place = a.photos_per_place;
-    o.val_places_per_level = a.val_places_per_level;
-    o.checkpoint_every = a.checkpoint_every;
-    o.val_every = a.val_every;
-    o.eval_queries = a.eval_queries;
-    o.dropout = !a.no_dropout;
+    o.command = std::env::args().collect();
     o.batch_size = recipe.encoder.batch_size;
     o.precision = a.precision.unwrap_or(recipe.encoder.precision).resolve()?;
     o.progress = !a.quiet;

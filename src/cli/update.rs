@@ -1,12 +1,13 @@
 //! `hevpr update`, `hevpr rollback` and `hevpr gc`: snapshots after imagery changes.
 
+use super::common::choice;
 use super::common::{human_bytes, with_flag_hint};
 use super::CliResult;
 use clap::Args;
-use hevpr::build::{self, BuildOptions, ChangePolicy};
 use hevpr::database::{self, layout, snapshots, Manifest};
 use hevpr::encoder::{weights, Encoder, PrecisionChoice};
-use hevpr::recipe::{edit_imagery, ImageryEdit, Recipe, RecipeError};
+use hevpr::indexer::{self, BuildOptions, ChangePolicy};
+use hevpr::recipe::{ImageryEdit, Recipe, RecipeEdit, RecipeError};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -45,7 +46,7 @@ pub struct UpdateArgs {
     #[arg(long, short)]
     pub quiet: bool,
     /// The encoder's arithmetic: auto keeps the database's (`hevpr info` shows it); another is refused.
-    #[arg(long, value_enum, default_value_t = PrecisionChoice::Auto)]
+    #[arg(long, value_parser = choice::<PrecisionChoice>(), default_value_t = PrecisionChoice::Auto)]
     pub precision: PrecisionChoice,
 }
 
@@ -96,10 +97,12 @@ fn edited_recipe(a: &UpdateArgs, m: &Manifest) -> Result<(Recipe, Option<PathBuf
         replace: a.replace.clone(),
         date: a.date.clone(),
     };
-    let text = edit_imagery(&m.recipe, &manifest, base_dir, &edit).map_err(|e| match e {
+    let mut recipe = RecipeEdit::parse(&m.recipe, &manifest, base_dir)?;
+    recipe.imagery(&edit).map_err(|e| match e {
         RecipeError::Invalid { .. } => format!("--replace: {e}"),
         other => other.to_string(),
     })?;
+    let text = recipe.to_toml()?;
     let existed = layout::stored_recipe_path(&a.db, &text).exists();
     let path = layout::store_recipe(&a.db, &text)?;
     let created = (!existed).then(|| path.clone());
@@ -153,10 +156,10 @@ fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
         _ => weights::resolve(&recipe.encoder.weights)
             .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?,
     };
-    let precision = a
-        .precision
-        .resolve_for_update(live.encoder.precision)
-        .map_err(|e| format!("{}: {e}", a.db.join(hevpr::database::MANIFEST).display()))?;
+    let precision = a.precision.resolve_for_update(live.encoder.precision).map_err(|e| {
+        let e = with_flag_hint(Box::new(e));
+        format!("{}: {e}", a.db.join(hevpr::database::MANIFEST).display())
+    })?;
     let encoder = Encoder::load_with(&weights, precision)?;
     let opts = BuildOptions {
         progress: !a.quiet && std::io::stderr().is_terminal(),
@@ -167,7 +170,7 @@ fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
         allow: a.allow_changes,
         max_drop_share: a.max_drop,
     };
-    let (m, s) = build::update(recipe, &encoder, &opts, policy)?;
+    let (m, s) = indexer::update(recipe, &encoder, &opts, policy)?;
     if a.json {
         println!(
             "{}",

@@ -1,8 +1,9 @@
 //! `hevpr weights`: import encoder weights from other layouts into the project's file, and inspect files.
 
+use super::common::choice;
 use super::CliResult;
 use clap::{Args, Subcommand, ValueEnum};
-use hevpr::encoder::import::{config_of, read_any, ImportOptions};
+use hevpr::encoder::weights::import::{config_of, read_any, ImportOptions};
 use hevpr::encoder::weights::{self, Format};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -50,7 +51,7 @@ pub struct ImportArgs {
     #[arg(long)]
     pub backbone: PathBuf,
     /// Format of --backbone (default: from the file).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice::<Format>())]
     pub format: Option<Format>,
     /// The authors' Lightning checkpoint of the height branch (adapters + GeM head).
     #[arg(long)]
@@ -88,7 +89,7 @@ pub struct ImportArgs {
 pub struct InspectArgs {
     pub file: PathBuf,
     /// Format (default: from the file).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice::<Format>())]
     pub format: Option<Format>,
     /// Attention heads, for a backbone width that matches no preset.
     #[arg(long)]
@@ -103,7 +104,7 @@ pub fn run(args: WeightsArgs) -> CliResult {
         WeightsCommand::Import(a) => import(a),
         WeightsCommand::Inspect(a) => inspect(a),
         WeightsCommand::ExportBranches(a) => {
-            let n = hevpr::encoder::import::export_branches(&a.file, &a.out)?;
+            let n = hevpr::encoder::weights::import::export_branches(&a.file, &a.out)?;
             let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
             println!(
                 "wrote {} ({n} tensors, f16, {:.1} MB)",
@@ -116,7 +117,7 @@ pub fn run(args: WeightsArgs) -> CliResult {
 }
 
 fn import(a: ImportArgs) -> CliResult {
-    let w = hevpr::encoder::import::import(&ImportOptions {
+    let w = hevpr::encoder::weights::import::import(&ImportOptions {
         backbone: a.backbone.clone(),
         format: a.format,
         he_ckpt: a.he_ckpt.clone(),

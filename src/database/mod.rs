@@ -1,6 +1,6 @@
 //! The database on disk: `manifest.json` (the live snapshot, replaced atomically), its history, the
 //! height shard under `height/` and one sub-database per level under `place/centre_m=<centre m>/`
-//! ([`layout`]); the build [`journal`]. This module is the format only: building is `crate::build`.
+//! ([`layout`]); the build [`journal`]. This module is the format only: building is `crate::indexer`.
 //! Opening checks the manifest against itself ([`Manifest::load`]), and each shard's footer against the
 //! manifest ([`Manifest::check_shard`]); `verify` checks every byte.
 

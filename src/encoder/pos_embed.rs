@@ -30,12 +30,33 @@ pub fn interpolate_dinov2(table: &[f32], m: usize, dim: usize, g: usize) -> Vec<
     // PyTorch computes the output size as floor(input * scale).
     let out = (m as f64 * scale).floor() as usize;
     debug_assert_eq!(out, g);
-    bicubic(table, m, m, dim, out, out, scale, scale)
+    let grid = Grid {
+        values: table,
+        h: m,
+        w: m,
+        dim,
+    };
+    bicubic(&grid, (out, out), (scale, scale))
 }
 
-/// Bicubic resampling of a `[h, w, dim]` grid to `[oh, ow, dim]` with explicit scale factors.
-#[allow(clippy::too_many_arguments)]
-pub fn bicubic(table: &[f32], h: usize, w: usize, dim: usize, oh: usize, ow: usize, sy: f64, sx: f64) -> Vec<f32> {
+/// A `[h, w, dim]` grid of values, row-major, channels last.
+pub struct Grid<'a> {
+    pub values: &'a [f32],
+    pub h: usize,
+    pub w: usize,
+    pub dim: usize,
+}
+
+/// Bicubic resampling of `grid` to `[oh, ow, dim]` (`size` = (oh, ow)) with explicit scale factors
+/// `scale` = (sy, sx).
+pub fn bicubic(grid: &Grid, size: (usize, usize), scale: (f64, f64)) -> Vec<f32> {
+    let Grid {
+        values: table,
+        h,
+        w,
+        dim,
+    } = *grid;
+    let ((oh, ow), (sy, sx)) = (size, scale);
     let ty = axis_taps(oh, sy);
     let tx = axis_taps(ow, sx);
     let at = |y: isize, x: isize, c: usize| {
@@ -75,7 +96,13 @@ mod tests {
         assert_eq!(cubic_weights(0.0), [0.0, 1.0, 0.0, 0.0]);
         // Scale 1 reproduces the input.
         let table: Vec<f32> = (0..5 * 5 * 2).map(|v| v as f32 * 0.37).collect();
-        let same = bicubic(&table, 5, 5, 2, 5, 5, 1.0, 1.0);
+        let grid = Grid {
+            values: &table,
+            h: 5,
+            w: 5,
+            dim: 2,
+        };
+        let same = bicubic(&grid, (5, 5), (1.0, 1.0));
         for (a, b) in table.iter().zip(&same) {
             assert!((a - b).abs() < 1e-5);
         }

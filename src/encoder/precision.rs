@@ -1,12 +1,13 @@
 //! The arithmetic of the encoder's matrix products: f32 (candle's own kernels) or bf16 operands with f32
-//! accumulation (hevpr's AVX512-BF16 kernel or Intel MKL, see [`super::bf16`]), and the run-time choice
+//! accumulation (hevpr's AVX512-BF16 kernel or Intel MKL, see [`super::cpu::bf16`]), and the run-time choice
 //! between them.
 
+use super::cpu::{bf16, Bf16Hardware};
 use super::EncoderError;
 use serde::{Deserialize, Serialize};
 
 /// What a command asks for: `auto` takes bf16 where the CPU multiplies bf16 natively, else f32.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PrecisionChoice {
     F32,
@@ -14,6 +15,12 @@ pub enum PrecisionChoice {
     #[default]
     Auto,
 }
+
+crate::choices!(PrecisionChoice {
+    F32 => "f32": "f32 everywhere",
+    Bf16 => "bf16": "bf16 matrix products with f32 accumulation",
+    Auto => "auto": "bf16 where the CPU multiplies bf16 natively (AMX or AVX512-BF16), else f32",
+});
 
 /// The arithmetic an encoder runs, recorded in every database it builds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -35,71 +42,6 @@ impl std::fmt::Display for Precision {
     }
 }
 
-/// The bf16 units of this CPU.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Bf16Hardware {
-    /// AMX tiles with bf16 that this process may use: the CPU has them (CPUID.7.0:EDX bits 22 and 24),
-    /// the OS saves their state (XCR0 bits 17 and 18) and, on Linux, granted this process the tile data.
-    pub amx: bool,
-    /// AVX512-BF16 dot products (CPUID.7.1:EAX bit 5), with the OS saving AVX-512 state.
-    pub avx512_bf16: bool,
-}
-
-impl Bf16Hardware {
-    /// This CPU's. Where it and the OS have AMX, this asks Linux for the process's use of the tile data
-    /// (a one-time, process-wide grant; Documentation/arch/x86/xstate.rst): without the grant an AMX
-    /// instruction faults, and MKL would take its slower AVX-512 path.
-    pub fn detect() -> Bf16Hardware {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::x86_64::{__cpuid, __cpuid_count, _xgetbv};
-            // CPUID leaf 7 is read only where the CPU reports it.
-            let edx = if __cpuid(0).eax >= 7 {
-                __cpuid_count(7, 0).edx
-            } else {
-                0
-            };
-            let cpu = edx & (1 << 22) != 0 && edx & (1 << 24) != 0;
-            // XGETBV exists where the OS enabled XSAVE (CPUID.1:ECX bit 27).
-            let os = cpu && __cpuid(1).ecx & (1 << 27) != 0 && {
-                // SAFETY: OSXSAVE is set, so XGETBV(0) reads XCR0.
-                let xcr0 = unsafe { _xgetbv(0) };
-                xcr0 & (0b11 << 17) == 0b11 << 17
-            };
-            Bf16Hardware {
-                amx: os && tile_data_granted(),
-                avx512_bf16: std::arch::is_x86_feature_detected!("avx512bf16"),
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        Bf16Hardware {
-            amx: false,
-            avx512_bf16: false,
-        }
-    }
-
-    /// Whether bf16 products run natively (faster than f32) here.
-    pub fn native(self) -> bool {
-        self.amx || self.avx512_bf16
-    }
-}
-
-/// Asks Linux for this process's use of AMX tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM,
-/// XFEATURE_XTILEDATA)`); granted once, later requests succeed at once.
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-fn tile_data_granted() -> bool {
-    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-    const XFEATURE_XTILEDATA: libc::c_long = 18;
-    // SAFETY: this arch_prctl only widens the set of register states the kernel saves for the process.
-    unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 }
-}
-
-/// Other systems need no grant.
-#[cfg(all(target_arch = "x86_64", not(target_os = "linux")))]
-fn tile_data_granted() -> bool {
-    true
-}
-
 impl PrecisionChoice {
     /// The precision to run: `auto` is bf16 when the CPU has AMX or AVX512-BF16 and its kernels load
     /// (MKL for AMX), else f32 (MKL's bf16 emulation elsewhere is slower than f32). An explicit bf16 needs
@@ -107,12 +49,12 @@ impl PrecisionChoice {
     pub fn resolve(self) -> Result<Precision, EncoderError> {
         match self {
             PrecisionChoice::F32 => Ok(Precision::F32),
-            PrecisionChoice::Bf16 => super::bf16::kernels()
+            PrecisionChoice::Bf16 => bf16::kernels()
                 .map(|_| Precision::Bf16)
                 .map_err(EncoderError::Precision),
             PrecisionChoice::Auto => {
                 let native = Bf16Hardware::detect().native();
-                Ok(if native && super::bf16::kernels().is_ok() {
+                Ok(if native && bf16::kernels().is_ok() {
                     Precision::Bf16
                 } else {
                     Precision::F32
@@ -123,18 +65,14 @@ impl PrecisionChoice {
 
     /// The precision a database built with `recorded` is updated with: `auto` keeps the recorded one, so
     /// one database holds one precision; an explicit choice must equal it.
-    pub fn resolve_for_update(self, recorded: Precision) -> Result<Precision, String> {
+    pub fn resolve_for_update(self, recorded: Precision) -> Result<Precision, EncoderError> {
         let asked = match self {
             PrecisionChoice::Auto => PrecisionChoice::from(recorded),
             other => other,
         }
-        .resolve()
-        .map_err(|e| e.to_string())?;
+        .resolve()?;
         if asked != recorded {
-            return Err(format!(
-                "the database was built with precision {recorded}; updating it with {asked} would mix \
-                 precisions in one database (rebuild it with `hevpr build --force --precision {asked}`)"
-            ));
+            return Err(EncoderError::PrecisionMismatch { recorded, asked });
         }
         Ok(asked)
     }
@@ -154,25 +92,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn amx_is_reported_as_linux_reports_it() {
-        let hw = Bf16Hardware::detect();
-        assert_eq!(hw, Bf16Hardware::detect(), "asking again changes nothing");
-        // Linux lists amx_bf16 and amx_tile only where the CPU has them and the kernel enabled them.
-        if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
-            let flags: Vec<&str> = info
-                .lines()
-                .find(|l| l.starts_with("flags"))
-                .map(|l| l.split_whitespace().collect())
-                .unwrap_or_default();
-            let listed = flags.contains(&"amx_bf16") && flags.contains(&"amx_tile");
-            // Where Linux lists AMX, the grant may still be refused (a sandbox's filter), hence no
-            // equality.
-            assert!(!hw.amx || listed, "detected {hw:?}, /proc/cpuinfo lists no AMX");
-            assert!(!hw.avx512_bf16 || flags.contains(&"avx512_bf16"), "{hw:?}");
-        }
-    }
-
-    #[test]
     fn f32_is_always_available_and_auto_never_emulates() {
         assert_eq!(PrecisionChoice::F32.resolve().unwrap(), Precision::F32);
         let auto = PrecisionChoice::Auto.resolve().unwrap();
@@ -187,12 +106,10 @@ mod tests {
             PrecisionChoice::Auto.resolve_for_update(Precision::F32).unwrap(),
             Precision::F32
         );
-        if super::super::bf16::kernels().is_ok() {
+        if super::bf16::kernels().is_ok() {
             let e = PrecisionChoice::Bf16.resolve_for_update(Precision::F32).unwrap_err();
-            assert!(
-                e.contains("built with precision f32") && e.contains("--precision bf16"),
-                "{e}"
-            );
+            assert!(e.to_string().contains("built with precision f32"), "{e}");
+            assert_eq!(e.remedy(), Some(crate::error::Remedy::Rebuild));
         }
     }
 }

@@ -19,13 +19,71 @@ pub struct Photo {
     pub xmp: XmpHeading,
 }
 
-/// Decodes image bytes (JPEG, PNG or TIFF) as RGB in [0, 1], with the heading of their XMP packet.
-pub fn decode_photo(bytes: &[u8]) -> Result<Photo, String> {
-    let img = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| e.to_string())?
-        .decode()
-        .map_err(|e| e.to_string())?;
+/// The most pixels an image file may declare (width x height) before it is decoded: a 250-megapixel
+/// aerial frame decodes; a decompression bomb's header is refused. `hevpr serve` sets its own limit.
+pub const MAX_PIXELS: u64 = 250_000_000;
+
+/// Why image bytes are not a photo hevpr decodes.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("not a JPEG, PNG or TIFF image")]
+    NotAnImage,
+    #[error("{width} x {height} = {pixels} pixels is over the limit of {max} pixels")]
+    TooManyPixels {
+        width: u32,
+        height: u32,
+        pixels: u64,
+        max: u64,
+    },
+    #[error("{width} x {height} has no pixels")]
+    NoPixels { width: u32, height: u32 },
+    #[error("cannot decode: {0}")]
+    Unreadable(String),
+}
+
+/// Decodes JPEG, PNG or TIFF bytes, refusing by their header what would decode to more than
+/// `max_pixels`, so a decompression bomb is never inflated: the one decoder of files and request
+/// bodies.
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::DynamicImage, DecodeError> {
+    use image::{ImageFormat, ImageReader};
+    let reader = || {
+        let r = ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| DecodeError::Unreadable(e.to_string()))?;
+        match r.format() {
+            Some(ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::Tiff) => Ok(r),
+            _ => Err(DecodeError::NotAnImage),
+        }
+    };
+    let (width, height) = reader()?
+        .into_dimensions()
+        .map_err(|e| DecodeError::Unreadable(format!("header: {e}")))?;
+    let pixels = width as u64 * height as u64;
+    if pixels > max_pixels {
+        return Err(DecodeError::TooManyPixels {
+            width,
+            height,
+            pixels,
+            max: max_pixels,
+        });
+    }
+    if pixels == 0 {
+        return Err(DecodeError::NoPixels { width, height });
+    }
+    let mut r = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    // Room for the decoded image at 16-bit RGBA, and the decoder's own buffers.
+    limits.max_alloc = Some(pixels * 8 + (64 << 20));
+    r.limits(limits);
+    r.decode().map_err(|e| DecodeError::Unreadable(e.to_string()))
+}
+
+/// Decodes image bytes (JPEG, PNG or TIFF, at most [`MAX_PIXELS`]) as RGB in [0, 1], with the heading of
+/// their XMP packet.
+pub fn decode_photo(bytes: &[u8]) -> Result<Photo, DecodeError> {
+    let img = decode_image(bytes, MAX_PIXELS)?;
     Ok(Photo {
         image: to_rgb32f(&img),
         xmp: from_xmp(bytes),
@@ -114,12 +172,8 @@ fn shrunk_size(w: u32, h: u32, size: u32) -> Option<(u32, u32)> {
 
 /// Opens a JPEG, PNG or TIFF (8 or 16 bit, grey or colour) as RGB in [0, 1].
 pub fn open(path: &Path) -> Result<Rgb32FImage, String> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| e.to_string())?
-        .with_guessed_format()
-        .map_err(|e| e.to_string())?
-        .decode()
-        .map_err(|e| e.to_string())?;
+    let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
+    let img = decode_image(&bytes, MAX_PIXELS).map_err(|e| e.to_string())?;
     Ok(to_rgb32f(&img))
 }
 

@@ -8,7 +8,7 @@ use crate::units::{Degrees, Epsg, Metres};
 use std::path::{Path, PathBuf};
 
 /// A query set's layout.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum QueryFormat {
     /// A CSV file for hevpr's columns or UAV-VisLoc's, a folder for VPR-methods-evaluation names.
@@ -24,6 +24,15 @@ pub enum QueryFormat {
     /// UAV-VisLoc: `num, filename, date, lat, lon, height, ...`; images beside the CSV or in `drone/`.
     Visloc,
 }
+
+crate::choices!(QueryFormat {
+    Auto => "auto": "a CSV's kind by its header; a folder as VPR-methods-evaluation",
+    Csv => "csv": "image, lat, lon or image, x, y, epsg, then height_m, optional yaw_deg",
+    Vpr => "vpr": "VPR-methods-evaluation file names",
+    Gestudio => "gestudio": "GEStudio file names (@..@lat@lon@alt@...)",
+    Mhflight => "mhflight": "MHFlight file names (@..@lon@lat@alt@...)",
+    Visloc => "visloc": "UAV-VisLoc's CSV",
+});
 
 /// Where a query was taken.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -58,6 +67,16 @@ pub enum QueryError {
     /// A VPR-methods-evaluation name whose UTM zone letter is not a letter, and no zone was given.
     #[error("{}: file name: field 4 (UTM zone letter): {field:?} is not a letter; give the zone", path.display())]
     NoZone { path: PathBuf, field: String },
+}
+
+impl QueryError {
+    /// What the user can change to get past this error.
+    pub fn remedy(&self) -> Option<crate::error::Remedy> {
+        match self {
+            QueryError::NoZone { .. } => Some(crate::error::Remedy::Set(crate::error::Setting::Zone)),
+            _ => None,
+        }
+    }
 }
 
 const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];

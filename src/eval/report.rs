@@ -93,6 +93,20 @@ pub fn write(
 
 fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -> String {
     let mut s = String::new();
+    header_list(&mut s, r);
+    height_table(&mut s, r);
+    place_table(&mut s, r);
+    latency_table(&mut s, r);
+    plot_links(&mut s);
+    examples_table(&mut s, r, grid_mode, examples);
+    for n in notes {
+        let _ = writeln!(s, "\n{n}");
+    }
+    s
+}
+
+/// The title and the run's facts: database, encoder, queries, command, time.
+fn header_list(s: &mut String, r: &Report) {
     let db = &r.database;
     let _ = writeln!(
         s,
@@ -135,7 +149,10 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
         "- Time: {:.1} s ({:.2} queries/s): reading {:.1} s, encoding {:.1} s, searching {:.1} s\n",
         r.timing.total_s, r.timing.queries_per_s, r.timing.read_s, r.timing.encode_s, r.timing.search_s
     );
+}
 
+/// Height estimation: recall at each N and threshold, and the mean error.
+fn height_table(s: &mut String, r: &Report) {
     let _ = writeln!(s, "## Height estimation (%)\n");
     let mut head = String::from("| Method |");
     let mut rule = String::from("|---|");
@@ -154,7 +171,11 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
     }
     let mae = r.height.mean_abs_error_m.map_or("-".into(), |m| format!("{m:.1}"));
     let _ = writeln!(s, "{row} {mae} |\n");
+}
 
+/// Place recognition per mode: recall, performance ratio, memory, levels, fallbacks; then the queries
+/// without a positive.
+fn place_table(s: &mut String, r: &Report) {
     let _ = writeln!(s, "## Place recognition (%)\n");
     let mut head = String::from("| Method |");
     let mut rule = String::from("|---|");
@@ -200,7 +221,10 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
             r.no_positive[&super::threshold_key(*t)]
         );
     }
+}
 
+/// Latency per mode and stage.
+fn latency_table(s: &mut String, r: &Report) {
     let _ = writeln!(s, "\n## Latency per query (ms, p50 / p95)\n");
     let _ = writeln!(s, "| Method | encode | height | place | total |\n|---|---|---|---|---|");
     for m in &r.modes {
@@ -212,11 +236,18 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
         let _ = writeln!(s, "{row}");
     }
     let _ = writeln!(s, "\nEncode times are a batch's time divided by its size.\n");
+}
 
+/// The plots.
+fn plot_links(s: &mut String) {
     let _ = writeln!(s, "## Plots\n");
     let _ = writeln!(s, "![Place recall against N](recall.png)\n");
     let _ = writeln!(s, "![Memory usage against performance ratio](memory.png)\n");
     let _ = writeln!(s, "![Height confusion matrix](height_confusion.png)\n");
+}
+
+/// The picture grid and its rows: each example query and its top-1 tile.
+fn examples_table(s: &mut String, r: &Report, grid_mode: &str, examples: &[usize]) {
     if !examples.is_empty() {
         let _ = writeln!(
             s,
@@ -241,8 +272,4 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
             );
         }
     }
-    for n in notes {
-        let _ = writeln!(s, "\n{n}");
-    }
-    s
 }

@@ -86,14 +86,21 @@ unsafe fn dot_f16_avx2(a: &[half::f16], b: &[f32]) -> f32 {
     let mut i = 0;
     while i + 32 <= n {
         for (j, acc) in acc.iter_mut().enumerate() {
-            let h = _mm_loadu_si128(pa.add(i + 8 * j) as *const __m128i);
-            *acc = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(pb.add(i + 8 * j)), *acc);
+            // SAFETY: i + 8 * j + 8 <= i + 32 <= n, and both slices hold n elements.
+            let (h, w) = unsafe {
+                (
+                    _mm_loadu_si128(pa.add(i + 8 * j) as *const __m128i),
+                    _mm256_loadu_ps(pb.add(i + 8 * j)),
+                )
+            };
+            *acc = _mm256_fmadd_ps(_mm256_cvtph_ps(h), w, *acc);
         }
         i += 32;
     }
     let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
     let mut lanes = [0f32; 8];
-    _mm256_storeu_ps(lanes.as_mut_ptr(), s);
+    // SAFETY: `lanes` holds the 8 floats stored.
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), s) };
     let mut total: f32 = lanes.iter().sum();
     for k in i..n {
         total += a[k].to_f32() * b[k];

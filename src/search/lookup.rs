@@ -45,6 +45,19 @@ pub enum LookupError {
     Encoder(#[from] EncoderError),
 }
 
+impl LookupError {
+    /// What the user can change to get past this error.
+    pub fn remedy(&self) -> Option<crate::error::Remedy> {
+        match self {
+            LookupError::WrongEncoder { .. } | LookupError::WrongDims { .. } | LookupError::NoWeights { .. } => {
+                Some(crate::error::Remedy::Set(crate::error::Setting::Weights))
+            }
+            LookupError::Encoder(e) => e.remedy(),
+            _ => None,
+        }
+    }
+}
+
 /// The weights file of a database: `explicit` when given; else the first of the file its manifest
 /// recorded and the places the default model may be ([`weights::default_candidates`]) that holds the
 /// encoder it was built with (by sha256).
@@ -147,6 +160,11 @@ impl Locator {
         (self.searcher, self.encoder)
     }
 }
+
+/// Rotations searched for a photo of unknown heading unless the caller says: 0, 90, 180 and 270 degrees.
+pub const DEFAULT_ROTATIONS: usize = 4;
+/// The most rotations a lookup may search (every 10 degrees); each costs an encode and a place search.
+pub const MAX_ROTATIONS: usize = 36;
 
 /// How a query photo's heading is used.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,6 +1,6 @@
 //! Search: exact inner-product retrieval over a database's descriptor matrices. The height stage picks
 //! the distinct levels among the top-K height hits; the place stage searches only those levels (or all of
-//! them when none of the picked levels exists, or when asked), as DESIGN.md's two-stage lookup. Level
+//! them when none of the picked levels exists, or when asked), as the HE-VPR paper's two-stage lookup. Level
 //! matrices load on first use into an LRU cache under a byte budget; every shard opened is checked
 //! against the manifest first. [`lookup`] is the one path from images to answers.
 
@@ -10,13 +10,16 @@ pub mod lookup;
 
 pub use cache::{CacheStats, LevelCache};
 pub use kernel::{dot, dot_f16, scores, scores_batch, top_n};
-pub use lookup::{Locator, LookupError, Orientation, PreparedPhoto, QueryBatch, QueryPhoto};
+pub use lookup::{
+    Locator, LookupError, Orientation, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
+};
 
 use crate::database::{DatabaseError, Manifest, MANIFEST};
 use crate::encoder::Descriptors;
 use crate::error::FileProblem;
 use crate::heading::Heading;
 use crate::shards::{self, DescriptorDtype, DescriptorMatrix, PlaceRecord};
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -78,13 +81,18 @@ pub struct LookupOptions {
     pub full: bool,
 }
 
+impl LookupOptions {
+    /// The defaults of every front end: the levels of the top 5 height hits, 5 place hits.
+    pub const DEFAULT: LookupOptions = LookupOptions {
+        heights_top: 5,
+        top: 5,
+        full: false,
+    };
+}
+
 impl Default for LookupOptions {
     fn default() -> Self {
-        LookupOptions {
-            heights_top: 5,
-            top: 5,
-            full: false,
-        }
+        LookupOptions::DEFAULT
     }
 }
 
@@ -321,40 +329,118 @@ impl Searcher {
     }
 }
 
+/// A hit's square footprint: its side and bbox (min x, min y, max x, max y) in `epsg`, metres.
+#[derive(Debug, Clone, Serialize)]
+pub struct FootprintView {
+    pub epsg: u32,
+    pub side_m: f64,
+    pub bbox: [f64; 4],
+}
+
+/// One hit as answers show it: the tile, its level and height, its centre in the database's metric CRS
+/// and in WGS 84, its footprint, its source and score.
+#[derive(Debug, Clone, Serialize)]
+pub struct HitView<'a> {
+    pub tile_id: &'a str,
+    pub level: u32,
+    pub height_m: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lon: f64,
+    pub lat: f64,
+    pub footprint: FootprintView,
+    pub source: &'a str,
+    pub score: f32,
+}
+
+/// The heading an answer searched with, where it came from, and why one the photo carried was not used.
+#[derive(Debug, Clone, Serialize)]
+pub struct HeadingView<'a> {
+    pub deg: Option<f64>,
+    pub source: crate::heading::HeadingSource,
+    pub note: Option<&'a str>,
+}
+
+/// Milliseconds per stage; a server adds the stages before the search (decode, queue) and its own total.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct TimesView {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decode: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub queue: Option<f64>,
+    pub encode: f64,
+    pub height: f64,
+    pub place: f64,
+    pub total: f64,
+}
+
+/// An answer as the command line's JSON and the HTTP API show it; front ends flatten their own fields in.
+#[derive(Debug, Clone, Serialize)]
+pub struct AnswerView<'a> {
+    pub hits: Vec<HitView<'a>>,
+    pub levels_searched: &'a [usize],
+    /// The searched levels' centre heights.
+    pub levels_searched_m: Vec<f64>,
+    pub fallback: bool,
+    pub heading: HeadingView<'a>,
+    pub bytes_searched: u64,
+    pub bytes_loaded: u64,
+    pub time_ms: TimesView,
+}
+
 impl Answer {
-    /// The answer as JSON: per hit the tile, its level and height, its centre in the database's metric
-    /// CRS (`epsg`) and in WGS 84, and its square footprint as a bbox in that CRS.
-    pub fn to_json(&self, manifest: &Manifest) -> serde_json::Value {
-        let hits: Vec<serde_json::Value> = self
+    /// The answer's view: per hit the tile, its level and height, its centre in the database's metric
+    /// CRS (`manifest.epsg`) and in WGS 84, and its square footprint as a bbox in that CRS.
+    pub fn view<'a>(&'a self, manifest: &Manifest) -> AnswerView<'a> {
+        let hits = self
             .hits
             .iter()
             .map(|h| {
                 let r = &h.record;
                 let half = r.footprint_m / 2.0;
-                serde_json::json!({
-                    "tile_id": r.tile_id, "level": r.level, "height_m": r.height_m,
-                    "x": r.x, "y": r.y, "lon": r.lon, "lat": r.lat,
-                    "footprint": {
-                        "epsg": manifest.epsg, "side_m": r.footprint_m,
-                        "bbox": [r.x - half, r.y - half, r.x + half, r.y + half],
+                HitView {
+                    tile_id: &r.tile_id,
+                    level: r.level,
+                    height_m: r.height_m,
+                    x: r.x,
+                    y: r.y,
+                    lon: r.lon,
+                    lat: r.lat,
+                    footprint: FootprintView {
+                        epsg: manifest.epsg,
+                        side_m: r.footprint_m,
+                        bbox: [r.x - half, r.y - half, r.x + half, r.y + half],
                     },
-                    "source": r.source, "score": h.score,
-                })
+                    source: &r.source,
+                    score: h.score,
+                }
             })
             .collect();
-        serde_json::json!({
-            "hits": hits,
-            "levels_searched": self.levels_searched,
-            "levels_searched_m": self.levels_searched.iter().map(|&l| manifest.levels[l].centre_m).collect::<Vec<_>>(),
-            "fallback": self.fallback,
-            "heading": {"deg": self.heading.deg, "source": self.heading.source, "note": self.heading_note},
-            "bytes_searched": self.bytes_searched,
-            "bytes_loaded": self.bytes_loaded,
-            "time_ms": {
-                "encode": self.times.encode_ms, "height": self.times.height_ms,
-                "place": self.times.place_ms, "total": self.times.total_ms(),
+        AnswerView {
+            hits,
+            levels_searched: &self.levels_searched,
+            levels_searched_m: self
+                .levels_searched
+                .iter()
+                .map(|&l| manifest.levels[l].centre_m)
+                .collect(),
+            fallback: self.fallback,
+            heading: HeadingView {
+                deg: self.heading.deg,
+                source: self.heading.source,
+                note: self.heading_note.as_deref(),
             },
-        })
+            bytes_searched: self.bytes_searched,
+            bytes_loaded: self.bytes_loaded,
+            time_ms: TimesView {
+                decode: None,
+                queue: None,
+                encode: self.times.encode_ms,
+                height: self.times.height_ms,
+                place: self.times.place_ms,
+                total: self.times.total_ms(),
+            },
+        }
     }
 }
 

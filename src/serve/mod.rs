@@ -1,4 +1,4 @@
-//! `hevpr serve`: the HTTP API of DESIGN.md on axum and tokio. Requests share one model, on one encoder
+//! `hevpr serve`: hevpr's HTTP lookup API (README's "Lookups") on axum and tokio. Requests share one model, on one encoder
 //! thread that batches whatever queries are waiting, and one level cache; image decoding runs on the
 //! blocking pool, a few at a time. Limits: the body size (a layer), the pixel count read from the image
 //! header before any decoding, the encoder queue's length. A new snapshot is picked up by polling the
@@ -12,9 +12,11 @@ mod worker;
 pub use error::ApiError;
 pub use snapshot::{Refresh, Snapshots};
 
-use crate::encoder::preprocess;
+use crate::encoder::preprocess::{self, DecodeError};
 use crate::heading::{self, Heading, HeadingSource};
-use crate::search::{Locator, LookupOptions, Orientation, PreparedPhoto, QueryPhoto};
+use crate::search::{
+    AnswerView, Locator, LookupOptions, Orientation, PreparedPhoto, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
+};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
 use axum::http::{header, StatusCode};
@@ -22,10 +24,9 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use image::{DynamicImage, ImageFormat, ImageReader};
+use image::DynamicImage;
 use metrics::Metrics;
-use serde::Deserialize;
-use std::io::Cursor;
+use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
 use std::sync::Arc;
@@ -88,7 +89,8 @@ pub enum ServeError {
     Io(#[from] std::io::Error),
 }
 
-struct AppState {
+/// What a server's routes share: the database snapshots, the encoder worker's queue, metrics, limits.
+pub struct AppState {
     snapshots: Arc<Snapshots>,
     jobs: SyncSender<worker::Job>,
     metrics: Metrics,
@@ -102,16 +104,16 @@ struct AppState {
 
 type Shared = Arc<AppState>;
 
-/// Serves a database with the encoder it was built with on `addr` until SIGTERM or Ctrl-C;
-/// `on_listen` gets the bound address (port 0 picks a free one).
-pub fn run(
-    locator: Locator,
-    addr: SocketAddr,
-    opts: ServeOptions,
-    on_listen: impl FnOnce(SocketAddr),
-) -> Result<(), ServeError> {
+/// A server's state and the thread that owns the model: the routes ([`app`]) send it their photos.
+pub struct Server {
+    pub state: Arc<AppState>,
+    /// The encoder thread; it ends when every sender of its queue (the state) is gone.
+    pub worker: std::thread::JoinHandle<()>,
+}
+
+/// Builds the state and starts the encoder thread, for [`app`]; no socket is opened.
+pub fn start(locator: Locator, opts: &ServeOptions) -> Result<Server, ServeError> {
     let (searcher, encoder) = locator.into_parts();
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let snapshots = Arc::new(Snapshots::new(
         searcher,
         opts.memory_budget_bytes,
@@ -129,18 +131,31 @@ pub fn run(
         precision: encoder.precision,
     });
     let max_batch = opts.max_batch.max(1);
-    let worker_snapshots = snapshots.clone();
     let worker = std::thread::Builder::new()
         .name("hevpr-encoder".into())
-        .spawn(move || worker::run(encoder, worker_snapshots, queue, max_batch))?;
+        .spawn(move || worker::run(encoder, snapshots, queue, max_batch))?;
+    Ok(Server { state, worker })
+}
+
+/// Serves a database with the encoder it was built with on `addr` until SIGTERM or Ctrl-C;
+/// `on_listen` gets the bound address (port 0 picks a free one).
+pub fn run(
+    locator: Locator,
+    addr: SocketAddr,
+    opts: ServeOptions,
+    on_listen: impl FnOnce(SocketAddr),
+) -> Result<(), ServeError> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let Server { state, worker } = start(locator, &opts)?;
     rt.block_on(async {
         let listener = tokio::net::TcpListener::bind(addr)
             .await
             .map_err(|source| ServeError::Bind { addr, source })?;
         on_listen(listener.local_addr()?);
         let watcher = tokio::spawn(watch(state.clone(), opts.poll));
-        let app = router(state);
-        let served = axum::serve(listener, app).with_graceful_shutdown(shutdown()).await;
+        let served = axum::serve(listener, app(state))
+            .with_graceful_shutdown(shutdown())
+            .await;
         watcher.abort();
         served.map_err(ServeError::from)
     })?;
@@ -150,7 +165,9 @@ pub fn run(
     Ok(())
 }
 
-fn router(state: Shared) -> Router {
+/// The HTTP API's routes over `state`, with their limits as layers: serve it on a listener, or call it
+/// directly (tests do, as a tower service).
+pub fn app(state: Arc<AppState>) -> Router {
     let body_limit = state.limits.max_body_bytes;
     Router::new()
         .route("/v1/locate", post(locate))
@@ -227,16 +244,11 @@ struct LocateParams {
     rotations: Option<usize>,
 }
 
-/// Rotations searched for a photo of unknown heading unless the request says.
-const DEFAULT_ROTATIONS: usize = 4;
-/// The most rotations a request may ask for.
-const MAX_ROTATIONS: usize = 36;
-
 async fn locate(
     State(state): State<Shared>,
     params: Result<Query<LocateParams>, axum::extract::rejection::QueryRejection>,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
-) -> Result<Json<serde_json::Value>, ApiError> {
+) -> Result<Response, ApiError> {
     let t0 = Instant::now();
     let Query(p) = params?;
     let body = body?;
@@ -317,14 +329,27 @@ async fn locate(
     m.count_heading(a.heading.source);
 
     let manifest = &located.snapshot.manifest;
-    let mut v = a.to_json(manifest);
-    v["snapshot"] = manifest.snapshot.into();
-    v["epsg"] = manifest.epsg.into();
-    v["batch"] = located.batch.into();
-    v["time_ms"]["decode"] = (decode_s * 1e3).into();
-    v["time_ms"]["queue"] = located.queue_ms.into();
-    v["time_ms"]["total"] = (t0.elapsed().as_secs_f64() * 1e3).into();
-    Ok(Json(v))
+    let mut answer = a.view(manifest);
+    answer.time_ms.decode = Some(decode_s * 1e3);
+    answer.time_ms.queue = Some(located.queue_ms);
+    answer.time_ms.total = t0.elapsed().as_secs_f64() * 1e3;
+    let body = LocateResponse {
+        answer,
+        snapshot: manifest.snapshot,
+        epsg: manifest.epsg,
+        batch: located.batch,
+    };
+    Ok(Json(body).into_response())
+}
+
+/// A locate answer: the search answer with the server's own fields flattened in.
+#[derive(Serialize)]
+struct LocateResponse<'a> {
+    #[serde(flatten)]
+    answer: AnswerView<'a>,
+    snapshot: u64,
+    epsg: u32,
+    batch: usize,
 }
 
 /// The encoder's square inputs of a decoded photo: turned north-up by the explicit heading, else by its
@@ -344,43 +369,22 @@ fn prepare(img: &DynamicImage, body: &[u8], explicit: Option<Heading>, rotations
     .prepare(size)
 }
 
-/// Decodes an image body, refusing by its header what would decode to more than `max_pixels`, so a
-/// decompression bomb is never inflated.
+/// Decodes an image body through the one photo decoder ([`preprocess::decode_image`]), its problems as
+/// HTTP statuses.
 fn decode(body: &[u8], max_pixels: u64) -> Result<DynamicImage, ApiError> {
-    let reader = || {
-        let r = ImageReader::new(Cursor::new(body))
-            .with_guessed_format()
-            .map_err(ApiError::internal)?;
-        match r.format() {
-            Some(ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::Tiff) => Ok(r),
-            _ => Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "request body: not a JPEG, PNG or TIFF image",
-            )),
-        }
-    };
-    let (w, h) = reader()?
-        .into_dimensions()
-        .map_err(|e| ApiError::bad_request(format!("image header: {e}")))?;
-    let pixels = w as u64 * h as u64;
-    if pixels > max_pixels {
-        return Err(ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            format!("image: {w} x {h} = {pixels} pixels is over the limit of {max_pixels} pixels"),
-        ));
-    }
-    if w == 0 || h == 0 {
-        return Err(ApiError::bad_request(format!("image: {w} x {h} has no pixels")));
-    }
-    let mut r = reader()?;
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(w);
-    limits.max_image_height = Some(h);
-    // Room for the decoded image at 16-bit RGBA, and the decoder's own buffers.
-    limits.max_alloc = Some(pixels * 8 + (64 << 20));
-    r.limits(limits);
-    r.decode()
-        .map_err(|e| ApiError::bad_request(format!("image: cannot decode: {e}")))
+    preprocess::decode_image(body, max_pixels).map_err(|e| {
+        let status = match e {
+            DecodeError::NotAnImage => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            DecodeError::TooManyPixels { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            DecodeError::Unreadable(_) | DecodeError::NoPixels { .. } => StatusCode::BAD_REQUEST,
+        };
+        let what = if status == StatusCode::UNSUPPORTED_MEDIA_TYPE {
+            "request body"
+        } else {
+            "image"
+        };
+        ApiError::new(status, format!("{what}: {e}"))
+    })
 }
 
 async fn info(State(state): State<Shared>) -> Json<serde_json::Value> {

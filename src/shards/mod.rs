@@ -11,7 +11,8 @@ pub use read::{
     DescriptorMatrix, ShardFacts,
 };
 pub use write::{
-    shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, HeightRecord, PlaceRecord, ShardInfo,
+    shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, DescriptorColumn, HeightRecord,
+    PlaceRecord, ShardInfo,
 };
 
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};

@@ -1,6 +1,6 @@
 //! Reading shards: scalar columns through arrow with a projection, and the descriptor column straight
 //! from its pages. arrow-rs decodes `FixedSizeList<Float16>` at about 6 s per 100k x 8448 values
-//! (shared/DEPENDENCIES.md); the shards hevpr writes hold that column as uncompressed PLAIN v2 pages,
+//! (measured when the shard layout was chosen); the shards hevpr writes hold that column as uncompressed PLAIN v2 pages,
 //! whose value bytes are the little-endian floats themselves, so they are copied as they are. Files
 //! laid out otherwise (rewritten by another tool) go through arrow's reader instead.
 

@@ -84,7 +84,7 @@ fn descriptor_column(
 fn properties(kv: Vec<(String, String)>) -> WriterProperties {
     let descriptor = ColumnPath::new(vec![col::DESCRIPTOR.into(), "list".into(), "item".into()]);
     // Uncompressed v2 pages without dictionary or statistics on the descriptor column: descriptors
-    // barely compress (shared/DEPENDENCIES.md), and the fast loader copies those pages as they are.
+    // barely compress, and the fast loader copies those pages as they are.
     WriterProperties::builder()
         .set_writer_version(WriterVersion::PARQUET_2_0)
         .set_compression(Compression::UNCOMPRESSED)
@@ -136,19 +136,29 @@ pub fn shard_metadata(kind: &str, encoder_json: &str, epsg: u32, dims: usize) ->
     ]
 }
 
-/// Writes a place shard: the records and their L2-normalised descriptors (`rows x dims`, row-major),
-/// with GeoParquet metadata for the footprint polygons (`projjson` is the CRS of x and y).
-#[allow(clippy::too_many_arguments)]
+/// A shard's descriptors: `rows x dims` L2-normalised values, row-major, stored as `dtype`.
+#[derive(Debug, Clone, Copy)]
+pub struct DescriptorColumn<'a> {
+    pub values: &'a [f32],
+    pub dims: usize,
+    pub dtype: DescriptorDtype,
+}
+
+/// Writes a place shard: the records and their descriptors, with GeoParquet metadata for the footprint
+/// polygons (`projjson` is the CRS of x and y).
 pub fn write_place_shard(
     dir: &Path,
     stem: &str,
     rows: &[PlaceRecord],
-    descriptors: &[f32],
-    dims: usize,
-    dtype: DescriptorDtype,
+    column: DescriptorColumn,
     mut kv: Vec<(String, String)>,
     projjson: &str,
 ) -> Result<ShardInfo, ShardError> {
+    let DescriptorColumn {
+        values: descriptors,
+        dims,
+        dtype,
+    } = column;
     let path = &dir.join(stem);
     let schema = place_schema(dtype, dims);
     let geoms: Vec<Vec<u8>> = rows.iter().map(|r| square_wkb(r.x, r.y, r.footprint_m)).collect();

@@ -2,15 +2,13 @@
 //! Parquet tile index, staged in a hidden sibling directory and swapped in whole when complete.
 
 use super::index::{write_tile_index, TILE_INDEX_FILE};
-use super::{TilePlan, TilesError};
+use super::{LevelPlan, TilePlan, TileSpec, TilesError};
 use crate::error::{AtPath, FileProblem};
-use crate::imagery::{Mosaic, TileReader};
+use crate::imagery::{GroundWindow, Mosaic, TilePixels};
 use crate::names::meta;
 use crate::recipe::Recipe;
 use crate::staging::Staged;
 use crate::units::{Degrees, Epsg, Metres};
-use indicatif::{ProgressBar, ProgressStyle};
-use rayon::prelude::*;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -67,6 +65,45 @@ fn write_png(path: &Path, rgb: &[u8], px: usize) -> Result<(), TilesError> {
     Ok(())
 }
 
+/// Writes one tile's PNG under `staging` and returns its index record.
+fn write_tile(
+    staging: &Path,
+    mosaic: &Mosaic,
+    lp: &LevelPlan,
+    tile: &TileSpec,
+    (lon, lat): (Degrees, Degrees),
+    pixels: TilePixels,
+) -> Result<TileRecord, TilesError> {
+    let rel = format!(
+        "{}={}/{}.png",
+        crate::names::col::LEVEL_DIR_KEY,
+        lp.level.label(),
+        tile.id
+    );
+    write_png(&staging.join(&rel), &pixels.rgb, pixels.px)?;
+    let (x, y) = tile.window.centre();
+    let source = pixels
+        .sources
+        .iter()
+        .map(|&i| mosaic.sources[i].name.as_str())
+        .collect::<Vec<_>>()
+        .join(";");
+    Ok(TileRecord {
+        tile_id: tile.id.clone(),
+        level: lp.level.index as u32,
+        height_m: lp.level.centre_m,
+        footprint_m: lp.level.footprint_m,
+        x,
+        y,
+        epsg: mosaic.epsg,
+        lon,
+        lat,
+        source,
+        valid_fraction: pixels.valid_fraction,
+        path: rel,
+    })
+}
+
 /// Reads every candidate tile of `plan` and writes the tile set to `out`: `centre_m=<centre m>/<id>.png`
 /// and `tiles.parquet`. Nothing appears at `out` until the whole set is written.
 pub fn cut_tiles(
@@ -95,60 +132,16 @@ pub fn cut_tiles(
     }
     let centres = mosaic.to_lonlat(&jobs.iter().map(|(_, t)| t.window.centre()).collect::<Vec<_>>())?;
 
-    let bar = if progress {
-        ProgressBar::new(jobs.len() as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} tiles {bar:40} {pos}/{len} [{elapsed_precise}] {per_sec} ETA {eta}")
-            .expect("valid template"),
-    );
-    let results: Vec<Option<TileRecord>> = jobs
-        .par_iter()
-        .zip(centres.par_iter())
-        .map_init(
-            || mosaic.reader(),
-            |reader: &mut Result<TileReader, _>, ((lp, tile), (lon, lat))| {
-                let reader = reader
-                    .as_mut()
-                    .map_err(|e| TilesError::file(&recipe.path, format!("imagery: cannot open for reading: {e}")))?;
-                let pixels = reader.read(&tile.window, px)?;
-                bar.inc(1);
-                if pixels.valid_fraction < min_valid {
-                    return Ok(None);
-                }
-                let rel = format!(
-                    "{}={}/{}.png",
-                    crate::names::col::LEVEL_DIR_KEY,
-                    lp.level.label(),
-                    tile.id
-                );
-                write_png(&staging.join(&rel), &pixels.rgb, px)?;
-                let (x, y) = tile.window.centre();
-                let source = pixels
-                    .sources
-                    .iter()
-                    .map(|&i| mosaic.sources[i].name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(";");
-                Ok(Some(TileRecord {
-                    tile_id: tile.id.clone(),
-                    level: lp.level.index as u32,
-                    height_m: lp.level.centre_m,
-                    footprint_m: lp.level.footprint_m,
-                    x,
-                    y,
-                    epsg: mosaic.epsg,
-                    lon: *lon,
-                    lat: *lat,
-                    source,
-                    valid_fraction: pixels.valid_fraction,
-                    path: rel,
-                }))
-            },
-        )
-        .collect::<Result<_, TilesError>>()?;
+    let bar = crate::progress::bar(progress, jobs.len() as u64, "tiles");
+    let windows: Vec<GroundWindow> = jobs.iter().map(|(_, t)| t.window).collect();
+    let results = mosaic.read_each(&windows, px, |i, pixels| {
+        bar.inc(1);
+        if pixels.valid_fraction < min_valid {
+            return Ok(None);
+        }
+        let ((lp, tile), lonlat) = (jobs[i], centres[i]);
+        write_tile(&staging, mosaic, lp, tile, lonlat, pixels).map(Some)
+    })?;
     bar.finish_and_clear();
 
     let records: Vec<TileRecord> = results.into_iter().flatten().collect();

@@ -44,6 +44,16 @@ pub enum TilesError {
     },
 }
 
+impl TilesError {
+    /// What the user can change to get past this error.
+    pub fn remedy(&self) -> Option<crate::error::Remedy> {
+        match self {
+            TilesError::TooManyTiles { .. } => Some(crate::error::Remedy::Set(crate::error::Setting::MaxTiles)),
+            _ => None,
+        }
+    }
+}
+
 /// One planned tile: a square ground window in one level, with a stable id.
 #[derive(Debug, Clone, Serialize)]
 pub struct TileSpec {

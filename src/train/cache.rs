@@ -87,7 +87,7 @@ impl CacheWriter {
     }
 
     /// Appends one view: `streams[s][l]` is a `[tokens, dim]` tensor of stream s, block l.
-    pub fn append(&mut self, streams: &[Vec<Tensor>]) -> Result<(), FileError> {
+    pub fn append(&mut self, streams: &[Vec<Tensor>]) -> Result<(), super::TrainError> {
         let mut bytes = Vec::with_capacity(self.shape.bytes() as usize);
         for blocks in streams {
             for t in blocks {
@@ -100,17 +100,13 @@ impl CacheWriter {
             }
         }
         if bytes.len() as u64 != self.shape.bytes() {
-            return Err(FileError::new(&self.path, "a cache record of the wrong size"));
+            return Err(FileError::new(&self.path, "a cache record of the wrong size").into());
         }
-        self.file.write_all(&bytes).map_err(|e| {
-            FileError::new(
-                &self.path,
-                format!(
-                    "{e} (the cache holds {} views of {:.1} MB; free space or pass --work elsewhere)",
-                    self.len,
-                    self.shape.bytes() as f64 / 1e6
-                ),
-            )
+        self.file.write_all(&bytes).map_err(|e| super::TrainError::CacheWrite {
+            path: self.path.clone(),
+            views: self.len,
+            view_mb: self.shape.bytes() as f64 / 1e6,
+            error: e.to_string(),
         })?;
         self.len += 1;
         Ok(())

@@ -11,9 +11,9 @@
 
 use crate::camera::Camera;
 use crate::encoder::preprocess;
-use crate::eval::synth::{develop, render_frame, Frame, Jitter};
 use crate::imagery::{GroundWindow, ImageryError, Mosaic, TileReader};
 use crate::levels::Level;
+use crate::render::{develop, render_frame, Frame, Jitter};
 use crate::units::{Degrees, Metres};
 use geo::{Coord, Rect};
 use image::{Rgb32FImage, RgbImage};
@@ -167,24 +167,36 @@ pub fn tile_window(mosaic: &Mosaic, level: &Level, x: Metres, y: Metres) -> Grou
     }
 }
 
-/// Up to `per_level` places at each level whose windows pass `fits` and whose tile has `min_valid` valid
+/// What views are drawn from: the imagery, the camera and the recipe's levels.
+#[derive(Clone, Copy)]
+pub struct Scene<'a> {
+    pub mosaic: &'a Mosaic,
+    pub camera: &'a Camera,
+    pub levels: &'a [Level],
+}
+
+/// How places are drawn: from `area`, `per_level` at each level, each tile with at least `min_valid`
+/// valid pixels, sized for photos of `style`.
+pub struct PlaceDraw<'a> {
+    pub area: &'a Rect,
+    pub style: &'a PhotoStyle,
+    pub per_level: usize,
+    pub min_valid: f64,
+}
+
+/// Up to `draw.per_level` places at each level whose windows pass `fits` and whose tile has enough valid
 /// pixels, drawn uniformly from the area; levels in order, then places.
-#[allow(clippy::too_many_arguments)]
 pub fn sample_places(
     reader: &mut TileReader,
-    mosaic: &Mosaic,
-    camera: &Camera,
-    levels: &[Level],
-    area: &Rect,
-    style: &PhotoStyle,
-    per_level: usize,
-    min_valid: f64,
+    scene: Scene,
+    draw: &PlaceDraw,
     fits: impl Fn(f64, f64, f64) -> bool,
     rng: &mut ChaCha8Rng,
 ) -> Result<Vec<Place>, ImageryError> {
+    let (mosaic, area, per_level) = (scene.mosaic, draw.area, draw.per_level);
     let mut out = Vec::new();
-    for (li, level) in levels.iter().enumerate() {
-        let half = place_radius(camera, level, style).0;
+    for (li, level) in scene.levels.iter().enumerate() {
+        let half = place_radius(scene.camera, level, draw.style).0;
         let (x0, x1) = (area.min().x + half, area.max().x - half);
         let (y0, y1) = (area.min().y + half, area.max().y - half);
         if x0 >= x1 || y0 >= y1 {
@@ -198,7 +210,7 @@ pub fn sample_places(
                 continue;
             }
             let px = reader.read(&tile_window(mosaic, level, Metres(x), Metres(y)), 32)?;
-            if px.valid_fraction < min_valid {
+            if px.valid_fraction < draw.min_valid {
                 continue;
             }
             out.push(Place {
@@ -212,20 +224,25 @@ pub fn sample_places(
     Ok(out)
 }
 
-/// The `views` images of one place at `size` pixels, ready for the encoder: the tile first, then photos.
-/// The same place, `seed` and style give the same images.
-#[allow(clippy::too_many_arguments)]
+/// How a place's views are made: `views` images (the tile, then photos of `style`) at `size` pixels,
+/// from `seed`.
+pub struct ViewSpec<'a> {
+    pub views: usize,
+    pub size: u32,
+    pub style: &'a PhotoStyle,
+    pub seed: u64,
+}
+
+/// The views of one place, ready for the encoder: the tile first, then photos. The same place and spec
+/// give the same images.
 pub fn render_place(
     reader: &mut TileReader,
-    mosaic: &Mosaic,
-    camera: &Camera,
-    level: &Level,
+    scene: Scene,
     place: &Place,
-    views: usize,
-    size: u32,
-    style: &PhotoStyle,
-    seed: u64,
+    spec: &ViewSpec,
 ) -> Result<Vec<Rgb32FImage>, ImageryError> {
+    let (mosaic, camera, level) = (scene.mosaic, scene.camera, &scene.levels[place.level]);
+    let (views, size, style, seed) = (spec.views, spec.size, spec.style, spec.seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let tile = reader.read(&tile_window(mosaic, level, place.x, place.y), size as usize)?;
     let mut out = vec![tile.to_rgb32f()];

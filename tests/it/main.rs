@@ -1,0 +1,21 @@
+//! hevpr's integration tests, one module per area, linked into one test binary: the `hevpr` binary
+//! run on real files (GeoTIFFs, Parquet shards, a server on loopback) and the library's public API.
+
+mod bad_input;
+mod build;
+mod common;
+mod encode_cli;
+mod encoder;
+mod eval;
+mod heading;
+mod hostile;
+mod parts;
+mod precision;
+mod recipe_schema;
+mod search;
+mod serve;
+mod shard_schemas;
+mod sql;
+mod tiles;
+mod train;
+mod update;
