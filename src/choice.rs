@@ -1,6 +1,9 @@
 //! Choices a user names: the library's enums that a command line, a query string or a recipe picks by
 //! name. Each lists its names and a line of help here, so a front end builds its parser from them
-//! without the library depending on that front end.
+//! without the library depending on that front end. The choices a recipe makes for later stages (the
+//! descriptors' storage, the encoder's arithmetic) are defined here, upstream of both.
+
+use serde::{Deserialize, Serialize};
 
 /// An enum whose values a user picks by name.
 pub trait Choice: Copy + PartialEq + 'static {
@@ -48,6 +51,62 @@ macro_rules! choices {
             }
         }
     };
+}
+
+/// How descriptors are stored in shards, as a recipe chooses it (`[encoder] dtype`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DescriptorDtype {
+    #[default]
+    F16,
+    F32,
+}
+
+impl DescriptorDtype {
+    /// Bytes per stored value.
+    pub fn bytes(self) -> u64 {
+        match self {
+            DescriptorDtype::F16 => 2,
+            DescriptorDtype::F32 => 4,
+        }
+    }
+}
+
+/// The encoder's arithmetic, as a recipe or a command chooses it (`[encoder] precision`, `--precision`).
+/// What a command asks for: `auto` takes bf16 where the CPU multiplies bf16 natively, else f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PrecisionChoice {
+    F32,
+    Bf16,
+    #[default]
+    Auto,
+}
+
+crate::choices!(PrecisionChoice {
+    F32 => "f32": "f32 everywhere",
+    Bf16 => "bf16": "bf16 matrix products with f32 accumulation",
+    Auto => "auto": "bf16 where the CPU multiplies bf16 natively (AMX or AVX512-BF16), else f32",
+});
+
+/// The arithmetic an encoder runs, recorded in every database it builds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 everywhere.
+    #[default]
+    F32,
+    /// The backbone's and branches' matrix products in bf16 with f32 accumulation; everything else f32.
+    Bf16,
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! hevpr: height-aware map databases for aerial visual place recognition (HE-VPR).
 //!
-//! The pipeline runs forward through the modules: [`recipe`] -> [`camera`] and [`levels`] ->
+//! The pipeline runs forward through the modules: [`camera`] and [`levels`] (the geometry a recipe is
+//! made of) -> [`recipe`] ->
 //! [`imagery`] -> [`tiles`] -> [`encoder`] -> [`shards`] -> [`database`] (the format on disk) ->
 //! [`indexer`] (the pipeline that writes it: build, update, parts) -> [`search`] (lookups, images in and
 //! answers out) -> [`serve`] and [`eval`] -> [`train`] (branches trained from the map's own imagery,

@@ -4,43 +4,7 @@
 
 use super::cpu::{bf16, Bf16Hardware};
 use super::EncoderError;
-use serde::{Deserialize, Serialize};
-
-/// What a command asks for: `auto` takes bf16 where the CPU multiplies bf16 natively, else f32.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PrecisionChoice {
-    F32,
-    Bf16,
-    #[default]
-    Auto,
-}
-
-crate::choices!(PrecisionChoice {
-    F32 => "f32": "f32 everywhere",
-    Bf16 => "bf16": "bf16 matrix products with f32 accumulation",
-    Auto => "auto": "bf16 where the CPU multiplies bf16 natively (AMX or AVX512-BF16), else f32",
-});
-
-/// The arithmetic an encoder runs, recorded in every database it builds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    /// f32 everywhere.
-    #[default]
-    F32,
-    /// The backbone's and branches' matrix products in bf16 with f32 accumulation; everything else f32.
-    Bf16,
-}
-
-impl std::fmt::Display for Precision {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        })
-    }
-}
+pub use crate::choice::{Precision, PrecisionChoice};
 
 impl PrecisionChoice {
     /// The precision to run: `auto` is bf16 when the CPU has AMX or AVX512-BF16 and its kernels load

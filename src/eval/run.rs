@@ -342,6 +342,22 @@ fn height_report(m: &Manifest, height_hits: &[Vec<f64>], outcomes: &[QueryOutcom
     }
 }
 
+/// Each query's outcome before any mode has searched: its truth and its height hits.
+fn blank_outcomes(truth: &Truth, height_hits: &[Vec<f64>]) -> Vec<QueryOutcome> {
+    (truth.set.queries.iter().enumerate())
+        .map(|(i, q)| QueryOutcome {
+            image: q.image.clone(),
+            x: truth.xy[i].0,
+            y: truth.xy[i].1,
+            height_m: q.height.map(|h| h.0),
+            yaw_deg: q.yaw.map(|y| y.0),
+            nearest_tile_m: truth.nearest[i],
+            height_hits_m: height_hits[i].clone(),
+            modes: BTreeMap::new(),
+        })
+        .collect()
+}
+
 /// The evaluation behind [`super::evaluate`], written into `dir`.
 pub(super) fn run(
     locator: &Locator,
@@ -379,18 +395,7 @@ pub(super) fn run(
         .into_iter()
         .map(|hs| hs.into_iter().map(|h| m.levels[h.level].centre_m).collect())
         .collect();
-    let mut outcomes: Vec<QueryOutcome> = (0..n)
-        .map(|i| QueryOutcome {
-            image: set.queries[i].image.clone(),
-            x: truth.xy[i].0,
-            y: truth.xy[i].1,
-            height_m: set.queries[i].height.map(|h| h.0),
-            yaw_deg: set.queries[i].yaw.map(|y| y.0),
-            nearest_tile_m: truth.nearest[i],
-            height_hits_m: height_hits[i].clone(),
-            modes: BTreeMap::new(),
-        })
-        .collect();
+    let mut outcomes = blank_outcomes(&truth, &height_hits);
     let mut full_recall = FullRecall::new();
     let mut modes = Vec::new();
     for mode in search_modes(&e, &opts.ks) {

@@ -8,9 +8,8 @@ mod validate;
 pub use edit::{ImageryEdit, RecipeEdit};
 
 use crate::camera::Camera;
-use crate::encoder::PrecisionChoice;
+use crate::choice::{DescriptorDtype, PrecisionChoice};
 use crate::levels::{plan_levels, Level};
-use crate::shards::DescriptorDtype;
 use crate::units::{Degrees, Epsg, Metres, Pixels};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

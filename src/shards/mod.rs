@@ -16,32 +16,13 @@ pub use write::{
 };
 
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// Rows per row group and per shard file: whole-level reads stay sequential, memory per shard bounded.
 pub const SHARD_ROWS: usize = 2048;
 
+pub use crate::choice::DescriptorDtype;
 pub use crate::names::{col, meta};
-
-/// Storage type of descriptors in shards.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum DescriptorDtype {
-    #[default]
-    F16,
-    F32,
-}
-
-impl DescriptorDtype {
-    /// Bytes per stored value.
-    pub fn bytes(self) -> u64 {
-        match self {
-            DescriptorDtype::F16 => 2,
-            DescriptorDtype::F32 => 4,
-        }
-    }
-}
 
 /// A shard problem, naming the file.
 #[derive(Debug, thiserror::Error)]

@@ -4,11 +4,11 @@
 //! branch's LN_a) stays frozen, so it runs once per view into a memory-mapped f16 cache ([`cache`]) and a
 //! step costs only the branches.
 //!
-//! A run ([`run::TrainRun`]) goes by stages: the start weights, the ground (training and validation
+//! A run (`TrainRun` in run.rs) goes by stages: the start weights, the ground (training and validation
 //! places), the caches, the loop, the trained weights, the report. It writes the weights (an ordinary
 //! project weights file with its training provenance) and, beside them, `<stem>.report/`: the loss and
 //! validation curves, the history, validation queries simulated inside the holdout, and an evaluation of
-//! the untrained and the trained weights on databases of the holdout ([`holdout`]). Its work folder holds
+//! the untrained and the trained weights on databases of the holdout (holdout.rs). Its work folder holds
 //! the cache and the checkpoints that a resumed run continues from.
 
 mod batches;

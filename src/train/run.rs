@@ -22,7 +22,7 @@ use geo::Rect;
 use indicatif::ProgressBar;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// The weights a run starts from.
@@ -307,7 +307,7 @@ impl<'a> TrainRun<'a> {
         }
         while meta.step < s.steps {
             let step = meta.step + 1;
-            let (log, views) = self.step(step, &trainee, &mut opt, c, &mut meta.batch_places, &ckpt, &bar)?;
+            let (log, views) = self.step(step, &trainee, &mut opt, c, &mut meta.batch_places, &bar)?;
             views_done += views;
             meta.step = step;
             meta.history.push(log);
@@ -346,10 +346,10 @@ impl<'a> TrainRun<'a> {
         opt: &mut AdamW,
         c: &Caches,
         batch_places: &mut Vec<usize>,
-        ckpt: &Path,
         bar: &ProgressBar,
     ) -> Result<(StepLog, usize), TrainError> {
         let s = &self.o.schedule;
+        let ckpt = self.o.work.join(CHECKPOINT);
         let mut rng = step_rng(s.seed, step);
         let dropout = s
             .dropout

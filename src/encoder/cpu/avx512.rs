@@ -256,7 +256,7 @@ unsafe fn cache_blocks<T: Operand, const PACKED: bool>(
     } else {
         Vec::new()
     };
-    // SAFETY (whole body): the caller vouches for the CPU; panel p has `words` runs of NR, and the blocks
+    // SAFETY: for the whole body, the caller vouches for the CPU; panel p has `words` runs of NR, and the blocks
     // below stay inside a's and c's rows.
     unsafe {
         let alpha = _mm512_set1_ps(alpha);
@@ -382,7 +382,7 @@ impl<T: Operand> Block<T> {
 
     #[inline(always)]
     unsafe fn run<const R: usize, const PACKED: bool>(&self) {
-        // SAFETY (whole body): the caller's bounds; a row's last word when k leaves it short is read
+        // SAFETY: for the whole body, the caller's bounds; a row's last word when k leaves it short is read
         // element by element, so nothing past a row is touched.
         unsafe {
             let mut acc = [[_mm512_setzero_ps(); 2]; R];

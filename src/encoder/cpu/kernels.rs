@@ -100,6 +100,7 @@ pub(in crate::encoder) struct Shared(pub(in crate::encoder) *mut f32);
 
 // SAFETY: every task writes only its own elements (the callers' index arithmetic keeps them apart).
 unsafe impl Send for Shared {}
+// SAFETY: as for Send: tasks sharing the pointer write disjoint elements.
 unsafe impl Sync for Shared {}
 
 impl Shared {

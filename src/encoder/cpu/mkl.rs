@@ -49,6 +49,7 @@ pub struct Mkl {
 // SAFETY: the function pointer is a plain C symbol of a library kept open as long as `Mkl` lives, and
 // MKL's sequential layer is reentrant.
 unsafe impl Send for Mkl {}
+// SAFETY: as for Send: the library stays open and its product may run on several threads at once.
 unsafe impl Sync for Mkl {}
 
 static MKL: OnceLock<std::result::Result<Mkl, String>> = OnceLock::new();

@@ -1,8 +1,8 @@
 //! The encoder's CPU compute: what the CPU offers ([`features`]), the matrix-product kernels (hevpr's
-//! AVX-512 f32 and AVX512-BF16 kernels in [`avx512`], Intel MKL's bf16 product in [`mkl`], the choice
+//! AVX-512 f32 and AVX512-BF16 kernels in `avx512.rs`, Intel MKL's bf16 product in [`mkl`], the choice
 //! between them in [`bf16`]), linear layers packed once for them ([`packed`]), and candle custom ops that
-//! fuse the work around the products into them ([`products`], [`norms`], [`kernels`], [`adapters`],
-//! [`heads`]). Nothing here knows the network; the model composes these ops.
+//! fuse the work around the products into them (`products.rs`, `norms.rs`, `kernels.rs`, `adapters.rs`,
+//! `heads.rs`). Nothing here knows the network; the model composes these ops.
 
 pub(in crate::encoder) mod adapters;
 #[cfg(target_arch = "x86_64")]

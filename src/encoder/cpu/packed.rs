@@ -166,15 +166,15 @@ impl CustomOp1 for PackedLinear {
                     ldc: n,
                 })
             }),
-            // SAFETY (both arms): the weight exists only where its kernel is available; xc is mc x k and
-            // yc mc x n.
             #[cfg(target_arch = "x86_64")]
-            Weight::Bf16(w) => self.rows(&to_bf16(x), &mut y, |xc, yc| unsafe {
-                super::avx512::gemm(xc.len() / k, 1.0, (xc.as_ptr(), k), w, (yc.as_mut_ptr(), n))
+            Weight::Bf16(w) => self.rows(&to_bf16(x), &mut y, |xc, yc| {
+                // SAFETY: the weight exists only where its kernel is available; xc is mc x k, yc mc x n.
+                unsafe { super::avx512::gemm(xc.len() / k, 1.0, (xc.as_ptr(), k), w, (yc.as_mut_ptr(), n)) }
             }),
             #[cfg(target_arch = "x86_64")]
-            Weight::F32(w) => self.rows(x, &mut y, |xc, yc| unsafe {
-                super::avx512::gemm(xc.len() / k, 1.0, (xc.as_ptr(), k), w, (yc.as_mut_ptr(), n))
+            Weight::F32(w) => self.rows(x, &mut y, |xc, yc| {
+                // SAFETY: as for bf16: the weight exists only where the kernel runs; xc is mc x k, yc mc x n.
+                unsafe { super::avx512::gemm(xc.len() / k, 1.0, (xc.as_ptr(), k), w, (yc.as_mut_ptr(), n)) }
             }),
         }
         // SAFETY: the blocks cover y, and each was written whole.
