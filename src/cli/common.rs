@@ -27,6 +27,7 @@ pub fn choice<T: Choice + Send + Sync>() -> impl TypedValueParser<Value = T> {
 
 /// Options shared by the commands that search a database.
 #[derive(Args, Debug, Clone)]
+#[command(next_help_heading = "Database and encoder")]
 pub struct SearchArgs {
     /// The encoder weights the database was built with (checked against its manifest; default: the file
     /// the manifest recorded, else the default model).

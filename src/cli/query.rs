@@ -13,6 +13,7 @@ use std::path::PathBuf;
 ///
 /// Example: hevpr query build/sample-db photo.jpg --heights-top 5 --top 5
 #[derive(Args, Debug)]
+#[command(next_help_heading = "Search")]
 pub struct QueryArgs {
     /// The database directory.
     pub db: PathBuf,

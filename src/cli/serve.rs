@@ -15,6 +15,7 @@ use std::time::Duration;
 /// Example: hevpr serve build/sample-db --addr 127.0.0.1:8080, then
 /// curl --data-binary @photo.jpg 'http://127.0.0.1:8080/v1/locate?heights_top=5&top=5'
 #[derive(Args, Debug)]
+#[command(next_help_heading = "Limits")]
 pub struct ServeArgs {
     /// The database directory.
     pub db: PathBuf,
@@ -27,16 +28,16 @@ pub struct ServeArgs {
     #[arg(long, default_value = "32MiB", value_name = "BYTES")]
     pub max_body: bytesize::ByteSize,
     /// Largest image, in pixels (width x height), checked before decoding.
-    #[arg(long, default_value_t = 50_000_000)]
+    #[arg(long, default_value_t = Limits::DEFAULT.max_pixels)]
     pub max_pixels: u64,
     /// Queries encoded together at most.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = ServeOptions::DEFAULT.max_batch)]
     pub max_batch: usize,
     /// Queries waiting for the encoder at most; more are answered 503.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = ServeOptions::DEFAULT.queue)]
     pub queue: usize,
     /// Milliseconds between checks of the manifest for a new snapshot.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = ServeOptions::DEFAULT.poll.as_millis() as u64)]
     pub poll_ms: u64,
 }
 

@@ -44,13 +44,18 @@ pub struct Limits {
     pub max_top: usize,
 }
 
+impl Limits {
+    /// 32 MiB bodies, 50 megapixel images, 1,000 hits.
+    pub const DEFAULT: Limits = Limits {
+        max_body_bytes: 32 << 20,
+        max_pixels: 50_000_000,
+        max_top: 1000,
+    };
+}
+
 impl Default for Limits {
     fn default() -> Self {
-        Limits {
-            max_body_bytes: 32 << 20,
-            max_pixels: 50_000_000,
-            max_top: 1000,
-        }
+        Limits::DEFAULT
     }
 }
 
@@ -68,15 +73,20 @@ pub struct ServeOptions {
     pub memory_budget_bytes: u64,
 }
 
+impl ServeOptions {
+    /// Batches of up to 8, 64 waiting, the manifest checked every second.
+    pub const DEFAULT: ServeOptions = ServeOptions {
+        limits: Limits::DEFAULT,
+        max_batch: 8,
+        queue: 64,
+        poll: Duration::from_secs(1),
+        memory_budget_bytes: crate::search::DEFAULT_BUDGET_BYTES,
+    };
+}
+
 impl Default for ServeOptions {
     fn default() -> Self {
-        ServeOptions {
-            limits: Limits::default(),
-            max_batch: 8,
-            queue: 64,
-            poll: Duration::from_secs(1),
-            memory_budget_bytes: crate::search::DEFAULT_BUDGET_BYTES,
-        }
+        ServeOptions::DEFAULT
     }
 }
 

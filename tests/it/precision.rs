@@ -264,3 +264,31 @@ fn both_bf16_kernels_give_the_same_descriptors_and_need_no_mkl_on_avx512_bf16() 
         );
     }
 }
+
+#[test]
+fn mkl_is_found_in_the_checkout_without_the_variable() {
+    // scripts/setup.sh installs MKL into the checkout's build/venv-mkl; hevpr looks there as it looks for
+    // the default weights, so a command run by hand after the scripts needs no variable.
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv-mkl/lib/libmkl_rt.so.3");
+    assert!(venv.exists(), "{}: absent; run scripts/setup.sh", venv.display());
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tiny_weights(tmp.path());
+    let photo = sample("queries/q0000.jpg");
+    let out = Command::new(bin())
+        .env_remove(mkl::ENV)
+        .env(bf16::ENV, "mkl")
+        .args([
+            "encode",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--json",
+            "--precision",
+            "bf16",
+        ])
+        .arg(&photo)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["precision"], "bf16", "{v}");
+}

@@ -11,6 +11,7 @@
 use super::kernels::Strided;
 use half::bf16;
 use std::ffi::c_int;
+use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 /// The environment variable naming MKL's runtime library (`libmkl_rt.so.*`).
@@ -59,12 +60,29 @@ pub fn mkl() -> std::result::Result<&'static Mkl, String> {
     MKL.get_or_init(open).as_ref().map_err(Clone::clone)
 }
 
+/// Where MKL is looked for without `$HEVPR_MKL`, as the default weights are: the checkout's
+/// build/venv-mkl (where scripts/setup.sh installs it), then the per-user data folder's
+/// `hevpr/venv-mkl`, then the loader's path.
+fn installed_candidates() -> Vec<String> {
+    let venv = |root: PathBuf| root.join("lib/libmkl_rt.so.3").display().to_string();
+    let mut out = vec![venv(Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv-mkl"))];
+    let data = std::env::var_os("XDG_DATA_HOME")
+        .filter(|p| !p.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/share")));
+    if let Some(d) = data {
+        out.push(venv(d.join("hevpr/venv-mkl")));
+    }
+    out.extend(["libmkl_rt.so.3".into(), "libmkl_rt.so.2".into()]);
+    out
+}
+
 fn open() -> std::result::Result<Mkl, String> {
     // Detection asks Linux for AMX's tile data before MKL first looks for it.
     super::features::Bf16Hardware::detect();
     let candidates: Vec<String> = match std::env::var(ENV) {
         Ok(p) if !p.is_empty() => vec![p],
-        _ => vec!["libmkl_rt.so.3".into(), "libmkl_rt.so.2".into()],
+        _ => installed_candidates(),
     };
     let mut tried = Vec::new();
     for path in &candidates {
