@@ -6,7 +6,7 @@
 //! [`indexer`] (the pipeline that writes it: build, update, parts) -> [`search`] (lookups, images in and
 //! answers out) -> [`serve`] and [`eval`] -> [`train`] (branches trained from the map's own imagery,
 //! evaluated on held-out ground). [`heading`] reads a photo's heading; [`render`] simulates photos from
-//! the imagery for [`eval`] and [`train`]; [`error`], [`progress`], [`staging`], [`checksum`],
+//! the imagery for [`eval`] and [`train`]; [`error`], [`plot`], [`progress`], [`staging`], [`checksum`],
 //! [`choice`], [`names`] and [`units`] serve them all. SQL over the shards is the
 //! `hevpr-sql` crate beside this one.
 
@@ -22,6 +22,7 @@ pub mod imagery;
 pub mod indexer;
 pub mod levels;
 pub mod names;
+pub mod plot;
 pub mod progress;
 pub mod recipe;
 pub mod render;

@@ -5,7 +5,7 @@ use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
 use hevpr::database::{self, Manifest};
-use hevpr::encoder::{weights, Encoder, PrecisionChoice};
+use hevpr::encoder::{Encoder, PrecisionChoice};
 use hevpr::indexer::{self, BuildOptions, Part};
 use hevpr::recipe::Recipe;
 use hevpr::tiles;
@@ -115,10 +115,8 @@ pub fn run_build(a: BuildArgs) -> CliResult {
             .into())
         }
     };
-    let weights = weights::resolve(&recipe.encoder.weights)
-        .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?;
     let precision = a.precision.unwrap_or(recipe.encoder.precision).resolve()?;
-    let encoder = Encoder::load_with(&weights, precision)?;
+    let (encoder, weights) = Encoder::for_recipe(&recipe, None, precision)?;
     let opts = BuildOptions {
         force: a.force,
         progress: !a.quiet && std::io::stderr().is_terminal(),

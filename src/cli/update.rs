@@ -5,7 +5,7 @@ use super::common::{human_bytes, with_flag_hint};
 use super::CliResult;
 use clap::Args;
 use hevpr::database::{self, layout, snapshots, Manifest};
-use hevpr::encoder::{weights, Encoder, PrecisionChoice};
+use hevpr::encoder::{Encoder, PrecisionChoice};
 use hevpr::indexer::{self, BuildOptions, ChangePolicy};
 use hevpr::recipe::{ImageryEdit, Recipe, RecipeEdit, RecipeError};
 use std::io::IsTerminal;
@@ -151,16 +151,11 @@ pub fn run_update(a: UpdateArgs) -> CliResult {
 }
 
 fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
-    let weights = match (&live.weights_path, recipe.encoder.weights.as_str()) {
-        (Some(p), "default") if Path::new(p).is_file() => PathBuf::from(p),
-        _ => weights::resolve(&recipe.encoder.weights)
-            .map_err(|e| format!("{}: encoder.weights: {e}", recipe.path.display()))?,
-    };
     let precision = a.precision.resolve_for_update(live.encoder.precision).map_err(|e| {
         let e = with_flag_hint(Box::new(e));
         format!("{}: {e}", a.db.join(hevpr::database::MANIFEST).display())
     })?;
-    let encoder = Encoder::load_with(&weights, precision)?;
+    let (encoder, weights) = Encoder::for_recipe(recipe, live.weights_path.as_deref().map(Path::new), precision)?;
     let opts = BuildOptions {
         progress: !a.quiet && std::io::stderr().is_terminal(),
         weights_path: Some(weights),

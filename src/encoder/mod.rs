@@ -17,11 +17,12 @@ pub use cpu::Bf16Hardware;
 pub use model::{Branches, Dropout, HeVpr, Trace};
 pub use precision::{Precision, PrecisionChoice};
 
-use crate::error::{Remedy, Setting};
+use crate::error::{FileError, Remedy, Setting};
+use crate::recipe::Recipe;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use cpu::bf16;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use weights::WeightsError;
 
 /// An encoder problem, naming the file or image.
@@ -125,6 +126,29 @@ impl Encoder {
     /// `cuda` and one is present, else the CPU.
     pub fn load(path: &Path) -> Result<Encoder, EncoderError> {
         Encoder::load_with(path, Precision::F32)
+    }
+
+    /// The weights file `recipe`'s `[encoder] weights` names: a file, or `default`, which is `recorded`
+    /// (the file a database was built with) when that exists, else the default model. The error names
+    /// the recipe and the key.
+    pub fn weights_of(recipe: &Recipe, recorded: Option<&Path>) -> Result<PathBuf, EncoderError> {
+        let name = recipe.encoder.weights.as_str();
+        if let Some(p) = recorded.filter(|p| name == "default" && p.is_file()) {
+            return Ok(p.to_path_buf());
+        }
+        weights::resolve(name)
+            .map_err(|e| EncoderError::File(FileError::new(&recipe.path, format!("encoder.weights: {e}"))))
+    }
+
+    /// The encoder `recipe` names ([`Encoder::weights_of`]), loaded to run in `precision`, and its weights
+    /// file: how build, update and train open a recipe's encoder.
+    pub fn for_recipe(
+        recipe: &Recipe,
+        recorded: Option<&Path>,
+        precision: Precision,
+    ) -> Result<(Encoder, PathBuf), EncoderError> {
+        let path = Encoder::weights_of(recipe, recorded)?;
+        Ok((Encoder::load_with(&path, precision)?, path))
     }
 
     /// Loads a weights file to run in `precision` (bf16 runs on the CPU only).

@@ -3,7 +3,7 @@
 //! picture grid of examples, and the query descriptors (descriptors.parquet) for independent checks.
 
 pub mod metrics;
-pub(crate) mod plots;
+mod plots;
 pub mod queries;
 mod report;
 mod run;

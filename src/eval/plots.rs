@@ -4,82 +4,19 @@
 use super::{EvalError, Report};
 use crate::error::AtPath;
 use crate::imagery::{GroundWindow, Mosaic};
+use crate::plot::{draw_png, font, legend, line, palette, text};
 use crate::recipe::Recipe;
 use crate::units::{Epsg, Metres};
 use image::{Rgb, RgbImage};
-use plotters::coord::types::RangedCoordf64;
-use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::OnceLock;
-
-const FONT_PATHS: [&str; 3] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-];
-
-/// Registers a TrueType font as plotters' sans-serif: $HEVPR_FONT, else DejaVu Sans where Debian, Arch or
-/// Fedora put it.
-fn font() -> Result<(), String> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
-    FONT.get_or_init(|| {
-        let candidates: Vec<String> = std::env::var("HEVPR_FONT")
-            .into_iter()
-            .chain(FONT_PATHS.iter().map(|s| s.to_string()))
-            .collect();
-        let path = candidates
-            .iter()
-            .find(|p| Path::new(p).exists())
-            .ok_or("plots need a TrueType font: install fonts-dejavu-core, or set HEVPR_FONT to a .ttf file")?;
-        let bytes: &'static [u8] = Box::leak(
-            std::fs::read(path)
-                .map_err(|e| format!("{path}: {e}"))?
-                .into_boxed_slice(),
-        );
-        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| format!("{path}: not a TrueType font"))
-    })
-    .clone()
-}
-
-pub(crate) fn text(e: impl std::fmt::Display) -> String {
-    e.to_string()
-}
-
-/// Draws a white `size` picture with `draw` and saves it as the PNG `path`; errors name the file.
-pub(crate) fn draw_png(
-    path: &Path,
-    size: (u32, u32),
-    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
-) -> Result<(), EvalError> {
-    font().at(path)?;
-    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
-        draw(&root).at(path)?;
-        root.present().at(path)?;
-    }
-    Ok(image::save_buffer(path, &buf, size.0, size.1, image::ExtendedColorType::Rgb8).at(path)?)
-}
 
 const SIZE: (u32, u32) = (1000, 480);
 
-pub(crate) fn palette(i: usize) -> RGBColor {
-    [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-    ][i % 6]
-}
-
 /// recall.png: place recall against N, one line per mode, a panel per threshold.
 pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
-    draw_png(&dir.join("recall.png"), SIZE, |root| {
+    Ok(draw_png(&dir.join("recall.png"), SIZE, |root| {
         let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
         for (panel, t) in panels.iter().zip(&r.thresholds_m) {
             let key = super::threshold_key(*t);
@@ -103,42 +40,12 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
             legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
         Ok(())
-    })
-}
-
-/// A chart with metres, steps or counts on both axes.
-pub(crate) type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
-
-/// A labelled line through `pts` in `c`, with a dot of radius `dot` at each point (none for 0).
-pub(crate) fn line(chart: &mut Chart, pts: &[(f64, f64)], c: RGBColor, label: &str, dot: u32) -> Result<(), String> {
-    chart
-        .draw_series(LineSeries::new(pts.to_vec(), c.stroke_width(2)))
-        .map_err(text)?
-        .label(label)
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-    if dot > 0 {
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, dot, c.filled())))
-            .map_err(text)?;
-    }
-    Ok(())
-}
-
-/// The chart's legend box at `pos`.
-pub(crate) fn legend<'a>(chart: &mut Chart<'a, 'a>, pos: SeriesLabelPosition) -> Result<(), String> {
-    chart
-        .configure_series_labels()
-        .position(pos)
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .label_font(("sans-serif", 15))
-        .draw()
-        .map_err(text)
+    })?)
 }
 
 /// memory.png: performance ratio against memory usage, a point per mode, a panel per threshold.
 pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
-    draw_png(&dir.join("memory.png"), SIZE, |root| {
+    Ok(draw_png(&dir.join("memory.png"), SIZE, |root| {
         let panels = root.split_evenly((1, r.thresholds_m.len().max(1)));
         for (panel, t) in panels.iter().zip(&r.thresholds_m) {
             let key = super::threshold_key(*t);
@@ -174,7 +81,7 @@ pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
             }
         }
         Ok(())
-    })
+    })?)
 }
 
 /// height_confusion.png: true level (rows) against the top-1 height hit's level (columns).
@@ -182,7 +89,7 @@ pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
     let size = (640u32, 600u32);
     let n = r.height.levels_m.len();
     let most = r.height.confusion.iter().flatten().copied().max().unwrap_or(0).max(1);
-    draw_png(&dir.join("height_confusion.png"), size, |root| {
+    Ok(draw_png(&dir.join("height_confusion.png"), size, |root| {
         let labels = r.height.levels_m.clone();
         // Cells are centred on integer coordinates, so ticks fall on level indices.
         let fmt = move |v: &f64| {
@@ -226,7 +133,7 @@ pub fn confusion(dir: &Path, r: &Report) -> Result<(), EvalError> {
             }
         }
         Ok(())
-    })
+    })?)
 }
 
 /// What the picture grid shows.

@@ -2,8 +2,8 @@
 //! comparison of the final evaluation.
 
 use super::{TrainError, TrainSummary};
-use crate::eval::plots::{draw_png, legend, line, palette, text};
 use crate::eval::{threshold_key, Report};
+use crate::plot::{draw_png, legend, line, palette, text};
 use plotters::prelude::*;
 use std::fmt::Write as _;
 use std::path::Path;

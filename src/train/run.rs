@@ -12,7 +12,7 @@ use super::views::{self, Ground, PhotoStyle, Place, PlaceDraw, Scene};
 use super::{curves, holdout, report_dir, BranchChoice, StepLog, TrainError, TrainOptions, TrainSummary};
 use crate::encoder::weights::{self, Training, Weights};
 use crate::encoder::{Dropout, Encoder};
-use crate::error::{AtPath, FileProblem};
+use crate::error::AtPath;
 use crate::imagery::Mosaic;
 use crate::levels::Level;
 use crate::recipe::Recipe;
@@ -86,8 +86,7 @@ impl<'a> TrainRun<'a> {
     pub(super) fn start(recipe: &'a Recipe, o: &'a TrainOptions) -> Result<TrainRun<'a>, TrainError> {
         let path = match &o.init {
             Some(p) => p.clone(),
-            None => weights::resolve(&recipe.encoder.weights)
-                .map_err(|e| TrainError::file(&recipe.path, format!("encoder.weights: {e}")))?,
+            None => Encoder::weights_of(recipe, None)?,
         };
         let weights = weights::load(&path, &Device::Cpu)?;
         Ok(TrainRun {
