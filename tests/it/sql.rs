@@ -1,7 +1,8 @@
 //! `hevpr sql` on a real database and tile set: the tables are the live snapshot's rows, `hevpr_ip`
 //! ranks like hevpr's own full search, a filter before ranking keeps only what it selects, Parquet and
 //! JSON outputs hold the same rows, and bad statements, paths and tables are one-line errors. `hevpr sql`
-//! runs the hevpr-sql binary beside it, which `cargo test --workspace` builds.
+//! runs the hevpr-sql binary that `$HEVPR_SQL` names (scripts/test.sh builds it first, in the quick
+//! profile), else the one beside hevpr (`cargo test --release --workspace` builds it there).
 
 use crate::common::*;
 use hevpr::database::Manifest;
