@@ -160,13 +160,25 @@ pub fn run_build(a: BuildArgs) -> CliResult {
         human_bytes(s.bytes)
     );
     let images = (s.tiles_kept + s.height_samples) as f64;
+    match &manifest.map {
+        Some(map) => println!(
+            "map {}: {} x {} px at {} m, {}",
+            map.path,
+            map.grid.width_px,
+            map.grid.height_px,
+            map.grid.gsd_m,
+            human_bytes(map.bytes)
+        ),
+        None => println!("map: none (refine.map = false): lookups answer with tiles only"),
+    }
     println!(
-        "time {:.1} s ({:.2} images/s): read {:.1} s, encode {:.1} s, write {:.1} s",
+        "time {:.1} s ({:.2} images/s): read {:.1} s, encode {:.1} s, write {:.1} s, map {:.1} s",
         s.total_s,
         images / s.total_s.max(1e-9),
         s.read_s,
         s.encode_s,
-        s.write_s
+        s.write_s,
+        s.map_s
     );
     Ok(ExitCode::SUCCESS)
 }
@@ -221,11 +233,24 @@ pub fn run_info(a: InfoArgs) -> CliResult {
     if let Some(h) = h {
         println!("height database: {} samples, {}", h.rows, human_bytes(h.bytes));
     }
+    match &m.map {
+        Some(map) => println!(
+            "map      {}: {} x {} px at {} m, EPSG:{}, {}, {}",
+            map.path,
+            map.grid.width_px,
+            map.grid.height_px,
+            map.grid.gsd_m,
+            map.grid.epsg.0,
+            map.format,
+            human_bytes(map.bytes)
+        ),
+        None => println!("map      none: lookups answer with tiles only (refine.map = false, or built by older hevpr)"),
+    }
     println!(
         "{} shards, {}{}",
         m.shards.len(),
         human_bytes(m.total_bytes()),
-        if a.verify { ", all verified" } else { "" }
+        if a.verify { ", all verified (and the map)" } else { "" }
     );
     println!("snapshots (hevpr rollback DB --to N):");
     for h in &history {

@@ -4,7 +4,7 @@ use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
 use hevpr::encoder::{weights, Config};
-use hevpr::imagery::{Mosaic, Source};
+use hevpr::imagery::{MapGrid, Mosaic, Source};
 use hevpr::recipe::Recipe;
 use hevpr::tiles::{self, TilePlan};
 use hevpr::units::Metres;
@@ -67,6 +67,15 @@ struct PlanReport<'a> {
     total_kept_estimate: usize,
     total_bytes_f16: u64,
     total_bytes_f32: u64,
+    /// The map the database would keep (none when the recipe turns it off).
+    map: Option<MapReport>,
+}
+
+#[derive(Serialize)]
+struct MapReport {
+    #[serde(flatten)]
+    grid: MapGrid,
+    bytes_estimate: u64,
 }
 
 /// Descriptor sizes (height, place) of the recipe's encoder, from its weights file's header; the
@@ -130,6 +139,10 @@ fn report<'a>(recipe: &'a Recipe, mosaic: &'a Mosaic, plan: &TilePlan) -> PlanRe
         total_bytes_f16: levels.iter().map(|l| l.place_bytes_f16 + l.height_bytes_f16).sum(),
         total_bytes_f32: levels.iter().map(|l| l.place_bytes_f32 + l.height_bytes_f32).sum(),
         levels,
+        map: plan.map.map(|grid| MapReport {
+            grid,
+            bytes_estimate: grid.estimated_bytes(),
+        }),
     }
 }
 
@@ -223,6 +236,16 @@ pub fn run(args: PlanArgs) -> CliResult {
         "storage counts {} place dims per tile and {} height dims x {} height samples per level (sizes from {})",
         rep.place_dims, rep.height_dims, recipe.height_database.samples_per_level, rep.dims_from
     );
+    match &rep.map {
+        Some(m) => println!(
+            "map: {} x {} px at {} m, about {} as a COG (JPEG, overviews)",
+            m.grid.width_px,
+            m.grid.height_px,
+            m.grid.gsd_m,
+            human_bytes(m.bytes_estimate)
+        ),
+        None => println!("map: none (refine.map = false): lookups will answer with tiles only"),
+    }
     let far: Vec<String> = rep
         .levels
         .iter()

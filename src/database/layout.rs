@@ -14,6 +14,8 @@ pub const SNAPSHOTS_DIR: &str = "snapshots";
 pub const HEIGHT_DIR: &str = "height";
 /// One folder per level below it.
 pub const PLACE_DIR: &str = "place";
+/// The map's COG files.
+pub const MAP_DIR: &str = "map";
 /// Recipes that `hevpr update --imagery` wrote.
 pub const RECIPES_DIR: &str = "recipes";
 /// The journal of a build in progress.
@@ -38,6 +40,12 @@ pub fn current_place_path(path: &str) -> Option<String> {
 /// File stem of a level's place shard `chunk` (the content hash follows it).
 pub fn place_stem(chunk: usize) -> String {
     format!("part-{chunk:05}")
+}
+
+/// Where a map with this sha256 lies, relative to the database: named by its content, so an update whose
+/// pixels did not change lists the same file.
+pub fn map_path(sha256: &str) -> String {
+    format!("{MAP_DIR}/{}.tif", &sha256[..16])
 }
 
 /// File stem of the height shard.
@@ -115,6 +123,7 @@ pub fn remove_partials(db: &Path) -> Result<(), FileError> {
         db.join(SNAPSHOTS_DIR),
         db.join(RECIPES_DIR),
         db.join(JOURNAL_DIR),
+        db.join(MAP_DIR),
     ]
     .into_iter()
     .chain(shard_dirs(db))
@@ -125,8 +134,8 @@ pub fn remove_partials(db: &Path) -> Result<(), FileError> {
 }
 
 /// Whether `db` holds only what an interrupted first build of hevpr leaves, at whatever moment it was
-/// killed: its journal, temporaries, shard folders with shards or temporaries in them, the snapshot
-/// history, and no manifest. A rerun may resume into it; anything else there is not hevpr's.
+/// killed: its journal, temporaries, shard folders with shards or temporaries in them, the map, the
+/// snapshot history, and no manifest. A rerun may resume into it; anything else there is not hevpr's.
 pub fn is_resumable(db: &Path) -> bool {
     let is_temp = |name: &str| crate::staging::is_partial(name);
     let only = |dir: &Path, ok: &dyn Fn(&str, bool) -> bool| {
@@ -147,6 +156,7 @@ pub fn is_resumable(db: &Path) -> bool {
                     d && n.starts_with(&format!("{LEVEL_KEY}=")) && only(&db.join(PLACE_DIR).join(n), &shard)
                 }),
                 SNAPSHOTS_DIR => only(&db.join(SNAPSHOTS_DIR), &|n, d| !d && n.ends_with(".json")),
+                MAP_DIR => only(&db.join(MAP_DIR), &|n, d| !d && n.ends_with(".tif")),
                 _ => false,
             }
     })

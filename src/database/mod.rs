@@ -1,6 +1,6 @@
 //! The database on disk: `manifest.json` (the live snapshot, replaced atomically), its history, the
-//! height shard under `height/` and one sub-database per level under `place/centre_m=<centre m>/`
-//! ([`layout`]); the build [`journal`]. This module is the format only: building is `crate::indexer`.
+//! height shard under `height/`, one sub-database per level under `place/centre_m=<centre m>/` and the
+//! map under `map/` ([`layout`]); the build [`journal`]. This module is the format only: building is `crate::indexer`.
 //! Opening checks the manifest against itself ([`Manifest::load`]), and each shard's footer against the
 //! manifest ([`Manifest::check_shard`]); `verify` checks every byte.
 
@@ -14,7 +14,7 @@ use crate::camera::Camera;
 use crate::checksum::sha256_hex;
 use crate::encoder::Precision;
 use crate::error::{AtPath, FileError, FileProblem};
-use crate::imagery::MAX_COORDINATE_M;
+use crate::imagery::{MapGrid, MapRaster, MAX_COORDINATE_M};
 use crate::levels::{MAX_FOOTPRINT_M, MAX_HEIGHT_M};
 use crate::shards::{self, col, DescriptorDtype};
 use serde::{Deserialize, Serialize};
@@ -110,6 +110,20 @@ impl ShardEntry {
     }
 }
 
+/// The database's map: a COG of the composited imagery ([`crate::imagery::write_map`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapEntry {
+    /// Relative to the database directory: `map/<first 16 hex digits of its sha256>.tif`.
+    pub path: String,
+    pub bytes: u64,
+    pub sha256: String,
+    /// Where and how finely it covers the ground.
+    pub grid: MapGrid,
+    /// How its pixels are stored, for example `COG, JPEG quality 85`.
+    pub format: String,
+}
+
 /// The snapshot manifest (JSON Schema: schemas/manifest.schema.json).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -136,6 +150,9 @@ pub struct Manifest {
     pub levels: Vec<LevelEntry>,
     pub encoder: EncoderEntry,
     pub shards: Vec<ShardEntry>,
+    /// The map lookups refine on; absent when the recipe turns it off, and in databases of older hevpr.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<MapEntry>,
 }
 
 impl Manifest {
@@ -336,8 +353,12 @@ impl Manifest {
         self.shards.iter().map(|s| s.bytes).sum()
     }
 
-    /// Checks that every shard exists, has its checksum and row count, and the schema of its kind.
+    /// Checks that every shard exists, has its checksum and row count, and the schema of its kind, and
+    /// that the map has its checksum and the grid the manifest lists.
     pub fn verify(&self, db: &Path) -> Result<(), DatabaseError> {
+        if let Some(map) = &self.map {
+            verify_map(db, map)?;
+        }
         for s in &self.shards {
             let path = db.join(&s.path);
             let bytes = std::fs::read(&path).at(&path)?;
@@ -390,4 +411,25 @@ impl Manifest {
         }
         Ok(())
     }
+}
+
+/// The map file's checksum, and its grid read back by GDAL.
+fn verify_map(db: &Path, map: &MapEntry) -> Result<(), DatabaseError> {
+    let path = db.join(&map.path);
+    let bytes = std::fs::read(&path).at(&path)?;
+    let sha = sha256_hex(&bytes);
+    if sha != map.sha256 {
+        return Err(DatabaseError::file(
+            &path,
+            format!("sha256 is {sha}, the manifest says {}", map.sha256),
+        ));
+    }
+    let raster = MapRaster::open(&path).map_err(|e| DatabaseError::file(&path, e))?;
+    if raster.grid() != &map.grid {
+        return Err(DatabaseError::file(
+            &path,
+            format!("holds the grid {:?}, the manifest says {:?}", raster.grid(), map.grid),
+        ));
+    }
+    Ok(())
 }

@@ -127,8 +127,8 @@ pub struct GcSummary {
     pub bytes_removed: u64,
 }
 
-/// Drops all but the newest `keep` snapshots of the history (never the live one), then removes shard
-/// files that no remaining snapshot lists.
+/// Drops all but the newest `keep` snapshots of the history (never the live one), then removes the shard
+/// and map files that no remaining snapshot lists.
 pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
     let live = Manifest::load(db)?;
     let mut summary = GcSummary::default();
@@ -144,15 +144,22 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
             summary.snapshots_removed.push(n);
         }
     }
-    let mut referenced: BTreeSet<PathBuf> = live.shards.iter().map(|s| db.join(&s.path)).collect();
+    let files = |m: &Manifest| -> Vec<PathBuf> {
+        let shards = m.shards.iter().map(|s| db.join(&s.path));
+        shards.chain(m.map.iter().map(|map| db.join(&map.path))).collect()
+    };
+    let mut referenced: BTreeSet<PathBuf> = files(&live).into_iter().collect();
     for n in kept {
-        referenced.extend(load_snapshot(db, n)?.shards.iter().map(|s| db.join(&s.path)));
+        referenced.extend(files(&load_snapshot(db, n)?));
     }
-    for dir in super::layout::shard_dirs(db) {
+    let mut dirs = super::layout::shard_dirs(db);
+    dirs.push(db.join(super::layout::MAP_DIR));
+    for dir in dirs {
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         for e in entries.filter_map(|e| e.ok()) {
             let p = e.path();
-            if p.extension().is_some_and(|x| x == "parquet") && !referenced.contains(&p) {
+            let stored = p.extension().is_some_and(|x| x == "parquet" || x == "tif");
+            if stored && !referenced.contains(&p) {
                 summary.bytes_removed += e.metadata().map(|m| m.len()).unwrap_or(0);
                 std::fs::remove_file(&p).at(&p)?;
                 summary.files_removed += 1;

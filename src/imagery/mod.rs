@@ -1,10 +1,12 @@
 //! Imagery: georeferenced rasters opened with GDAL, the metric planning CRS, the mosaic of sources with
 //! their ground footprints, the 8-bit scaling of each source, and reads of square ground windows through
-//! GDAL's warper, whatever CRS a source has.
+//! GDAL's warper, whatever CRS a source has; and the map a database keeps of them (a COG).
 
+mod map;
 mod read;
 mod stretch;
 
+pub use map::{write_map, MapGrid, MapRaster, MAP_JPEG_QUALITY, MAX_MAP_PIXELS};
 pub use read::{resampling_for, TilePixels, TileReader};
 
 use crate::recipe::{CrsChoice, ImagerySpec, Recipe};
@@ -52,6 +54,8 @@ pub enum ImageryError {
     Georeference { path: PathBuf, problem: String },
     #[error("{}: reading pixels: {message}", path.display())]
     Read { path: PathBuf, message: String },
+    #[error("{}: writing the map: {message}", path.display())]
+    Write { path: PathBuf, message: String },
     #[error("{}: no valid pixels to compute the percentile stretch of band {band} from", path.display())]
     NoValidPixels { path: PathBuf, band: usize },
 }

@@ -77,6 +77,8 @@ pub struct TilePixels {
     pub px: usize,
     /// Interleaved RGB, row-major from the north-west corner.
     pub rgb: Vec<u8>,
+    /// Per pixel, how much of it valid source pixels cover, 0 (none) to 255 (all).
+    pub cover: Vec<u8>,
     /// Fraction of the window covered by valid source pixels, 0..=1.
     pub valid_fraction: f64,
     /// Indices (mosaic order) of the sources that gave valid pixels.
@@ -176,9 +178,14 @@ impl TileReader<'_> {
         }
         let valid_fraction = cover.iter().map(|&c| c as f64).sum::<f64>() / n as f64;
         let rgb = acc.iter().map(|&v| v.round().clamp(0.0, 255.0) as u8).collect();
+        let cover = cover
+            .iter()
+            .map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8)
+            .collect();
         Ok(TilePixels {
             px,
             rgb,
+            cover,
             valid_fraction,
             sources: used,
         })
@@ -232,7 +239,7 @@ fn translate(src: &Dataset, args: &[String]) -> Result<Dataset, String> {
 }
 
 /// gdalwarp from `src` into the existing `dst`.
-fn warp(src: &Dataset, dst: &Dataset, args: &[&str]) -> Result<(), String> {
+pub(super) fn warp(src: &Dataset, dst: &Dataset, args: &[&str]) -> Result<(), String> {
     let owned = c_args(args)?;
     let mut argv: Vec<*mut c_char> = owned
         .iter()

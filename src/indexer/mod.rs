@@ -5,6 +5,7 @@
 
 mod encode;
 mod height;
+mod map;
 mod parts;
 mod update;
 
@@ -13,7 +14,7 @@ pub use update::{update, ChangePolicy, LevelChange, UpdateSummary};
 
 use crate::checksum::sha256_hex;
 use crate::database::journal::Journal;
-use crate::database::{layout, snapshots, DatabaseError, EncoderEntry, LevelEntry, Manifest, ShardEntry};
+use crate::database::{layout, snapshots, DatabaseError, EncoderEntry, LevelEntry, Manifest, MapEntry, ShardEntry};
 use crate::database::{FORMAT_VERSION, MANIFEST};
 use crate::encoder::Encoder;
 use crate::error::{AtPath, FileError, FileProblem};
@@ -132,6 +133,9 @@ pub struct BuildSummary {
     pub read_s: f64,
     pub encode_s: f64,
     pub write_s: f64,
+    /// Bytes of the map the snapshot lists (0 without one) and the seconds it took to write.
+    pub map_bytes: u64,
+    pub map_s: f64,
     pub total_s: f64,
 }
 
@@ -371,7 +375,8 @@ impl<'a> Pipeline<'a> {
         self.summary.height_samples = height_entry.as_ref().map_or(0, |e| e.rows);
         let mut all: Vec<ShardEntry> = height_entry.into_iter().collect();
         all.extend(shard_entries);
-        self.publish(level_entries, all, height_changed, previous)
+        let map = self.map_stage()?;
+        self.publish(level_entries, all, map, height_changed, previous)
     }
 
     /// The read, encode and write stages of one level: its candidate tiles in chunks of a shard each.
@@ -494,10 +499,26 @@ impl<'a> Pipeline<'a> {
 
     /// The publish stage: an update's changes are checked against its policy, then the manifest joins
     /// the history and becomes live; the journal goes.
+    /// The map stage: the plan's map, written by a single build and by a partitioned build's first part.
+    fn map_stage(&mut self) -> Result<Option<MapEntry>, BuildError> {
+        let Some(grid) = self.plan.map else {
+            return Ok(None);
+        };
+        if self.opts.part.is_some_and(|p| p.index != 1) {
+            return Ok(None);
+        }
+        let start = Instant::now();
+        let entry = map::write(self.db, &self.mosaic, &grid)?;
+        self.summary.map_bytes = entry.bytes;
+        self.summary.map_s = start.elapsed().as_secs_f64();
+        Ok(Some(entry))
+    }
+
     fn publish(
         self,
         levels: Vec<LevelEntry>,
         shards: Vec<ShardEntry>,
+        map: Option<MapEntry>,
         height_changed: usize,
         previous: Option<&Previous>,
     ) -> Result<(Manifest, BuildSummary, RunCounts), BuildError> {
@@ -533,6 +554,7 @@ impl<'a> Pipeline<'a> {
                 precision: self.encoder.precision,
             },
             shards,
+            map,
         };
         let level_changes = match previous {
             Some(p) => p.accept_levels(&manifest)?,

@@ -266,12 +266,24 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
     }
     let height = assemble_height(&loaded, out, dtype)?;
     summary.height_samples = height.rows;
+    let map = match &template.map {
+        Some(m) => {
+            let to = out.join(&m.path);
+            std::fs::create_dir_all(out.join(layout::MAP_DIR)).at(out)?;
+            if !to.exists() {
+                layout::link_or_copy(&loaded[0].0.join(&m.path), &to)?;
+            }
+            Some(m.clone())
+        }
+        None => None,
+    };
     let mut all = vec![height];
     all.extend(shard_entries);
     let mut manifest = Manifest {
         snapshot: 0,
         levels,
         shards: all,
+        map,
         ..template.clone()
     };
     manifest.snapshot = snapshots::number_for(out, &manifest);
@@ -335,16 +347,18 @@ fn check_parts(parts: &[PathBuf]) -> Result<Vec<(PathBuf, PartManifest)>, BuildE
                 ),
             ));
         }
-        for e in &pm.manifest.shards {
-            let path = dir.join(&e.path);
+        let files = pm.manifest.shards.iter().map(|e| ("shard", &e.path, &e.sha256));
+        let map = pm.manifest.map.iter().map(|m| ("map", &m.path, &m.sha256));
+        for (what, file, want) in files.chain(map) {
+            let path = dir.join(file);
             let sha = sha256_file(&path).at(&path)?;
-            if sha != e.sha256 {
+            if &sha != want {
                 return Err(BuildError::file(
                     &path,
                     format!(
-                        "sha256 {} is not the part manifest's {}: the shard is damaged; rebuild this part",
+                        "sha256 {} is not the part manifest's {}: the {what} is damaged; rebuild this part",
                         short(&sha),
-                        short(&e.sha256)
+                        short(want)
                     ),
                 ));
             }

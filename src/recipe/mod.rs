@@ -50,6 +50,7 @@ pub struct Recipe {
     pub tiles: TilesSpec,
     pub height_database: HeightDatabaseSpec,
     pub encoder: EncoderSpec,
+    pub refine: RefineSpec,
     pub output: Option<OutputSpec>,
 }
 
@@ -66,6 +67,8 @@ struct RawRecipe {
     height_database: HeightDatabaseSpec,
     #[serde(default)]
     encoder: EncoderSpec,
+    #[serde(default)]
+    refine: RefineSpec,
     output: Option<OutputSpec>,
 }
 
@@ -301,6 +304,31 @@ fn default_batch() -> usize {
     16
 }
 
+/// `[refine]`: the map the database keeps, which lookups fit photos to for a position and a heading.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefineSpec {
+    /// Keep the map (default); without it lookups answer with tiles only.
+    #[serde(default = "default_map")]
+    pub map: bool,
+    /// The map's pixel on the ground in metres, where coarser than the finest source's (a cap on its
+    /// size); default the finest source's.
+    pub gsd_m: Option<f64>,
+}
+
+impl Default for RefineSpec {
+    fn default() -> Self {
+        RefineSpec {
+            map: default_map(),
+            gsd_m: None,
+        }
+    }
+}
+
+fn default_map() -> bool {
+    true
+}
+
 /// `[output]`: where the database is written.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -343,6 +371,7 @@ impl Recipe {
             tiles: raw.tiles,
             height_database: raw.height_database,
             encoder: raw.encoder,
+            refine: raw.refine,
             output: raw.output,
         };
         recipe.validate()?;

@@ -188,7 +188,8 @@ impl Recipe {
         Ok(())
     }
 
-    /// `[height_database]` and `[encoder]`: at least one sample, a batch size, a weights file.
+    /// `[height_database]`, `[encoder]` and `[refine]`: at least one sample, a batch size, a weights file, a
+    /// positive map pixel.
     fn validate_database_and_encoder(&self) -> Result<(), RecipeError> {
         if self.height_database.samples_per_level == 0 {
             return Err(self.invalid("height_database.samples_per_level", "must be at least 1"));
@@ -198,6 +199,11 @@ impl Recipe {
         }
         if self.encoder.weights.trim().is_empty() {
             return Err(self.invalid("encoder.weights", "must name a weights file or `default`"));
+        }
+        if let Some(g) = self.refine.gsd_m {
+            if !(g.is_finite() && g > 0.0) {
+                return Err(self.invalid("refine.gsd_m", format!("must be a positive number of metres, not {g}")));
+            }
         }
         Ok(())
     }

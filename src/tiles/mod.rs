@@ -8,7 +8,7 @@ pub use cut::{cut_tiles, CutSummary, LevelCut, TileRecord};
 pub use index::{read_tile_index, tile_index_schema, TILE_INDEX_FILE};
 
 use crate::error::FileProblem;
-use crate::imagery::{GroundWindow, ImageryError, Mosaic};
+use crate::imagery::{GroundWindow, ImageryError, MapGrid, Mosaic, MAX_MAP_PIXELS};
 use crate::levels::Level;
 use crate::recipe::Recipe;
 use crate::units::{Degrees, Epsg, Metres};
@@ -41,6 +41,16 @@ pub enum TilesError {
         cols: u64,
         rows: u64,
         max: usize,
+    },
+    /// The map the database would keep has more pixels than the limit.
+    #[error("{}: refine.gsd_m: the map at {gsd_m} m per pixel would have {pixels} pixels ({width_px} x {height_px}), over the limit of {max}; set refine.gsd_m coarser, or refine.map = false", recipe.display())]
+    MapTooLarge {
+        recipe: PathBuf,
+        gsd_m: f64,
+        pixels: u64,
+        width_px: usize,
+        height_px: usize,
+        max: u64,
     },
 }
 
@@ -413,6 +423,8 @@ impl LevelPlan {
 pub struct TilePlan {
     pub area: MissionArea,
     pub levels: Vec<LevelPlan>,
+    /// The map the database keeps, unless the recipe turns it off.
+    pub map: Option<MapGrid>,
 }
 
 /// Plans every level of a recipe from imagery metadata; a level whose grid would exceed `max_tiles`
@@ -439,6 +451,7 @@ pub fn plan(recipe: &Recipe, mosaic: &Mosaic, max_tiles: usize) -> Result<TilePl
         }
     }
     check_scale(recipe, mosaic, &r)?;
+    let map = map_grid(recipe, mosaic, &r)?;
     let levels = recipe
         .levels()
         .iter()
@@ -453,7 +466,41 @@ pub fn plan(recipe: &Recipe, mosaic: &Mosaic, max_tiles: usize) -> Result<TilePl
             }
         })
         .collect();
-    Ok(TilePlan { area, levels })
+    Ok(TilePlan { area, levels, map })
+}
+
+/// The map's grid: every tile's footprint (the area and half the largest footprint around it) where the
+/// imagery is, at the finest source's pixel or the recipe's coarser `refine.gsd_m`; refused over
+/// [`MAX_MAP_PIXELS`].
+fn map_grid(recipe: &Recipe, mosaic: &Mosaic, area: &Rect) -> Result<Option<MapGrid>, TilesError> {
+    if !recipe.refine.map {
+        return Ok(None);
+    }
+    let reach = recipe.levels().iter().map(|l| l.footprint_m.0).fold(0.0, f64::max) / 2.0;
+    let extent = mosaic.extent();
+    let rect = Rect::new(
+        Coord {
+            x: (area.min().x - reach).max(extent.min().x),
+            y: (area.min().y - reach).max(extent.min().y),
+        },
+        Coord {
+            x: (area.max().x + reach).min(extent.max().x),
+            y: (area.max().y + reach).min(extent.max().y),
+        },
+    );
+    let gsd = Metres(mosaic.finest_pixel().0.max(recipe.refine.gsd_m.unwrap_or(0.0)));
+    let grid = MapGrid::over(rect, gsd, mosaic.epsg);
+    if grid.pixels() > MAX_MAP_PIXELS {
+        return Err(TilesError::MapTooLarge {
+            recipe: recipe.path.clone(),
+            gsd_m: gsd.0,
+            pixels: grid.pixels(),
+            width_px: grid.width_px,
+            height_px: grid.height_px,
+            max: MAX_MAP_PIXELS,
+        });
+    }
+    Ok(Some(grid))
 }
 
 impl TilePlan {

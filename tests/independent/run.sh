@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Builds a small database with a tiny encoder and reads it back with pyarrow (PyPI), independently of
 # hevpr's own reader, and opens its folders with Hive-aware readers (pyarrow.dataset, DuckDB, DataFusion);
+# reads its map with tifffile (no GDAL) against a tile set;
 # checks `hevpr sql` against numpy and DataFusion; then evaluates simulated queries on it and recomputes
 # the report with numpy; then builds one in 3 parts through a local Ray cluster (loopback only) and
 # compares it with a plain build. Needs a release build and python3 with pip.
@@ -8,8 +9,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv=build/venv-independent
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-"$venv/bin/python" -c "import pyarrow, numpy, duckdb, datafusion, ray" 2>/dev/null ||
-  "$venv/bin/pip" install -q pyarrow numpy duckdb datafusion ray
+"$venv/bin/python" -c "import pyarrow, numpy, duckdb, datafusion, ray, tifffile, imagecodecs, PIL" 2>/dev/null ||
+  "$venv/bin/pip" install -q pyarrow numpy duckdb datafusion ray tifffile imagecodecs pillow
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 bin=${CARGO_TARGET_DIR:-target}/release/hevpr
@@ -25,6 +26,8 @@ done
 # `hevpr sql` against numpy and DataFusion's own ranking, one tile's photo as the query.
 $bin tiles "$work/r.toml" --levels 325 --out "$work/tiles" -q > /dev/null
 photo=$(ls "$work"/tiles/centre_m=325/*.png | sed -n 3p)
+# The map against tifffile's own reading of it and the tile set's pixels.
+"$venv/bin/python" tests/independent/check_map.py "$work/db-f16" "$work/tiles"
 $bin encode --weights "$work/tiny.safetensors" "$photo" --out "$work/q.parquet" > /dev/null
 for dtype in f16 f32; do
   "$venv/bin/python" tests/independent/check_sql.py "$bin" "$work/db-$dtype" "$work/q.parquet"

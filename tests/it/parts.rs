@@ -180,6 +180,21 @@ fn parts_assemble_to_the_single_build() {
         "{err}"
     );
     assert!(!bad.exists(), "a refused assemble writes nothing");
+    // Part 1 carries the map, and its checksum is checked too.
+    assert!(m.manifest.map.is_none(), "only part 1 writes the map");
+    let map = (hevpr::indexer::PartManifest::load(&parts.join("2-1"))
+        .unwrap()
+        .manifest
+        .map)
+        .expect("part 1 writes the map");
+    let file = parts.join("2-1").join(&map.path);
+    let mut bytes = std::fs::read(&file).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&file, bytes).unwrap();
+    let err = hevpr_err(&["assemble", &p("2-1"), &p("2-2"), "--out", bads]);
+    assert!(err.contains(&map.path) && err.contains("the map is damaged"), "{err}");
+    assert!(!bad.exists(), "a refused assemble writes nothing");
     let err = hevpr_err(&["build", rs, "--part", "1/2", "--out", &p("other-2"), "-q"]);
     assert!(err.contains("another recipe or encoder"), "{err}");
     let err = hevpr_err(&["build", rs, "--part", "1/2", "--out", single.to_str().unwrap(), "-q"]);

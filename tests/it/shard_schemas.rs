@@ -99,6 +99,20 @@ fn manifest_schema_matches_a_built_manifest() {
             bytes: 1,
             sha256: "0".repeat(64),
         }],
+        map: Some(hevpr::database::MapEntry {
+            path: "map/0000000000000000.tif".into(),
+            bytes: 1,
+            sha256: "0".repeat(64),
+            grid: hevpr::imagery::MapGrid {
+                epsg: hevpr::units::Epsg(32618),
+                min_x_m: 0.0,
+                max_y_m: 1.0,
+                gsd_m: 1.0,
+                width_px: 1,
+                height_px: 1,
+            },
+            format: "COG, JPEG quality 85".into(),
+        }),
     };
     manifest_agrees(&serde_json::to_value(&m).unwrap());
 }

@@ -95,6 +95,8 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     let (_, r, db) = setup(tmp.path(), ("min_height_m = 200", "max_height_m = 400"));
     let dbs = db.to_str().unwrap();
     let before = tiles(&db);
+    let map = |db: &Path| Manifest::load(db).unwrap().map.expect("the database keeps its map");
+    let first_map = map(&db);
 
     // The same recipe, and the same pixels under another file name.
     let s = update_json(&["update", dbs, "--recipe", r.to_str().unwrap(), "-q"]);
@@ -118,11 +120,18 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
         .unwrap()
         .iter()
         .all(|l| l["changed"] == 0 && l["added"] == 0));
+    assert_eq!(map(&db), first_map, "the same pixels make the same map file");
 
-    // A changed block: exactly the tiles over it are re-encoded.
+    // A changed block: exactly the tiles over it are re-encoded, and the map is a new file beside the old.
     let (new, [bx0, by0, bx1, by1], px) = modified_copy(tmp.path());
     let s = update_json(&replace_with(&db, &new));
     assert_eq!(s["to_snapshot"], 3);
+    let new_map = map(&db);
+    assert_ne!(new_map.sha256, first_map.sha256);
+    assert!(
+        db.join(&first_map.path).exists(),
+        "the older snapshots' map stays until gc"
+    );
     let after = tiles(&db);
     assert_eq!(after.keys().collect::<Vec<_>>(), before.keys().collect::<Vec<_>>());
     let mut changed = 0;
@@ -190,6 +199,7 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     }
     let (um, cm) = (Manifest::load(&db).unwrap(), Manifest::load(&clean).unwrap());
     assert_eq!(um.levels, cm.levels);
+    assert_eq!(um.map, cm.map, "the map equals a clean build's");
     let height = |m: &Manifest, db: &Path| {
         let h = m.height_shard().unwrap();
         hevpr::shards::read_height_rows(&db.join(&h.path)).unwrap()
@@ -222,6 +232,11 @@ fn unchanged_imagery_reencodes_nothing_and_a_changed_block_only_its_tiles() {
     );
     let out = hevpr_ok(&["gc", dbs, "--keep", "1"]);
     assert!(out.contains("snapshots [2, 3]"), "{out}");
+    assert!(
+        !db.join(&new_map.path).exists(),
+        "gc removes the map no kept snapshot lists"
+    );
+    assert!(db.join(&first_map.path).exists());
     hevpr_ok(&["info", dbs, "--verify"]);
     let err = hevpr_err(&["rollback", dbs, "--to", "3"]);
     assert!(err.contains("holds no snapshot 3"), "{err}");
