@@ -1,6 +1,7 @@
-//! Simulated photos from the map's imagery: a nadir camera frame at any heading rendered from the
-//! mosaic, then developed with photometric jitter and noise. `hevpr synth-queries` writes them as query
-//! sets; training renders its views with them.
+//! Simulated photos from the map's imagery: a camera frame at any heading and tilt rendered from the
+//! mosaic as a true perspective view of the ground plane, then degraded as real photos differ from the
+//! map (colour cast, haze, season, blur, defocus) and developed with photometric jitter and noise.
+//! `hevpr synth-queries` writes them as query sets; training renders its views with them.
 
 use crate::encoder::preprocess::bilinear;
 use crate::imagery::{GroundWindow, ImageryError, TileReader};
@@ -36,31 +37,255 @@ impl Jitter {
     }
 }
 
-/// A nadir camera frame on the ground.
+/// How far simulated photos may differ from the map: the largest change of each kind, from which each
+/// photo draws its own [`Look`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Realism {
+    /// Largest camera pitch and roll, each drawn in +-`tilt`.
+    pub tilt: Degrees,
+    /// Largest colour cast: each channel's gain drawn in `1 +- colour_cast`.
+    pub colour_cast: f64,
+    /// Largest haze: the fraction of a bright bluish veil blended in, drawn in `0..=haze`.
+    pub haze: f64,
+    /// Largest season shift: a hue rotation drawn in +-`season_deg` degrees, with saturation and
+    /// brightness gains drawn in `1 +- season_deg / 100`.
+    pub season_deg: f64,
+    /// Largest Gaussian blur, its sigma drawn in `0..=blur_px` pixels of the photo.
+    pub blur_px: f64,
+    /// Largest defocus, a disc of radius drawn in `0..=defocus_px` pixels.
+    pub defocus_px: f64,
+    /// Largest sensor noise, its standard deviation (0..1 units) drawn in `0..=noise`.
+    pub noise: f64,
+    /// Lowest JPEG quality the photo is saved at, drawn in `jpeg_quality..=90`.
+    pub jpeg_quality: u8,
+}
+
+/// A named [`Realism`]: the presets of `hevpr synth-queries --realism`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RealismLevel {
+    #[default]
+    None,
+    Mild,
+    Hard,
+}
+
+crate::choices!(RealismLevel {
+    None => "none": "photos cut from the map: nadir, its colours, JPEG quality 90",
+    Mild => "mild": "tilt up to 3 degrees, a light colour cast, haze and season shift, slight blur, JPEG 75 and up",
+    Hard => "hard": "tilt up to 10 degrees, strong colour cast, haze and season shift, blur and defocus, noise, JPEG 35 and up",
+});
+
+impl RealismLevel {
+    /// The preset's largest changes.
+    pub fn realism(self) -> Realism {
+        match self {
+            RealismLevel::None => Realism::NONE,
+            RealismLevel::Mild => Realism {
+                tilt: Degrees(3.0),
+                colour_cast: 0.08,
+                haze: 0.1,
+                season_deg: 8.0,
+                blur_px: 0.7,
+                defocus_px: 0.0,
+                noise: 0.01,
+                jpeg_quality: 75,
+            },
+            RealismLevel::Hard => Realism {
+                tilt: Degrees(10.0),
+                colour_cast: 0.2,
+                haze: 0.3,
+                season_deg: 25.0,
+                blur_px: 1.5,
+                defocus_px: 2.0,
+                noise: 0.03,
+                jpeg_quality: 35,
+            },
+        }
+    }
+}
+
+impl Realism {
+    /// No change: nadir photos in the map's colours, saved at JPEG quality 90.
+    pub const NONE: Realism = Realism {
+        tilt: Degrees(0.0),
+        colour_cast: 0.0,
+        haze: 0.0,
+        season_deg: 0.0,
+        blur_px: 0.0,
+        defocus_px: 0.0,
+        noise: 0.0,
+        jpeg_quality: 90,
+    };
+
+    /// One photo's changes; draws nothing from `rng` for a change whose largest value is zero, so that
+    /// photos without realism stay as they were for the same seed.
+    pub fn draw(&self, rng: &mut ChaCha8Rng) -> Look {
+        let mut sym = |max: f64| if max > 0.0 { rng.random_range(-max..=max) } else { 0.0 };
+        let (pitch, roll) = (sym(self.tilt.0), sym(self.tilt.0));
+        let cast = [sym(self.colour_cast), sym(self.colour_cast), sym(self.colour_cast)];
+        let hue_deg = sym(self.season_deg);
+        let (saturation, brightness) = (sym(self.season_deg / 100.0), sym(self.season_deg / 100.0));
+        let mut up = |max: f64| if max > 0.0 { rng.random_range(0.0..=max) } else { 0.0 };
+        let (haze, blur_px, defocus_px, noise) = (up(self.haze), up(self.blur_px), up(self.defocus_px), up(self.noise));
+        let jpeg_quality = if self.jpeg_quality < 90 {
+            rng.random_range(self.jpeg_quality..=90)
+        } else {
+            self.jpeg_quality
+        };
+        Look {
+            pitch: Degrees(pitch),
+            roll: Degrees(roll),
+            cast: cast.map(|c| 1.0 + c as f32),
+            haze: haze as f32,
+            hue_deg: hue_deg as f32,
+            saturation: 1.0 + saturation as f32,
+            brightness: 1.0 + brightness as f32,
+            blur_px: blur_px as f32,
+            defocus_px: defocus_px as f32,
+            noise,
+            jpeg_quality,
+        }
+    }
+}
+
+/// How one simulated photo differs from the map, drawn by [`Realism::draw`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Look {
+    pub pitch: Degrees,
+    pub roll: Degrees,
+    /// Gains of red, green and blue.
+    pub cast: [f32; 3],
+    /// Fraction of the haze veil blended in.
+    pub haze: f32,
+    /// Hue rotation about the grey axis, degrees.
+    pub hue_deg: f32,
+    pub saturation: f32,
+    pub brightness: f32,
+    /// Gaussian blur sigma, pixels.
+    pub blur_px: f32,
+    /// Defocus disc radius, pixels.
+    pub defocus_px: f32,
+    /// Sensor noise standard deviation, 0..1 units.
+    pub noise: f64,
+    pub jpeg_quality: u8,
+}
+
+/// The colour of haze: a bright, slightly blue veil.
+const HAZE: [f32; 3] = [0.78, 0.82, 0.9];
+
+/// The frame as the camera records it under `look`: the season (hue, saturation, brightness), haze, the
+/// colour cast, then the optics (defocus, blur). Noise and JPEG come after, when it is developed and saved.
+pub fn degrade(frame: &Rgb32FImage, look: &Look) -> Rgb32FImage {
+    let (w, h) = frame.dimensions();
+    // Rotation about the grey axis (Rodrigues' formula on the unit vector (1, 1, 1) / sqrt 3).
+    let t = look.hue_deg.to_radians();
+    let (c, s) = (t.cos(), t.sin());
+    let (a, b) = ((1.0 - c) / 3.0, s / 3f32.sqrt());
+    let rot = [[c + a, a - b, a + b], [a + b, c + a, a - b], [a - b, a + b, c + a]];
+    let mut out = Rgb32FImage::from_fn(w, h, |u, v| {
+        let p = frame.get_pixel(u, v).0;
+        let q: [f32; 3] = std::array::from_fn(|k| rot[k][0] * p[0] + rot[k][1] * p[1] + rot[k][2] * p[2]);
+        let grey = (q[0] + q[1] + q[2]) / 3.0;
+        Rgb(std::array::from_fn(|k| {
+            let seasoned = (grey + (q[k] - grey) * look.saturation) * look.brightness;
+            let hazy = seasoned * (1.0 - look.haze) + HAZE[k] * look.haze;
+            (hazy * look.cast[k]).clamp(0.0, 1.0)
+        }))
+    });
+    if look.defocus_px >= 0.5 {
+        out = defocus(&out, look.defocus_px);
+    }
+    if look.blur_px > 0.05 {
+        out = image::imageops::blur(&out, look.blur_px);
+    }
+    out
+}
+
+/// A disc blur of `radius` pixels: each pixel the mean of the disc around it (edges clamped).
+fn defocus(img: &Rgb32FImage, radius: f32) -> Rgb32FImage {
+    let (w, h) = img.dimensions();
+    let r = radius.ceil() as i64;
+    let disc: Vec<(i64, i64)> = (-r..=r)
+        .flat_map(|dy| (-r..=r).map(move |dx| (dx, dy)))
+        .filter(|&(dx, dy)| ((dx * dx + dy * dy) as f32).sqrt() <= radius)
+        .collect();
+    Rgb32FImage::from_fn(w, h, |u, v| {
+        let mut sum = [0f32; 3];
+        for &(dx, dy) in &disc {
+            let x = (u as i64 + dx).clamp(0, w as i64 - 1) as u32;
+            let y = (v as i64 + dy).clamp(0, h as i64 - 1) as u32;
+            let p = img.get_pixel(x, y).0;
+            for k in 0..3 {
+                sum[k] += p[k];
+            }
+        }
+        Rgb(sum.map(|s| s / disc.len() as f32))
+    })
+}
+
+/// A camera over the ground: where it is, how high, which way it faces and how it is tilted.
 #[derive(Debug, Clone, Copy)]
 pub struct Frame {
+    /// The ground point below the camera (planning CRS), which is the photo's position.
     pub centre_x: Metres,
     pub centre_y: Metres,
-    /// Ground width of the frame (the camera's footprint width at its height).
+    /// Ground width of the frame seen from straight above (the camera's footprint width at its height).
     pub width: Metres,
     /// Height / width of the image.
     pub aspect: f64,
     /// Degrees clockwise from north to the image's top edge.
     pub yaw: Degrees,
+    /// The camera's height above the ground.
+    pub height: Metres,
+    /// Tilt of the optical axis from straight down toward the image's top edge.
+    pub pitch: Degrees,
+    /// Tilt of the optical axis from straight down toward the image's right edge.
+    pub roll: Degrees,
 }
 
 impl Frame {
-    /// Half the side of the north-up square window that holds the frame at any yaw.
-    pub fn radius(&self) -> Metres {
-        Metres(self.width.0.hypot(self.width.0 * self.aspect) / 2.0)
+    /// Half the side of the north-up square around [`Frame::centre_x`], `centre_y` that holds the frame at
+    /// any yaw, with pitch and roll each up to `max_tilt`.
+    pub fn radius(&self, max_tilt: Degrees) -> Metres {
+        let nadir = self.width.0.hypot(self.width.0 * self.aspect) / 2.0;
+        let corner = (nadir / self.height.0).atan();
+        let tilt = max_tilt.0.to_radians() * std::f64::consts::SQRT_2;
+        Metres(self.height.0 * (corner + tilt).min(1.4).tan())
     }
 
-    /// Half the side of the north-up square window that holds the frame at its yaw.
+    /// Half the side of the north-up square around the camera's ground point that holds the frame.
     pub fn half_extent(&self) -> Metres {
-        let t = self.yaw.0.to_radians();
-        let (w, h) = (self.width.0, self.width.0 * self.aspect);
-        let (c, s) = (t.cos().abs(), t.sin().abs());
-        Metres((w * c + h * s).max(w * s + h * c) / 2.0)
+        let (w, h) = (1.0, self.aspect);
+        let corners = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)];
+        let half = corners
+            .iter()
+            .filter_map(|&(u, v)| self.ground_offset(u, v))
+            .map(|(dx, dy)| dx.abs().max(dy.abs()))
+            .fold(0.0, f64::max);
+        Metres(half)
+    }
+
+    /// Where the ray through image point (`u`, `v`) meets the ground, as (east, north) metres from the
+    /// camera's ground point; `u` runs 0..1 across the width, `v` 0..aspect down the height. None for a
+    /// ray at or above the horizon.
+    pub fn ground_offset(&self, u: f64, v: f64) -> Option<(f64, f64)> {
+        // Camera axes: x to the image's right, y down it, z along the optical axis; the focal length is
+        // the height over the nadir footprint's width, in units of the image width.
+        let f = self.height.0 / self.width.0;
+        let (x, y, z) = (u - 0.5, v - self.aspect / 2.0, f);
+        let (p, r) = (self.pitch.0.to_radians(), self.roll.0.to_radians());
+        // Pitch turns the optical axis toward -y (the top edge), then roll toward +x.
+        let (y, z) = (y * p.cos() - z * p.sin(), y * p.sin() + z * p.cos());
+        let (x, z) = (x * r.cos() + z * r.sin(), -x * r.sin() + z * r.cos());
+        if z <= 1e-6 {
+            return None;
+        }
+        let t = self.height.0 / z;
+        // Image right points along bearing yaw + 90 degrees, image down along yaw + 180 degrees.
+        let b = self.yaw.0.to_radians();
+        let (right, down) = ((b.cos(), -b.sin()), (-b.sin(), -b.cos()));
+        Some((t * (x * right.0 + y * down.0), t * (x * right.1 + y * down.1)))
     }
 }
 
@@ -74,7 +299,7 @@ pub fn render_frame(
 ) -> Result<(Rgb32FImage, f64), ImageryError> {
     let out_w = width_px;
     let out_h = ((width_px as f64 * frame.aspect).round() as u32).max(1);
-    // The window holds the frame at its yaw, and no more ground.
+    // The window holds the frame, and no more ground, at the resolution of the photo's centre.
     let diag = 2.0 * frame.half_extent().0;
     let m_per_px = frame.width.0 / out_w as f64;
     let window_px = (diag / m_per_px).ceil() as usize;
@@ -87,16 +312,14 @@ pub fn render_frame(
     };
     let px = reader.read(&window, window_px)?;
     let img = px.to_rgb32f();
-    // Image right points along bearing yaw + 90 degrees, image down along yaw + 180 degrees.
-    let t = frame.yaw.0.to_radians();
-    let (right, down) = ((t.cos(), -t.sin()), (-t.sin(), -t.cos()));
     let px_m = diag / window_px as f64;
     let mut out = Rgb32FImage::new(out_w, out_h);
     for v in 0..out_h {
         for u in 0..out_w {
-            let du = (u as f64 + 0.5 - out_w as f64 / 2.0) * m_per_px;
-            let dv = (v as f64 + 0.5 - out_h as f64 / 2.0) * m_per_px;
-            let (gx, gy) = (du * right.0 + dv * down.0, du * right.1 + dv * down.1);
+            let (iu, iv) = ((u as f64 + 0.5) / out_w as f64, (v as f64 + 0.5) / out_w as f64);
+            let Some((gx, gy)) = frame.ground_offset(iu, iv) else {
+                continue;
+            };
             let col = (gx + diag / 2.0) / px_m;
             let row = (diag / 2.0 - gy) / px_m;
             out.put_pixel(u, v, image::Rgb(bilinear(&img, col, row)));
@@ -121,4 +344,138 @@ pub fn develop(frame: &Rgb32FImage, jitter: &Jitter, rng: &mut ChaCha8Rng) -> Rg
             (g.clamp(0.0, 1.0) * 255.0).round() as u8
         }))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn frame(yaw: f64, pitch: f64, roll: f64) -> Frame {
+        Frame {
+            centre_x: Metres(0.0),
+            centre_y: Metres(0.0),
+            width: Metres(300.0),
+            aspect: 0.75,
+            yaw: Degrees(yaw),
+            height: Metres(200.0),
+            pitch: Degrees(pitch),
+            roll: Degrees(roll),
+        }
+    }
+
+    fn close(a: (f64, f64), b: (f64, f64)) -> bool {
+        (a.0 - b.0).abs() < 1e-6 && (a.1 - b.1).abs() < 1e-6
+    }
+
+    #[test]
+    fn a_nadir_frame_is_its_footprint_turned_by_the_yaw() {
+        let f = frame(0.0, 0.0, 0.0);
+        assert!(close(f.ground_offset(0.5, 0.375).unwrap(), (0.0, 0.0)));
+        // North up: the top-right corner lies north-east, half the footprint across.
+        assert!(close(f.ground_offset(1.0, 0.0).unwrap(), (150.0, 112.5)));
+        // Facing east, the image's top points east and its right south.
+        let e = frame(90.0, 0.0, 0.0);
+        assert!(close(e.ground_offset(0.5, 0.0).unwrap(), (112.5, 0.0)));
+        assert!(close(e.ground_offset(1.0, 0.375).unwrap(), (0.0, -150.0)));
+        assert!((f.half_extent().0 - 150.0).abs() < 1e-9);
+        assert!((f.radius(Degrees(0.0)).0 - 187.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_tilted_camera_looks_ahead_of_the_ground_point_below_it() {
+        let h = 200.0;
+        for (yaw, bearing_of_top) in [(0.0f64, 0.0f64), (90.0, 90.0), (-30.0, -30.0)] {
+            let b = bearing_of_top.to_radians();
+            // Pitched 10 degrees: the photo's centre is h tan 10 ahead, toward its top edge.
+            let (dx, dy) = frame(yaw, 10.0, 0.0).ground_offset(0.5, 0.375).unwrap();
+            let d = h * 10f64.to_radians().tan();
+            assert!(close((dx, dy), (d * b.sin(), d * b.cos())), "yaw {yaw}: {dx}, {dy}");
+            // Rolled 10 degrees: toward its right edge.
+            let (dx, dy) = frame(yaw, 0.0, 10.0).ground_offset(0.5, 0.375).unwrap();
+            let r = b + std::f64::consts::FRAC_PI_2;
+            assert!(close((dx, dy), (d * r.sin(), d * r.cos())), "yaw {yaw}: {dx}, {dy}");
+        }
+        // The far edge is farther than the near one, and the radius bounds every tilt up to its own.
+        let f = frame(0.0, 10.0, 0.0);
+        let (far, near) = (
+            f.ground_offset(0.5, 0.0).unwrap().1,
+            -f.ground_offset(0.5, 0.75).unwrap().1,
+        );
+        assert!(far > near + 20.0, "{far} {near}");
+        for yaw in [0.0, 37.0, 90.0, 145.0] {
+            for (p, r) in [(10.0, 10.0), (-10.0, 10.0), (10.0, -10.0), (-10.0, -10.0), (0.0, 10.0)] {
+                let e = frame(yaw, p, r).half_extent().0;
+                assert!(e <= frame(yaw, 0.0, 0.0).radius(Degrees(10.0)).0, "{yaw} {p} {r}: {e}");
+            }
+        }
+        assert!(
+            frame(0.0, 89.9, 0.0).ground_offset(0.5, 0.0).is_none(),
+            "a ray above the horizon"
+        );
+    }
+
+    #[test]
+    fn no_realism_draws_nothing_and_changes_nothing() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let look = Realism::NONE.draw(&mut rng);
+        assert_eq!(rng.random::<u64>(), ChaCha8Rng::seed_from_u64(5).random::<u64>());
+        let img = Rgb32FImage::from_fn(8, 6, |u, v| Rgb([u as f32 / 8.0, v as f32 / 6.0, 0.3]));
+        let same = degrade(&img, &look);
+        for (a, b) in img.pixels().zip(same.pixels()) {
+            for k in 0..3 {
+                assert!((a.0[k] - b.0[k]).abs() < 1e-6);
+            }
+        }
+        assert_eq!(look.jpeg_quality, 90);
+    }
+
+    #[test]
+    fn each_change_does_what_it_says() {
+        let none = Realism::NONE.draw(&mut ChaCha8Rng::seed_from_u64(1));
+        let red = Rgb32FImage::from_pixel(4, 4, Rgb([0.8, 0.1, 0.1]));
+        // A hue rotation of 120 degrees turns red into green and keeps grey grey.
+        let turned = degrade(&red, &Look { hue_deg: 120.0, ..none });
+        let p = turned.get_pixel(1, 1).0;
+        assert!((p[1] - 0.8).abs() < 1e-4 && (p[0] - 0.1).abs() < 1e-4, "{p:?}");
+        let grey = Rgb32FImage::from_pixel(4, 4, Rgb([0.4, 0.4, 0.4]));
+        let g = degrade(&grey, &Look { hue_deg: 77.0, ..none }).get_pixel(0, 0).0;
+        assert!(g.iter().all(|v| (v - 0.4).abs() < 1e-5), "{g:?}");
+        // Full haze is the veil; a cast scales each channel.
+        let h = degrade(&red, &Look { haze: 1.0, ..none }).get_pixel(2, 2).0;
+        assert!(h.iter().zip(HAZE).all(|(a, b)| (a - b).abs() < 1e-6), "{h:?}");
+        let c = degrade(
+            &grey,
+            &Look {
+                cast: [1.2, 1.0, 0.5],
+                ..none
+            },
+        )
+        .get_pixel(0, 0)
+        .0;
+        assert!((c[0] - 0.48).abs() < 1e-5 && (c[2] - 0.2).abs() < 1e-5, "{c:?}");
+        // Defocus spreads a point over a disc and keeps the total.
+        let mut dot = Rgb32FImage::new(15, 15);
+        dot.put_pixel(7, 7, Rgb([1.0, 1.0, 1.0]));
+        let d = degrade(
+            &dot,
+            &Look {
+                defocus_px: 3.0,
+                ..none
+            },
+        );
+        let lit = d.pixels().filter(|p| p.0[0] > 0.0).count();
+        let total: f32 = d.pixels().map(|p| p.0[0]).sum();
+        assert_eq!(lit, 29, "the pixels within 3 of the centre");
+        assert!((total - 1.0).abs() < 1e-4, "{total}");
+        // The hard preset's draws stay within its bounds.
+        let hard = RealismLevel::Hard.realism();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for _ in 0..200 {
+            let l = hard.draw(&mut rng);
+            assert!(l.pitch.0.abs() <= 10.0 && l.roll.0.abs() <= 10.0);
+            assert!((35..=90).contains(&l.jpeg_quality));
+            assert!(l.cast.iter().all(|c| (0.8..=1.2).contains(c)) && (0.0..=0.3).contains(&l.haze));
+        }
+    }
 }

@@ -1,16 +1,19 @@
 //! `hevpr synth-queries`: simulated drone photos with the CSV `hevpr eval` reads.
 
+use super::common::choice;
 use super::CliResult;
 use clap::Args;
 use hevpr::eval::synth::{synth_queries, SynthOptions};
 use hevpr::levels::MAX_HEIGHT_M;
 use hevpr::recipe::Recipe;
+use hevpr::render::{Realism, RealismLevel};
 use hevpr::units::{Degrees, Metres};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Simulate nadir drone photos at chosen heights: random centres in the mission area, random yaw, the
-/// camera's frame and photometric jitter; writes q0000.jpg... and queries.csv.
+/// Simulate drone photos at chosen heights: random positions in the mission area, random yaw, the
+/// camera's frame, photometric jitter, and as much tilt, colour, season, blur, noise and compression as
+/// --realism and its flags say; writes q0000.jpg... and queries.csv (with each photo's changes).
 ///
 /// Example: hevpr synth-queries recipes/sample.toml --heights 150,300,450 --count 30 --out build/queries
 #[derive(Args, Debug)]
@@ -56,6 +59,72 @@ pub struct SynthArgs {
     /// Camera horizontal field of view in degrees, for an imagery SOURCE.
     #[arg(long, default_value_t = 70.0)]
     pub hfov_deg: f64,
+    #[command(flatten)]
+    pub realism: RealismArgs,
+}
+
+/// How far the photos differ from the map: a preset, and any of its parts set apart.
+#[derive(Args, Debug)]
+#[command(next_help_heading = "Realism (each photo draws its own changes up to these)")]
+pub struct RealismArgs {
+    /// The preset the flags below start from.
+    #[arg(long, value_parser = choice::<RealismLevel>(), default_value_t = RealismLevel::None)]
+    pub realism: RealismLevel,
+    /// Largest camera pitch and roll, degrees, rendered as a true perspective view.
+    #[arg(long)]
+    pub tilt_deg: Option<f64>,
+    /// Largest colour cast: each channel's gain in 1 +- this.
+    #[arg(long)]
+    pub colour_cast: Option<f64>,
+    /// Largest haze: the fraction of a bright veil blended in.
+    #[arg(long)]
+    pub haze: Option<f64>,
+    /// Largest season shift: hue rotation in degrees, with saturation and brightness in 1 +- this / 100.
+    #[arg(long)]
+    pub season_deg: Option<f64>,
+    /// Largest Gaussian blur sigma, photo pixels.
+    #[arg(long)]
+    pub blur_px: Option<f64>,
+    /// Largest defocus disc radius, photo pixels.
+    #[arg(long)]
+    pub defocus_px: Option<f64>,
+    /// Largest sensor noise standard deviation (0..1 units).
+    #[arg(long)]
+    pub noise: Option<f64>,
+    /// Lowest JPEG quality (photos are saved at a quality from this to 90).
+    #[arg(long)]
+    pub jpeg_quality: Option<u8>,
+}
+
+impl RealismArgs {
+    /// The preset with the flags given, each checked against its range.
+    fn realism(&self) -> Result<Realism, String> {
+        let mut r = self.realism.realism();
+        let set = |flag: &str, v: Option<f64>, max: f64, to: &mut f64| -> Result<(), String> {
+            match v {
+                Some(v) if !(0.0..=max).contains(&v) => Err(format!("--{flag}: {v} is not in [0, {max}]")),
+                Some(v) => {
+                    *to = v;
+                    Ok(())
+                }
+                None => Ok(()),
+            }
+        };
+        set("tilt-deg", self.tilt_deg, 30.0, &mut r.tilt.0)?;
+        set("colour-cast", self.colour_cast, 0.5, &mut r.colour_cast)?;
+        set("haze", self.haze, 0.8, &mut r.haze)?;
+        set("season-deg", self.season_deg, 60.0, &mut r.season_deg)?;
+        set("blur-px", self.blur_px, 10.0, &mut r.blur_px)?;
+        set("defocus-px", self.defocus_px, 10.0, &mut r.defocus_px)?;
+        set("noise", self.noise, 0.2, &mut r.noise)?;
+        if let Some(q) = self.jpeg_quality {
+            if !(5..=90).contains(&q) {
+                return Err(format!("--jpeg-quality: {q} is not in [5, 90]"));
+            }
+            r.jpeg_quality = q;
+        }
+        Ok(r)
+    }
 }
 
 pub fn run(a: SynthArgs) -> CliResult {
@@ -90,6 +159,7 @@ pub fn run(a: SynthArgs) -> CliResult {
         min_valid_fraction: a.min_valid_fraction,
         within: a.within,
         seed: a.seed,
+        realism: a.realism.realism()?,
     };
     let made = synth_queries(&recipe, a.imagery.as_deref(), &a.out, &opts)?;
     println!(

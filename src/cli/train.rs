@@ -74,6 +74,10 @@ pub struct TrainArgs {
     /// Simulated queries of the final evaluation inside the holdout (0: none).
     #[arg(long, default_value_t = Sampling::DEFAULT.eval_queries, help_heading = "Sampling")]
     pub eval_queries: usize,
+    /// How far the training and validation photos and the evaluation's queries differ from the map
+    /// (synth-queries' presets).
+    #[arg(long, value_parser = choice::<hevpr::render::RealismLevel>(), default_value_t = Sampling::DEFAULT.realism, help_heading = "Sampling")]
+    pub realism: hevpr::render::RealismLevel,
     /// Train without dropout.
     #[arg(long, help_heading = "Schedule")]
     pub no_dropout: bool,
@@ -113,6 +117,7 @@ pub fn run(a: TrainArgs) -> CliResult {
         val_places_per_level: a.val_places_per_level,
         eval_queries: a.eval_queries,
         heading_known: a.heading == hevpr::eval::HeadingMode::Known,
+        realism: a.realism,
     };
     o.resume = a.resume;
     o.command = std::env::args().collect();

@@ -6,7 +6,7 @@ use super::EvalError;
 use crate::error::{AtPath, FileProblem};
 use crate::imagery::{Mosaic, TileReader};
 use crate::recipe::Recipe;
-use crate::render::{develop, render_frame, Frame, Jitter};
+use crate::render::{degrade, develop, render_frame, Frame, Jitter, Look, Realism};
 use crate::staging::Staged;
 use crate::units::{Degrees, Epsg, Metres};
 use image::Rgb32FImage;
@@ -36,6 +36,8 @@ pub struct SynthOptions {
     /// The part of the mission area frames lie wholly inside; all of it when `None`.
     pub within: Option<crate::tiles::Region>,
     pub seed: u64,
+    /// How far the photos differ from the map.
+    pub realism: Realism,
 }
 
 /// One simulated query.
@@ -48,6 +50,8 @@ pub struct SynthQuery {
     pub lat: Degrees,
     pub height: Metres,
     pub yaw: Degrees,
+    /// How the photo differs from the map (its tilt included).
+    pub look: Look,
 }
 
 /// The mosaic queries are cut from: `recipe`'s imagery, or `imagery` over the same area, which must plan
@@ -101,7 +105,7 @@ impl Drawing<'_> {
             self.rect.max().x,
             self.rect.max().y,
         );
-        let r = frame.radius().0;
+        let r = frame.radius(self.opts.realism.tilt).0;
         if 2.0 * r >= (x1 - x0).min(y1 - y0) {
             return Err(EvalError::file(
                 &self.recipe.path,
@@ -173,31 +177,55 @@ pub fn synth_queries(
         opts,
     };
     let mut made = Vec::new();
-    let mut csv = String::from("image,x,y,epsg,lat,lon,height_m,yaw_deg\n");
+    let mut csv = String::from(
+        "image,x,y,epsg,lat,lon,height_m,yaw_deg,pitch_deg,roll_deg,cast_r,cast_g,cast_b,haze,hue_deg,saturation,brightness,blur_px,defocus_px,noise,jpeg_quality\n",
+    );
     for i in 0..opts.count {
         let h = opts.heights[i % opts.heights.len()];
+        let look = opts.realism.draw(&mut rng);
         let mut frame = Frame {
             centre_x: Metres(0.0),
             centre_y: Metres(0.0),
             width: camera.footprint_width(h),
             aspect,
             yaw: Degrees(0.0),
+            height: h,
+            pitch: look.pitch,
+            roll: look.roll,
         };
-        let img = drawing.draw(&mut reader, &mut frame, h, &mut rng)?;
-        let jitter = Jitter::draw(&mut rng, opts.jitter);
+        let img = degrade(&drawing.draw(&mut reader, &mut frame, h, &mut rng)?, &look);
+        let mut jitter = Jitter::draw(&mut rng, opts.jitter);
+        jitter.noise = jitter.noise.hypot(look.noise);
         let photo = develop(&img, &jitter, &mut rng);
         let name = format!("q{i:04}.jpg");
         let path = staged.dir.join(&name);
         let mut jpeg = std::io::BufWriter::new(std::fs::File::create(&path).at(&path)?);
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, look.jpeg_quality)
             .encode_image(&photo)
             .at(&path)?;
         let (cx, cy, yaw) = (frame.centre_x.0, frame.centre_y.0, frame.yaw.0);
         let (lon, lat) = mosaic.to_lonlat(&[(Metres(cx), Metres(cy))])?[0];
+        let l = &look;
         let _ = writeln!(
             csv,
-            "{name},{cx:.2},{cy:.2},{},{:.7},{:.7},{},{yaw:.1}",
-            mosaic.epsg.0, lat.0, lon.0, h.0
+            "{name},{cx:.2},{cy:.2},{},{:.7},{:.7},{},{yaw:.1},{:.2},{:.2},{:.3},{:.3},{:.3},{:.3},{:.1},{:.3},{:.3},{:.2},{:.2},{:.4},{}",
+            mosaic.epsg.0,
+            lat.0,
+            lon.0,
+            h.0,
+            l.pitch.0,
+            l.roll.0,
+            l.cast[0],
+            l.cast[1],
+            l.cast[2],
+            l.haze,
+            l.hue_deg,
+            l.saturation,
+            l.brightness,
+            l.blur_px,
+            l.defocus_px,
+            l.noise,
+            l.jpeg_quality
         );
         made.push(SynthQuery {
             image: out.join(&name),
@@ -207,6 +235,7 @@ pub fn synth_queries(
             lat,
             height: h,
             yaw: Degrees(yaw),
+            look,
         });
     }
     let path = staged.dir.join(QUERIES_CSV);

@@ -50,6 +50,7 @@ impl Holdout<'_> {
             min_valid_fraction: 0.98,
             within: Some(Region::Bbox(self.bbox())),
             seed: o.schedule.seed.wrapping_add(1_000_003),
+            realism: o.sampling.realism.realism(),
         };
         synth_queries(self.recipe, None, &queries, &synth)?;
         let set = crate::eval::queries::read(&queries.join(QUERIES_CSV), QueryFormat::Auto, None)

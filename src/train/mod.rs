@@ -198,16 +198,20 @@ pub struct Sampling {
     pub eval_queries: usize,
     /// Train for photos whose heading is known (small residual) or not (any).
     pub heading_known: bool,
+    /// How far training and validation photos, and the final evaluation's queries, differ from the map.
+    pub realism: crate::render::RealismLevel,
 }
 
 impl Sampling {
-    /// 60 places a level with 3 photos each, 16 validation places a level, 300 evaluation queries.
+    /// 60 places a level with 3 photos each, 16 validation places a level, 300 evaluation queries, heading
+    /// known, no realism.
     pub const DEFAULT: Sampling = Sampling {
         places_per_level: 60,
         photos_per_place: 3,
         val_places_per_level: 16,
         eval_queries: 300,
         heading_known: true,
+        realism: crate::render::RealismLevel::None,
     };
 }
 

@@ -529,8 +529,8 @@ fn ground(recipe: &Recipe, o: &TrainOptions) -> Result<GroundPlan, TrainError> {
         .ok_or_else(|| holdout_error("lies outside the mission area".into()))?;
     let camera = recipe.camera();
     let levels = recipe.levels();
-    let train_style = PhotoStyle::training(o.sampling.heading_known);
-    let val_style = PhotoStyle::validation(o.sampling.heading_known);
+    let train_style = PhotoStyle::training(o.sampling.heading_known, o.sampling.realism);
+    let val_style = PhotoStyle::validation(o.sampling.heading_known, o.sampling.realism);
     let guard = views::guard_band(&levels);
     let g = Ground { area, holdout, guard };
     let scene = Scene {

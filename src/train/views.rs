@@ -1,7 +1,8 @@
 //! Training and validation views from the recipe's own imagery. A place is a point at one level; its
 //! views are the north-up tile the database would store there, then simulated photos through
 //! synth-queries' renderer: a height anywhere inside the level, a heading residual (small when the
-//! heading is known, any when it is not), a small centre offset, photometric jitter, blur and JPEG.
+//! heading is known, any when it is not), a small centre offset, photometric jitter, blur and JPEG,
+//! and as much tilt, colour, season and optics as the run's realism preset says.
 //! A photo is rendered as what the encoder sees of it: the camera's centred square turned north-up by
 //! the heading it reports, so off by the residual, read from the least ground that holds it.
 //!
@@ -13,7 +14,7 @@ use crate::camera::Camera;
 use crate::encoder::preprocess;
 use crate::imagery::{GroundWindow, ImageryError, Mosaic, TileReader};
 use crate::levels::Level;
-use crate::render::{develop, render_frame, Frame, Jitter};
+use crate::render::{degrade, develop, render_frame, Frame, Jitter, Realism, RealismLevel};
 use crate::units::{Degrees, Metres};
 use geo::{Coord, Rect};
 use image::{Rgb32FImage, RgbImage};
@@ -40,6 +41,10 @@ pub struct PhotoStyle {
     pub jpeg_quality: (u8, u8),
     /// Rendered photo side in pixels (the encoder's input is resized from it).
     pub width_px: u32,
+    /// How far photos differ from the map besides (tilt, colour, season, optics, noise; its JPEG
+    /// quality caps the range above): synth-queries' presets.
+    #[serde(default)]
+    pub realism: RealismLevel,
 }
 
 impl PhotoStyle {
@@ -48,8 +53,8 @@ impl PhotoStyle {
         Metres((self.offset_fraction * level.footprint_m.0).min(self.max_offset_m))
     }
 
-    /// Training photos for a heading that is known to within 10 degrees, or unknown.
-    pub fn training(heading_known: bool) -> PhotoStyle {
+    /// Training photos for a heading that is known to within 10 degrees, or unknown, at `realism`.
+    pub fn training(heading_known: bool, realism: RealismLevel) -> PhotoStyle {
         PhotoStyle {
             heading_residual_deg: if heading_known { 10.0 } else { 180.0 },
             offset_fraction: 0.5,
@@ -58,16 +63,17 @@ impl PhotoStyle {
             max_blur_px: 1.2,
             jpeg_quality: (50, 95),
             width_px: 300,
+            realism,
         }
     }
 
     /// Validation photos: another jitter than training's.
-    pub fn validation(heading_known: bool) -> PhotoStyle {
+    pub fn validation(heading_known: bool, realism: RealismLevel) -> PhotoStyle {
         PhotoStyle {
             jitter: 0.15,
             max_blur_px: 0.8,
             jpeg_quality: (70, 95),
-            ..PhotoStyle::training(heading_known)
+            ..PhotoStyle::training(heading_known, realism)
         }
     }
 }
@@ -147,7 +153,13 @@ impl Ground {
 pub fn place_radius(camera: &Camera, level: &Level, style: &PhotoStyle) -> Metres {
     let side = camera.square_footprint(level.max_m).0;
     let turn = style.heading_residual_deg.abs().min(45.0).to_radians();
-    let photo = side / 2.0 * (turn.cos() + turn.sin()) + style.max_offset(level).0;
+    // A tilted camera sees farther: the corner ray's angle grows by up to the tilt of both axes.
+    let (h, tilt) = (
+        level.max_m.0,
+        style.realism.realism().tilt.0.to_radians() * std::f64::consts::SQRT_2,
+    );
+    let reach = |r: f64| h * ((r / h).atan() + tilt).min(1.4).tan();
+    let photo = reach(side / 2.0 * (turn.cos() + turn.sin())) + style.max_offset(level).0;
     Metres((level.footprint_m.0 / 2.0).max(photo))
 }
 
@@ -253,15 +265,22 @@ pub fn render_place(
             rng.random_range(0.0..std::f64::consts::TAU),
         );
         let residual = rng.random_range(-style.heading_residual_deg..=style.heading_residual_deg);
+        let realism: Realism = style.realism.realism();
+        let look = realism.draw(&mut rng);
         let frame = Frame {
             centre_x: Metres(place.x.0 + r * phi.cos()),
             centre_y: Metres(place.y.0 + r * phi.sin()),
             width: camera.square_footprint(h),
             aspect: 1.0,
             yaw: Degrees(residual),
+            height: h,
+            pitch: look.pitch,
+            roll: look.roll,
         };
         let (img, _) = render_frame(reader, mosaic.epsg, &frame, style.width_px)?;
-        let jitter = Jitter::draw(&mut rng, style.jitter);
+        let img = degrade(&img, &look);
+        let mut jitter = Jitter::draw(&mut rng, style.jitter);
+        jitter.noise = jitter.noise.hypot(look.noise);
         let photo = develop(&img, &jitter, &mut rng);
         let sigma = rng.random_range(0.0..=style.max_blur_px);
         let photo: RgbImage = if sigma > 0.05 {
@@ -270,6 +289,11 @@ pub fn render_place(
             photo
         };
         let quality = rng.random_range(style.jpeg_quality.0..=style.jpeg_quality.1);
+        let quality = if realism.jpeg_quality < Realism::NONE.jpeg_quality {
+            quality.min(look.jpeg_quality)
+        } else {
+            quality
+        };
         let mut jpeg = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality)
             .encode_image(&photo)

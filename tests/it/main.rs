@@ -12,6 +12,7 @@ mod hostile;
 mod map;
 mod parts;
 mod precision;
+mod realism;
 mod recipe_schema;
 mod search;
 mod serve;
