@@ -12,11 +12,48 @@ use crate::units::{Degrees, Epsg, Metres};
 use image::Rgb32FImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// The CSV of a simulated set, inside its folder.
 pub const QUERIES_CSV: &str = "queries.csv";
+
+/// queries.csv's columns: what `hevpr eval` reads, then how each photo differs from the map.
+const CSV_HEADER: &str = "image,x,y,epsg,lat,lon,height_m,yaw_deg,pitch_deg,roll_deg,cast_r,cast_g,cast_b,haze,hue_deg,saturation,brightness,blur_px,defocus_px,noise,jpeg_quality\n";
+
+/// One photo's line of queries.csv: its name, position (x, y, lon, lat), height, yaw and look.
+fn csv_row(
+    name: &str,
+    at: (Metres, Metres, Degrees, Degrees),
+    epsg: Epsg,
+    h: Metres,
+    yaw: Degrees,
+    l: &Look,
+) -> String {
+    let (x, y, lon, lat) = at;
+    format!(
+        "{name},{:.2},{:.2},{},{:.7},{:.7},{},{:.1},{:.2},{:.2},{:.3},{:.3},{:.3},{:.3},{:.1},{:.3},{:.3},{:.2},{:.2},{:.4},{}\n",
+        x.0,
+        y.0,
+        epsg.0,
+        lat.0,
+        lon.0,
+        h.0,
+        yaw.0,
+        l.pitch.0,
+        l.roll.0,
+        l.cast[0],
+        l.cast[1],
+        l.cast[2],
+        l.haze,
+        l.hue_deg,
+        l.saturation,
+        l.brightness,
+        l.blur_px,
+        l.defocus_px,
+        l.noise,
+        l.jpeg_quality
+    )
+}
 
 /// How queries are simulated.
 #[derive(Debug, Clone)]
@@ -177,9 +214,7 @@ pub fn synth_queries(
         opts,
     };
     let mut made = Vec::new();
-    let mut csv = String::from(
-        "image,x,y,epsg,lat,lon,height_m,yaw_deg,pitch_deg,roll_deg,cast_r,cast_g,cast_b,haze,hue_deg,saturation,brightness,blur_px,defocus_px,noise,jpeg_quality\n",
-    );
+    let mut csv = String::from(CSV_HEADER);
     for i in 0..opts.count {
         let h = opts.heights[i % opts.heights.len()];
         let look = opts.realism.draw(&mut rng);
@@ -205,28 +240,8 @@ pub fn synth_queries(
             .at(&path)?;
         let (cx, cy, yaw) = (frame.centre_x.0, frame.centre_y.0, frame.yaw.0);
         let (lon, lat) = mosaic.to_lonlat(&[(Metres(cx), Metres(cy))])?[0];
-        let l = &look;
-        let _ = writeln!(
-            csv,
-            "{name},{cx:.2},{cy:.2},{},{:.7},{:.7},{},{yaw:.1},{:.2},{:.2},{:.3},{:.3},{:.3},{:.3},{:.1},{:.3},{:.3},{:.2},{:.2},{:.4},{}",
-            mosaic.epsg.0,
-            lat.0,
-            lon.0,
-            h.0,
-            l.pitch.0,
-            l.roll.0,
-            l.cast[0],
-            l.cast[1],
-            l.cast[2],
-            l.haze,
-            l.hue_deg,
-            l.saturation,
-            l.brightness,
-            l.blur_px,
-            l.defocus_px,
-            l.noise,
-            l.jpeg_quality
-        );
+        let at = (Metres(cx), Metres(cy), lon, lat);
+        csv.push_str(&csv_row(&name, at, mosaic.epsg, h, Degrees(yaw), &look));
         made.push(SynthQuery {
             image: out.join(&name),
             x: Metres(cx),
