@@ -245,13 +245,15 @@ pub struct Frame {
 }
 
 impl Frame {
-    /// Half the side of the north-up square around [`Frame::centre_x`], `centre_y` that holds the frame at
-    /// any yaw, with pitch and roll each up to `max_tilt`.
-    pub fn radius(&self, max_tilt: Degrees) -> Metres {
-        let nadir = self.width.0.hypot(self.width.0 * self.aspect) / 2.0;
-        let corner = (nadir / self.height.0).atan();
-        let tilt = max_tilt.0.to_radians() * std::f64::consts::SQRT_2;
-        Metres(self.height.0 * (corner + tilt).min(1.4).tan())
+    /// Half the side of the north-up square around the camera's ground point that holds the frame at any
+    /// yaw, at its pitch and roll: the farthest corner's distance.
+    pub fn reach(&self) -> Metres {
+        let corners = [(0.0, 0.0), (1.0, 0.0), (0.0, self.aspect), (1.0, self.aspect)];
+        let far = corners
+            .iter()
+            .map(|&(u, v)| self.ground_offset(u, v).map_or(f64::INFINITY, |(dx, dy)| dx.hypot(dy)))
+            .fold(0.0, f64::max);
+        Metres(far)
     }
 
     /// Half the side of the north-up square around the camera's ground point that holds the frame.
@@ -379,7 +381,7 @@ mod tests {
         assert!(close(e.ground_offset(0.5, 0.0).unwrap(), (112.5, 0.0)));
         assert!(close(e.ground_offset(1.0, 0.375).unwrap(), (0.0, -150.0)));
         assert!((f.half_extent().0 - 150.0).abs() < 1e-9);
-        assert!((f.radius(Degrees(0.0)).0 - 187.5).abs() < 1e-9);
+        assert!((f.reach().0 - 187.5).abs() < 1e-9);
     }
 
     #[test]
@@ -403,11 +405,15 @@ mod tests {
             -f.ground_offset(0.5, 0.75).unwrap().1,
         );
         assert!(far > near + 20.0, "{far} {near}");
-        for yaw in [0.0, 37.0, 90.0, 145.0] {
-            for (p, r) in [(10.0, 10.0), (-10.0, 10.0), (10.0, -10.0), (-10.0, -10.0), (0.0, 10.0)] {
-                let e = frame(yaw, p, r).half_extent().0;
-                assert!(e <= frame(yaw, 0.0, 0.0).radius(Degrees(10.0)).0, "{yaw} {p} {r}: {e}");
-            }
+        for (p, r) in [(10.0, 10.0), (-10.0, 10.0), (10.0, -10.0), (-10.0, -10.0), (0.0, 10.0)] {
+            let reach = frame(0.0, p, r).reach().0;
+            let widest = (0..360)
+                .map(|yaw| frame(yaw as f64, p, r).half_extent().0)
+                .fold(0.0, f64::max);
+            assert!(
+                widest <= reach + 1e-9 && widest > reach * 0.99,
+                "{p} {r}: {widest} {reach}"
+            );
         }
         assert!(
             frame(0.0, 89.9, 0.0).ground_offset(0.5, 0.0).is_none(),

@@ -142,8 +142,19 @@ impl Drawing<'_> {
             self.rect.max().x,
             self.rect.max().y,
         );
-        let r = frame.radius(self.opts.realism.tilt).0;
-        if 2.0 * r >= (x1 - x0).min(y1 - y0) {
+        let room = (x1 - x0).min(y1 - y0);
+        // A tilted frame that would reach outside the region is tilted less, until it fits.
+        let (pitch, roll) = (frame.pitch, frame.roll);
+        let mut k = 1.0;
+        while 2.0 * frame.reach().0 >= room && k > 0.01 {
+            k *= 0.8;
+            (frame.pitch, frame.roll) = (Degrees(pitch.0 * k), Degrees(roll.0 * k));
+        }
+        if 2.0 * frame.reach().0 >= room {
+            (frame.pitch, frame.roll) = (Degrees(0.0), Degrees(0.0));
+        }
+        let r = frame.reach().0;
+        if 2.0 * r >= room {
             return Err(EvalError::file(
                 &self.recipe.path,
                 format!(
@@ -228,7 +239,13 @@ pub fn synth_queries(
             pitch: look.pitch,
             roll: look.roll,
         };
-        let img = degrade(&drawing.draw(&mut reader, &mut frame, h, &mut rng)?, &look);
+        let img = drawing.draw(&mut reader, &mut frame, h, &mut rng)?;
+        let look = Look {
+            pitch: frame.pitch,
+            roll: frame.roll,
+            ..look
+        };
+        let img = degrade(&img, &look);
         let mut jitter = Jitter::draw(&mut rng, opts.jitter);
         jitter.noise = jitter.noise.hypot(look.noise);
         let photo = develop(&img, &jitter, &mut rng);

@@ -1,7 +1,7 @@
 //! synth-queries' realism: each photo's changes are written in queries.csv within its preset's bounds,
 //! each part can be set apart, no change at all gives the photos of `--realism none`, bad values are
-//! refused by flag, and a tilted camera's photo shows the ground ahead of the point below it, which is the
-//! position recorded.
+//! refused by flag, high tilted photos over a small region are tilted less to fit it, and a tilted
+//! camera's photo shows the ground ahead of the point below it, which is the position recorded.
 
 use crate::common::*;
 use hevpr::imagery::Mosaic;
@@ -111,6 +111,25 @@ fn realism_is_recorded_bounded_and_set_part_by_part() {
         let (p, haze, q) = (f[8].parse::<f64>().unwrap(), f[13], f[20]);
         assert!(p.abs() <= 4.0 && haze == "0.000" && q == "90", "{line}");
     }
+
+    // High photos over a small region: tilted less, to fit wholly inside it, and recorded so.
+    let high = dir.path().join("high");
+    let r = recipe();
+    let args = [
+        "synth-queries",
+        &r,
+        "--heights",
+        "550",
+        "--count",
+        "4",
+        "--within",
+        "east",
+        "--realism",
+        "hard",
+    ];
+    hevpr_ok(&[&args[..], &["--width-px", "120", "--out", high.to_str().unwrap()]].concat());
+    let text = std::fs::read_to_string(high.join("queries.csv")).unwrap();
+    assert_eq!(text.lines().count(), 5, "{text}");
 
     let out = dir.path().join("bad");
     let r = recipe();
