@@ -176,14 +176,32 @@ const HAZE: [f32; 3] = [0.78, 0.82, 0.9];
 
 /// The frame as the camera records it under `look`: the season (hue, saturation, brightness), haze, the
 /// colour cast, then the optics (defocus, blur). Noise and JPEG come after, when it is developed and saved.
-pub fn degrade(frame: &Rgb32FImage, look: &Look) -> Rgb32FImage {
+/// A look that changes nothing returns the frame as it is.
+pub fn degrade(frame: Rgb32FImage, look: &Look) -> Rgb32FImage {
+    let colour_kept = look.hue_deg == 0.0
+        && look.saturation == 1.0
+        && look.brightness == 1.0
+        && look.haze == 0.0
+        && look.cast == [1.0; 3];
+    let mut out = if colour_kept { frame } else { recolour(&frame, look) };
+    if look.defocus_px >= 0.5 {
+        out = defocus(&out, look.defocus_px);
+    }
+    if look.blur_px > 0.05 {
+        out = image::imageops::blur(&out, look.blur_px);
+    }
+    out
+}
+
+/// The season, haze and colour cast of `look`, pixel by pixel.
+fn recolour(frame: &Rgb32FImage, look: &Look) -> Rgb32FImage {
     let (w, h) = frame.dimensions();
     // Rotation about the grey axis (Rodrigues' formula on the unit vector (1, 1, 1) / sqrt 3).
     let t = look.hue_deg.to_radians();
     let (c, s) = (t.cos(), t.sin());
     let (a, b) = ((1.0 - c) / 3.0, s / 3f32.sqrt());
     let rot = [[c + a, a - b, a + b], [a + b, c + a, a - b], [a - b, a + b, c + a]];
-    let mut out = Rgb32FImage::from_fn(w, h, |u, v| {
+    Rgb32FImage::from_fn(w, h, |u, v| {
         let p = frame.get_pixel(u, v).0;
         let q: [f32; 3] = std::array::from_fn(|k| rot[k][0] * p[0] + rot[k][1] * p[1] + rot[k][2] * p[2]);
         let grey = (q[0] + q[1] + q[2]) / 3.0;
@@ -192,14 +210,7 @@ pub fn degrade(frame: &Rgb32FImage, look: &Look) -> Rgb32FImage {
             let hazy = seasoned * (1.0 - look.haze) + HAZE[k] * look.haze;
             (hazy * look.cast[k]).clamp(0.0, 1.0)
         }))
-    });
-    if look.defocus_px >= 0.5 {
-        out = defocus(&out, look.defocus_px);
-    }
-    if look.blur_px > 0.05 {
-        out = image::imageops::blur(&out, look.blur_px);
-    }
-    out
+    })
 }
 
 /// A disc blur of `radius` pixels: each pixel the mean of the disc around it (edges clamped).
@@ -246,47 +257,82 @@ pub struct Frame {
 
 impl Frame {
     /// Half the side of the north-up square around the camera's ground point that holds the frame at any
-    /// yaw, at its pitch and roll: the farthest corner's distance.
+    /// yaw, at its pitch and roll: the farthest corner's distance (infinite for a corner above the
+    /// horizon).
     pub fn reach(&self) -> Metres {
-        let corners = [(0.0, 0.0), (1.0, 0.0), (0.0, self.aspect), (1.0, self.aspect)];
-        let far = corners
-            .iter()
-            .map(|&(u, v)| self.ground_offset(u, v).map_or(f64::INFINITY, |(dx, dy)| dx.hypot(dy)))
+        let far = (self.corner_offsets().iter())
+            .map(|c| c.map_or(f64::INFINITY, |(dx, dy)| dx.hypot(dy)))
             .fold(0.0, f64::max);
         Metres(far)
     }
 
-    /// Half the side of the north-up square around the camera's ground point that holds the frame.
+    /// Half the side of the north-up square around the camera's ground point that holds the frame (its
+    /// corners below the horizon).
     pub fn half_extent(&self) -> Metres {
-        let (w, h) = (1.0, self.aspect);
-        let corners = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)];
-        let half = corners
-            .iter()
-            .filter_map(|&(u, v)| self.ground_offset(u, v))
+        let half = (self.corner_offsets().iter().flatten())
             .map(|(dx, dy)| dx.abs().max(dy.abs()))
             .fold(0.0, f64::max);
         Metres(half)
+    }
+
+    fn corner_offsets(&self) -> [Option<(f64, f64)>; 4] {
+        let p = self.projection();
+        [(0.0, 0.0), (1.0, 0.0), (0.0, self.aspect), (1.0, self.aspect)].map(|(u, v)| p.ground_offset(u, v))
     }
 
     /// Where the ray through image point (`u`, `v`) meets the ground, as (east, north) metres from the
     /// camera's ground point; `u` runs 0..1 across the width, `v` 0..aspect down the height. None for a
     /// ray at or above the horizon.
     pub fn ground_offset(&self, u: f64, v: f64) -> Option<(f64, f64)> {
-        // Camera axes: x to the image's right, y down it, z along the optical axis; the focal length is
-        // the height over the nadir footprint's width, in units of the image width.
-        let f = self.height.0 / self.width.0;
-        let (x, y, z) = (u - 0.5, v - self.aspect / 2.0, f);
-        let (p, r) = (self.pitch.0.to_radians(), self.roll.0.to_radians());
+        self.projection().ground_offset(u, v)
+    }
+
+    fn projection(&self) -> Projection {
+        let (p, r, b) = (
+            self.pitch.0.to_radians(),
+            self.roll.0.to_radians(),
+            self.yaw.0.to_radians(),
+        );
+        Projection {
+            focal: self.height.0 / self.width.0,
+            aspect: self.aspect,
+            height: self.height.0,
+            pitch: (p.cos(), p.sin()),
+            roll: (r.cos(), r.sin()),
+            right: (b.cos(), -b.sin()),
+            down: (-b.sin(), -b.cos()),
+        }
+    }
+}
+
+/// A frame's rays to the ground, with its rotations' sines and cosines computed once per frame.
+struct Projection {
+    /// The height over the nadir footprint's width: the focal length in units of the image width.
+    focal: f64,
+    aspect: f64,
+    height: f64,
+    /// (cos, sin) of pitch and roll.
+    pitch: (f64, f64),
+    roll: (f64, f64),
+    /// Image right points along bearing yaw + 90 degrees, image down along yaw + 180 degrees.
+    right: (f64, f64),
+    down: (f64, f64),
+}
+
+impl Projection {
+    /// [`Frame::ground_offset`].
+    fn ground_offset(&self, u: f64, v: f64) -> Option<(f64, f64)> {
+        // Camera axes: x to the image's right, y down it, z along the optical axis.
+        let (x, y, z) = (u - 0.5, v - self.aspect / 2.0, self.focal);
+        let ((pc, ps), (rc, rs)) = (self.pitch, self.roll);
         // Pitch turns the optical axis toward -y (the top edge), then roll toward +x.
-        let (y, z) = (y * p.cos() - z * p.sin(), y * p.sin() + z * p.cos());
-        let (x, z) = (x * r.cos() + z * r.sin(), -x * r.sin() + z * r.cos());
+        let (y, z) = (y * pc - z * ps, y * ps + z * pc);
+        let (x, z) = (x * rc + z * rs, -x * rs + z * rc);
         if z <= 1e-6 {
             return None;
         }
-        let t = self.height.0 / z;
-        // Image right points along bearing yaw + 90 degrees, image down along yaw + 180 degrees.
-        let b = self.yaw.0.to_radians();
-        let (right, down) = ((b.cos(), -b.sin()), (-b.sin(), -b.cos()));
+        let t = self.height / z;
+        let (right, down) = (self.right, self.down);
         Some((t * (x * right.0 + y * down.0), t * (x * right.1 + y * down.1)))
     }
 }
@@ -315,11 +361,12 @@ pub fn render_frame(
     let px = reader.read(&window, window_px)?;
     let img = px.to_rgb32f();
     let px_m = diag / window_px as f64;
+    let projection = frame.projection();
     let mut out = Rgb32FImage::new(out_w, out_h);
     for v in 0..out_h {
         for u in 0..out_w {
             let (iu, iv) = ((u as f64 + 0.5) / out_w as f64, (v as f64 + 0.5) / out_w as f64);
-            let Some((gx, gy)) = frame.ground_offset(iu, iv) else {
+            let Some((gx, gy)) = projection.ground_offset(iu, iv) else {
                 continue;
             };
             let col = (gx + diag / 2.0) / px_m;
@@ -427,7 +474,7 @@ mod tests {
         let look = Realism::NONE.draw(&mut rng);
         assert_eq!(rng.random::<u64>(), ChaCha8Rng::seed_from_u64(5).random::<u64>());
         let img = Rgb32FImage::from_fn(8, 6, |u, v| Rgb([u as f32 / 8.0, v as f32 / 6.0, 0.3]));
-        let same = degrade(&img, &look);
+        let same = degrade(img.clone(), &look);
         for (a, b) in img.pixels().zip(same.pixels()) {
             for k in 0..3 {
                 assert!((a.0[k] - b.0[k]).abs() < 1e-6);
@@ -441,17 +488,17 @@ mod tests {
         let none = Realism::NONE.draw(&mut ChaCha8Rng::seed_from_u64(1));
         let red = Rgb32FImage::from_pixel(4, 4, Rgb([0.8, 0.1, 0.1]));
         // A hue rotation of 120 degrees turns red into green and keeps grey grey.
-        let turned = degrade(&red, &Look { hue_deg: 120.0, ..none });
+        let turned = degrade(red.clone(), &Look { hue_deg: 120.0, ..none });
         let p = turned.get_pixel(1, 1).0;
         assert!((p[1] - 0.8).abs() < 1e-4 && (p[0] - 0.1).abs() < 1e-4, "{p:?}");
         let grey = Rgb32FImage::from_pixel(4, 4, Rgb([0.4, 0.4, 0.4]));
-        let g = degrade(&grey, &Look { hue_deg: 77.0, ..none }).get_pixel(0, 0).0;
+        let g = degrade(grey.clone(), &Look { hue_deg: 77.0, ..none }).get_pixel(0, 0).0;
         assert!(g.iter().all(|v| (v - 0.4).abs() < 1e-5), "{g:?}");
         // Full haze is the veil; a cast scales each channel.
-        let h = degrade(&red, &Look { haze: 1.0, ..none }).get_pixel(2, 2).0;
+        let h = degrade(red.clone(), &Look { haze: 1.0, ..none }).get_pixel(2, 2).0;
         assert!(h.iter().zip(HAZE).all(|(a, b)| (a - b).abs() < 1e-6), "{h:?}");
         let c = degrade(
-            &grey,
+            grey.clone(),
             &Look {
                 cast: [1.2, 1.0, 0.5],
                 ..none
@@ -464,7 +511,7 @@ mod tests {
         let mut dot = Rgb32FImage::new(15, 15);
         dot.put_pixel(7, 7, Rgb([1.0, 1.0, 1.0]));
         let d = degrade(
-            &dot,
+            dot,
             &Look {
                 defocus_px: 3.0,
                 ..none

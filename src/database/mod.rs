@@ -11,7 +11,7 @@ pub mod snapshots;
 pub use layout::MANIFEST;
 
 use crate::camera::Camera;
-use crate::checksum::sha256_hex;
+use crate::checksum::{sha256_file, sha256_hex};
 use crate::encoder::Precision;
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::imagery::{MapGrid, MapRaster, MAX_COORDINATE_M};
@@ -362,13 +362,7 @@ impl Manifest {
         for s in &self.shards {
             let path = db.join(&s.path);
             let bytes = std::fs::read(&path).at(&path)?;
-            let sha = sha256_hex(&bytes);
-            if sha != s.sha256 {
-                return Err(DatabaseError::file(
-                    &path,
-                    format!("sha256 is {sha}, the manifest says {}", s.sha256),
-                ));
-            }
+            same_sha256(&path, &sha256_hex(&bytes), &s.sha256)?;
             let reader = parquet::file::serialized_reader::SerializedFileReader::new(bytes::Bytes::from(bytes))
                 .map_err(|e| DatabaseError::file(&path, format!("not a Parquet file: {e}")))?;
             use parquet::file::reader::FileReader;
@@ -416,14 +410,7 @@ impl Manifest {
 /// The map file's checksum, and its grid read back by GDAL.
 fn verify_map(db: &Path, map: &MapEntry) -> Result<(), DatabaseError> {
     let path = db.join(&map.path);
-    let bytes = std::fs::read(&path).at(&path)?;
-    let sha = sha256_hex(&bytes);
-    if sha != map.sha256 {
-        return Err(DatabaseError::file(
-            &path,
-            format!("sha256 is {sha}, the manifest says {}", map.sha256),
-        ));
-    }
+    same_sha256(&path, &sha256_file(&path).at(&path)?, &map.sha256)?;
     let raster = MapRaster::open(&path).map_err(|e| DatabaseError::file(&path, e))?;
     if raster.grid() != &map.grid {
         return Err(DatabaseError::file(
@@ -432,4 +419,15 @@ fn verify_map(db: &Path, map: &MapEntry) -> Result<(), DatabaseError> {
         ));
     }
     Ok(())
+}
+
+/// A file's sha256 against the manifest's.
+fn same_sha256(path: &Path, sha: &str, listed: &str) -> Result<(), DatabaseError> {
+    if sha == listed {
+        return Ok(());
+    }
+    Err(DatabaseError::file(
+        path,
+        format!("sha256 is {sha}, the manifest says {listed}"),
+    ))
 }

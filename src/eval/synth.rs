@@ -245,7 +245,7 @@ pub fn synth_queries(
             roll: frame.roll,
             ..look
         };
-        let img = degrade(&img, &look);
+        let img = degrade(img, &look);
         let mut jitter = Jitter::draw(&mut rng, opts.jitter);
         jitter.noise = jitter.noise.hypot(look.noise);
         let photo = develop(&img, &jitter, &mut rng);

@@ -3,7 +3,7 @@
 //! overviews, a mask where no source covers), so that a lookup can read the ground around a candidate
 //! tile again at the photo's resolution.
 
-use super::{gdal_message, GroundWindow, ImageryError, Mosaic};
+use super::{gdal_message, read, GroundWindow, ImageryError, Mosaic};
 use crate::units::{Epsg, Metres};
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DriverManager};
@@ -241,21 +241,9 @@ impl MapRaster {
             message,
         };
         let mem = DriverManager::get_driver_by_name("MEM").map_err(|e| err(gdal_message(e)))?;
-        let mut dst = mem
-            .create_with_band_type::<u8, _>("", px, px, 4)
-            .map_err(|e| err(gdal_message(e)))?;
-        dst.set_geo_transform(&window.geo_transform(px))
-            .map_err(|e| err(gdal_message(e)))?;
-        dst.set_projection(&self.ds.projection())
-            .map_err(|e| err(gdal_message(e)))?;
-        super::read::warp(&self.ds, &dst, &["-r", "bilinear", "-dstalpha", "-et", "0"]).map_err(err)?;
-        let band = |b: usize| -> Result<Vec<u8>, ImageryError> {
-            let band = dst.rasterband(b).map_err(|e| err(gdal_message(e)))?;
-            let buf = band
-                .read_as::<u8>((0, 0), (px, px), (px, px), None)
-                .map_err(|e| err(gdal_message(e)))?;
-            Ok(buf.into_shape_and_vec().1)
-        };
+        let dst = read::window_dataset::<u8>(&mem, window, px, 4, &self.ds.projection()).map_err(err)?;
+        read::warp(&self.ds, &dst, &["-r", "bilinear", "-dstalpha", "-et", "0"]).map_err(err)?;
+        let band = |b: usize| read::read_square::<u8>(&dst, b, px).map_err(err);
         let colour = [band(1)?, band(2)?, band(3)?];
         let alpha = band(4)?;
         let mut rgb = vec![0u8; px * px * 3];

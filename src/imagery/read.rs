@@ -135,14 +135,7 @@ impl TileReader<'_> {
                 message,
             };
             let nb = source.bands.len();
-            let mut dst = self
-                .mem
-                .create_with_band_type::<f32, _>("", px, px, nb + 1)
-                .map_err(|e| read_err(gdal_message(e)))?;
-            dst.set_geo_transform(&window.geo_transform(px))
-                .map_err(|e| read_err(gdal_message(e)))?;
-            dst.set_projection(&self.mosaic.srs_wkt)
-                .map_err(|e| read_err(gdal_message(e)))?;
+            let dst = window_dataset::<f32>(&self.mem, window, px, nb + 1, &self.mosaic.srs_wkt).map_err(read_err)?;
             let alg = resampling_for(source.pixel_size_m, Metres(window.side.0 / px as f64));
             warp(
                 &handle.vrt,
@@ -150,13 +143,7 @@ impl TileReader<'_> {
                 &["-r", alg, "-dstalpha", "-wt", "Float32", "-et", "0"],
             )
             .map_err(read_err)?;
-            let band = |b: usize| -> Result<Vec<f32>, ImageryError> {
-                let band = dst.rasterband(b).map_err(|e| read_err(gdal_message(e)))?;
-                let buf = band
-                    .read_as::<f32>((0, 0), (px, px), (px, px), None)
-                    .map_err(|e| read_err(gdal_message(e)))?;
-                Ok(buf.into_shape_and_vec().1)
-            };
+            let band = |b: usize| read_square::<f32>(&dst, b, px).map_err(read_err);
             let alpha = band(nb + 1)?;
             if alpha.iter().all(|&a| a <= 0.0) {
                 continue;
@@ -190,6 +177,36 @@ impl TileReader<'_> {
             sources: used,
         })
     }
+}
+
+/// An in-memory dataset of `bands` bands holding `window` at `px` x `px` pixels in the CRS `wkt`: what
+/// [`warp`] fills.
+pub(super) fn window_dataset<T: gdal::raster::GdalType>(
+    mem: &gdal::Driver,
+    window: &GroundWindow,
+    px: usize,
+    bands: usize,
+    wkt: &str,
+) -> Result<Dataset, String> {
+    let mut ds = mem
+        .create_with_band_type::<T, _>("", px, px, bands)
+        .map_err(gdal_message)?;
+    ds.set_geo_transform(&window.geo_transform(px)).map_err(gdal_message)?;
+    ds.set_projection(wkt).map_err(gdal_message)?;
+    Ok(ds)
+}
+
+/// Band `b` (1-based) of a `px` x `px` dataset, row-major.
+pub(super) fn read_square<T: gdal::raster::GdalType + Copy>(
+    ds: &Dataset,
+    b: usize,
+    px: usize,
+) -> Result<Vec<T>, String> {
+    let band = ds.rasterband(b).map_err(gdal_message)?;
+    let buf = band
+        .read_as::<T>((0, 0), (px, px), (px, px), None)
+        .map_err(gdal_message)?;
+    Ok(buf.into_shape_and_vec().1)
 }
 
 fn c_args(args: &[&str]) -> Result<Vec<CString>, String> {

@@ -278,7 +278,7 @@ pub fn render_place(
             roll: look.roll,
         };
         let (img, _) = render_frame(reader, mosaic.epsg, &frame, style.width_px)?;
-        let img = degrade(&img, &look);
+        let img = degrade(img, &look);
         let mut jitter = Jitter::draw(&mut rng, style.jitter);
         jitter.noise = jitter.noise.hypot(look.noise);
         let photo = develop(&img, &jitter, &mut rng);
