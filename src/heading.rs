@@ -19,6 +19,8 @@ pub enum HeadingSource {
     Csv,
     /// The best rotation of a rotation search.
     Estimated,
+    /// Fitted by refining the answer against the map.
+    Fitted,
     /// Nothing gave one and no rotation was searched: the photo was taken as north-up.
     None,
 }
@@ -31,6 +33,7 @@ impl HeadingSource {
             HeadingSource::Xmp => "xmp",
             HeadingSource::Csv => "csv",
             HeadingSource::Estimated => "estimated",
+            HeadingSource::Fitted => "fitted",
             HeadingSource::None => "none",
         }
     }

@@ -21,6 +21,7 @@ pub mod heading;
 pub mod imagery;
 pub mod indexer;
 pub mod levels;
+pub mod localise;
 pub mod names;
 pub mod plot;
 pub mod progress;

@@ -60,6 +60,18 @@ pub struct EvalArgs {
     /// Rotations searched for a photo whose heading is unknown (1: as taken).
     #[arg(long, default_value_t = DEFAULT_ROTATIONS as u16, value_parser = clap::value_parser!(u16).range(1..=MAX_ROTATIONS as i64))]
     pub rotations: u16,
+    /// Candidates of the default lookup refined against the database's map (0: none, retrieval only).
+    #[arg(long, value_name = "K", default_value_t = hevpr::localise::DEFAULT_CANDIDATES, value_parser = parse_refine)]
+    pub refine: usize,
+}
+
+/// `--refine K`: 0 to MAX_CANDIDATES.
+pub fn parse_refine(s: &str) -> Result<usize, String> {
+    let k: usize = s.parse().map_err(|_| format!("{s:?} is not a number of candidates"))?;
+    if k > hevpr::localise::MAX_CANDIDATES {
+        return Err(format!("{k} is more than {} candidates", hevpr::localise::MAX_CANDIDATES));
+    }
+    Ok(k)
 }
 
 /// A UTM zone as `18N`/`18S` or an EPSG code.
@@ -98,6 +110,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         fail_fast: a.fail_fast,
         headings: a.heading.clone(),
         rotations: a.rotations as usize,
+        refine: a.refine,
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;
     for s in &r.skipped {

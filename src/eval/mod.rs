@@ -2,6 +2,7 @@
 //! (the HE-VPR paper's evaluation conventions) into a report folder: report.json, report.md, PNG plots, a
 //! picture grid of examples, and the query descriptors (descriptors.parquet) for independent checks.
 
+pub mod localisation;
 pub mod metrics;
 mod plots;
 pub mod queries;
@@ -80,6 +81,8 @@ pub struct EvalOptions {
     pub headings: Vec<HeadingMode>,
     /// Rotations searched for a photo whose heading is unknown (1: as it is).
     pub rotations: usize,
+    /// Candidates of the default lookup refined against the map (0: none).
+    pub refine: usize,
 }
 
 /// How an evaluation uses the query set's headings.
@@ -110,6 +113,7 @@ impl Default for EvalOptions {
             fail_fast: false,
             headings: Vec::new(),
             rotations: crate::search::DEFAULT_ROTATIONS,
+            refine: crate::localise::DEFAULT_CANDIDATES,
         }
     }
 }
@@ -187,6 +191,8 @@ pub struct QueryOutcome {
     pub height_hits_m: Vec<f64>,
     /// By mode name.
     pub modes: BTreeMap<String, ModeHits>,
+    /// The default lookup refined, by heading mode (`known`, `unknown`).
+    pub localisation: BTreeMap<String, localisation::LocalisationOutcome>,
 }
 
 /// Timing of the whole run.
@@ -195,6 +201,7 @@ pub struct Timing {
     pub read_s: f64,
     pub encode_s: f64,
     pub search_s: f64,
+    pub refine_s: f64,
     pub total_s: f64,
     pub queries_per_s: f64,
 }
@@ -215,6 +222,14 @@ pub struct Report {
     pub no_positive: BTreeMap<String, usize>,
     pub height: HeightReport,
     pub modes: Vec<ModeReport>,
+    /// Position, heading and height of the default lookup's answers, refined and retrieval only, by
+    /// heading mode (`known`, `unknown`).
+    pub localisation: BTreeMap<String, localisation::ModeLocalisation>,
+    /// The confidence calibration the answers used.
+    pub calibration: crate::localise::Calibration,
+    /// A calibration fitted on this run's own answers: to ship from held-out queries, never to judge
+    /// this run's confidence by.
+    pub calibration_fit: Option<crate::localise::Calibration>,
     pub timing: Timing,
     /// Query images that could not be read, left out of every figure.
     pub skipped: Vec<SkippedQuery>,

@@ -4,6 +4,7 @@
 
 use super::queries::Position;
 use super::{
+    localisation,
     angle_between, metrics, report, threshold_key, EvalError, EvalOptions, HeadingMode, HeightReport, ModeHits,
     ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report, SkippedQuery, Timing, HEIGHT_NS,
     HEIGHT_THRESHOLDS_M, RECALL_NS,
@@ -14,6 +15,7 @@ use crate::encoder::{preprocess, Encoder};
 use crate::error::FileError;
 use crate::heading::{Heading, HeadingSource};
 use crate::imagery::transform_points;
+use crate::localise::Refiner;
 use crate::search::{Locator, LookupOptions, Orientation, QueryBatch, QueryPhoto, Searcher};
 use crate::units::Epsg;
 use rayon::prelude::*;
@@ -56,6 +58,8 @@ struct Encoded {
     /// The queries whose images were read, in order.
     kept: Vec<QueryRecord>,
     skipped: Vec<SkippedQuery>,
+    /// The kept queries' photos, for refinement.
+    photos: Vec<image::Rgb32FImage>,
     read_s: f64,
     encode_s: f64,
 }
@@ -89,6 +93,7 @@ fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encod
         .collect::<Result<_, _>>()?;
     let (mut read_s, mut encode_s) = (0.0, 0.0);
     let mut kept = Vec::new();
+    let mut kept_photos = Vec::new();
     let mut skipped = Vec::new();
     for chunk in set.queries.chunks(batch) {
         let t = Instant::now();
@@ -121,6 +126,7 @@ fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encod
             enc.append(QueryBatch::encode(encoder, &oriented, batch)?);
         }
         encode_s += t.elapsed().as_secs_f64();
+        kept_photos.extend(photos.into_iter().map(|(_, image)| image));
         bar.inc(chunk.len() as u64);
     }
     bar.finish_and_clear();
@@ -133,6 +139,7 @@ fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encod
         batches,
         kept,
         skipped,
+        photos: kept_photos,
         read_s,
         encode_s,
     })
@@ -354,6 +361,7 @@ fn blank_outcomes(truth: &Truth, height_hits: &[Vec<f64>]) -> Vec<QueryOutcome> 
             nearest_tile_m: truth.nearest[i],
             height_hits_m: height_hits[i].clone(),
             modes: BTreeMap::new(),
+            localisation: BTreeMap::new(),
         })
         .collect()
 }
@@ -411,6 +419,26 @@ pub(super) fn run(
     let search_s = t_search.elapsed().as_secs_f64();
     let height = height_report(m, &height_hits, &outcomes);
 
+    let t_refine = Instant::now();
+    let refiner = Refiner::open(&searcher.db, m);
+    let truths = localisation::Truths {
+        photos: &e.photos,
+        xy: &truth.xy,
+        height_m: set.queries.iter().map(|q| q.height.map(|h| h.0)).collect(),
+        yaw_deg: set.queries.iter().map(|q| q.yaw.map(|y| y.0)).collect(),
+    };
+    let mut located = BTreeMap::new();
+    for (hi, &mode) in e.headings.iter().enumerate() {
+        let (per_query, figures) =
+            localisation::run(searcher, &refiner, &e.batches[hi], &truths, opts.refine, opts.batch_size.max(1))?;
+        let key = localisation::mode_key(mode).to_string();
+        for (o, l) in outcomes.iter_mut().zip(per_query) {
+            o.localisation.insert(key.clone(), l);
+        }
+        located.insert(key, figures);
+    }
+    let refine_s = t_refine.elapsed().as_secs_f64();
+
     let no_positive = opts
         .thresholds_m
         .iter()
@@ -441,12 +469,19 @@ pub(super) fn run(
         no_positive,
         height,
         modes,
+        localisation: located,
+        calibration: refiner.calibration().clone(),
+        calibration_fit: localisation::fit_calibration(
+            outcomes.iter().flat_map(|o| o.localisation.values()),
+            format!("fitted by hevpr eval on {} ({n} queries, every heading mode)", set.source.display()),
+        ),
         skipped: e.skipped,
         descriptors_heading: e.headings[0],
         timing: Timing {
             read_s: e.read_s,
             encode_s: e.encode_s,
             search_s,
+            refine_s,
             total_s,
             queries_per_s: n as f64 / total_s,
         },
