@@ -69,7 +69,10 @@ pub struct EvalArgs {
 pub fn parse_refine(s: &str) -> Result<usize, String> {
     let k: usize = s.parse().map_err(|_| format!("{s:?} is not a number of candidates"))?;
     if k > hevpr::localise::MAX_CANDIDATES {
-        return Err(format!("{k} is more than {} candidates", hevpr::localise::MAX_CANDIDATES));
+        return Err(format!(
+            "{k} is more than {} candidates",
+            hevpr::localise::MAX_CANDIDATES
+        ));
     }
     Ok(k)
 }

@@ -5,6 +5,7 @@ use super::CliResult;
 use clap::Args;
 use hevpr::encoder::preprocess;
 use hevpr::heading::{self, Heading, HeadingSource};
+use hevpr::localise::{Localisation, LocatedView, Refiner, DEFAULT_CANDIDATES};
 use hevpr::search::{LookupOptions, QueryBatch, QueryPhoto, Searcher, DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use hevpr::units::Degrees;
 use std::path::PathBuf;
@@ -47,6 +48,13 @@ pub struct QueryArgs {
     /// Rotations searched when a photo's heading is unknown (1: search it as it is).
     #[arg(long, default_value_t = DEFAULT_ROTATIONS as u16, value_parser = clap::value_parser!(u16).range(1..=MAX_ROTATIONS as i64))]
     pub rotations: u16,
+    /// Candidates refined against the database's map for a position, heading and height (0: answer
+    /// with the top tile).
+    #[arg(long, value_name = "K", default_value_t = DEFAULT_CANDIDATES, value_parser = super::eval::parse_refine)]
+    pub refine: usize,
+    /// Write the answers as GeoJSON (WGS 84): a point and a footprint per photo.
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
 }
 
 fn parse_heading(s: &str) -> Result<Degrees, String> {
@@ -64,6 +72,8 @@ pub fn run(a: QueryArgs) -> CliResult {
     let explicit = a.yaw_deg.map(|d| Heading::new(d, HeadingSource::Explicit));
     let locator = a.search.open(&a.db)?;
     let searcher = locator.searcher();
+    let refiner = Refiner::open(&a.db, &searcher.manifest);
+    let mut features = Vec::new();
     let opts = LookupOptions {
         heights_top: a.heights_top,
         top: a.top,
@@ -85,17 +95,28 @@ pub fn run(a: QueryArgs) -> CliResult {
             }
         }
         let q = QueryBatch::encode(locator.encoder(), &photos, a.batch_size)?;
-        for (path, ans) in good.into_iter().zip(q.answer(searcher, &vec![opts; q.len()])?) {
+        let found = q.answer(searcher, &vec![opts; q.len()])?;
+        for ((path, ans), photo) in good.into_iter().zip(found).zip(&photos) {
             if let Some(note) = &ans.heading_note {
                 eprintln!("hevpr: {}: {note}", path.display());
             }
+            let l = refiner.localise(&photo.image, &ans, a.refine);
             if !a.json {
-                print_table(searcher, path, &ans);
+                print_table(searcher, path, &ans, &l);
             }
-            let mut v = serde_json::to_value(ans.view(&searcher.manifest))?;
+            let view = LocatedView {
+                answer: ans.view(&searcher.manifest),
+                localisation: l.view(),
+            };
+            let mut v = serde_json::to_value(view)?;
             v["image"] = serde_json::json!(path);
             answers.push(v);
+            features.extend(geojson_features(path, &l, searcher.manifest.epsg)?);
         }
+    }
+    if let Some(out) = &a.out {
+        let fc = serde_json::json!({"type": "FeatureCollection", "features": features});
+        hevpr::staging::write_atomic(out, serde_json::to_string_pretty(&fc)?.as_bytes())?;
     }
     if a.json {
         let out = serde_json::json!({
@@ -107,7 +128,40 @@ pub fn run(a: QueryArgs) -> CliResult {
     Ok(failures.exit_code())
 }
 
-fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search::Answer) {
+/// A photo's answer as GeoJSON features in WGS 84: its position (a point) and its footprint.
+fn geojson_features(
+    path: &std::path::Path,
+    l: &Localisation,
+    epsg: u32,
+) -> Result<Vec<serde_json::Value>, Box<dyn std::error::Error>> {
+    if !l.x_m.is_finite() {
+        return Ok(Vec::new());
+    }
+    let corners: Vec<(f64, f64)> = l.footprint.iter().map(|c| (c[0], c[1])).collect();
+    let ring = hevpr::imagery::transform_points(hevpr::units::Epsg(epsg), hevpr::units::Epsg::WGS84, &corners, path)?;
+    let mut ring: Vec<[f64; 2]> = ring.into_iter().map(|(x, y)| [x, y]).collect();
+    if let Some(&first) = ring.first() {
+        ring.push(first);
+    }
+    let props = serde_json::json!({
+        "image": path, "refined": l.refined, "reason": l.reason.as_ref().map(|r| r.to_string()),
+        "heading_deg": l.heading.deg, "height_m": l.height_m, "confidence": l.confidence,
+        "inliers": l.inliers, "rank": l.rank, "x_m": l.x_m, "y_m": l.y_m, "epsg": epsg,
+    });
+    let mut out = vec![serde_json::json!({
+        "type": "Feature", "properties": {"kind": "position", "answer": props.clone()},
+        "geometry": {"type": "Point", "coordinates": [l.lon, l.lat]},
+    })];
+    if ring.len() >= 4 {
+        out.push(serde_json::json!({
+            "type": "Feature", "properties": {"kind": "footprint", "answer": props},
+            "geometry": {"type": "Polygon", "coordinates": [ring]},
+        }));
+    }
+    Ok(out)
+}
+
+fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search::Answer, l: &Localisation) {
     let levels: Vec<String> = ans
         .levels_searched
         .iter()
@@ -132,6 +186,19 @@ fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search:
         t.height_ms,
         t.place_ms
     );
+    let heading = l.heading.deg.map_or("none".into(), |d| format!("{d:.1} deg"));
+    if l.refined {
+        println!(
+            "  position {:.6}, {:.6} (x {:.1}, y {:.1}), heading {heading} (fitted), height {:.0} m, confidence {:.2} ({} inliers, candidate {})",
+            l.lat, l.lon, l.x_m, l.y_m, l.height_m, l.confidence, l.inliers, l.rank
+        );
+    } else if l.x_m.is_finite() {
+        let why = l.reason.as_ref().map_or(String::new(), |r| format!(": {r}"));
+        println!(
+            "  position {:.6}, {:.6} (the top tile's centre), confidence {:.2}; not refined{why}",
+            l.lat, l.lon, l.confidence
+        );
+    }
     println!(
         "  {:>4} {:<20} {:>8} {:>12} {:>12} {:>11} {:>10} {:>7}",
         "rank", "tile_id", "height_m", "x", "y", "lon", "lat", "score"

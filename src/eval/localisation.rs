@@ -170,7 +170,10 @@ pub fn run(
         refine: k,
         refined: figures(outcomes.iter().map(|o| &o.refined)),
         retrieval_only: figures(outcomes.iter().map(|o| &o.retrieval_only)),
-        refine_ms: Percentiles { p50: p(50.0), p95: p(95.0) },
+        refine_ms: Percentiles {
+            p50: p(50.0),
+            p95: p(95.0),
+        },
         reasons,
     };
     Ok((outcomes, mode))
@@ -206,13 +209,25 @@ fn errors(l: &Localisation, t: &Truths, i: usize) -> AnswerErrors {
 pub fn figures<'a>(answers: impl Iterator<Item = &'a AnswerErrors>) -> Figures {
     let a: Vec<&AnswerErrors> = answers.collect();
     let n = a.len().max(1) as f64;
-    let err: Vec<f64> = a.iter().map(|e| if e.error_m.is_finite() { e.error_m } else { f64::INFINITY }).collect();
+    let err: Vec<f64> = a
+        .iter()
+        .map(|e| {
+            if e.error_m.is_finite() {
+                e.error_m
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect();
     let finite: Vec<f64> = err.iter().copied().filter(|e| e.is_finite()).collect();
     let q = |v: &[f64], p| metrics::percentile(v, p).unwrap_or(f64::NAN);
     let headings: Vec<f64> = a.iter().filter_map(|e| e.heading_error_deg).collect();
     let heights: Vec<f64> = a.iter().filter_map(|e| e.height_error_fraction).collect();
     let within = |d: f64| err.iter().filter(|&&e| e <= d).count() as f64 / n;
-    let pairs: Vec<(f64, bool)> = a.iter().map(|e| (e.confidence, e.error_m <= calibration::WITHIN_M)).collect();
+    let pairs: Vec<(f64, bool)> = a
+        .iter()
+        .map(|e| (e.confidence, e.error_m <= calibration::WITHIN_M))
+        .collect();
     let sure: Vec<&(f64, bool)> = pairs.iter().filter(|p| p.0 >= SURE).collect();
     Figures {
         error_m: Spread {
@@ -225,9 +240,12 @@ pub fn figures<'a>(answers: impl Iterator<Item = &'a AnswerErrors>) -> Figures {
             median: q(&headings, 50.0),
             p90: q(&headings, 90.0),
         }),
-        height_error_fraction: (!heights.is_empty()).then(|| Median { median: q(&heights, 50.0) }),
+        height_error_fraction: (!heights.is_empty()).then(|| Median {
+            median: q(&heights, 50.0),
+        }),
         confidence: ConfidenceFigures {
-            precision_at_sure: (!sure.is_empty()).then(|| sure.iter().filter(|p| p.1).count() as f64 / sure.len() as f64),
+            precision_at_sure: (!sure.is_empty())
+                .then(|| sure.iter().filter(|p| p.1).count() as f64 / sure.len() as f64),
             coverage_at_sure: sure.len() as f64 / n,
             ece: calibration::ece(&pairs),
         },
@@ -245,7 +263,10 @@ pub fn mode_key(m: HeadingMode) -> &'static str {
 
 /// A confidence calibration fitted on `outcomes` (every heading mode's), with `provenance`; None when
 /// they hold no refined answers both within and beyond 25 m.
-pub fn fit_calibration<'a>(outcomes: impl Iterator<Item = &'a LocalisationOutcome>, provenance: String) -> Option<Calibration> {
+pub fn fit_calibration<'a>(
+    outcomes: impl Iterator<Item = &'a LocalisationOutcome>,
+    provenance: String,
+) -> Option<Calibration> {
     let mut samples = Vec::new();
     let (mut plain_within, mut plain) = (0, 0);
     for o in outcomes {

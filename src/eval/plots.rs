@@ -43,6 +43,93 @@ pub fn recall(dir: &Path, r: &Report) -> Result<(), EvalError> {
     })?)
 }
 
+/// localisation_cdf.png: the share of queries within each position error, refined and retrieval only,
+/// per heading mode.
+pub fn error_cdf(dir: &Path, r: &Report) -> Result<(), EvalError> {
+    Ok(draw_png(&dir.join("localisation_cdf.png"), SIZE, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Position error of the default lookup's answers", ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(48)
+            .build_cartesian_2d(-0.3f64..3f64, 0f64..1.02f64)
+            .map_err(text)?;
+        // Log-scaled by hand: x is log10 of the error, labelled in metres.
+        chart
+            .configure_mesh()
+            .x_desc("error (m, log scale)")
+            .y_desc("share of queries within")
+            .x_label_formatter(&|v| format!("{:.1}", 10f64.powf(*v)))
+            .draw()
+            .map_err(text)?;
+        let mut i = 0;
+        for mode in r.localisation.keys() {
+            for (kind, refined) in [("refined", true), ("retrieval only", false)] {
+                let mut e: Vec<f64> = (r.per_query.iter())
+                    .filter_map(|q| q.localisation.get(mode))
+                    .map(|l| {
+                        if refined {
+                            l.refined.error_m
+                        } else {
+                            l.retrieval_only.error_m
+                        }
+                    })
+                    .collect();
+                e.sort_by(f64::total_cmp);
+                let n = e.len().max(1) as f64;
+                let pts: Vec<(f64, f64)> = (e.iter().enumerate())
+                    .map(|(k, &v)| (v.clamp(0.5, 1000.0).log10(), (k + 1) as f64 / n))
+                    .collect();
+                line(&mut chart, &pts, palette(i), &format!("{mode}, {kind}"), 0)?;
+                i += 1;
+            }
+        }
+        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        Ok(())
+    })?)
+}
+
+/// calibration.png: the share within 25 m against the stated confidence, in ten bins, per heading mode.
+pub fn calibration(dir: &Path, r: &Report) -> Result<(), EvalError> {
+    Ok(draw_png(&dir.join("calibration.png"), (600, 520), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Confidence calibration (within 25 m)", ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(48)
+            .build_cartesian_2d(0f64..1f64, 0f64..1.02f64)
+            .map_err(text)?;
+        chart
+            .configure_mesh()
+            .x_desc("confidence")
+            .y_desc("share within 25 m")
+            .draw()
+            .map_err(text)?;
+        line(
+            &mut chart,
+            &[(0.0, 0.0), (1.0, 1.0)],
+            RGBColor(160, 160, 160),
+            "perfect",
+            0,
+        )?;
+        for (i, mode) in r.localisation.keys().enumerate() {
+            let mut bins = [(0.0, 0.0, 0usize); 10];
+            for l in r.per_query.iter().filter_map(|q| q.localisation.get(mode)) {
+                let b = ((l.refined.confidence * 10.0) as usize).min(9);
+                bins[b].0 += l.refined.confidence;
+                bins[b].1 += (l.refined.error_m <= crate::localise::calibration::WITHIN_M) as u8 as f64;
+                bins[b].2 += 1;
+            }
+            let pts: Vec<(f64, f64)> = (bins.iter().filter(|b| b.2 > 0))
+                .map(|&(p, y, n)| (p / n as f64, y / n as f64))
+                .collect();
+            line(&mut chart, &pts, palette(i), mode, 5)?;
+        }
+        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
+        Ok(())
+    })?)
+}
+
 /// memory.png: performance ratio against memory usage, a point per mode, a panel per threshold.
 pub fn memory(dir: &Path, r: &Report) -> Result<(), EvalError> {
     Ok(draw_png(&dir.join("memory.png"), SIZE, |root| {

@@ -52,7 +52,13 @@ pub fn write(
     )?;
 
     let mut notes = Vec::new();
-    for f in [plots::recall, plots::memory, plots::confusion] {
+    for f in [
+        plots::recall,
+        plots::memory,
+        plots::confusion,
+        plots::error_cdf,
+        plots::calibration,
+    ] {
         if let Err(e) = f(dir, r) {
             notes.push(format!("A plot was not drawn: {e}"));
         }
@@ -97,6 +103,7 @@ fn markdown(r: &Report, grid_mode: &str, examples: &[usize], notes: &[String]) -
     height_table(&mut s, r);
     place_table(&mut s, r);
     latency_table(&mut s, r);
+    localisation_table(&mut s, r);
     plot_links(&mut s);
     examples_table(&mut s, r, grid_mode, examples);
     for n in notes {
@@ -238,12 +245,74 @@ fn latency_table(s: &mut String, r: &Report) {
     let _ = writeln!(s, "\nEncode times are a batch's time divided by its size.\n");
 }
 
+/// Position, heading and height of the default lookup's answers, refined beside retrieval only.
+fn localisation_table(s: &mut String, r: &Report) {
+    if r.localisation.is_empty() {
+        return;
+    }
+    let _ = writeln!(s, "## Localisation (the default lookup's answers)\n");
+    let _ = writeln!(
+        s,
+        "| Heading | Answer | refined % | median / mean / p90 error (m) | within 5 / 10 / 25 / 50 m (%) | heading error median / p90 (deg) | height error median (%) | precision / coverage at confidence 0.9 (%) | ECE | refine p50 / p95 (ms) |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+    for (mode, l) in &r.localisation {
+        for (kind, f) in [("refined", &l.refined), ("retrieval only", &l.retrieval_only)] {
+            let w = |k: &str| 100.0 * f.within_m.get(k).copied().unwrap_or(0.0);
+            let heading = f
+                .heading_error_deg
+                .map_or("-".into(), |h| format!("{:.2} / {:.2}", h.median, h.p90));
+            let height = f
+                .height_error_fraction
+                .map_or("-".into(), |h| format!("{:.1}", 100.0 * h.median));
+            let precision = f
+                .confidence
+                .precision_at_sure
+                .map_or("-".into(), |p| format!("{:.1}", 100.0 * p));
+            let ms = if kind == "refined" {
+                format!("{:.0} / {:.0}", l.refine_ms.p50, l.refine_ms.p95)
+            } else {
+                "-".into()
+            };
+            let _ = writeln!(
+                s,
+                "| {mode} | {kind} | {:.1} | {:.1} / {:.1} / {:.1} | {:.1} / {:.1} / {:.1} / {:.1} | {heading} | {height} | {precision} / {:.1} | {:.3} | {ms} |",
+                100.0 * f.refined_fraction,
+                f.error_m.median,
+                f.error_m.mean,
+                f.error_m.p90,
+                w("5"),
+                w("10"),
+                w("25"),
+                w("50"),
+                100.0 * f.confidence.coverage_at_sure,
+                f.confidence.ece
+            );
+        }
+        if !l.reasons.is_empty() {
+            let why: Vec<String> = l.reasons.iter().map(|(k, n)| format!("{k} {n}")).collect();
+            let _ = writeln!(
+                s,
+                "| {mode} | not refined, by reason | {} | | | | | | | |",
+                why.join(", ")
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nConfidence is the probability of lying within 25 m ({}).\n",
+        r.calibration.provenance
+    );
+}
+
 /// The plots.
 fn plot_links(s: &mut String) {
     let _ = writeln!(s, "## Plots\n");
     let _ = writeln!(s, "![Place recall against N](recall.png)\n");
     let _ = writeln!(s, "![Memory usage against performance ratio](memory.png)\n");
     let _ = writeln!(s, "![Height confusion matrix](height_confusion.png)\n");
+    let _ = writeln!(s, "![Position error CDF](localisation_cdf.png)\n");
+    let _ = writeln!(s, "![Confidence calibration](calibration.png)\n");
 }
 
 /// The picture grid and its rows: each example query and its top-1 tile.

@@ -4,9 +4,8 @@
 
 use super::queries::Position;
 use super::{
-    localisation,
-    angle_between, metrics, report, threshold_key, EvalError, EvalOptions, HeadingMode, HeightReport, ModeHits,
-    ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report, SkippedQuery, Timing, HEIGHT_NS,
+    angle_between, localisation, metrics, report, threshold_key, EvalError, EvalOptions, HeadingMode, HeightReport,
+    ModeHits, ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report, SkippedQuery, Timing, HEIGHT_NS,
     HEIGHT_THRESHOLDS_M, RECALL_NS,
 };
 use crate::checksum::sha256_hex;
@@ -429,8 +428,14 @@ pub(super) fn run(
     };
     let mut located = BTreeMap::new();
     for (hi, &mode) in e.headings.iter().enumerate() {
-        let (per_query, figures) =
-            localisation::run(searcher, &refiner, &e.batches[hi], &truths, opts.refine, opts.batch_size.max(1))?;
+        let (per_query, figures) = localisation::run(
+            searcher,
+            &refiner,
+            &e.batches[hi],
+            &truths,
+            opts.refine,
+            opts.batch_size.max(1),
+        )?;
         let key = localisation::mode_key(mode).to_string();
         for (o, l) in outcomes.iter_mut().zip(per_query) {
             o.localisation.insert(key.clone(), l);
@@ -473,7 +478,10 @@ pub(super) fn run(
         calibration: refiner.calibration().clone(),
         calibration_fit: localisation::fit_calibration(
             outcomes.iter().flat_map(|o| o.localisation.values()),
-            format!("fitted by hevpr eval on {} ({n} queries, every heading mode)", set.source.display()),
+            format!(
+                "fitted by hevpr eval on {} ({n} queries, every heading mode)",
+                set.source.display()
+            ),
         ),
         skipped: e.skipped,
         descriptors_heading: e.headings[0],

@@ -13,7 +13,8 @@ pub const WITHIN_M: f64 = 25.0;
 pub struct Calibration {
     /// Logistic coefficients on (1, ln(1 + inliers), inlier RMS in map pixels, 1 for a similarity fit).
     pub refined: [f64; 4],
-    /// The rate at which an unrefined answer's tile centre lies within 25 m.
+    /// The rate at which an unrefined answer's tile centre lies within 25 m (Laplace's rule: one more
+    /// each way, so that none of few is not a certainty).
     pub unrefined: f64,
     /// What it was fitted on.
     pub provenance: String,
@@ -23,9 +24,13 @@ impl Calibration {
     /// The calibration shipped with hevpr (see `provenance`).
     pub fn shipped() -> Calibration {
         Calibration {
-            refined: [-7.0, 2.6, -0.6, -1.0],
-            unrefined: 0.2,
-            provenance: "prior: not yet fitted on simulated queries".into(),
+            refined: [1.1278196785207968, 3.472827948693217, 0.3213799348367593, 0.0],
+            unrefined: 1.0 / 85.0,
+            provenance: "fitted by hevpr eval (benches/README.md, \"Localisation\") on 400 simulated photos of the \
+                         sample's west half, not the east half the targets are measured on (200 mild, 200 hard \
+                         realism, seeds 41 and 42, 150-550 m), both heading modes, the default model, K = 5: \
+                         717 of 800 answers refined, none beyond 25 m; 0 of 83 unrefined ones within 25 m"
+                .into(),
         }
     }
 
@@ -84,11 +89,7 @@ impl Calibration {
         }
         Some(Calibration {
             refined: w,
-            unrefined: if unrefined_total > 0 {
-                unrefined_within as f64 / unrefined_total as f64
-            } else {
-                0.0
-            },
+            unrefined: (unrefined_within + 1) as f64 / (unrefined_total + 2) as f64,
             provenance,
         })
     }
@@ -120,10 +121,11 @@ fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> Option<[f64; 4]> {
         }
         a.swap(c, p);
         b.swap(c, p);
+        let pivot = a[c];
         for r in c + 1..4 {
-            let f = a[r][c] / a[c][c];
-            for k in c..4 {
-                a[r][k] -= f * a[c][k];
+            let f = a[r][c] / pivot[c];
+            for (x, p) in a[r].iter_mut().zip(&pivot).skip(c) {
+                *x -= f * p;
             }
             b[r] -= f * b[c];
         }
@@ -169,7 +171,11 @@ mod tests {
         let samples: Vec<_> = (0..4000)
             .map(|i| {
                 let (n, rms) = (rng.random_range(5..200), rng.random_range(0.3..3.0));
-                let m = if i % 4 == 0 { Model::Similarity } else { Model::Homography };
+                let m = if i % 4 == 0 {
+                    Model::Similarity
+                } else {
+                    Model::Homography
+                };
                 let y = rng.random::<f64>() < truth.refined(n, rms, m);
                 (n, rms, m, y)
             })
@@ -178,7 +184,7 @@ mod tests {
         for (a, b) in c.refined.iter().zip(truth.refined) {
             assert!((a - b).abs() < 0.5, "{:?}", c.refined);
         }
-        assert_eq!(c.unrefined, 0.3);
+        assert_eq!(c.unrefined, 4.0 / 12.0);
         let pairs: Vec<(f64, bool)> = samples.iter().map(|s| (c.refined(s.0, s.1, s.2), s.3)).collect();
         assert!(ece(&pairs) < 0.03, "{}", ece(&pairs));
         assert!(Calibration::fit(&[], 0, 0, String::new()).is_none());

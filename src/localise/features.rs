@@ -1,7 +1,9 @@
 //! Local features: SIFT (kornia-imgproc's port of OpenCV's) on a contrast-stretched grey image, and
 //! Lowe's ratio test between two sets.
 
-use kornia_imgproc::features::{sift_detect_and_compute, sift_match_descriptors, FirstOctave, SiftConfig, SiftWorkspace};
+use kornia_imgproc::features::{
+    sift_detect_and_compute, sift_match_descriptors, FirstOctave, SiftConfig, SiftWorkspace,
+};
 
 /// Keypoints (continuous pixel coordinates: a pixel's centre at +0.5) and their 128-D descriptors.
 #[derive(Debug, Clone, Default)]
@@ -65,7 +67,11 @@ pub fn sift(grey: &[f32], w: usize, h: usize) -> Features {
     };
     match sift_detect_and_compute(&mut ws, grey, w, h, &cfg, first, usize::MAX, false) {
         Ok(f) => Features {
-            points: f.keypoints.iter().map(|k| [k.x as f64 + 0.5, k.y as f64 + 0.5]).collect(),
+            points: f
+                .keypoints
+                .iter()
+                .map(|k| [k.x as f64 + 0.5, k.y as f64 + 0.5])
+                .collect(),
             descriptors: f.descriptors,
         },
         Err(_) => Features::default(),
@@ -86,7 +92,9 @@ mod tests {
 
     #[test]
     fn stretch_spans_the_range_and_flat_images_have_no_features() {
-        let rgb: Vec<f32> = (0..64 * 64).flat_map(|p| [0.4 + 0.1 * ((p % 64) as f32 / 63.0); 3]).collect();
+        let rgb: Vec<f32> = (0..64 * 64)
+            .flat_map(|p| [0.4 + 0.1 * ((p % 64) as f32 / 63.0); 3])
+            .collect();
         let g = grey(&rgb, 64, 64, None);
         let (lo, hi) = g.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
         assert!(lo < 3.0 && hi > 252.0, "{lo} {hi}");

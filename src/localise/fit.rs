@@ -83,7 +83,7 @@ pub fn fit(pairs: &[([f64; 2], [f64; 2])], opts: &FitOptions) -> Option<Fit> {
             }
         }
     }
-    if samples.len() >= SimilarityEstimator::SAMPLE_SIZE + 1 {
+    if samples.len() > SimilarityEstimator::SAMPLE_SIZE {
         let r = ransac::run(&SimilarityEstimator, &consensus, &mut sampler, &samples, &cfg);
         if let Some(m) = r.model {
             return polish(&SimilarityEstimator, m, &samples, &cfg, Model::Similarity, |m| *m);
@@ -111,7 +111,12 @@ fn polish<E: Estimator<Sample = Match2d2d>>(
         if round == 2 {
             break;
         }
-        let kept: Vec<Match2d2d> = samples.iter().zip(&inliers).filter(|(_, &k)| k).map(|(s, _)| *s).collect();
+        let kept: Vec<Match2d2d> = samples
+            .iter()
+            .zip(&inliers)
+            .filter(|(_, &k)| k)
+            .map(|(s, _)| *s)
+            .collect();
         let mut out = Vec::new();
         est.refit(&kept, &mut out);
         match out.pop() {
@@ -245,15 +250,26 @@ mod tests {
     #[test]
     fn few_matches_fit_a_similarity() {
         let (s, t) = (1.7f64, 0.6f64);
-        let truth: Mat3 = [[s * t.cos(), -s * t.sin(), 5.0], [s * t.sin(), s * t.cos(), 9.0], [0.0, 0.0, 1.0]];
-        let pairs: Vec<_> = [(10.0, 20.0), (200.0, 40.0), (90.0, 250.0), (300.0, 280.0), (150.0, 150.0), (30.0, 200.0)]
-            .iter()
-            .map(|&(x, y)| {
-                let (u, v) = apply(&truth, x, y).unwrap();
-                ([x, y], [u, v])
-            })
-            .chain([([1.0, 1.0], [500.0, 3.0])])
-            .collect();
+        let truth: Mat3 = [
+            [s * t.cos(), -s * t.sin(), 5.0],
+            [s * t.sin(), s * t.cos(), 9.0],
+            [0.0, 0.0, 1.0],
+        ];
+        let pairs: Vec<_> = [
+            (10.0, 20.0),
+            (200.0, 40.0),
+            (90.0, 250.0),
+            (300.0, 280.0),
+            (150.0, 150.0),
+            (30.0, 200.0),
+        ]
+        .iter()
+        .map(|&(x, y)| {
+            let (u, v) = apply(&truth, x, y).unwrap();
+            ([x, y], [u, v])
+        })
+        .chain([([1.0, 1.0], [500.0, 3.0])])
+        .collect();
         let f = fit(&pairs, &FitOptions::default()).unwrap();
         assert_eq!(f.model, Model::Similarity);
         assert_eq!(f.inlier_count(), 6);

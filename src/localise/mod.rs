@@ -143,6 +143,9 @@ pub struct Localisation {
     /// The retrieval rank (1 = the place stage's best) of the candidate the answer comes from.
     pub rank: usize,
     pub tile_id: Option<String>,
+    /// The photo's ground footprint in `epsg`: its corners (top left, top right, bottom right, bottom
+    /// left) as fitted, or the top tile's square when not refined.
+    pub footprint: Vec<[f64; 2]>,
     pub times: RefineTimes,
 }
 
@@ -174,7 +177,18 @@ pub struct LocalisationView<'a> {
     pub matches: usize,
     pub inliers: usize,
     pub rank: usize,
+    /// The footprint's corners in `position.epsg`.
+    pub footprint: &'a [[f64; 2]],
     pub refine_ms: RefineTimes,
+}
+
+/// An answer as front ends show it: the search's fields and the localisation's, flattened together.
+#[derive(Debug, Clone, Serialize)]
+pub struct LocatedView<'a> {
+    #[serde(flatten)]
+    pub answer: crate::search::AnswerView<'a>,
+    #[serde(flatten)]
+    pub localisation: LocalisationView<'a>,
 }
 
 /// A heading as an answer gives it.
@@ -196,7 +210,11 @@ impl Localisation {
             },
             heading: HeadingOut {
                 deg: self.heading.deg,
-                source: if self.refined { "fitted" } else { self.heading.source.name() },
+                source: if self.refined {
+                    "fitted"
+                } else {
+                    self.heading.source.name()
+                },
             },
             height_m: self.height_m,
             confidence: self.confidence,
@@ -208,6 +226,7 @@ impl Localisation {
             matches: self.matches,
             inliers: self.inliers,
             rank: self.rank,
+            footprint: &self.footprint,
             refine_ms: self.times,
         }
     }
@@ -225,6 +244,7 @@ struct CandidateFit {
 #[derive(Debug, Clone)]
 struct Fitted {
     pose: pose::Pose,
+    footprint: Vec<[f64; 2]>,
     model: Model,
     inliers: usize,
     rms_px: f64,
@@ -341,16 +361,30 @@ impl Refiner {
             rms_px: None,
             rank: 1,
             tile_id: top.map(|r| r.tile_id.clone()),
+            footprint: top.map_or(Vec::new(), |r| {
+                let h = r.footprint_m / 2.0;
+                vec![
+                    [r.x - h, r.y + h],
+                    [r.x + h, r.y + h],
+                    [r.x + h, r.y - h],
+                    [r.x - h, r.y - h],
+                ]
+            }),
             times: RefineTimes::default(),
         }
     }
 
     fn apply(&self, out: &mut Localisation, best: &CandidateFit, answer: &Answer, times: RefineTimes) {
         let f = best.result.as_ref().expect("the best candidate fitted");
-        let (lon, lat) = imagery::transform_points(self.epsg, Epsg::WGS84, &[(f.pose.x_m, f.pose.y_m)], Path::new("(position)"))
-            .ok()
-            .and_then(|v| v.first().copied())
-            .unwrap_or((f64::NAN, f64::NAN));
+        let (lon, lat) = imagery::transform_points(
+            self.epsg,
+            Epsg::WGS84,
+            &[(f.pose.x_m, f.pose.y_m)],
+            Path::new("(position)"),
+        )
+        .ok()
+        .and_then(|v| v.first().copied())
+        .unwrap_or((f64::NAN, f64::NAN));
         let hit = &answer.hits[best.rank - 1].record;
         *out = Localisation {
             refined: true,
@@ -373,6 +407,7 @@ impl Refiner {
             rms_px: Some(f.rms_px),
             rank: best.rank,
             tile_id: Some(hit.tile_id.clone()),
+            footprint: f.footprint.clone(),
             times,
         };
     }
@@ -419,13 +454,10 @@ impl Refiner {
             times.r#match += f.times.r#match;
             times.fit += f.times.fit;
         }
-        let best = fits
-            .iter()
-            .filter(|f| f.result.is_ok())
-            .max_by(|a, b| {
-                let (x, y) = (a.result.as_ref().unwrap(), b.result.as_ref().unwrap());
-                x.inliers.cmp(&y.inliers).then(b.rank.cmp(&a.rank))
-            });
+        let best = fits.iter().filter(|f| f.result.is_ok()).max_by(|a, b| {
+            let (x, y) = (a.result.as_ref().unwrap(), b.result.as_ref().unwrap());
+            x.inliers.cmp(&y.inliers).then(b.rank.cmp(&a.rank))
+        });
         match best {
             Some(b) => Ok((b.clone(), times)),
             None => Err((worst_case(&fits), times)),
@@ -433,7 +465,15 @@ impl Refiner {
     }
 
     /// One candidate: its map window read, matched and fitted.
-    fn candidate(&self, map: &MapSource, photo: &Features, cam: &Intrinsics, gsd: f64, rank: usize, hit: &PlaceHit) -> CandidateFit {
+    fn candidate(
+        &self,
+        map: &MapSource,
+        photo: &Features,
+        cam: &Intrinsics,
+        gsd: f64,
+        rank: usize,
+        hit: &PlaceHit,
+    ) -> CandidateFit {
         let mut times = RefineTimes::default();
         let r = &hit.record;
         let px = (WINDOW_SIDES * r.footprint_m / gsd).round().clamp(32.0, MAX_WINDOW_PX);
@@ -492,7 +532,13 @@ struct Intrinsics {
 
 /// Fits `pairs` (working photo pixels, window pixels) and decomposes the fit into a pose, refusing
 /// fits too weak or too strange to trust.
-fn fit_pose(pairs: &[([f64; 2], [f64; 2])], cam: &Intrinsics, window: &GroundWindow, gsd: f64, level_m: f64) -> Result<Fitted, Reason> {
+fn fit_pose(
+    pairs: &[([f64; 2], [f64; 2])],
+    cam: &Intrinsics,
+    window: &GroundWindow,
+    gsd: f64,
+    level_m: f64,
+) -> Result<Fitted, Reason> {
     let f = fit::fit(pairs, &FitOptions::default()).ok_or(Reason::TooFewInliers { best: 0 })?;
     let need = match f.model {
         Model::Homography => MIN_INLIERS_HOMOGRAPHY,
@@ -510,7 +556,8 @@ fn fit_pose(pairs: &[([f64; 2], [f64; 2])], cam: &Intrinsics, window: &GroundWin
     ];
     let shrink: Mat3 = [[cam.scale, 0.0, 0.0], [0.0, cam.scale, 0.0], [0.0, 0.0, 1.0]];
     let h = pose::mul(&to_ground, &pose::mul(&f.h, &shrink));
-    let p = pose::from_homography(&h, cam.focal, cam.cx, cam.cy).map_err(|e| Reason::Degenerate { message: e.to_string() })?;
+    let p = pose::from_homography(&h, cam.focal, cam.cx, cam.cy)
+        .map_err(|e| Reason::Degenerate { message: e.to_string() })?;
     if !(level_m / MAX_SCALE_FACTOR..=level_m * MAX_SCALE_FACTOR).contains(&p.height_m) {
         return Err(Reason::Degenerate {
             message: format!(
@@ -530,7 +577,14 @@ fn fit_pose(pairs: &[([f64; 2], [f64; 2])], cam: &Intrinsics, window: &GroundWin
             message: "the fit puts the camera outside the candidate's map window".into(),
         });
     }
+    let (w, h_px) = (cam.cx * 2.0, cam.cy * 2.0);
+    let footprint = [(0.0, 0.0), (w, 0.0), (w, h_px), (0.0, h_px)]
+        .iter()
+        .filter_map(|&(u, v)| pose::apply(&h, u, v))
+        .map(|(x, y)| [x + ox.0, y + oy.0])
+        .collect();
     Ok(Fitted {
+        footprint,
         pose: pose::Pose {
             x_m: p.x_m + ox.0,
             y_m: p.y_m + oy.0,
@@ -598,7 +652,10 @@ fn photo_features(photo: &Rgb32FImage, scale: f64) -> Features {
     let g = features::grey(small.as_raw(), w as usize, h as usize, None);
     let mut f = features::sift(&g, w as usize, h as usize);
     // Working pixels, measured in the photo's working copy; the fit maps them back through `scale`.
-    let (sx, sy) = (w as f64 / (photo.width() as f64 * scale), h as f64 / (photo.height() as f64 * scale));
+    let (sx, sy) = (
+        w as f64 / (photo.width() as f64 * scale),
+        h as f64 / (photo.height() as f64 * scale),
+    );
     for p in &mut f.points {
         *p = [p[0] / sx, p[1] / sy];
     }

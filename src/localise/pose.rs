@@ -59,12 +59,16 @@ const MAX_SHEAR_COS: f64 = 0.2;
 /// (`cx`, `cy`) in the same pixels.
 pub fn from_homography(photo_to_ground: &Mat3, focal_px: f64, cx: f64, cy: f64) -> Result<Pose, PoseProblem> {
     let g = inverse(photo_to_ground).ok_or(PoseProblem::Singular)?;
-    let k_inv = [[1.0 / focal_px, 0.0, -cx / focal_px], [0.0, 1.0 / focal_px, -cy / focal_px], [0.0, 0.0, 1.0]];
+    let k_inv = [
+        [1.0 / focal_px, 0.0, -cx / focal_px],
+        [0.0, 1.0 / focal_px, -cy / focal_px],
+        [0.0, 0.0, 1.0],
+    ];
     let m = mul(&k_inv, &g);
     let col = |j: usize| [m[0][j], m[1][j], m[2][j]];
     let (m1, m2, m3) = (col(0), col(1), col(2));
     let (n1, n2) = (norm(m1), norm(m2));
-    if !(n1 > 0.0 && n2 > 0.0) || !n1.is_finite() || !n2.is_finite() {
+    if !(n1 > 0.0 && n2 > 0.0 && n1.is_finite() && n2.is_finite()) {
         return Err(PoseProblem::Singular);
     }
     let ratio = n1.max(n2) / n1.min(n2);
@@ -107,7 +111,10 @@ fn orthonormal(mut a: Mat3) -> Mat3 {
     for _ in 0..20 {
         let Some(inv) = inverse(&a) else { break };
         let next: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| (a[i][j] + inv[j][i]) / 2.0));
-        let change: f64 = (0..3).flat_map(|i| (0..3).map(move |j| (i, j))).map(|(i, j)| (next[i][j] - a[i][j]).abs()).sum();
+        let change: f64 = (0..3)
+            .flat_map(|i| (0..3).map(move |j| (i, j)))
+            .map(|(i, j)| (next[i][j] - a[i][j]).abs())
+            .sum();
         a = next;
         if change < 1e-12 {
             break;
@@ -141,7 +148,10 @@ pub fn apply(h: &Mat3, x: f64, y: f64) -> Option<(f64, f64)> {
     if w.abs() < 1e-12 {
         return None;
     }
-    Some(((h[0][0] * x + h[0][1] * y + h[0][2]) / w, (h[1][0] * x + h[1][1] * y + h[1][2]) / w))
+    Some((
+        (h[0][0] * x + h[0][1] * y + h[0][2]) / w,
+        (h[1][0] * x + h[1][1] * y + h[1][2]) / w,
+    ))
 }
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -153,16 +163,20 @@ fn norm(a: [f64; 3]) -> f64 {
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// The photo-to-ground homography of a camera at (`x`, `y`, `h`) with `heading`, `pitch` (toward the
-    /// top edge) and `roll` (toward the right edge), built from its rotation directly.
-    fn camera_homography(x: f64, y: f64, h: f64, heading: f64, pitch: f64, roll: f64, f: f64, cx: f64, cy: f64) -> Mat3 {
+    /// The photo-to-ground homography of a camera at `[x, y, h, heading, pitch, roll]` (pitch toward the
+    /// top edge, roll toward the right edge) with intrinsics `(f, cx, cy)`, built from its rotation.
+    fn camera_homography([x, y, h, heading, pitch, roll]: [f64; 6], (f, cx, cy): (f64, f64, f64)) -> Mat3 {
         let (b, p, r) = (heading.to_radians(), pitch.to_radians(), roll.to_radians());
         // Nadir axes in the ground frame: right along bearing b + 90, down along b + 180, z down.
         let right = [b.cos(), -b.sin(), 0.0];
@@ -178,16 +192,28 @@ mod tests {
         let c = [x, y, h];
         let t: [f64; 3] = std::array::from_fn(|i| -dot(rcw[i], c));
         let k = [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]];
-        let p3 = [[rcw[0][0], rcw[0][1], t[0]], [rcw[1][0], rcw[1][1], t[1]], [rcw[2][0], rcw[2][1], t[2]]];
+        let p3 = [
+            [rcw[0][0], rcw[0][1], t[0]],
+            [rcw[1][0], rcw[1][1], t[1]],
+            [rcw[2][0], rcw[2][1], t[2]],
+        ];
         inverse(&mul(&k, &p3)).unwrap()
     }
 
     #[test]
     fn recovers_position_height_heading_and_tilt() {
-        for &(heading, pitch, roll) in &[(0.0, 0.0, 0.0), (37.0, 8.0, -4.0), (250.0, -10.0, 6.0), (359.0, 3.0, 0.0)] {
-            let h = camera_homography(120.0, -40.0, 300.0, heading, pitch, roll, 571.4, 200.0, 150.0);
+        for &(heading, pitch, roll) in &[
+            (0.0, 0.0, 0.0),
+            (37.0, 8.0, -4.0),
+            (250.0, -10.0, 6.0),
+            (359.0, 3.0, 0.0),
+        ] {
+            let h = camera_homography([120.0, -40.0, 300.0, heading, pitch, roll], (571.4, 200.0, 150.0));
             let pose = from_homography(&h, 571.4, 200.0, 150.0).unwrap();
-            assert!((pose.x_m - 120.0).abs() < 1e-6 && (pose.y_m + 40.0).abs() < 1e-6, "{pose:?}");
+            assert!(
+                (pose.x_m - 120.0).abs() < 1e-6 && (pose.y_m + 40.0).abs() < 1e-6,
+                "{pose:?}"
+            );
             assert!((pose.height_m - 300.0).abs() < 1e-6, "{pose:?}");
             let dh = (pose.heading_deg - heading + 540.0).rem_euclid(360.0) - 180.0;
             assert!(dh.abs() < 1e-6, "heading {heading}: {pose:?}");
@@ -198,21 +224,33 @@ mod tests {
 
     #[test]
     fn scale_of_the_homography_does_not_matter() {
-        let h = camera_homography(5.0, 7.0, 150.0, 90.0, 0.0, 0.0, 400.0, 200.0, 150.0);
+        let h = camera_homography([5.0, 7.0, 150.0, 90.0, 0.0, 0.0], (400.0, 200.0, 150.0));
         let h2: Mat3 = h.map(|r| r.map(|v| v * -3.5));
-        let (a, b) = (from_homography(&h, 400.0, 200.0, 150.0).unwrap(), from_homography(&h2, 400.0, 200.0, 150.0).unwrap());
+        let (a, b) = (
+            from_homography(&h, 400.0, 200.0, 150.0).unwrap(),
+            from_homography(&h2, 400.0, 200.0, 150.0).unwrap(),
+        );
         assert!((a.x_m - b.x_m).abs() < 1e-9 && (a.height_m - b.height_m).abs() < 1e-9);
     }
 
     #[test]
     fn refuses_shear_mirror_and_singular_fits() {
-        let mut sheared = camera_homography(0.0, 0.0, 200.0, 0.0, 0.0, 0.0, 400.0, 200.0, 150.0);
+        let mut sheared = camera_homography([0.0, 0.0, 200.0, 0.0, 0.0, 0.0], (400.0, 200.0, 150.0));
         sheared[0][1] += 0.3 * sheared[0][0];
-        assert!(matches!(from_homography(&sheared, 400.0, 200.0, 150.0), Err(PoseProblem::Shear { .. })));
+        assert!(matches!(
+            from_homography(&sheared, 400.0, 200.0, 150.0),
+            Err(PoseProblem::Shear { .. })
+        ));
         // The photo flipped left to right about its principal point.
-        let h = camera_homography(0.0, 0.0, 200.0, 30.0, 2.0, 0.0, 400.0, 200.0, 150.0);
+        let h = camera_homography([0.0, 0.0, 200.0, 30.0, 2.0, 0.0], (400.0, 200.0, 150.0));
         let mirrored = mul(&h, &[[-1.0, 0.0, 400.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
-        assert_eq!(from_homography(&mirrored, 400.0, 200.0, 150.0), Err(PoseProblem::Mirror));
-        assert_eq!(from_homography(&[[0.0; 3]; 3], 400.0, 200.0, 150.0), Err(PoseProblem::Singular));
+        assert_eq!(
+            from_homography(&mirrored, 400.0, 200.0, 150.0),
+            Err(PoseProblem::Mirror)
+        );
+        assert_eq!(
+            from_homography(&[[0.0; 3]; 3], 400.0, 200.0, 150.0),
+            Err(PoseProblem::Singular)
+        );
     }
 }

@@ -382,6 +382,8 @@ pub struct AnswerView<'a> {
     /// The searched levels' centre heights.
     pub levels_searched_m: Vec<f64>,
     pub fallback: bool,
+    /// The heading the photo was searched with; the answer's own `heading` is the localisation's.
+    #[serde(rename = "searched_heading")]
     pub heading: HeadingView<'a>,
     pub bytes_searched: u64,
     pub bytes_loaded: u64,

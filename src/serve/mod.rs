@@ -14,9 +14,8 @@ pub use snapshot::{Refresh, Snapshots};
 
 use crate::encoder::preprocess::{self, DecodeError};
 use crate::heading::{self, Heading, HeadingSource};
-use crate::search::{
-    AnswerView, Locator, LookupOptions, Orientation, PreparedPhoto, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
-};
+use crate::localise::LocatedView;
+use crate::search::{Locator, LookupOptions, Orientation, PreparedPhoto, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
 use axum::http::{header, StatusCode};
@@ -252,6 +251,8 @@ struct LocateParams {
     yaw_deg: Option<f64>,
     /// Rotations searched when the heading is unknown.
     rotations: Option<usize>,
+    /// Candidates refined against the map (0: none).
+    refine: Option<usize>,
 }
 
 async fn locate(
@@ -290,6 +291,13 @@ async fn locate(
             "query string: rotations: {rotations} is not between 1 and {MAX_ROTATIONS}"
         )));
     }
+    let refine = p.refine.unwrap_or(crate::localise::DEFAULT_CANDIDATES);
+    if refine > crate::localise::MAX_CANDIDATES {
+        return Err(ApiError::bad_request(format!(
+            "query string: refine: {refine} is not between 0 and {}",
+            crate::localise::MAX_CANDIDATES
+        )));
+    }
     if body.is_empty() {
         return Err(ApiError::bad_request(
             "request body: empty; send a JPEG, PNG or TIFF image",
@@ -298,9 +306,12 @@ async fn locate(
 
     let permit = state.decoders.acquire().await.map_err(ApiError::internal)?;
     let (size, max_pixels) = (state.image_size, state.limits.max_pixels);
-    let prepared = tokio::task::spawn_blocking(move || {
+    let (prepared, photo) = tokio::task::spawn_blocking(move || {
         let img = decode(&body, max_pixels)?;
-        Ok::<_, ApiError>(prepare(&img, &body, explicit, rotations, size))
+        Ok::<_, ApiError>((
+            prepare(&img, &body, explicit, rotations, size),
+            preprocess::shrunk(&img, size),
+        ))
     })
     .await
     .map_err(ApiError::internal)??;
@@ -324,6 +335,12 @@ async fn locate(
     let located = answer
         .await
         .map_err(|_| ApiError::internal("the encoder worker stopped"))??;
+    let (located, localisation) = tokio::task::spawn_blocking(move || {
+        let l = located.snapshot.refiner.localise(&photo, &located.answer, refine);
+        (located, l)
+    })
+    .await
+    .map_err(ApiError::internal)?;
 
     let a = &located.answer;
     let m = &state.metrics;
@@ -332,19 +349,23 @@ async fn locate(
     m.observe_stage("encode", a.times.encode_ms / 1e3);
     m.observe_stage("height", a.times.height_ms / 1e3);
     m.observe_stage("place", a.times.place_ms / 1e3);
+    m.observe_stage("refine", localisation.times.total / 1e3);
     m.observe_stage("total", t0.elapsed().as_secs_f64());
     m.bytes_searched.inc_by(a.bytes_searched);
     m.bytes_loaded.inc_by(a.bytes_loaded);
     m.batch_size.observe(located.batch as f64);
     m.count_heading(a.heading.source);
 
-    let manifest = &located.snapshot.manifest;
+    let manifest = &located.snapshot.searcher.manifest;
     let mut answer = a.view(manifest);
     answer.time_ms.decode = Some(decode_s * 1e3);
     answer.time_ms.queue = Some(located.queue_ms);
     answer.time_ms.total = t0.elapsed().as_secs_f64() * 1e3;
     let body = LocateResponse {
-        answer,
+        answer: LocatedView {
+            answer,
+            localisation: localisation.view(),
+        },
         snapshot: manifest.snapshot,
         epsg: manifest.epsg,
         batch: located.batch,
@@ -356,7 +377,7 @@ async fn locate(
 #[derive(Serialize)]
 struct LocateResponse<'a> {
     #[serde(flatten)]
-    answer: AnswerView<'a>,
+    answer: LocatedView<'a>,
     snapshot: u64,
     epsg: u32,
     batch: usize,

@@ -3,6 +3,7 @@
 
 use crate::checksum::sha256_hex;
 use crate::database::MANIFEST;
+use crate::localise::Refiner;
 use crate::search::Searcher;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, RwLock};
@@ -17,11 +18,29 @@ pub enum Refresh {
     Refused(String),
 }
 
+/// One snapshot as served: its searcher and the refiner of its map.
+#[derive(Clone)]
+pub struct Served {
+    pub searcher: Arc<Searcher>,
+    pub refiner: Arc<Refiner>,
+}
+
+impl Served {
+    fn new(searcher: Searcher) -> Served {
+        let refiner = Arc::new(Refiner::open(&searcher.db, &searcher.manifest));
+        Served {
+            searcher: Arc::new(searcher),
+            refiner,
+        }
+    }
+}
+
 pub struct Snapshots {
     db: PathBuf,
     budget_bytes: u64,
     encoder_sha256: String,
-    current: RwLock<Arc<Searcher>>,
+    /// The snapshot's searcher and its map, swapped together.
+    current: RwLock<Served>,
     /// sha256 of the manifest text last considered, served or refused.
     seen: Mutex<String>,
 }
@@ -37,12 +56,17 @@ impl Snapshots {
             db,
             budget_bytes,
             encoder_sha256,
-            current: RwLock::new(Arc::new(searcher)),
+            current: RwLock::new(Served::new(searcher)),
             seen: Mutex::new(seen),
         }
     }
 
     pub fn current(&self) -> Arc<Searcher> {
+        self.current.read().expect("snapshot lock").searcher.clone()
+    }
+
+    /// The snapshot served now, with its refiner.
+    pub fn served(&self) -> Served {
         self.current.read().expect("snapshot lock").clone()
     }
 
@@ -69,7 +93,7 @@ impl Snapshots {
             )),
             Ok(s) => {
                 let n = s.manifest.snapshot;
-                *self.current.write().expect("snapshot lock") = Arc::new(s);
+                *self.current.write().expect("snapshot lock") = Served::new(s);
                 Refresh::Switched(n)
             }
         }

@@ -2,10 +2,10 @@
 //! (never waiting for more), encodes them in one pass and searches them as one batch on one snapshot.
 
 use super::error::ApiError;
-use super::snapshot::Snapshots;
+use super::snapshot::{Served, Snapshots};
 use crate::encoder::Encoder;
 use crate::search::PreparedPhoto;
-use crate::search::{Answer, LookupOptions, QueryBatch, Searcher};
+use crate::search::{Answer, LookupOptions, QueryBatch};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc::Receiver;
 use std::sync::Arc;
@@ -23,7 +23,7 @@ pub struct Job {
 /// A query's answer with the snapshot it came from.
 pub struct Located {
     pub answer: Answer,
-    pub snapshot: Arc<Searcher>,
+    pub snapshot: Served,
     pub queue_ms: f64,
     pub batch: usize,
 }
@@ -62,14 +62,14 @@ pub fn run(encoder: Encoder, snapshots: Arc<Snapshots>, jobs: Receiver<Job>, max
     }
 }
 
-type Results = Vec<(Answer, Arc<Searcher>)>;
+type Results = Vec<(Answer, Served)>;
 
 fn locate(encoder: &Encoder, snapshots: &Snapshots, batch: &[Job]) -> Result<Results, ApiError> {
     let photos: Vec<PreparedPhoto> = batch.iter().map(|j| j.prepared.clone()).collect();
     let opts: Vec<LookupOptions> = batch.iter().map(|j| j.opts).collect();
     let images = photos.iter().map(|p| p.images.len()).sum();
     let q = QueryBatch::encode_prepared(encoder, &photos, images).map_err(ApiError::internal)?;
-    let snapshot = snapshots.current();
-    let answers = q.answer(&snapshot, &opts).map_err(ApiError::internal)?;
+    let snapshot = snapshots.served();
+    let answers = q.answer(&snapshot.searcher, &opts).map_err(ApiError::internal)?;
     Ok(answers.into_iter().map(|a| (a, snapshot.clone())).collect())
 }

@@ -132,5 +132,31 @@ for i in np.nonzero(known)[0]:
     if truth:
         confusion[truth[0], list(centres).index(labels[i, 0])] += 1
 assert confusion.tolist() == report["height"]["confusion"], "confusion matrix"
-print(f"check_eval: {n} queries, {len(checked)} of {len(report['modes'])} modes, every metric equals numpy's; "
+
+# Localisation: every figure recomputed from the per-query table, refined and retrieval only, by mode.
+located = 0
+for key, fig in report["localisation"].items():
+    for kind in ["refined", "retrieval_only"]:
+        rows = [q["localisation"][key][kind] for q in report["per_query"]]
+        err = np.array([np.hypot(r["x"] - q["x"], r["y"] - q["y"]) for r, q in zip(rows, report["per_query"])])
+        for r, e in zip(rows, err):
+            close(e, r["error_m"], f"{key} {kind} error")
+        f = fig[kind]
+        close(np.median(err), f["error_m"]["median"], f"{key} {kind} median error")
+        close(np.mean(err), f["error_m"]["mean"], f"{key} {kind} mean error")
+        close(np.percentile(err, 90), f["error_m"]["p90"], f"{key} {kind} p90 error")
+        for d, v in f["within_m"].items():
+            close(np.mean(err <= float(d)), v, f"{key} {kind} within {d} m")
+        conf = np.array([r["confidence"] for r in rows])
+        sure = conf >= 0.9
+        close(np.mean(sure), f["confidence"]["coverage_at_0.9"], f"{key} {kind} coverage at 0.9")
+        if sure.any():
+            close(np.mean(err[sure] <= 25), f["confidence"]["precision_at_0.9"], f"{key} {kind} precision at 0.9")
+        bins = np.minimum((conf * 10).astype(int), 9)
+        ece = sum(abs(conf[bins == b].sum() - (err[bins == b] <= 25).sum()) for b in range(10)) / len(conf)
+        close(ece, f["confidence"]["ece"], f"{key} {kind} ECE")
+        close(np.mean([r["refined"] for r in rows]), f["refined_fraction"], f"{key} {kind} refined fraction")
+        located += 1
+print(f"check_eval: {n} queries, {len(checked)} of {len(report['modes'])} modes, every metric equals numpy's, "
+      f"{located} localisation tables; "
       f"{near_ties} hit lists reorder near-equal scores ({out})")

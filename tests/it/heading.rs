@@ -68,7 +68,7 @@ fn top1(out: &str) -> (String, serde_json::Value) {
     let a = &v["answers"][0];
     (
         a["hits"][0]["tile_id"].as_str().unwrap().to_string(),
-        a["heading"].clone(),
+        a["searched_heading"].clone(),
     )
 }
 
@@ -158,9 +158,9 @@ fn a_rotated_photo_is_found_with_its_heading() {
     let (s, v) = post(&server.base, "?full=true&yaw_deg=63", &body);
     assert_eq!(s, 200, "{v}");
     assert_eq!(v["hits"][0]["tile_id"], tile.tile_id.as_str());
-    assert_eq!(v["heading"]["source"], "explicit");
+    assert_eq!(v["searched_heading"]["source"], "explicit");
     let (s, v) = post(&server.base, "?full=true", &std::fs::read(&xmp).unwrap());
-    assert_eq!((s, v["heading"]["source"].as_str()), (200, Some("xmp")));
+    assert_eq!((s, v["searched_heading"]["source"].as_str()), (200, Some("xmp")));
     for bad in ["yaw_deg=1000", "yaw_deg=nan", "rotations=0", "rotations=99"] {
         let (s, v) = post(&server.base, &format!("?{bad}"), &body);
         assert_eq!(s, 400, "{bad}: {v}");

@@ -9,6 +9,7 @@ mod encoder;
 mod eval;
 mod heading;
 mod hostile;
+mod localise;
 mod map;
 mod parts;
 mod precision;
