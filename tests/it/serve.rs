@@ -229,7 +229,8 @@ fn switches_snapshot_under_load_and_stops_gracefully() {
         std::thread::spawn(move || {
             let mut seen = Vec::new();
             while !stop.load(std::sync::atomic::Ordering::SeqCst) {
-                let (s, v) = post(&base, "?full=true", &body);
+                // Unrefined: each lookup stays well under the 300 ms the switch is given.
+                let (s, v) = post(&base, "?full=true&refine=0", &body);
                 assert_eq!(s, 200, "{v}");
                 seen.push((
                     v["levels_searched"].as_array().unwrap().len(),
