@@ -2,7 +2,8 @@
 # Refinement of the default lookup's top K = 5 candidates on 2 cores, split by stage (read, features,
 # match, fit; summed over candidates, which run in parallel), against the lookup itself (encode, height,
 # place) in the same run: fresh hard-realism photos of the sample's held-out east half at 150-550 m,
-# heading known. Needs `bash scripts/sample.sh` first. COUNT photos (default 100); K candidates (5).
+# heading known. Needs `bash scripts/sample.sh` first (or DB=another build of recipes/sample.toml). COUNT
+# photos (default 100); K candidates (5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin=${CARGO_TARGET_DIR:-target}/release/hevpr
@@ -11,7 +12,7 @@ trap 'rm -rf "$work"' EXIT
 count=${COUNT:-100}
 $bin synth-queries recipes/sample.toml --within east --heights 150,200,250,300,350,400,450,500,550 \
   --count "$count" --seed 77 --realism hard --out "$work/q" > /dev/null
-$bin eval build/sample-db "$work/q/queries.csv" --out "$work/report" -q --heading known --ks 5 \
+$bin eval "${DB:-build/sample-db}" "$work/q/queries.csv" --out "$work/report" -q --heading known --ks 5 \
   --refine "${K:-5}" > /dev/null
 python3 - "$work/report/report.json" <<'PY'
 import json, sys
