@@ -1,9 +1,7 @@
 //! Local features: SIFT (kornia-imgproc's port of OpenCV's) on a contrast-stretched grey image, and
 //! Lowe's ratio test between two sets.
 
-use kornia_imgproc::features::{
-    sift_detect_and_compute, sift_match_descriptors, FirstOctave, SiftConfig, SiftWorkspace,
-};
+use kornia_imgproc::features::{sift_detect_and_compute, FirstOctave, SiftConfig, SiftWorkspace, DESCR_LEN};
 
 /// Keypoints (continuous pixel coordinates: a pixel's centre at +0.5) and their 128-D descriptors.
 #[derive(Debug, Clone, Default)]
@@ -78,12 +76,62 @@ pub fn sift(grey: &[f32], w: usize, h: usize) -> Features {
     }
 }
 
-/// Pairs (index in `a`, index in `b`) that pass the ratio test.
+/// Pairs (index in `a`, index in `b`) that pass the ratio test on squared L2 distances, as
+/// kornia-imgproc's `sift_match_descriptors` decides them, with the distances from one matrix product
+/// (|x|^2 + |y|^2 - 2 x.y): a fifth of its brute-force scan's time here (benches/README.md).
 pub fn matches(a: &Features, b: &Features) -> Vec<(usize, usize)> {
-    sift_match_descriptors(&a.descriptors, a.len(), &b.descriptors, b.len(), RATIO, false)
-        .into_iter()
-        .map(|[i, j]| (i as usize, j as usize))
-        .collect()
+    let (n, m, d) = (a.len(), b.len(), DESCR_LEN);
+    if n == 0 || m == 0 || a.descriptors.len() < n * d || b.descriptors.len() < m * d {
+        return Vec::new();
+    }
+    let mut dots = vec![0f32; n * m];
+    // SAFETY: dst is n x m (row stride m); lhs is a's n x d descriptors (row stride d); rhs is the
+    // transpose of b's m x d descriptors (element (k, j) at j * d + k); all lie within their slices.
+    unsafe {
+        gemm::gemm(
+            n,
+            m,
+            d,
+            dots.as_mut_ptr(),
+            1,
+            m as isize,
+            false,
+            a.descriptors.as_ptr(),
+            1,
+            d as isize,
+            b.descriptors.as_ptr(),
+            d as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+    let sq = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>();
+    let nb: Vec<f32> = b.descriptors.chunks(d).take(m).map(sq).collect();
+    let ratio2 = RATIO * RATIO;
+    let mut out = Vec::new();
+    for (i, row) in dots.chunks(m).enumerate() {
+        let na = sq(&a.descriptors[i * d..(i + 1) * d]);
+        let (mut best, mut second, mut best_j) = (f32::MAX, f32::MAX, 0);
+        for (j, (&dot, &nbj)) in row.iter().zip(&nb).enumerate() {
+            let dist = (na + nbj - 2.0 * dot).max(0.0);
+            if dist < best {
+                second = best;
+                best = dist;
+                best_j = j;
+            } else if dist < second {
+                second = dist;
+            }
+        }
+        if second == f32::MAX || best < ratio2 * second {
+            out.push((i, best_j));
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -99,5 +147,42 @@ mod tests {
         let (lo, hi) = g.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
         assert!(lo < 3.0 && hi > 252.0, "{lo} {hi}");
         assert!(sift(&vec![128.0; 64 * 64], 64, 64).is_empty());
+    }
+
+    #[test]
+    fn matches_are_kornias_ratio_test() {
+        let mut s = 7u64;
+        let mut desc = |n: usize| -> Vec<f32> {
+            (0..n * DESCR_LEN)
+                .map(|_| {
+                    s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    ((s >> 33) % 64) as f32
+                })
+                .collect()
+        };
+        let b = desc(300);
+        // Half of a's descriptors are b's with a little noise, half are new.
+        let mut a = desc(200);
+        for i in 0..100 {
+            for k in 0..DESCR_LEN {
+                a[i * DESCR_LEN + k] = b[(i * 3) * DESCR_LEN + k] + (k % 3) as f32;
+            }
+        }
+        let fa = Features {
+            points: vec![[0.0; 2]; 200],
+            descriptors: a.clone(),
+        };
+        let fb = Features {
+            points: vec![[0.0; 2]; 300],
+            descriptors: b.clone(),
+        };
+        let ours = matches(&fa, &fb);
+        let theirs: Vec<(usize, usize)> =
+            kornia_imgproc::features::sift_match_descriptors(&a, 200, &b, 300, RATIO, false)
+                .into_iter()
+                .map(|[i, j]| (i as usize, j as usize))
+                .collect();
+        assert_eq!(ours, theirs);
+        assert!(ours.len() >= 100 && ours[..100].iter().enumerate().all(|(i, &(k, j))| k == i && j == 3 * i));
     }
 }
