@@ -365,6 +365,48 @@ fn blank_outcomes(truth: &Truth, height_hits: &[Vec<f64>]) -> Vec<QueryOutcome> 
         .collect()
 }
 
+/// Every search mode in turn (full search's recall first, which the HE-VPR(K) ratios divide by), each
+/// query's hits recorded in `outcomes`.
+fn search_every_mode(
+    e: &Encoded,
+    (searcher, opts): (&Searcher, &EvalOptions),
+    truth: &Truth,
+    outcomes: &mut [QueryOutcome],
+) -> Result<Vec<ModeReport>, EvalError> {
+    let mut full_recall = FullRecall::new();
+    search_modes(e, &opts.ks)
+        .iter()
+        .map(|mode| run_mode(mode, e, (searcher, opts), truth, outcomes, &mut full_recall))
+        .collect()
+}
+
+/// The localisation stage: each heading mode's default lookup refined, its figures by mode key, each
+/// query's recorded in `outcomes`.
+fn localise_modes(
+    (searcher, refiner, opts): (&Searcher, &Refiner, &EvalOptions),
+    e: &Encoded,
+    truth: &Truth,
+    outcomes: &mut [QueryOutcome],
+) -> Result<BTreeMap<String, localisation::ModeLocalisation>, EvalError> {
+    let truths = localisation::Truths {
+        photos: &e.photos,
+        xy: &truth.xy,
+        height_m: truth.set.queries.iter().map(|q| q.height.map(|h| h.0)).collect(),
+        yaw_deg: truth.set.queries.iter().map(|q| q.yaw.map(|y| y.0)).collect(),
+    };
+    let mut located = BTreeMap::new();
+    for (hi, &mode) in e.headings.iter().enumerate() {
+        let batch = opts.batch_size.max(1);
+        let (per_query, figures) = localisation::run(searcher, refiner, &e.batches[hi], &truths, opts.refine, batch)?;
+        let key = localisation::mode_key(mode).to_string();
+        for (o, l) in outcomes.iter_mut().zip(per_query) {
+            o.localisation.insert(key.clone(), l);
+        }
+        located.insert(key, figures);
+    }
+    Ok(located)
+}
+
 /// The evaluation behind [`super::evaluate`], written into `dir`.
 pub(super) fn run(
     locator: &Locator,
@@ -403,45 +445,13 @@ pub(super) fn run(
         .map(|hs| hs.into_iter().map(|h| m.levels[h.level].centre_m).collect())
         .collect();
     let mut outcomes = blank_outcomes(&truth, &height_hits);
-    let mut full_recall = FullRecall::new();
-    let mut modes = Vec::new();
-    for mode in search_modes(&e, &opts.ks) {
-        modes.push(run_mode(
-            &mode,
-            &e,
-            (searcher, opts),
-            &truth,
-            &mut outcomes,
-            &mut full_recall,
-        )?);
-    }
+    let modes = search_every_mode(&e, (searcher, opts), &truth, &mut outcomes)?;
     let search_s = t_search.elapsed().as_secs_f64();
     let height = height_report(m, &height_hits, &outcomes);
 
     let t_refine = Instant::now();
     let refiner = Refiner::open(&searcher.db, m);
-    let truths = localisation::Truths {
-        photos: &e.photos,
-        xy: &truth.xy,
-        height_m: set.queries.iter().map(|q| q.height.map(|h| h.0)).collect(),
-        yaw_deg: set.queries.iter().map(|q| q.yaw.map(|y| y.0)).collect(),
-    };
-    let mut located = BTreeMap::new();
-    for (hi, &mode) in e.headings.iter().enumerate() {
-        let (per_query, figures) = localisation::run(
-            searcher,
-            &refiner,
-            &e.batches[hi],
-            &truths,
-            opts.refine,
-            opts.batch_size.max(1),
-        )?;
-        let key = localisation::mode_key(mode).to_string();
-        for (o, l) in outcomes.iter_mut().zip(per_query) {
-            o.localisation.insert(key.clone(), l);
-        }
-        located.insert(key, figures);
-    }
+    let located = localise_modes((searcher, &refiner, opts), &e, &truth, &mut outcomes)?;
     let refine_s = t_refine.elapsed().as_secs_f64();
 
     let no_positive = opts

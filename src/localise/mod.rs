@@ -142,7 +142,6 @@ pub struct Localisation {
     pub rms_px: Option<f64>,
     /// The retrieval rank (1 = the place stage's best) of the candidate the answer comes from.
     pub rank: usize,
-    pub tile_id: Option<String>,
     /// The photo's ground footprint in `epsg`: its corners (top left, top right, bottom right, bottom
     /// left) as fitted, or the top tile's square when not refined.
     pub footprint: Vec<[f64; 2]>,
@@ -325,7 +324,7 @@ impl Refiner {
             (Err(r), _) => r.clone(),
             (Ok(map), Some(top)) => match self.refine(map, photo, &answer.hits[..k.min(answer.hits.len())], top) {
                 Ok((best, times)) => {
-                    self.apply(&mut out, &best, answer, times);
+                    self.apply(&mut out, &best, times);
                     out.times.total = t.elapsed().as_secs_f64() * 1e3;
                     return out;
                 }
@@ -360,7 +359,6 @@ impl Refiner {
             inliers: 0,
             rms_px: None,
             rank: 1,
-            tile_id: top.map(|r| r.tile_id.clone()),
             footprint: top.map_or(Vec::new(), |r| {
                 let h = r.footprint_m / 2.0;
                 vec![
@@ -374,7 +372,7 @@ impl Refiner {
         }
     }
 
-    fn apply(&self, out: &mut Localisation, best: &CandidateFit, answer: &Answer, times: RefineTimes) {
+    fn apply(&self, out: &mut Localisation, best: &CandidateFit, times: RefineTimes) {
         let f = best.result.as_ref().expect("the best candidate fitted");
         let (lon, lat) = imagery::transform_points(
             self.epsg,
@@ -385,7 +383,6 @@ impl Refiner {
         .ok()
         .and_then(|v| v.first().copied())
         .unwrap_or((f64::NAN, f64::NAN));
-        let hit = &answer.hits[best.rank - 1].record;
         *out = Localisation {
             refined: true,
             reason: None,
@@ -406,7 +403,6 @@ impl Refiner {
             inliers: f.inliers,
             rms_px: Some(f.rms_px),
             rank: best.rank,
-            tile_id: Some(hit.tile_id.clone()),
             footprint: f.footprint.clone(),
             times,
         };

@@ -255,6 +255,61 @@ struct LocateParams {
     refine: Option<usize>,
 }
 
+/// A locate request's query string, checked.
+struct Checked {
+    opts: LookupOptions,
+    explicit: Option<Heading>,
+    rotations: usize,
+    refine: usize,
+}
+
+impl LocateParams {
+    /// The lookup the query string asks for, or a 400 naming the parameter out of range.
+    fn check(&self, max_top: usize) -> Result<Checked, ApiError> {
+        let defaults = LookupOptions::default();
+        let opts = LookupOptions {
+            heights_top: self.heights_top.unwrap_or(defaults.heights_top),
+            top: self.top.unwrap_or(defaults.top),
+            full: self.full.unwrap_or(false),
+        };
+        for (name, v) in [("heights_top", opts.heights_top), ("top", opts.top)] {
+            if v == 0 || v > max_top {
+                return Err(ApiError::bad_request(format!(
+                    "query string: {name}: {v} is not between 1 and {}",
+                    max_top
+                )));
+            }
+        }
+        let explicit = match self.yaw_deg {
+            Some(d) => Some(
+                heading::check(d)
+                    .map(|d| Heading::new(d, HeadingSource::Explicit))
+                    .map_err(|e| ApiError::bad_request(format!("query string: yaw_deg: {e}")))?,
+            ),
+            None => None,
+        };
+        let rotations = self.rotations.unwrap_or(DEFAULT_ROTATIONS);
+        if !(1..=MAX_ROTATIONS).contains(&rotations) {
+            return Err(ApiError::bad_request(format!(
+                "query string: rotations: {rotations} is not between 1 and {MAX_ROTATIONS}"
+            )));
+        }
+        let refine = self.refine.unwrap_or(crate::localise::DEFAULT_CANDIDATES);
+        if refine > crate::localise::MAX_CANDIDATES {
+            return Err(ApiError::bad_request(format!(
+                "query string: refine: {refine} is not between 0 and {}",
+                crate::localise::MAX_CANDIDATES
+            )));
+        }
+        Ok(Checked {
+            opts,
+            explicit,
+            rotations,
+            refine,
+        })
+    }
+}
+
 async fn locate(
     State(state): State<Shared>,
     params: Result<Query<LocateParams>, axum::extract::rejection::QueryRejection>,
@@ -263,41 +318,12 @@ async fn locate(
     let t0 = Instant::now();
     let Query(p) = params?;
     let body = body?;
-    let defaults = LookupOptions::default();
-    let opts = LookupOptions {
-        heights_top: p.heights_top.unwrap_or(defaults.heights_top),
-        top: p.top.unwrap_or(defaults.top),
-        full: p.full.unwrap_or(false),
-    };
-    for (name, v) in [("heights_top", opts.heights_top), ("top", opts.top)] {
-        if v == 0 || v > state.limits.max_top {
-            return Err(ApiError::bad_request(format!(
-                "query string: {name}: {v} is not between 1 and {}",
-                state.limits.max_top
-            )));
-        }
-    }
-    let explicit = match p.yaw_deg {
-        Some(d) => Some(
-            heading::check(d)
-                .map(|d| Heading::new(d, HeadingSource::Explicit))
-                .map_err(|e| ApiError::bad_request(format!("query string: yaw_deg: {e}")))?,
-        ),
-        None => None,
-    };
-    let rotations = p.rotations.unwrap_or(DEFAULT_ROTATIONS);
-    if !(1..=MAX_ROTATIONS).contains(&rotations) {
-        return Err(ApiError::bad_request(format!(
-            "query string: rotations: {rotations} is not between 1 and {MAX_ROTATIONS}"
-        )));
-    }
-    let refine = p.refine.unwrap_or(crate::localise::DEFAULT_CANDIDATES);
-    if refine > crate::localise::MAX_CANDIDATES {
-        return Err(ApiError::bad_request(format!(
-            "query string: refine: {refine} is not between 0 and {}",
-            crate::localise::MAX_CANDIDATES
-        )));
-    }
+    let Checked {
+        opts,
+        explicit,
+        rotations,
+        refine,
+    } = p.check(state.limits.max_top)?;
     if body.is_empty() {
         return Err(ApiError::bad_request(
             "request body: empty; send a JPEG, PNG or TIFF image",
