@@ -160,7 +160,7 @@ pub fn run(
     let mut reasons = BTreeMap::new();
     for o in &outcomes {
         if let Some(r) = &o.reason_kind {
-            *reasons.entry(reason_key(r)).or_insert(0) += 1;
+            *reasons.entry(r.kind().to_string()).or_insert(0) += 1;
         }
     }
     let p = |q| metrics::percentile(&refine_times, q).unwrap_or(0.0);
@@ -177,14 +177,6 @@ pub fn run(
         reasons,
     };
     Ok((outcomes, mode))
-}
-
-/// The JSON tag of a reason.
-fn reason_key(r: &Reason) -> String {
-    serde_json::to_value(r)
-        .ok()
-        .and_then(|v| v["kind"].as_str().map(str::to_string))
-        .unwrap_or_default()
 }
 
 fn errors(l: &Localisation, t: &Truths, i: usize) -> AnswerErrors {

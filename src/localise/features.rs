@@ -78,38 +78,14 @@ pub fn sift(grey: &[f32], w: usize, h: usize) -> Features {
 
 /// Pairs (index in `a`, index in `b`) that pass the ratio test on squared L2 distances, as
 /// kornia-imgproc's `sift_match_descriptors` decides them, with the distances from one matrix product
-/// (|x|^2 + |y|^2 - 2 x.y): a fifth of its brute-force scan's time here (benches/README.md).
+/// (|x|^2 + |y|^2 - 2 x.y): 2 ms where its scan took 116 per photo (benches/README.md, "Localisation").
 pub fn matches(a: &Features, b: &Features) -> Vec<(usize, usize)> {
     let (n, m, d) = (a.len(), b.len(), DESCR_LEN);
     if n == 0 || m == 0 || a.descriptors.len() < n * d || b.descriptors.len() < m * d {
         return Vec::new();
     }
     let mut dots = vec![0f32; n * m];
-    // SAFETY: dst is n x m (row stride m); lhs is a's n x d descriptors (row stride d); rhs is the
-    // transpose of b's m x d descriptors (element (k, j) at j * d + k); all lie within their slices.
-    unsafe {
-        gemm::gemm(
-            n,
-            m,
-            d,
-            dots.as_mut_ptr(),
-            1,
-            m as isize,
-            false,
-            a.descriptors.as_ptr(),
-            1,
-            d as isize,
-            b.descriptors.as_ptr(),
-            d as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
-    }
+    crate::search::products_into(&mut dots, &a.descriptors, n, &b.descriptors, m, d);
     let sq = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>();
     let nb: Vec<f32> = b.descriptors.chunks(d).take(m).map(sq).collect();
     let ratio2 = RATIO * RATIO;

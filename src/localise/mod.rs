@@ -80,6 +80,22 @@ pub enum Reason {
     Degenerate { message: String },
 }
 
+impl Reason {
+    /// The reason's JSON tag (`kind`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Reason::Off => "off",
+            Reason::NoMap => "no_map",
+            Reason::MapUnreadable { .. } => "map_unreadable",
+            Reason::NoHits => "no_hits",
+            Reason::NoTexture { .. } => "no_texture",
+            Reason::TooFewMatches { .. } => "too_few_matches",
+            Reason::TooFewInliers { .. } => "too_few_inliers",
+            Reason::Degenerate { .. } => "degenerate",
+        }
+    }
+}
+
 impl std::fmt::Display for Reason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
@@ -656,4 +672,25 @@ fn photo_features(photo: &Rgb32FImage, scale: f64) -> Features {
         *p = [p[0] / sx, p[1] / sy];
     }
     f
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_reasons_kind_is_its_json_tag() {
+        for r in [
+            Reason::Off,
+            Reason::NoMap,
+            Reason::MapUnreadable { message: "m".into() },
+            Reason::NoHits,
+            Reason::NoTexture { features: 3 },
+            Reason::TooFewMatches { best: 2 },
+            Reason::TooFewInliers { best: 5 },
+            Reason::Degenerate { message: "d".into() },
+        ] {
+            assert_eq!(serde_json::to_value(&r).unwrap()["kind"], r.kind(), "{r:?}");
+        }
+    }
 }

@@ -108,6 +108,40 @@ unsafe fn dot_f16_avx2(a: &[half::f16], b: &[f32]) -> f32 {
     total
 }
 
+/// `dst` (row-major `rows` x `cols`) = `lhs` (row-major `rows` x `dims`) times the transpose of `rhs`
+/// (row-major `cols` x `dims`): every pair's inner product, by the `gemm` crate on this thread.
+///
+/// # Panics
+/// When a slice is shorter than its shape.
+pub fn products_into(dst: &mut [f32], lhs: &[f32], rows: usize, rhs: &[f32], cols: usize, dims: usize) {
+    assert!(dst.len() >= rows * cols && lhs.len() >= rows * dims && rhs.len() >= cols * dims);
+    // SAFETY: dst is rows x cols (row stride cols), lhs rows x dims (row stride dims), and rhs is read as
+    // its transpose (element (k, j) at j * dims + k); the assert keeps every element within its slice.
+    unsafe {
+        gemm::gemm(
+            rows,
+            cols,
+            dims,
+            dst.as_mut_ptr(),
+            1,
+            cols as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            dims as isize,
+            rhs.as_ptr(),
+            dims as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
 /// Inner products of `q` queries (row-major, `q x dims`) with every row of `m`, query-major: element
 /// `i * rows + r` scores query `i` against row `r`. Several queries are one matrix product per block of
 /// rows through the `gemm` crate, so each row is read from memory once for the whole batch; f16 blocks
@@ -131,31 +165,7 @@ pub fn scores_batch(m: &DescriptorMatrix, queries: &[f32], q: usize) -> Vec<f32>
     let mut by_row = vec![0f32; rows * q];
     let block = |values: &[f32], dst: &mut [f32]| {
         let nb = dst.len() / q;
-        // SAFETY: dst is nb x q (row stride q), lhs is the nb x dims block (row stride dims), rhs is the
-        // transpose of the q x dims query matrix (element (k, i) at i * dims + k); all lie in their slices.
-        unsafe {
-            gemm::gemm(
-                nb,
-                q,
-                dims,
-                dst.as_mut_ptr(),
-                1,
-                q as isize,
-                false,
-                values.as_ptr(),
-                1,
-                dims as isize,
-                queries.as_ptr(),
-                dims as isize,
-                1,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            )
-        }
+        products_into(dst, values, nb, queries, q, dims)
     };
     match m {
         DescriptorMatrix::F32 { values, .. } => {

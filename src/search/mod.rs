@@ -9,7 +9,7 @@ mod kernel;
 pub mod lookup;
 
 pub use cache::{CacheStats, LevelCache};
-pub use kernel::{dot, dot_f16, scores, scores_batch, top_n};
+pub use kernel::{dot, dot_f16, products_into, scores, scores_batch, top_n};
 pub use lookup::{
     Locator, LookupError, Orientation, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
 };
