@@ -109,6 +109,23 @@ impl std::fmt::Display for Precision {
     }
 }
 
+/// How far simulated photos differ from the map: the presets of `hevpr synth-queries --realism`, which
+/// `crate::render` turns into each change's largest value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RealismLevel {
+    #[default]
+    None,
+    Mild,
+    Hard,
+}
+
+crate::choices!(RealismLevel {
+    None => "none": "photos cut from the map: nadir, its colours, JPEG quality 90",
+    Mild => "mild": "tilt up to 3 degrees, a light colour cast, haze and season shift, slight blur, JPEG 75 and up",
+    Hard => "hard": "tilt up to 10 degrees, strong colour cast, haze and season shift, blur and defocus, noise, JPEG 35 and up",
+});
+
 #[cfg(test)]
 mod tests {
     use super::Choice;

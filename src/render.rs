@@ -3,6 +3,7 @@
 //! map (colour cast, haze, season, blur, defocus) and developed with photometric jitter and noise.
 //! `hevpr synth-queries` writes them as query sets; training renders its views with them.
 
+pub use crate::choice::RealismLevel;
 use crate::encoder::preprocess::bilinear;
 use crate::imagery::{GroundWindow, ImageryError, TileReader};
 use crate::units::{Degrees, Epsg, Metres};
@@ -59,22 +60,6 @@ pub struct Realism {
     /// Lowest JPEG quality the photo is saved at, drawn in `jpeg_quality..=90`.
     pub jpeg_quality: u8,
 }
-
-/// A named [`Realism`]: the presets of `hevpr synth-queries --realism`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum RealismLevel {
-    #[default]
-    None,
-    Mild,
-    Hard,
-}
-
-crate::choices!(RealismLevel {
-    None => "none": "photos cut from the map: nadir, its colours, JPEG quality 90",
-    Mild => "mild": "tilt up to 3 degrees, a light colour cast, haze and season shift, slight blur, JPEG 75 and up",
-    Hard => "hard": "tilt up to 10 degrees, strong colour cast, haze and season shift, blur and defocus, noise, JPEG 35 and up",
-});
 
 impl RealismLevel {
     /// The preset's largest changes.

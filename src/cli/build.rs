@@ -1,11 +1,13 @@
 //! `hevpr build` and `hevpr info`.
 
+use super::check;
 use super::common::choice;
 use super::common::human_bytes;
 use super::CliResult;
 use clap::Args;
 use hevpr::database::{self, Manifest};
 use hevpr::encoder::{Encoder, PrecisionChoice};
+use hevpr::eval::selfcheck;
 use hevpr::indexer::{self, BuildOptions, Part};
 use hevpr::recipe::Recipe;
 use hevpr::tiles;
@@ -43,6 +45,9 @@ pub struct BuildArgs {
     /// AMX or AVX512-BF16). The database records it.
     #[arg(long, value_parser = choice::<PrecisionChoice>())]
     pub precision: Option<PrecisionChoice>,
+    /// Skip the self-check (the recipe's [self_check]) that ends the build.
+    #[arg(long)]
+    pub no_self_check: bool,
 }
 
 /// Check a complete set of part folders (`hevpr build --part I/N`) and write the database a single
@@ -60,14 +65,21 @@ pub struct AssembleArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Skip the self-check (the recipe's [self_check]) that ends the assembly.
+    #[arg(long)]
+    pub no_self_check: bool,
 }
 
 pub fn run_assemble(a: AssembleArgs) -> CliResult {
     let (m, s) = indexer::assemble(&a.parts, &a.out)?;
+    let recipe = selfcheck::stored_recipe(&a.out, &m)?;
+    let check = check::after_publish(&a.out, &recipe, None, a.no_self_check);
     if a.json {
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"db": a.out, "summary": s, "snapshot": m.snapshot}))?
+            serde_json::to_string_pretty(
+                &serde_json::json!({"db": a.out, "summary": s, "snapshot": m.snapshot, "self_check": check})
+            )?
         );
     } else {
         println!(
@@ -83,6 +95,9 @@ pub fn run_assemble(a: AssembleArgs) -> CliResult {
             human_bytes(s.bytes),
             s.total_s
         );
+        if let Some(c) = &check {
+            check::print_check(c);
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -121,15 +136,21 @@ pub fn run_build(a: BuildArgs) -> CliResult {
         force: a.force,
         progress: !a.quiet && std::io::stderr().is_terminal(),
         max_tiles: a.max_tiles,
-        weights_path: Some(weights),
+        weights_path: Some(weights.clone()),
         part: a.part,
         ..BuildOptions::new(&out)
     };
     let (manifest, s) = indexer::build(&recipe, &encoder, &opts)?;
+    let check = match a.part {
+        Some(_) => None,
+        None => check::after_publish(&out, &recipe, Some((encoder, weights)), a.no_self_check),
+    };
     if a.json {
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"db": out, "summary": s, "snapshot": manifest.snapshot}))?
+            serde_json::to_string_pretty(
+                &serde_json::json!({"db": out, "summary": s, "snapshot": manifest.snapshot, "self_check": check})
+            )?
         );
         return Ok(ExitCode::SUCCESS);
     }
@@ -180,6 +201,13 @@ pub fn run_build(a: BuildArgs) -> CliResult {
         s.write_s,
         s.map_s
     );
+    match &check {
+        Some(c) => check::print_check(c),
+        None if recipe.self_check.photos == 0 || a.no_self_check => {
+            println!("self-check: off; lookups use hevpr's defaults")
+        }
+        None => {}
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -245,6 +273,13 @@ pub fn run_info(a: InfoArgs) -> CliResult {
             human_bytes(map.bytes)
         ),
         None => println!("map      none: lookups answer with tiles only (refine.map = false, or built by older hevpr)"),
+    }
+    match &m.self_check {
+        Some(c) => check::print_check(c),
+        None => println!(
+            "self-check: none (lookups use hevpr's defaults: HE-VPR(5) and the shipped calibration); run hevpr check {}",
+            a.db.display()
+        ),
     }
     println!(
         "{} shards, {}{}",

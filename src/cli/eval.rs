@@ -114,6 +114,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         headings: a.heading.clone(),
         rotations: a.rotations as usize,
         refine: a.refine,
+        lookup: hevpr::eval::DefaultLookup::Database,
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;
     for s in &r.skipped {

@@ -1,6 +1,7 @@
 //! Command-line parsing and dispatch; each subcommand module only parses, calls the library and prints.
 
 mod build;
+mod check;
 mod common;
 mod encode;
 mod eval;
@@ -38,6 +39,7 @@ pub enum Command {
     Build(build::BuildArgs),
     Assemble(build::AssembleArgs),
     Info(build::InfoArgs),
+    Check(check::CheckArgs),
     Update(update::UpdateArgs),
     Rollback(update::RollbackArgs),
     Gc(update::GcArgs),
@@ -105,6 +107,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::Build(a) => build::run_build(a),
         Command::Assemble(a) => build::run_assemble(a),
         Command::Info(a) => build::run_info(a),
+        Command::Check(a) => check::run(a),
         Command::Update(a) => update::run_update(a),
         Command::Rollback(a) => update::run_rollback(a),
         Command::Gc(a) => update::run_gc(a),

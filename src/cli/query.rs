@@ -23,14 +23,15 @@ pub struct QueryArgs {
     pub images: Vec<PathBuf>,
     #[command(flatten)]
     pub search: SearchArgs,
-    /// Height hits whose distinct levels are searched (K).
-    #[arg(long, default_value_t = LookupOptions::DEFAULT.heights_top)]
-    pub heights_top: usize,
+    /// Height hits whose distinct levels are searched (K) [default: the database's self-check choice, else
+    /// 5].
+    #[arg(long)]
+    pub heights_top: Option<usize>,
     /// Place hits returned (N).
     #[arg(long, default_value_t = LookupOptions::DEFAULT.top)]
     pub top: usize,
-    /// Search every level.
-    #[arg(long)]
+    /// Search every level (the default where the database's self-check chose it).
+    #[arg(long, conflicts_with = "heights_top")]
     pub full: bool,
     /// Images per encoder batch; a batch is also searched as one matrix product per level.
     #[arg(long, default_value_t = 16)]
@@ -63,7 +64,7 @@ fn parse_heading(s: &str) -> Result<Degrees, String> {
 }
 
 pub fn run(a: QueryArgs) -> CliResult {
-    if a.batch_size == 0 || a.top == 0 || a.heights_top == 0 {
+    if a.batch_size == 0 || a.top == 0 || a.heights_top == Some(0) {
         return Err("--batch-size, --top and --heights-top must be at least 1".into());
     }
     if a.yaw_deg.is_some() && a.images.len() != 1 {
@@ -74,10 +75,11 @@ pub fn run(a: QueryArgs) -> CliResult {
     let searcher = locator.searcher();
     let refiner = Refiner::open(&a.db, &searcher.manifest);
     let mut features = Vec::new();
+    let defaults = LookupOptions::for_database(&searcher.manifest);
     let opts = LookupOptions {
-        heights_top: a.heights_top,
+        heights_top: a.heights_top.unwrap_or(defaults.heights_top),
         top: a.top,
-        full: a.full,
+        full: a.full || (defaults.full && a.heights_top.is_none()),
     };
     let mut answers = Vec::new();
     let mut failures = Failures::default();

@@ -48,6 +48,9 @@ pub struct UpdateArgs {
     /// The encoder's arithmetic: auto keeps the database's (`hevpr info` shows it); another is refused.
     #[arg(long, value_parser = choice::<PrecisionChoice>(), default_value_t = PrecisionChoice::Auto)]
     pub precision: PrecisionChoice,
+    /// Skip the self-check (the recipe's [self_check]) that ends an update.
+    #[arg(long)]
+    pub no_self_check: bool,
 }
 
 fn share(s: &str) -> Result<f64, String> {
@@ -158,7 +161,7 @@ fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
     let (encoder, weights) = Encoder::for_recipe(recipe, live.weights_path.as_deref().map(Path::new), precision)?;
     let opts = BuildOptions {
         progress: !a.quiet && std::io::stderr().is_terminal(),
-        weights_path: Some(weights),
+        weights_path: Some(weights.clone()),
         ..BuildOptions::new(&a.db)
     };
     let policy = ChangePolicy {
@@ -166,10 +169,11 @@ fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
         max_drop_share: a.max_drop,
     };
     let (m, s) = indexer::update(recipe, &encoder, &opts, policy)?;
+    let check = super::check::after_publish(&a.db, recipe, Some((encoder, weights)), a.no_self_check);
     if a.json {
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"db": a.db, "summary": s}))?
+            serde_json::to_string_pretty(&serde_json::json!({"db": a.db, "summary": s, "self_check": check}))?
         );
         return Ok(ExitCode::SUCCESS);
     }
@@ -202,6 +206,9 @@ fn update_with(a: &UpdateArgs, live: &Manifest, recipe: &Recipe) -> CliResult {
         s.shards_kept,
         s.total_s
     );
+    if let Some(c) = &check {
+        super::check::print_check(c);
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -124,6 +124,79 @@ pub struct MapEntry {
     pub format: String,
 }
 
+/// A confidence calibration and where it came from: the probability that a localisation lies within
+/// 25 m, logistic in what its fit says. `crate::localise::calibration` fits and applies it; a database
+/// stores the one its self-check fitted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// Logistic coefficients on (1, ln(1 + inliers), inlier RMS in map pixels, 1 for a similarity fit).
+    pub refined: [f64; 4],
+    /// The rate at which an unrefined answer's tile centre lies within 25 m (Laplace's rule: one more
+    /// each way, so that none of few is not a certainty).
+    pub unrefined: f64,
+    /// What it was fitted on.
+    pub provenance: String,
+}
+
+/// The lookup a database's front ends use unless told otherwise.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LookupDefaults {
+    /// Height hits whose levels the place stage searches.
+    pub heights_top: usize,
+    /// Search every level instead.
+    pub full: bool,
+}
+
+/// One two-stage lookup as a self-check measured it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TwoStageCheck {
+    pub heights_top: usize,
+    /// R@1 within `threshold_m`, a fraction of the photos with a tile that near.
+    pub recall_at_1: f64,
+    /// Descriptor bytes searched over full search's, the mean over photos.
+    pub memory_usage: f64,
+}
+
+/// What a database measured on photos simulated from its own imagery at the end of `build` or `update`
+/// (or `hevpr check`), and what it chose from that.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelfCheckEntry {
+    /// Who measured it: `hevpr <version>`.
+    pub created_by: String,
+    /// Photos simulated and measured, their seed and how far they differ from the map; each photo's
+    /// heading is known to the lookup.
+    pub photos: usize,
+    pub seed: u64,
+    pub realism: crate::choice::RealismLevel,
+    /// The place threshold: the larger of 100 m and the farthest a photo centre can lie from every tile
+    /// of its level.
+    pub threshold_m: f64,
+    /// Photos whose top height hit names their own level or the next.
+    pub height_level_near_at_1: f64,
+    /// Full search's R@1 within `threshold_m`.
+    pub full_recall_at_1: f64,
+    /// Each number of height hits measured.
+    pub two_stage: Vec<TwoStageCheck>,
+    /// How far below full search's R@1 (percentage points) the chosen lookup may be.
+    pub tolerance_points: f64,
+    /// The chosen lookup: the fewest height hits within the tolerance, or full search.
+    pub lookup: LookupDefaults,
+    /// Of the chosen lookup's answers refined against the map: the share refined and the share within
+    /// 25 m.
+    pub refined: f64,
+    pub within_25_m: f64,
+    /// The confidence calibration fitted on these photos, when enough were refined.
+    pub calibration: Option<Calibration>,
+    /// What the user should do, when the height stage is what fails.
+    pub advice: Option<String>,
+    /// Seconds the check took.
+    pub seconds: f64,
+}
+
 /// The snapshot manifest (JSON Schema: schemas/manifest.schema.json).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -153,6 +226,9 @@ pub struct Manifest {
     /// The map lookups refine on; absent when the recipe turns it off, and in databases of older hevpr.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<MapEntry>,
+    /// The self-check of this snapshot; absent until it ran, and in databases of older hevpr.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub self_check: Option<SelfCheckEntry>,
 }
 
 impl Manifest {

@@ -67,6 +67,7 @@ pub fn number_for(db: &Path, m: &Manifest) -> u64 {
         *other
             == Manifest {
                 snapshot: other.snapshot,
+                self_check: other.self_check.clone(),
                 ..m.clone()
             }
     };
@@ -83,6 +84,35 @@ pub fn number_for(db: &Path, m: &Manifest) -> u64 {
         }
     }
     next_number(db)
+}
+
+/// The live snapshot's self-check when `m` republishes that snapshot (a rerun that changed nothing).
+pub fn live_check(db: &Path, m: &Manifest) -> Option<super::SelfCheckEntry> {
+    Manifest::load(db)
+        .ok()
+        .filter(|live| live.snapshot == m.snapshot)
+        .and_then(|live| live.self_check)
+}
+
+/// Adds `check` to the snapshot it measured (`checked`, its manifest as the check read it) and makes it
+/// live again; refused, naming the manifest, when another snapshot went live while the check ran.
+pub fn record_check(db: &Path, checked: &Manifest, check: super::SelfCheckEntry) -> Result<Manifest, DatabaseError> {
+    let live = Manifest::load(db)?;
+    if live != *checked {
+        return Err(DatabaseError::file(
+            &db.join(super::MANIFEST),
+            format!(
+                "snapshot {} went live while the self-check of snapshot {} ran; run hevpr check again",
+                live.snapshot, checked.snapshot
+            ),
+        ));
+    }
+    let m = Manifest {
+        self_check: Some(check),
+        ..live
+    };
+    publish(db, &m)?;
+    Ok(m)
 }
 
 /// The history, oldest first.

@@ -97,8 +97,9 @@ pub struct ConfidenceFigures {
 /// One heading mode's localisation figures.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModeLocalisation {
-    /// The lookup refined: its height hits and place hits.
+    /// The lookup refined: its height hits (or full search) and place hits.
     pub heights_top: usize,
+    pub full: bool,
     pub top: usize,
     /// Candidates refined (K).
     pub refine: usize,
@@ -118,16 +119,15 @@ pub struct Truths<'a> {
     pub yaw_deg: Vec<Option<f64>>,
 }
 
-/// Refines every query's default lookup in one heading mode; per query outcomes and the mode's figures.
+/// Refines every query's answer of `lookup` in one heading mode; per query outcomes and the mode's
+/// figures.
 pub fn run(
-    searcher: &Searcher,
-    refiner: &Refiner,
+    (searcher, refiner): (&Searcher, &Refiner),
     batch: &QueryBatch,
     truths: &Truths,
-    k: usize,
+    (lookup, k): (LookupOptions, usize),
     batch_size: usize,
 ) -> Result<(Vec<LocalisationOutcome>, ModeLocalisation), crate::database::DatabaseError> {
-    let lookup = LookupOptions::DEFAULT;
     let answers: Vec<Answer> = batch.answer_in_batches(searcher, lookup, batch_size)?;
     // Queries one after another, each refining its candidates in parallel: the per-query time is a
     // lookup's, as a user sees it.
@@ -166,6 +166,7 @@ pub fn run(
     let p = |q| metrics::percentile(&refine_times, q).unwrap_or(0.0);
     let mode = ModeLocalisation {
         heights_top: lookup.heights_top,
+        full: lookup.full,
         top: lookup.top,
         refine: k,
         refined: figures(outcomes.iter().map(|o| &o.refined)),

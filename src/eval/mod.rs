@@ -8,11 +8,12 @@ mod plots;
 pub mod queries;
 mod report;
 mod run;
+pub mod selfcheck;
 pub mod synth;
 
 pub use queries::{QueryFormat, QueryRecord, QuerySet};
 
-use crate::database::{DatabaseError, EncoderEntry};
+use crate::database::{DatabaseError, EncoderEntry, LookupDefaults};
 use crate::error::FileError;
 use crate::heading::Heading;
 use crate::search::Locator;
@@ -83,6 +84,19 @@ pub struct EvalOptions {
     pub rotations: usize,
     /// Candidates of the default lookup refined against the map (0: none).
     pub refine: usize,
+    /// Which lookup is the default one, whose answers are refined.
+    pub lookup: DefaultLookup,
+}
+
+/// The lookup an evaluation takes as the default one: the lookup its localisation stage refines.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DefaultLookup {
+    /// The database's: what its self-check chose, else hevpr's default.
+    Database,
+    /// The fewest height hits among the modes run whose R@1 (at the first threshold, in the first heading
+    /// mode) lies within this many percentage points of full search's, else full search: what a
+    /// self-check chooses.
+    Choose { tolerance_points: f64 },
 }
 
 /// How an evaluation uses the query set's headings.
@@ -114,6 +128,7 @@ impl Default for EvalOptions {
             headings: Vec::new(),
             rotations: crate::search::DEFAULT_ROTATIONS,
             refine: crate::localise::DEFAULT_CANDIDATES,
+            lookup: DefaultLookup::Database,
         }
     }
 }
@@ -222,6 +237,9 @@ pub struct Report {
     pub no_positive: BTreeMap<String, usize>,
     pub height: HeightReport,
     pub modes: Vec<ModeReport>,
+    /// The default lookup: the one refined, and where it came from.
+    pub default_lookup: LookupDefaults,
+    pub default_lookup_source: String,
     /// Position, heading and height of the default lookup's answers, refined and retrieval only, by
     /// heading mode (`known`, `unknown`).
     pub localisation: BTreeMap<String, localisation::ModeLocalisation>,

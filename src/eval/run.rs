@@ -4,9 +4,9 @@
 
 use super::queries::Position;
 use super::{
-    angle_between, localisation, metrics, report, threshold_key, EvalError, EvalOptions, HeadingMode, HeightReport,
-    ModeHits, ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report, SkippedQuery, Timing, HEIGHT_NS,
-    HEIGHT_THRESHOLDS_M, RECALL_NS,
+    angle_between, localisation, metrics, report, selfcheck, threshold_key, DefaultLookup, EvalError, EvalOptions,
+    HeadingMode, HeightReport, ModeHits, ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report,
+    SkippedQuery, Timing, HEIGHT_NS, HEIGHT_THRESHOLDS_M, RECALL_NS,
 };
 use crate::checksum::sha256_hex;
 use crate::database::{Manifest, MANIFEST};
@@ -366,7 +366,7 @@ fn blank_outcomes(truth: &Truth, height_hits: &[Vec<f64>]) -> Vec<QueryOutcome> 
 }
 
 /// Every search mode in turn (full search's recall first, which the HE-VPR(K) ratios divide by), each
-/// query's hits recorded in `outcomes`.
+/// query's hits recorded in `outcomes`. The database's own two-stage default is one of them.
 fn search_every_mode(
     e: &Encoded,
     (searcher, opts): (&Searcher, &EvalOptions),
@@ -374,16 +374,47 @@ fn search_every_mode(
     outcomes: &mut [QueryOutcome],
 ) -> Result<Vec<ModeReport>, EvalError> {
     let mut full_recall = FullRecall::new();
-    search_modes(e, &opts.ks)
+    let mut ks = opts.ks.clone();
+    let own = LookupOptions::for_database(&searcher.manifest);
+    if opts.lookup == DefaultLookup::Database && !own.full && !ks.contains(&own.heights_top) {
+        ks.push(own.heights_top);
+        ks.sort_unstable();
+    }
+    search_modes(e, &ks)
         .iter()
         .map(|mode| run_mode(mode, e, (searcher, opts), truth, outcomes, &mut full_recall))
         .collect()
 }
 
-/// The localisation stage: each heading mode's default lookup refined, its figures by mode key, each
-/// query's recorded in `outcomes`.
+/// The default lookup and where it came from: the database's, or the one `modes` choose.
+fn default_lookup(searcher: &Searcher, modes: &[ModeReport], opts: &EvalOptions) -> (LookupOptions, String) {
+    match opts.lookup {
+        DefaultLookup::Database => {
+            let l = LookupOptions::for_database(&searcher.manifest);
+            let source = match &searcher.manifest.self_check {
+                Some(c) => format!("the database's self-check ({} photos, {} realism)", c.photos, c.realism),
+                None => "hevpr's default (the database has no self-check)".to_string(),
+            };
+            (l, source)
+        }
+        DefaultLookup::Choose { tolerance_points } => {
+            let threshold = threshold_key(opts.thresholds_m[0]);
+            let d = selfcheck::choose(modes, &threshold, tolerance_points);
+            let l = LookupOptions {
+                heights_top: d.heights_top,
+                full: d.full,
+                ..LookupOptions::DEFAULT
+            };
+            (l, format!("chosen by this run: the fewest height hits within {tolerance_points} points of full search's R@1 within {threshold} m, else full search"))
+        }
+    }
+}
+
+/// The localisation stage: each heading mode's `lookup` refined, its figures by mode key, each query's
+/// recorded in `outcomes`.
 fn localise_modes(
     (searcher, refiner, opts): (&Searcher, &Refiner, &EvalOptions),
+    lookup: LookupOptions,
     e: &Encoded,
     truth: &Truth,
     outcomes: &mut [QueryOutcome],
@@ -397,7 +428,13 @@ fn localise_modes(
     let mut located = BTreeMap::new();
     for (hi, &mode) in e.headings.iter().enumerate() {
         let batch = opts.batch_size.max(1);
-        let (per_query, figures) = localisation::run(searcher, refiner, &e.batches[hi], &truths, opts.refine, batch)?;
+        let (per_query, figures) = localisation::run(
+            (searcher, refiner),
+            &e.batches[hi],
+            &truths,
+            (lookup, opts.refine),
+            batch,
+        )?;
         let key = localisation::mode_key(mode).to_string();
         for (o, l) in outcomes.iter_mut().zip(per_query) {
             o.localisation.insert(key.clone(), l);
@@ -451,7 +488,8 @@ pub(super) fn run(
 
     let t_refine = Instant::now();
     let refiner = Refiner::open(&searcher.db, m);
-    let located = localise_modes((searcher, &refiner, opts), &e, &truth, &mut outcomes)?;
+    let (lookup, lookup_source) = default_lookup(searcher, &modes, opts);
+    let located = localise_modes((searcher, &refiner, opts), lookup, &e, &truth, &mut outcomes)?;
     let refine_s = t_refine.elapsed().as_secs_f64();
 
     let no_positive = opts
@@ -484,6 +522,11 @@ pub(super) fn run(
         no_positive,
         height,
         modes,
+        default_lookup: crate::database::LookupDefaults {
+            heights_top: lookup.heights_top,
+            full: lookup.full,
+        },
+        default_lookup_source: lookup_source,
         localisation: located,
         calibration: refiner.calibration().clone(),
         calibration_fit: localisation::fit_calibration(

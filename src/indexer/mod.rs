@@ -555,6 +555,7 @@ impl<'a> Pipeline<'a> {
             },
             shards,
             map,
+            self_check: None,
         };
         let level_changes = match previous {
             Some(p) => p.accept_levels(&manifest)?,
@@ -571,6 +572,7 @@ impl<'a> Pipeline<'a> {
             )?,
             None => {
                 manifest.snapshot = snapshots::number_for(self.db, &manifest);
+                manifest.self_check = snapshots::live_check(self.db, &manifest);
                 snapshots::publish(self.db, &manifest)?;
             }
         }

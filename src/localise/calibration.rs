@@ -3,22 +3,10 @@
 //! known positions.
 
 use super::fit::Model;
-use serde::{Deserialize, Serialize};
+pub use crate::database::Calibration;
 
 /// The distance a confidence is the probability of being within.
 pub const WITHIN_M: f64 = 25.0;
-
-/// A confidence calibration and where it came from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Calibration {
-    /// Logistic coefficients on (1, ln(1 + inliers), inlier RMS in map pixels, 1 for a similarity fit).
-    pub refined: [f64; 4],
-    /// The rate at which an unrefined answer's tile centre lies within 25 m (Laplace's rule: one more
-    /// each way, so that none of few is not a certainty).
-    pub unrefined: f64,
-    /// What it was fitted on.
-    pub provenance: String,
-}
 
 impl Calibration {
     /// The calibration shipped with hevpr (see `provenance`).

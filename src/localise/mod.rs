@@ -295,7 +295,8 @@ impl MapSource {
 
 impl Refiner {
     /// The refiner of the database at `db`: its map when the manifest lists one and it opens (a missing
-    /// or unreadable map is the reason its answers are not refined, not an error).
+    /// or unreadable map is the reason its answers are not refined, not an error), and the calibration
+    /// its self-check fitted, else the shipped one.
     pub fn open(db: &Path, manifest: &Manifest) -> Refiner {
         let map = match &manifest.map {
             None => Err(Reason::NoMap),
@@ -317,7 +318,9 @@ impl Refiner {
             epsg: Epsg(manifest.epsg),
             camera: manifest.camera,
             map,
-            calibration: Calibration::shipped(),
+            calibration: (manifest.self_check.as_ref())
+                .and_then(|c| c.calibration.clone())
+                .unwrap_or_else(Calibration::shipped),
         }
     }
 

@@ -8,7 +8,7 @@ mod validate;
 pub use edit::{ImageryEdit, RecipeEdit};
 
 use crate::camera::Camera;
-use crate::choice::{DescriptorDtype, PrecisionChoice};
+use crate::choice::{DescriptorDtype, PrecisionChoice, RealismLevel};
 use crate::levels::{plan_levels, Level};
 use crate::units::{Degrees, Epsg, Metres, Pixels};
 use serde::{Deserialize, Serialize};
@@ -51,6 +51,7 @@ pub struct Recipe {
     pub height_database: HeightDatabaseSpec,
     pub encoder: EncoderSpec,
     pub refine: RefineSpec,
+    pub self_check: SelfCheckSpec,
     pub output: Option<OutputSpec>,
 }
 
@@ -69,6 +70,8 @@ struct RawRecipe {
     encoder: EncoderSpec,
     #[serde(default)]
     refine: RefineSpec,
+    #[serde(default)]
+    self_check: SelfCheckSpec,
     output: Option<OutputSpec>,
 }
 
@@ -329,6 +332,44 @@ fn default_map() -> bool {
     true
 }
 
+/// `[self_check]`: the simulated photos a database measures itself on at the end of `build` and
+/// `update`, to choose its lookup defaults and fit its confidence calibration.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelfCheckSpec {
+    /// Photos simulated from the database's own imagery; 0 turns the check off.
+    #[serde(default = "default_check_photos")]
+    pub photos: usize,
+    #[serde(default)]
+    pub seed: u64,
+    /// How far they differ from the map.
+    #[serde(default = "default_check_realism")]
+    pub realism: RealismLevel,
+}
+
+/// The photos a self-check simulates unless the recipe says otherwise.
+pub const DEFAULT_CHECK_PHOTOS: usize = 200;
+/// The most photos a self-check may simulate.
+pub const MAX_CHECK_PHOTOS: usize = 10_000;
+
+impl Default for SelfCheckSpec {
+    fn default() -> Self {
+        SelfCheckSpec {
+            photos: default_check_photos(),
+            seed: 0,
+            realism: default_check_realism(),
+        }
+    }
+}
+
+fn default_check_photos() -> usize {
+    DEFAULT_CHECK_PHOTOS
+}
+
+fn default_check_realism() -> RealismLevel {
+    RealismLevel::Mild
+}
+
 /// `[output]`: where the database is written.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -372,6 +413,7 @@ impl Recipe {
             height_database: raw.height_database,
             encoder: raw.encoder,
             refine: raw.refine,
+            self_check: raw.self_check,
             output: raw.output,
         };
         recipe.validate()?;

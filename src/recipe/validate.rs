@@ -205,6 +205,12 @@ impl Recipe {
                 return Err(self.invalid("refine.gsd_m", format!("must be a positive number of metres, not {g}")));
             }
         }
+        if self.self_check.photos > super::MAX_CHECK_PHOTOS {
+            return Err(self.invalid(
+                "self_check.photos",
+                format!("{} is more than {}", self.self_check.photos, super::MAX_CHECK_PHOTOS),
+            ));
+        }
         Ok(())
     }
 

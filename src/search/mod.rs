@@ -90,6 +90,21 @@ impl LookupOptions {
     };
 }
 
+impl LookupOptions {
+    /// The lookup a database's front ends use unless told otherwise: what its self-check chose (the
+    /// manifest's `self_check.lookup`), else [`LookupOptions::DEFAULT`].
+    pub fn for_database(m: &Manifest) -> LookupOptions {
+        match &m.self_check {
+            Some(c) => LookupOptions {
+                heights_top: c.lookup.heights_top,
+                full: c.lookup.full,
+                ..LookupOptions::DEFAULT
+            },
+            None => LookupOptions::DEFAULT,
+        }
+    }
+}
+
 impl Default for LookupOptions {
     fn default() -> Self {
         LookupOptions::DEFAULT

@@ -264,13 +264,13 @@ struct Checked {
 }
 
 impl LocateParams {
-    /// The lookup the query string asks for, or a 400 naming the parameter out of range.
-    fn check(&self, max_top: usize) -> Result<Checked, ApiError> {
-        let defaults = LookupOptions::default();
+    /// The lookup the query string asks for, over the database's `defaults` (a `heights_top` alone asks
+    /// for a two-stage lookup), or a 400 naming the parameter out of range.
+    fn check(&self, max_top: usize, defaults: LookupOptions) -> Result<Checked, ApiError> {
         let opts = LookupOptions {
             heights_top: self.heights_top.unwrap_or(defaults.heights_top),
             top: self.top.unwrap_or(defaults.top),
-            full: self.full.unwrap_or(false),
+            full: self.full.unwrap_or(defaults.full && self.heights_top.is_none()),
         };
         for (name, v) in [("heights_top", opts.heights_top), ("top", opts.top)] {
             if v == 0 || v > max_top {
@@ -323,7 +323,10 @@ async fn locate(
         explicit,
         rotations,
         refine,
-    } = p.check(state.limits.max_top)?;
+    } = p.check(
+        state.limits.max_top,
+        LookupOptions::for_database(&state.snapshots.current().manifest),
+    )?;
     if body.is_empty() {
         return Err(ApiError::bad_request(
             "request body: empty; send a JPEG, PNG or TIFF image",

@@ -35,6 +35,8 @@ seed = 11
 weights = "{}"
 dtype = "{dtype}"
 batch_size = 8
+[self_check]
+photos = 0
 [output]
 path = "db"
 "#,

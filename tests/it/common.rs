@@ -52,13 +52,16 @@ pub fn write_recipe(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
-/// A recipe on one image, with a camera whose square footprint equals the height (focal = 1000 px).
+/// A recipe on one image, with a camera whose square footprint equals the height (focal = 1000 px), and
+/// no self-check.
 pub fn recipe_text(image: &Path, levels: (f64, f64, f64), tiles: &str) -> String {
     format!(
         r#"[area]
 name = "t"
 [[imagery]]
 path = "{}"
+[self_check]
+photos = 0
 [camera]
 width_px = 1000
 height_px = 1000
@@ -118,12 +121,13 @@ pub fn import_tiny(rest: &[&str]) -> Vec<String> {
     head.iter().chain(rest).map(|a| a.to_string()).collect()
 }
 
-/// The sample recipe's tile grid and height database, and what the tests use instead: tiles a side apart
-/// and 20 height windows per level, a third of the shipped counts, which keeps the real encoder's tests
-/// quick.
-pub const SAMPLE_QUICK: [(&str, &str); 2] = [
+/// The sample recipe's tile grid, height database and self-check, and what the tests use instead: tiles a
+/// side apart and 20 height windows per level, a third of the shipped counts, and no self-check (tests of
+/// it turn it on), which keeps the real encoder's tests quick.
+pub const SAMPLE_QUICK: [(&str, &str); 3] = [
     ("stride_m = 125", "stride_fraction = 1.0"),
     ("samples_per_level = 60", "samples_per_level = 20"),
+    ("photos = 200", "photos = 0"),
 ];
 
 /// recipes/sample.toml with absolute imagery paths, `weights` as its encoder, [`SAMPLE_QUICK`] and then

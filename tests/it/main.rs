@@ -16,6 +16,7 @@ mod precision;
 mod realism;
 mod recipe_schema;
 mod search;
+mod selfcheck;
 mod serve;
 mod shard_schemas;
 mod sql;

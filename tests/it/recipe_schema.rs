@@ -86,6 +86,7 @@ fn required_keys_agree() {
         "tiles",
         "height_database",
         "encoder",
+        "self_check",
         "output",
     ] {
         let mut t = base();
@@ -117,6 +118,8 @@ fn parser_keys_are_all_in_the_schema() {
         "tiles",
         "height_database",
         "encoder",
+        "refine",
+        "self_check",
         "output",
     ] {
         let props = schema["properties"][name]["properties"].as_object().unwrap();

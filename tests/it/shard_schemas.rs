@@ -113,6 +113,30 @@ fn manifest_schema_matches_a_built_manifest() {
             },
             format: "COG, JPEG quality 85".into(),
         }),
+        self_check: Some(hevpr::database::SelfCheckEntry {
+            created_by: "hevpr".into(),
+            photos: 10,
+            seed: 0,
+            realism: hevpr::render::RealismLevel::Mild,
+            threshold_m: 100.0,
+            height_level_near_at_1: 0.5,
+            full_recall_at_1: 0.9,
+            two_stage: vec![hevpr::database::TwoStageCheck {
+                heights_top: 5,
+                recall_at_1: 0.8,
+                memory_usage: 0.3,
+            }],
+            tolerance_points: 2.0,
+            lookup: hevpr::database::LookupDefaults {
+                heights_top: 5,
+                full: true,
+            },
+            refined: 0.9,
+            within_25_m: 0.9,
+            calibration: Some(hevpr::localise::Calibration::shipped()),
+            advice: Some("train".into()),
+            seconds: 1.0,
+        }),
     };
     manifest_agrees(&serde_json::to_value(&m).unwrap());
 }
