@@ -29,6 +29,9 @@ pub struct LocalisationOutcome {
     pub rms_px: Option<f64>,
     /// The retrieval rank of the candidate the answer came from.
     pub rank: usize,
+    /// The photo's ground footprint as refined (the top tile's square when not refined): its corners
+    /// in the database's CRS, metres.
+    pub footprint: Vec<[f64; 2]>,
     pub refine_ms: f64,
     /// Refinement time by stage, summed over candidates.
     pub refine_stages_ms: crate::localise::RefineTimes,
@@ -151,6 +154,7 @@ pub fn run(
                 model: l.model,
                 rms_px: l.rms_px,
                 rank: l.rank,
+                footprint: l.footprint.clone(),
                 refine_ms: l.times.total,
                 refine_stages_ms: l.times,
             }

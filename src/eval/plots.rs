@@ -1,5 +1,6 @@
 //! The report's pictures: recall@N per mode, memory usage against performance ratio, the height confusion
-//! matrix (plotters, labelled in DejaVu Sans), and a grid of example queries with their top tiles.
+//! matrix (plotters, labelled in DejaVu Sans), and a grid of example queries with their top tiles and
+//! their refined footprints.
 
 use super::{EvalError, Report};
 use crate::error::AtPath;
@@ -258,9 +259,96 @@ fn caption(q: &super::QueryOutcome, top1_m: Option<f64>) -> String {
     )
 }
 
-/// examples.png: a row per example query, its picture then its top tiles, framed green when the tile lies
-/// within the threshold of the query and red otherwise, each tile captioned with its distance and each
-/// row with the query's height, heading and top-1 distance. Returns the examples' indices.
+/// The last cell of an example row: the map around the refined answer with the photo's refined footprint
+/// drawn on it (blue) and the true position marked (a cross), framed green within 25 m, red beyond and
+/// grey when the answer was not refined; its caption; the footprint's and the cross's lines in canvas
+/// pixels.
+struct RefinedCell {
+    thumb: RgbImage,
+    frame: Rgb<u8>,
+    caption: String,
+    lines: Vec<Vec<(i32, i32)>>,
+}
+
+/// The refined cell of query `q` at canvas offset `at`, read through `reader`.
+fn refined_cell(
+    q: &super::QueryOutcome,
+    reader: &mut crate::imagery::TileReader,
+    epsg: Epsg,
+    at: (u32, u32),
+) -> Result<Option<RefinedCell>, EvalError> {
+    let Some(l) = q.localisation.get("known").or_else(|| q.localisation.values().next()) else {
+        return Ok(None);
+    };
+    let corners = &l.footprint;
+    if corners.is_empty() || !l.refined.error_m.is_finite() {
+        return Ok(None);
+    }
+    let xs = corners.iter().map(|c| c[0]).chain([q.x, l.refined.x]);
+    let ys = corners.iter().map(|c| c[1]).chain([q.y, l.refined.y]);
+    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    let (y0, y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    let side = (x1 - x0).max(y1 - y0) * 1.15;
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let window = GroundWindow {
+        min_x: Metres(cx - side / 2.0),
+        max_y: Metres(cy + side / 2.0),
+        side: Metres(side),
+        epsg,
+    };
+    let tile = reader.read(&window, THUMB as usize)?.to_rgb32f();
+    let px = |x: f64, y: f64| {
+        let u = (x - window.min_x.0) / side * THUMB as f64;
+        let v = (window.max_y.0 - y) / side * THUMB as f64;
+        (
+            (at.0 + BORDER) as i32 + u.round() as i32,
+            (at.1 + BORDER) as i32 + v.round() as i32,
+        )
+    };
+    let mut outline: Vec<(i32, i32)> = corners.iter().map(|c| px(c[0], c[1])).collect();
+    outline.push(outline[0]);
+    let (tx, ty) = px(q.x, q.y);
+    let lines = vec![
+        outline,
+        vec![(tx - 6, ty - 6), (tx + 6, ty + 6)],
+        vec![(tx - 6, ty + 6), (tx + 6, ty - 6)],
+    ];
+    let within = l.refined.error_m <= crate::localise::calibration::WITHIN_M;
+    let (frame, caption) = match (&l.reason, within) {
+        (Some(reason), _) => (Rgb([150, 150, 150]), format!("not refined: {reason}")),
+        (None, true) => (Rgb([30, 170, 60]), format!("refined {:.1} m", l.refined.error_m)),
+        (None, false) => (Rgb([210, 40, 40]), format!("refined {:.0} m", l.refined.error_m)),
+    };
+    let caption = format!("{caption}, conf {:.2}", l.refined.confidence);
+    Ok(Some(RefinedCell {
+        thumb: to_rgb8(&tile),
+        frame,
+        caption: truncate(&caption, 24),
+        lines,
+    }))
+}
+
+/// `text` cut to `chars` characters, with an ellipsis when cut.
+fn truncate(text: &str, chars: usize) -> String {
+    if text.chars().count() <= chars {
+        return text.to_string();
+    }
+    text.chars().take(chars - 1).chain(['…']).collect()
+}
+
+/// A square thumbnail of `img`, THUMB pixels a side.
+fn to_rgb8(img: &image::Rgb32FImage) -> RgbImage {
+    let sq = crate::encoder::preprocess::square(img, THUMB);
+    RgbImage::from_fn(THUMB, THUMB, |x, y| {
+        let p = sq.get_pixel(x, y).0;
+        Rgb(p.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
+    })
+}
+
+/// examples.png: a row per example query, its picture, its top tiles framed green when the tile lies
+/// within the threshold of the query and red otherwise, then its refined footprint ([`RefinedCell`]);
+/// each tile captioned with its distance and each row with the query's height, heading and top-1
+/// distance. Returns the examples' indices.
 pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>, EvalError> {
     let ExampleGrid {
         mode,
@@ -277,7 +365,8 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     let mut reader = mosaic.reader()?;
     let n = r.per_query.len();
     let picks: Vec<usize> = (0..count.min(n)).map(|i| i * n / count.min(n)).collect();
-    let cols = 6u32;
+    // The query, five tiles and the refined footprint.
+    let (tiles_shown, cols) = (5usize, 7u32);
     let cell = THUMB + 2 * BORDER + GAP;
     let row_h = cell + 2 * CAPTION;
     let mut canvas = RgbImage::from_pixel(
@@ -286,13 +375,7 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
         Rgb([255, 255, 255]),
     );
     let mut captions: Vec<(i32, i32, String)> = Vec::new();
-    let to_rgb8 = |img: &image::Rgb32FImage| -> RgbImage {
-        let sq = crate::encoder::preprocess::square(img, THUMB);
-        RgbImage::from_fn(THUMB, THUMB, |x, y| {
-            let p = sq.get_pixel(x, y).0;
-            Rgb(p.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
-        })
-    };
+    let mut lines: Vec<Vec<(i32, i32)>> = Vec::new();
     for (row, &i) in picks.iter().enumerate() {
         let q = &r.per_query[i];
         let y0 = GAP + row as u32 * row_h;
@@ -318,7 +401,7 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
             .tile_ids
             .iter()
             .zip(&hits.distances_m)
-            .take(cols as usize - 1)
+            .take(tiles_shown)
             .enumerate()
         {
             let Some(&(x, y, side)) = tiles.get(id) else {
@@ -343,12 +426,22 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
                 format!("#{} {d:.0} m", k + 1),
             ));
         }
+        let col = cols - 1;
+        if let Some(c) = refined_cell(q, &mut reader, *epsg, (GAP + col * cell, y0))? {
+            place(col, &c.thumb, c.frame);
+            captions.push(((GAP + col * cell) as i32, below, c.caption));
+            lines.extend(c.lines);
+        }
     }
     font().at(&path)?;
     let (w, h) = canvas.dimensions();
     {
         let root = BitMapBackend::with_buffer(canvas.as_mut(), (w, h)).into_drawing_area();
         let style = ("sans-serif", 15).into_font().color(&BLACK);
+        for l in &lines {
+            let blue = RGBColor(40, 110, 240).stroke_width(2);
+            root.draw(&PathElement::new(l.clone(), blue)).map_err(text).at(&path)?;
+        }
         for (x, y, t) in &captions {
             root.draw_text(t, &style, (*x, *y)).map_err(text).at(&path)?;
         }

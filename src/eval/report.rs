@@ -316,28 +316,40 @@ fn plot_links(s: &mut String) {
 }
 
 /// The picture grid and its rows: each example query and its top-1 tile.
+/// A query's refined error for the examples table: metres, or `not refined (reason)`.
+fn refined_error(q: &super::QueryOutcome) -> String {
+    match q.localisation.get("known").or_else(|| q.localisation.values().next()) {
+        Some(l) if l.reason.is_none() => format!("{:.1}", l.refined.error_m),
+        Some(l) => format!("not refined ({})", l.reason_kind.as_ref().map_or("-", |r| r.kind())),
+        None => "-".into(),
+    }
+}
+
 fn examples_table(s: &mut String, r: &Report, grid_mode: &str, examples: &[usize]) {
     if !examples.is_empty() {
         let _ = writeln!(
             s,
-            "## Examples ({grid_mode}, top 5; green: within {} m)\n\n![Examples](examples.png)\n",
+            "## Examples ({grid_mode}, top 5; green: within {} m; last column: the photo's refined footprint \
+             (blue) over the map, the cross where it was taken, green within 25 m, red beyond, grey unrefined)\n\n\
+             ![Examples](examples.png)\n",
             r.thresholds_m.first().copied().unwrap_or(100.0)
         );
         let _ = writeln!(
             s,
-            "| row | query | height (m) | top-1 tile | its distance (m) |\n|---|---|---|---|---|"
+            "| row | query | height (m) | top-1 tile | its distance (m) | refined error (m) |\n|---|---|---|---|---|---|"
         );
         for (row, &i) in examples.iter().enumerate() {
             let q = &r.per_query[i];
             let h = &q.modes[grid_mode];
             let _ = writeln!(
                 s,
-                "| {} | `{}` | {} | {} | {:.0} |",
+                "| {} | `{}` | {} | {} | {:.0} | {} |",
                 row + 1,
                 q.image.display(),
                 q.height_m.map_or("-".into(), |h| format!("{h:.0}")),
                 h.tile_ids.first().map_or("-", |t| t.as_str()),
-                h.distances_m.first().copied().unwrap_or(f64::NAN)
+                h.distances_m.first().copied().unwrap_or(f64::NAN),
+                refined_error(q)
             );
         }
     }
