@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the bundled sample: system packages, the default encoder, the plan, the database of
-# recipes/sample.toml (2,837 tiles in 10 levels; about 3 minutes on 2 cores after a 10-minute compile),
-# its summary, and one lookup of a tile of the 275 m level used as a query photo, from the command line
+# recipes/sample.toml (2,837 tiles in 10 levels; about 3 minutes on 2 cores after a 10-minute compile) and
+# its self-check (200 simulated photos, about a minute), its summary, and one lookup of a tile of the 275 m level used as a query photo, from the command line
 # and over HTTP (hevpr serve), and an evaluation of the bundled simulated queries (build/sample-eval).
 # SQL over the shards (`hevpr sql`) is the hevpr-sql binary, which this script does not build: README.md
 # says how.

@@ -62,7 +62,7 @@ pub fn next_number(db: &Path) -> u64 {
 
 /// The number for a snapshot about to be published: the live number when nothing changed (a rerun), the
 /// newest recorded number when an interrupted publish already recorded this content, else the next one.
-pub fn number_for(db: &Path, m: &Manifest) -> u64 {
+fn number_for(db: &Path, m: &Manifest) -> u64 {
     let same = |other: &Manifest| {
         *other
             == Manifest {
@@ -86,12 +86,14 @@ pub fn number_for(db: &Path, m: &Manifest) -> u64 {
     next_number(db)
 }
 
-/// The live snapshot's self-check when `m` republishes that snapshot (a rerun that changed nothing).
-pub fn live_check(db: &Path, m: &Manifest) -> Option<super::SelfCheckEntry> {
-    Manifest::load(db)
+/// Numbers `m` (the live number for a rerun that changed nothing, else a new one) and keeps the live snapshot's self-check when `m` republishes that
+/// snapshot (a rerun that changed nothing).
+pub fn number_and_keep_check(db: &Path, m: &mut Manifest) {
+    m.snapshot = number_for(db, m);
+    m.self_check = Manifest::load(db)
         .ok()
         .filter(|live| live.snapshot == m.snapshot)
-        .and_then(|live| live.self_check)
+        .and_then(|live| live.self_check);
 }
 
 /// Adds `check` to the snapshot it measured (`checked`, its manifest as the check read it) and makes it

@@ -369,11 +369,8 @@ pub fn examples(dir: &Path, r: &Report, grid: &ExampleGrid) -> Result<Vec<usize>
     let (tiles_shown, cols) = (5usize, 7u32);
     let cell = THUMB + 2 * BORDER + GAP;
     let row_h = cell + 2 * CAPTION;
-    let mut canvas = RgbImage::from_pixel(
-        cols * cell + GAP,
-        picks.len() as u32 * row_h + GAP,
-        Rgb([255, 255, 255]),
-    );
+    let white = Rgb([255, 255, 255]);
+    let mut canvas = RgbImage::from_pixel(cols * cell + GAP, picks.len() as u32 * row_h + GAP, white);
     let mut captions: Vec<(i32, i32, String)> = Vec::new();
     let mut lines: Vec<Vec<(i32, i32)>> = Vec::new();
     for (row, &i) in picks.iter().enumerate() {

@@ -444,6 +444,19 @@ fn localise_modes(
     Ok(located)
 }
 
+/// The report's record of the database: its path, snapshot, manifest checksum, area, levels and size.
+fn database_json(searcher: &Searcher, height: &HeightReport) -> serde_json::Value {
+    let m = &searcher.manifest;
+    let manifest_sha256 = std::fs::read(searcher.db.join(MANIFEST))
+        .map(|b| sha256_hex(&b))
+        .unwrap_or_default();
+    serde_json::json!({
+        "path": searcher.db, "snapshot": m.snapshot, "manifest_sha256": manifest_sha256,
+        "area": m.area, "epsg": m.epsg, "levels_m": height.levels_m,
+        "tiles": m.levels.iter().map(|l| l.tiles).sum::<usize>(), "place_bytes": searcher.full_bytes(),
+    })
+}
+
 /// The evaluation behind [`super::evaluate`], written into `dir`.
 pub(super) fn run(
     locator: &Locator,
@@ -497,19 +510,12 @@ pub(super) fn run(
         .iter()
         .map(|&t| (threshold_key(t), truth.nearest.iter().filter(|&&d| d > t).count()))
         .collect();
-    let manifest_sha256 = std::fs::read(searcher.db.join(MANIFEST))
-        .map(|b| sha256_hex(&b))
-        .unwrap_or_default();
     let total_s = t_all.elapsed().as_secs_f64();
     let with_height = outcomes.iter().filter(|o| o.height_m.is_some()).count();
     let report = Report {
         hevpr_version: env!("CARGO_PKG_VERSION").into(),
         command: opts.command.clone(),
-        database: serde_json::json!({
-            "path": searcher.db, "snapshot": m.snapshot, "manifest_sha256": manifest_sha256,
-            "area": m.area, "epsg": m.epsg, "levels_m": height.levels_m,
-            "tiles": m.levels.iter().map(|l| l.tiles).sum::<usize>(), "place_bytes": searcher.full_bytes(),
-        }),
+        database: database_json(searcher, &height),
         encoder: m.encoder.clone(),
         queries: serde_json::json!({
             "source": set.source, "format": set.format, "count": n, "precision": encoder.precision,

@@ -571,8 +571,7 @@ impl<'a> Pipeline<'a> {
                 &self.projjson,
             )?,
             None => {
-                manifest.snapshot = snapshots::number_for(self.db, &manifest);
-                manifest.self_check = snapshots::live_check(self.db, &manifest);
+                snapshots::number_and_keep_check(self.db, &mut manifest);
                 snapshots::publish(self.db, &manifest)?;
             }
         }

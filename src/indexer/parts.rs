@@ -287,8 +287,7 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
         self_check: None,
         ..template.clone()
     };
-    manifest.snapshot = snapshots::number_for(out, &manifest);
-    manifest.self_check = snapshots::live_check(out, &manifest);
+    snapshots::number_and_keep_check(out, &mut manifest);
     snapshots::publish(out, &manifest)?;
     summary.bytes = manifest.total_bytes();
     summary.total_s = start.elapsed().as_secs_f64();
