@@ -66,7 +66,7 @@ for R in "$@"; do
   "$HEVPR" synth-queries "$WORK/landsat.toml" --heights "$HEIGHTS" --count "$COUNT" --seed 30 \
     --realism "$R" --out "$WORK/q-$R" > /dev/null
   "$HEVPR" eval "$WORK/db" "$WORK/q-$R/queries.csv" --heading known --thresholds "$THRESHOLD" \
-    --ks 1,5 --examples 0 --out "$WORK/e-$R" -q > /dev/null
+    --ks 1,5 --refine 0 --examples 0 --out "$WORK/e-$R" -q > /dev/null
   python3 - "$WORK/e-$R/report.json" "$R" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))

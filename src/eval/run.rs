@@ -386,8 +386,13 @@ fn search_every_mode(
         .collect()
 }
 
-/// The default lookup and where it came from: the database's, or the one `modes` choose.
-fn default_lookup(searcher: &Searcher, modes: &[ModeReport], opts: &EvalOptions) -> (LookupOptions, String) {
+/// The default lookup and where it came from: the database's, or the one `modes` choose from the
+/// queries' `outcomes`.
+fn default_lookup(
+    searcher: &Searcher,
+    (modes, outcomes): (&[ModeReport], &[QueryOutcome]),
+    opts: &EvalOptions,
+) -> (LookupOptions, String) {
     match opts.lookup {
         DefaultLookup::Database => {
             let l = LookupOptions::for_database(&searcher.manifest);
@@ -398,14 +403,14 @@ fn default_lookup(searcher: &Searcher, modes: &[ModeReport], opts: &EvalOptions)
             (l, source)
         }
         DefaultLookup::Choose { tolerance_points } => {
-            let threshold = threshold_key(opts.thresholds_m[0]);
-            let d = selfcheck::choose(modes, &threshold, tolerance_points);
+            let threshold = opts.thresholds_m[0];
+            let d = selfcheck::choose(&selfcheck::gaps(modes, outcomes, threshold), tolerance_points);
             let l = LookupOptions {
                 heights_top: d.heights_top,
                 full: d.full,
                 ..LookupOptions::DEFAULT
             };
-            (l, format!("chosen by this run: the fewest height hits within {tolerance_points} points of full search's R@1 within {threshold} m, else full search"))
+            (l, format!("chosen by this run: the fewest height hits within {tolerance_points} points of full search's R@1 within {threshold} m at a 90% bound, else full search"))
         }
     }
 }
@@ -501,7 +506,7 @@ pub(super) fn run(
 
     let t_refine = Instant::now();
     let refiner = Refiner::open(&searcher.db, m);
-    let (lookup, lookup_source) = default_lookup(searcher, &modes, opts);
+    let (lookup, lookup_source) = default_lookup(searcher, (&modes, &outcomes), opts);
     let located = localise_modes((searcher, &refiner, opts), lookup, &e, &truth, &mut outcomes)?;
     let refine_s = t_refine.elapsed().as_secs_f64();
 

@@ -4,7 +4,7 @@
 //! (`self_check`), which every front end reads for its defaults.
 
 use super::synth::{synth_queries, SynthOptions, QUERIES_CSV};
-use super::{queries, DefaultLookup, EvalError, EvalOptions, HeadingMode, ModeReport, Report};
+use super::{queries, DefaultLookup, EvalError, EvalOptions, HeadingMode, ModeReport, QueryOutcome, Report};
 use crate::database::MANIFEST;
 use crate::database::{LookupDefaults, Manifest, SelfCheckEntry, TwoStageCheck};
 use crate::error::{AtPath, FileProblem};
@@ -65,29 +65,73 @@ pub fn threshold_m(recipe: &Recipe, m: &Manifest) -> f64 {
         .fold(100.0, f64::max)
 }
 
-/// The default lookup `modes` choose: the fewest height hits whose R@1 within `threshold` (the first
-/// heading mode's) lies within `tolerance_points` of full search's, else full search.
-pub fn choose(modes: &[ModeReport], threshold: &str, tolerance_points: f64) -> LookupDefaults {
-    let full_search = LookupDefaults {
-        heights_top: LookupOptions::DEFAULT.heights_top,
-        full: true,
-    };
+/// How sure the choice must be that a lookup is within the tolerance: the one-sided 90% quantile of the
+/// normal law, applied to the paired difference of R@1 on the same photos.
+pub const CONFIDENCE_Z: f64 = 1.2816;
+
+/// A two-stage lookup's R@1 against full search's on the same photos, percentage points.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gap {
+    pub heights_top: usize,
+    /// Full search's R@1 minus this lookup's.
+    pub points: f64,
+    /// Its one-sided 90% upper bound: the gap plus [`CONFIDENCE_Z`] standard errors of the paired
+    /// difference.
+    pub bound_points: f64,
+}
+
+/// The gap of every HE-VPR(K) of the first heading mode to that mode's full search, over the photos
+/// with a tile within `threshold_m` (those place recall counts); empty without a full search.
+pub fn gaps(modes: &[ModeReport], outcomes: &[QueryOutcome], threshold_m: f64) -> Vec<Gap> {
     let Some(first) = modes.first().map(|m| m.heading) else {
-        return full_search;
+        return Vec::new();
     };
-    let r1 = |m: &ModeReport| m.place_recall.get(threshold).and_then(|r| r.first().copied());
     let of_first = || modes.iter().filter(|m| m.heading == first);
-    let Some(full) = of_first().find(|m| m.k.is_none()).and_then(r1) else {
-        return full_search;
+    let Some(full) = of_first().find(|m| m.k.is_none()) else {
+        return Vec::new();
     };
-    let mut two: Vec<(usize, f64)> = of_first().filter_map(|m| Some((m.k?, r1(m)?))).collect();
-    two.sort_by_key(|t| t.0);
-    two.iter()
-        .find(|(_, r)| (full - r) * 100.0 <= tolerance_points + 1e-9)
-        .map_or(full_search, |&(k, _)| LookupDefaults {
-            heights_top: k,
-            full: false,
+    let counted: Vec<&QueryOutcome> = outcomes.iter().filter(|o| o.nearest_tile_m <= threshold_m).collect();
+    let hit = |o: &QueryOutcome, name: &str| {
+        (o.modes.get(name))
+            .and_then(|h| h.distances_m.first())
+            .is_some_and(|&d| d <= threshold_m) as i32
+    };
+    let mut out: Vec<Gap> = of_first()
+        .filter_map(|m| {
+            let d: Vec<f64> = counted
+                .iter()
+                .map(|o| (hit(o, &full.name) - hit(o, &m.name)) as f64)
+                .collect();
+            let n = d.len().max(1) as f64;
+            let mean = d.iter().sum::<f64>() / n;
+            let var = (d.iter().map(|v| v * v).sum::<f64>() / n - mean * mean).max(0.0);
+            Some(Gap {
+                heights_top: m.k?,
+                points: 100.0 * mean,
+                bound_points: 100.0 * (mean + CONFIDENCE_Z * (var / n).sqrt()),
+            })
         })
+        .collect();
+    out.sort_by_key(|g| g.heights_top);
+    out
+}
+
+/// The default lookup `gaps` choose: the fewest height hits whose gap to full search's R@1 is within
+/// `tolerance_points` at its upper bound, else full search.
+pub fn choose(gaps: &[Gap], tolerance_points: f64) -> LookupDefaults {
+    gaps.iter()
+        .filter(|g| g.bound_points <= tolerance_points + 1e-9)
+        .min_by_key(|g| g.heights_top)
+        .map_or(
+            LookupDefaults {
+                heights_top: LookupOptions::DEFAULT.heights_top,
+                full: true,
+            },
+            |g| LookupDefaults {
+                heights_top: g.heights_top,
+                full: false,
+            },
+        )
 }
 
 /// Runs the check of the live snapshot of `locator`'s database, simulating from `recipe`'s imagery, and
@@ -144,11 +188,14 @@ fn entry(m: &Manifest, report: &Report, opts: &CheckOptions, threshold: f64, sec
     let key = super::threshold_key(threshold);
     let r1 = |mode: &ModeReport| mode.place_recall[&key][0];
     let full = report.modes.iter().find(|x| x.k.is_none()).map_or(0.0, r1);
+    let gaps = gaps(&report.modes, &report.per_query, threshold);
     let two_stage: Vec<TwoStageCheck> = (report.modes.iter())
         .filter_map(|x| {
+            let k = x.k?;
             Some(TwoStageCheck {
-                heights_top: x.k?,
+                heights_top: k,
                 recall_at_1: r1(x),
+                gap_bound_points: gaps.iter().find(|g| g.heights_top == k)?.bound_points,
                 memory_usage: x.memory_usage,
             })
         })
@@ -233,7 +280,7 @@ pub fn summary(c: &SelfCheckEntry) -> String {
         .find(|t| !c.lookup.full && t.heights_top == c.lookup.heights_top)
         .map_or(c.full_recall_at_1, |t| t.recall_at_1);
     format!(
-        "self-check: {} simulated photos ({} realism, seed {}): height R@1 within a level {:.1}%, full search R@1 within {:.0} m {:.1}%, {chosen} {:.1}% (the default lookup: the fewest height hits within {} points, else full search); refined {:.1}%, within 25 m {:.1}%; calibration {}; {:.1} s",
+        "self-check: {} simulated photos ({} realism, seed {}): height R@1 within a level {:.1}%, full search R@1 within {:.0} m {:.1}%, {chosen} {:.1}% (the default lookup: the fewest height hits within {} points of full search at a 90% bound, else full search); refined {:.1}%, within 25 m {:.1}%; calibration {}; {:.1} s",
         c.photos,
         c.realism,
         c.seed,
@@ -252,60 +299,78 @@ pub fn summary(c: &SelfCheckEntry) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::collections::BTreeMap;
 
-    fn mode(k: Option<usize>, heading: HeadingMode, r1: f64) -> ModeReport {
-        ModeReport {
-            name: String::new(),
-            k,
-            heading,
-            rotations: 1,
-            heading_error_deg_mean: None,
-            place_recall: BTreeMap::from([("100".to_string(), vec![r1, 1.0, 1.0, 1.0])]),
-            memory_usage: 0.0,
-            performance_ratio: BTreeMap::new(),
-            levels_searched_mean: 0.0,
-            fallbacks: 0,
-            latency_ms: BTreeMap::new(),
+    fn gap(k: usize, bound_points: f64) -> Gap {
+        Gap {
+            heights_top: k,
+            points: bound_points - 1.0,
+            bound_points,
         }
     }
 
     #[test]
     fn choose_takes_the_fewest_height_hits_within_the_tolerance_else_full_search() {
-        let known = HeadingMode::Known;
-        let modes = [
-            mode(None, known, 0.90),
-            mode(Some(1), known, 0.80),
-            mode(Some(5), known, 0.885),
-            mode(Some(3), known, 0.87),
-            // The other heading mode does not count.
-            mode(None, HeadingMode::Unknown, 0.5),
-            mode(Some(1), HeadingMode::Unknown, 0.5),
-        ];
-        let pick = |tol| choose(&modes, "100", tol);
-        assert_eq!(
-            pick(2.0),
-            LookupDefaults {
-                heights_top: 5,
-                full: false
-            }
-        );
-        assert_eq!(
-            pick(3.0),
-            LookupDefaults {
-                heights_top: 3,
-                full: false
-            }
-        );
-        assert_eq!(
-            pick(10.0),
-            LookupDefaults {
-                heights_top: 1,
-                full: false
-            }
-        );
-        assert!(pick(1.0).full);
-        assert!(choose(&modes, "200", 2.0).full, "an unmeasured threshold");
-        assert!(choose(&[], "100", 2.0).full);
+        let gaps = [gap(1, 9.0), gap(3, 2.5), gap(5, 1.5), gap(8, 0.5)];
+        let two = |k| LookupDefaults {
+            heights_top: k,
+            full: false,
+        };
+        assert_eq!(choose(&gaps, 2.0), two(5));
+        assert_eq!(choose(&gaps, 3.0), two(3));
+        assert_eq!(choose(&gaps, 10.0), two(1));
+        assert!(choose(&gaps, 0.1).full);
+        assert!(choose(&[], 2.0).full);
+    }
+
+    #[test]
+    fn a_gap_is_bounded_by_its_paired_standard_error() {
+        use super::super::{ModeHits, Percentiles};
+        use std::collections::BTreeMap;
+        let mode = |name: &str, k| ModeReport {
+            name: name.into(),
+            k,
+            heading: HeadingMode::Known,
+            rotations: 1,
+            heading_error_deg_mean: None,
+            place_recall: BTreeMap::new(),
+            memory_usage: 0.0,
+            performance_ratio: BTreeMap::new(),
+            levels_searched_mean: 0.0,
+            fallbacks: 0,
+            latency_ms: BTreeMap::from([("total".into(), Percentiles { p50: 0.0, p95: 0.0 })]),
+        };
+        let hits = |d: f64| ModeHits {
+            tile_ids: vec![],
+            distances_m: vec![d],
+            levels_searched: vec![],
+            bytes_searched: 0,
+            heading: crate::heading::Heading::NONE,
+        };
+        // 100 photos: full search finds 90, HE-VPR(2) the same 90 but for 4 of them and 2 others.
+        let outcomes: Vec<QueryOutcome> = (0..101)
+            .map(|i| {
+                let full = if i < 90 { 10.0 } else { 500.0 };
+                let two = if (4..92).contains(&i) { 10.0 } else { 500.0 };
+                QueryOutcome {
+                    image: "q.jpg".into(),
+                    x: 0.0,
+                    y: 0.0,
+                    height_m: None,
+                    yaw_deg: None,
+                    // The last photo has no tile within the threshold and is not counted.
+                    nearest_tile_m: if i == 100 { 300.0 } else { 10.0 },
+                    height_hits_m: vec![],
+                    modes: BTreeMap::from([("full".into(), hits(full)), ("two".into(), hits(two))]),
+                    localisation: BTreeMap::new(),
+                }
+            })
+            .collect();
+        let g = gaps(&[mode("full", None), mode("two", Some(2))], &outcomes, 100.0);
+        assert_eq!(g.len(), 1);
+        // d is +1 for 4 photos and -1 for 2: mean 0.02, variance 0.06 - 0.0004.
+        assert!((g[0].points - 2.0).abs() < 1e-9, "{g:?}");
+        let se = ((0.06f64 - 0.0004) / 100.0).sqrt();
+        assert!((g[0].bound_points - 100.0 * (0.02 + CONFIDENCE_Z * se)).abs() < 1e-9, "{g:?}");
+        assert!(gaps(&[mode("two", Some(2))], &outcomes, 100.0).is_empty(), "no full search");
     }
 }

@@ -50,13 +50,14 @@ fn a_build_checks_itself_and_lookups_use_what_it_chose() {
     assert_eq!((c.photos, c.seed, c.tolerance_points), (24, 0, 2.0));
     assert!(!db.join(".self-check").exists(), "the check's work folder is removed");
     // Height hits up to the height database's six samples, and the rule: the fewest within 2 points of
-    // full search's R@1, else full search.
+    // full search's R@1 at the gap's upper bound, else full search.
     let ks: Vec<usize> = c.two_stage.iter().map(|t| t.heights_top).collect();
     assert_eq!(ks, [1, 2, 3, 5]);
-    let within = c
-        .two_stage
-        .iter()
-        .find(|t| (c.full_recall_at_1 - t.recall_at_1) * 100.0 <= 2.0 + 1e-9);
+    for t in &c.two_stage {
+        let gap = (c.full_recall_at_1 - t.recall_at_1) * 100.0;
+        assert!(t.gap_bound_points >= gap - 1e-9, "{t:?}");
+    }
+    let within = c.two_stage.iter().find(|t| t.gap_bound_points <= 2.0 + 1e-9);
     match within {
         Some(t) => assert_eq!((c.lookup.heights_top, c.lookup.full), (t.heights_top, false)),
         None => assert!(c.lookup.full && c.advice.is_some()),

@@ -124,6 +124,7 @@ fn manifest_schema_matches_a_built_manifest() {
             two_stage: vec![hevpr::database::TwoStageCheck {
                 heights_top: 5,
                 recall_at_1: 0.8,
+                gap_bound_points: 11.0,
                 memory_usage: 0.3,
             }],
             tolerance_points: 2.0,
