@@ -370,7 +370,13 @@ mod tests {
         // d is +1 for 4 photos and -1 for 2: mean 0.02, variance 0.06 - 0.0004.
         assert!((g[0].points - 2.0).abs() < 1e-9, "{g:?}");
         let se = ((0.06f64 - 0.0004) / 100.0).sqrt();
-        assert!((g[0].bound_points - 100.0 * (0.02 + CONFIDENCE_Z * se)).abs() < 1e-9, "{g:?}");
-        assert!(gaps(&[mode("two", Some(2))], &outcomes, 100.0).is_empty(), "no full search");
+        assert!(
+            (g[0].bound_points - 100.0 * (0.02 + CONFIDENCE_Z * se)).abs() < 1e-9,
+            "{g:?}"
+        );
+        assert!(
+            gaps(&[mode("two", Some(2))], &outcomes, 100.0).is_empty(),
+            "no full search"
+        );
     }
 }
