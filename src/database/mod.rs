@@ -156,7 +156,7 @@ pub struct TwoStageCheck {
     pub heights_top: usize,
     /// R@1 within `threshold_m`, a fraction of the photos with a tile that near.
     pub recall_at_1: f64,
-    /// The one-sided 90% upper bound of full search's R@1 minus this one's on the same photos,
+    /// The one-sided 95% upper bound of full search's R@1 minus this one's on the same photos,
     /// percentage points: what the choice compares with the tolerance.
     pub gap_bound_points: f64,
     /// Descriptor bytes searched over full search's, the mean over photos.
@@ -184,7 +184,7 @@ pub struct SelfCheckEntry {
     pub full_recall_at_1: f64,
     /// Each number of height hits measured.
     pub two_stage: Vec<TwoStageCheck>,
-    /// How far below full search's R@1 (percentage points, at the gap's 90% upper bound) the chosen
+    /// How far below full search's R@1 (percentage points, at the gap's 95% upper bound) the chosen
     /// lookup may be.
     pub tolerance_points: f64,
     /// The chosen lookup: the fewest height hits within the tolerance, or full search.

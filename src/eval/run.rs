@@ -410,7 +410,7 @@ fn default_lookup(
                 full: d.full,
                 ..LookupOptions::DEFAULT
             };
-            (l, format!("chosen by this run: the fewest height hits within {tolerance_points} points of full search's R@1 within {threshold} m at a 90% bound, else full search"))
+            (l, format!("chosen by this run: the fewest height hits within {tolerance_points} points of full search's R@1 within {threshold} m at a 95% bound, else full search"))
         }
     }
 }

@@ -65,9 +65,9 @@ pub fn threshold_m(recipe: &Recipe, m: &Manifest) -> f64 {
         .fold(100.0, f64::max)
 }
 
-/// How sure the choice must be that a lookup is within the tolerance: the one-sided 90% quantile of the
+/// How sure the choice must be that a lookup is within the tolerance: the one-sided 95% quantile of the
 /// normal law, applied to the paired difference of R@1 on the same photos.
-pub const CONFIDENCE_Z: f64 = 1.2816;
+pub const CONFIDENCE_Z: f64 = 1.6449;
 
 /// A two-stage lookup's R@1 against full search's on the same photos, percentage points.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -75,8 +75,9 @@ pub struct Gap {
     pub heights_top: usize,
     /// Full search's R@1 minus this lookup's.
     pub points: f64,
-    /// Its one-sided 90% upper bound: the gap plus [`CONFIDENCE_Z`] standard errors of the paired
-    /// difference.
+    /// Its one-sided 95% upper bound: the gap plus [`CONFIDENCE_Z`] standard errors of the paired
+    /// difference, the variance counting one more discordant photo each way (so that no discordance on
+    /// few photos is not taken as a certainty).
     pub bound_points: f64,
 }
 
@@ -104,7 +105,8 @@ pub fn gaps(modes: &[ModeReport], outcomes: &[QueryOutcome], threshold_m: f64) -
                 .collect();
             let n = d.len().max(1) as f64;
             let mean = d.iter().sum::<f64>() / n;
-            let var = (d.iter().map(|v| v * v).sum::<f64>() / n - mean * mean).max(0.0);
+            let discordant = d.iter().map(|v| v * v).sum::<f64>() + 2.0;
+            let var = (discordant / n - mean * mean).max(0.0);
             Some(Gap {
                 heights_top: m.k?,
                 points: 100.0 * mean,
@@ -135,7 +137,7 @@ pub fn choose(gaps: &[Gap], tolerance_points: f64) -> LookupDefaults {
 }
 
 /// Runs the check of the live snapshot of `locator`'s database, simulating from `recipe`'s imagery, and
-/// returns what it measured (not yet recorded: [`record`] does that).
+/// returns what it measured (not yet recorded: `database::snapshots::record_check` does that).
 pub fn run(recipe: &Recipe, locator: &Locator, opts: &CheckOptions) -> Result<SelfCheckEntry, EvalError> {
     let t = Instant::now();
     let searcher = locator.searcher();
@@ -280,7 +282,7 @@ pub fn summary(c: &SelfCheckEntry) -> String {
         .find(|t| !c.lookup.full && t.heights_top == c.lookup.heights_top)
         .map_or(c.full_recall_at_1, |t| t.recall_at_1);
     format!(
-        "self-check: {} simulated photos ({} realism, seed {}): height R@1 within a level {:.1}%, full search R@1 within {:.0} m {:.1}%, {chosen} {:.1}% (the default lookup: the fewest height hits within {} points of full search at a 90% bound, else full search); refined {:.1}%, within 25 m {:.1}%; calibration {}; {:.1} s",
+        "self-check: {} simulated photos ({} realism, seed {}): height R@1 within a level {:.1}%, full search R@1 within {:.0} m {:.1}%, {chosen} {:.1}% (the default lookup: the fewest height hits within {} points of full search at a 95% bound, else full search); refined {:.1}%, within 25 m {:.1}%; calibration {}; {:.1} s",
         c.photos,
         c.realism,
         c.seed,
@@ -367,9 +369,9 @@ mod tests {
             .collect();
         let g = gaps(&[mode("full", None), mode("two", Some(2))], &outcomes, 100.0);
         assert_eq!(g.len(), 1);
-        // d is +1 for 4 photos and -1 for 2: mean 0.02, variance 0.06 - 0.0004.
+        // d is +1 for 4 photos and -1 for 2: mean 0.02; the variance counts 8 discordant photos.
         assert!((g[0].points - 2.0).abs() < 1e-9, "{g:?}");
-        let se = ((0.06f64 - 0.0004) / 100.0).sqrt();
+        let se = ((0.08f64 - 0.0004) / 100.0).sqrt();
         assert!(
             (g[0].bound_points - 100.0 * (0.02 + CONFIDENCE_Z * se)).abs() < 1e-9,
             "{g:?}"
