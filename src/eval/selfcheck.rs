@@ -47,12 +47,17 @@ impl CheckOptions {
     }
 }
 
-/// Three flight heights a level, at a sixth, a half and five sixths of its range, so photos fly between
-/// the level centres as well as at them.
-pub fn heights(m: &Manifest) -> Vec<Metres> {
-    m.levels
-        .iter()
-        .flat_map(|l| [1.0, 3.0, 5.0].map(|s| Metres(l.min_m + (l.max_m - l.min_m) * s / 6.0)))
+/// One flight height a photo, spread evenly over the levels' whole range (each at the middle of its
+/// share), so that photos fly near the levels' edges, where the height stage confuses neighbours, as
+/// often as at their centres.
+pub fn heights(m: &Manifest, photos: usize) -> Vec<Metres> {
+    let (Some(low), Some(high)) = (m.levels.first(), m.levels.last()) else {
+        return Vec::new();
+    };
+    let (low, span) = (low.min_m, high.max_m - low.min_m);
+    let n = photos.max(1);
+    (0..n)
+        .map(|j| Metres(low + span * (j as f64 + 0.5) / n as f64))
         .collect()
 }
 
@@ -156,7 +161,7 @@ fn measure(recipe: &Recipe, locator: &Locator, opts: &CheckOptions, work: &Path)
     let m = &locator.searcher().manifest;
     let photos = work.join("photos");
     let synth = SynthOptions {
-        heights: heights(m),
+        heights: heights(m, opts.spec.photos),
         count: opts.spec.photos,
         width_px: PHOTO_WIDTH_PX,
         max_yaw: Degrees(180.0),
