@@ -259,7 +259,7 @@ fn advice(lookup: LookupDefaults, height_level_near_at_1: f64, recipe: &Option<S
     let recipe = recipe.as_deref().unwrap_or("RECIPE");
     Some(format!(
         "the height stage names the photo's level (or the next) for {:.0}% of photos{}: train the branches on this imagery \
-         (hevpr train {recipe} --out W.safetensors), then rebuild with them",
+         (hevpr train {recipe}), then rebuild with them",
         height_level_near_at_1 * 100.0,
         if lookup.full {
             ", and no number of height hits comes within the tolerance of full search, so lookups search every level"
