@@ -366,7 +366,7 @@ fn blank_outcomes(truth: &Truth, height_hits: &[Vec<f64>]) -> Vec<QueryOutcome> 
 }
 
 /// Every search mode in turn (full search's recall first, which the HE-VPR(K) ratios divide by), each
-/// query's hits recorded in `outcomes`. The database's own two-stage default is one of them.
+/// query's hits recorded in `outcomes`. The two-stage default a database's self-check chose is one of them.
 fn search_every_mode(
     e: &Encoded,
     (searcher, opts): (&Searcher, &EvalOptions),
@@ -376,7 +376,8 @@ fn search_every_mode(
     let mut full_recall = FullRecall::new();
     let mut ks = opts.ks.clone();
     let own = LookupOptions::for_database(&searcher.manifest);
-    if opts.lookup == DefaultLookup::Database && !own.full && !ks.contains(&own.heights_top) {
+    let chose = searcher.manifest.self_check.is_some() && opts.lookup == DefaultLookup::Database;
+    if chose && !own.full && !ks.contains(&own.heights_top) {
         ks.push(own.heights_top);
         ks.sort_unstable();
     }

@@ -438,6 +438,7 @@ impl<'a> TrainRun<'a> {
             guard_m: self.ground.guard.0,
             branch: o.branch.to_string(),
             heading: if o.sampling.heading_known { "known" } else { "unknown" }.into(),
+            realism: o.sampling.realism,
             seed: s.seed,
             steps: s.steps,
             places_per_batch: s.places_per_batch,
@@ -452,8 +453,8 @@ impl<'a> TrainRun<'a> {
         let identity = weights::Identity {
             architecture: start.config.architecture.clone(),
             source: format!(
-                "{}; branches trained by hevpr train ({} steps, holdout {}, seed {})",
-                start.identity.source, s.steps, o.holdout, s.seed
+                "{}; branches trained by hevpr train ({} steps, holdout {}, seed {}, realism {})",
+                start.identity.source, s.steps, o.holdout, s.seed, o.sampling.realism
             ),
             seed: start.identity.seed,
             weights_sha256: String::new(),

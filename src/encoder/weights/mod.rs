@@ -138,6 +138,10 @@ pub struct Training {
     pub branch: String,
     /// Whether the photos were trained as of known or unknown heading.
     pub heading: String,
+    /// How far the training photos differed from the map (synth-queries' presets; `none` in files of
+    /// older hevpr).
+    #[serde(default)]
+    pub realism: crate::choice::RealismLevel,
     pub seed: u64,
     pub steps: usize,
     pub places_per_batch: usize,
