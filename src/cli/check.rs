@@ -72,8 +72,14 @@ pub fn run(a: CheckArgs) -> CliResult {
 /// The summary line of a check, and its advice.
 pub fn print_check(c: &SelfCheckEntry) {
     println!("{}", selfcheck::summary(c));
-    if let Some(advice) = &c.advice {
-        println!("advice: {advice}");
+    match &c.advice {
+        Some(advice) => println!("advice: {advice}"),
+        None if c.lookup.full => println!(
+            "note: no number of height hits is sure, on {} photos, to stay within {} points of full search; \
+             more photos narrow the bound (hevpr check DB --photos N)",
+            c.photos, c.tolerance_points
+        ),
+        None => {}
     }
 }
 

@@ -250,10 +250,11 @@ fn entry(m: &Manifest, report: &Report, opts: &CheckOptions, threshold: f64, sec
     }
 }
 
-/// Advice when the height stage is what fails: the check fell back to full search, or the top height
-/// hit names the photo's level too seldom.
+/// Advice when the height stage is what fails: its top hit names the photo's level (or the next) too
+/// seldom. (Full search chosen over a working height stage is a bound too wide to certify a two-stage
+/// lookup, not a failure: more photos narrow it.)
 fn advice(lookup: LookupDefaults, height_level_near_at_1: f64, recipe: &Option<String>) -> Option<String> {
-    if !lookup.full && height_level_near_at_1 >= HEIGHT_ADVICE_BELOW {
+    if height_level_near_at_1 >= HEIGHT_ADVICE_BELOW {
         return None;
     }
     let recipe = recipe.as_deref().unwrap_or("RECIPE");

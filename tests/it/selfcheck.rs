@@ -60,8 +60,9 @@ fn a_build_checks_itself_and_lookups_use_what_it_chose() {
     let within = c.two_stage.iter().find(|t| t.gap_bound_points <= 2.0 + 1e-9);
     match within {
         Some(t) => assert_eq!((c.lookup.heights_top, c.lookup.full), (t.heights_top, false)),
-        None => assert!(c.lookup.full && c.advice.is_some()),
+        None => assert!(c.lookup.full),
     }
+    assert_eq!(c.advice.is_some(), c.height_level_near_at_1 < 0.5, "{c:?}");
     assert!(c.threshold_m >= 100.0 && (0.0..=1.0).contains(&c.refined));
     let info = hevpr_ok(&["info", dbs]);
     assert!(info.contains("self-check: 24 simulated photos"), "{info}");
