@@ -39,9 +39,10 @@ for dtype in f16 f32; do
       --examples 4 --out "$work/eval-$dtype" -q > /dev/null
   "$venv/bin/python" tests/independent/check_eval.py "$work/db-$dtype" "$work/eval-$dtype"
 done
-# A partitioned build through a real local Ray cluster (head + one worker on 127.0.0.1) against a plain one.
+# A partitioned build through a real local Ray cluster (head + one worker on 127.0.0.1) against a plain one
+# (no self-check: each database would record its own, with its own time).
 sed -e "s#\.\./samples/#$PWD/samples/#" -e "s#weights = \"default\"#weights = \"$work/tiny.safetensors\"#" \
     -e "s#min_height_m = 100#min_height_m = 300#" -e "s#samples_per_level = 60#samples_per_level = 3#" \
-    -e "s#stride_m = 125#stride_fraction = 1.0#" \
+    -e "s#stride_m = 125#stride_fraction = 1.0#" -e "s#photos = 200#photos = 0#" \
     recipes/sample.toml > "$work/ray.toml"
 "$venv/bin/python" tests/independent/check_ray.py "$(cd "$(dirname "$bin")" && pwd)/hevpr" "$work/ray.toml" "$work"
