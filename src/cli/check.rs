@@ -42,8 +42,7 @@ pub struct CheckArgs {
 
 pub fn run(a: CheckArgs) -> CliResult {
     let locator = a.search.open(&a.db)?;
-    let m = locator.searcher().manifest.clone();
-    let recipe = selfcheck::stored_recipe(&a.db, &m)?;
+    let recipe = selfcheck::stored_recipe(&a.db, &locator.searcher().manifest)?;
     let spec = SelfCheckSpec {
         photos: match (a.photos, recipe.self_check.photos) {
             (Some(p), _) => p as usize,
@@ -58,7 +57,7 @@ pub fn run(a: CheckArgs) -> CliResult {
         ..CheckOptions::of(&recipe, !a.quiet && std::io::stderr().is_terminal())
     };
     let check = selfcheck::run(&recipe, &locator, &opts)?;
-    let m = snapshots::record_check(&a.db, &m, check)?;
+    let m = snapshots::record_check(&a.db, &locator.searcher().manifest, check)?;
     let check = m.self_check.as_ref().expect("just recorded");
     if a.json {
         println!("{}", serde_json::to_string_pretty(check)?);

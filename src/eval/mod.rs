@@ -210,6 +210,13 @@ pub struct QueryOutcome {
     pub localisation: BTreeMap<String, localisation::LocalisationOutcome>,
 }
 
+impl QueryOutcome {
+    /// The localisation the report shows for this query: the known-heading one, else the first.
+    pub fn shown_localisation(&self) -> Option<&localisation::LocalisationOutcome> {
+        (self.localisation.get("known")).or_else(|| self.localisation.values().next())
+    }
+}
+
 /// Timing of the whole run.
 #[derive(Debug, Clone, Serialize)]
 pub struct Timing {

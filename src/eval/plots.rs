@@ -277,7 +277,7 @@ fn refined_cell(
     epsg: Epsg,
     at: (u32, u32),
 ) -> Result<Option<RefinedCell>, EvalError> {
-    let Some(l) = q.localisation.get("known").or_else(|| q.localisation.values().next()) else {
+    let Some(l) = q.shown_localisation() else {
         return Ok(None);
     };
     let corners = &l.footprint;

@@ -318,7 +318,7 @@ fn plot_links(s: &mut String) {
 /// The picture grid and its rows: each example query and its top-1 tile.
 /// A query's refined error for the examples table: metres, or `not refined (reason)`.
 fn refined_error(q: &super::QueryOutcome) -> String {
-    match q.localisation.get("known").or_else(|| q.localisation.values().next()) {
+    match q.shown_localisation() {
         Some(l) if l.reason.is_none() => format!("{:.1}", l.refined.error_m),
         Some(l) => format!("not refined ({})", l.reason_kind.as_ref().map_or("-", |r| r.kind())),
         None => "-".into(),

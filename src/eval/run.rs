@@ -405,12 +405,10 @@ fn default_lookup(
         }
         DefaultLookup::Choose { tolerance_points } => {
             let threshold = opts.thresholds_m[0];
-            let d = selfcheck::choose(&selfcheck::gaps(modes, outcomes, threshold), tolerance_points);
-            let l = LookupOptions {
-                heights_top: d.heights_top,
-                full: d.full,
-                ..LookupOptions::DEFAULT
-            };
+            let l = LookupOptions::of(selfcheck::choose(
+                &selfcheck::gaps(modes, outcomes, threshold),
+                tolerance_points,
+            ));
             (l, format!("chosen by this run: the fewest height hits within {tolerance_points} points of full search's R@1 within {threshold} m at a 95% bound, else full search"))
         }
     }

@@ -226,7 +226,7 @@ fn entry(m: &Manifest, report: &Report, opts: &CheckOptions, threshold: f64, sec
         .map(|c| crate::database::Calibration {
             provenance: format!(
                 "fitted by the self-check of snapshot {} on {photos} photos simulated from its own imagery ({} realism, seed {}, heading known, K = {})",
-                m.snapshot, opts.spec.realism, opts.spec.seed, report.localisation.get("known").map_or(0, |l| l.refine)
+                m.snapshot, opts.spec.realism, opts.spec.seed, known.map_or(0, |l| l.refine)
             ),
             ..c
         });

@@ -94,13 +94,17 @@ impl LookupOptions {
     /// The lookup a database's front ends use unless told otherwise: what its self-check chose (the
     /// manifest's `self_check.lookup`), else [`LookupOptions::DEFAULT`].
     pub fn for_database(m: &Manifest) -> LookupOptions {
-        match &m.self_check {
-            Some(c) => LookupOptions {
-                heights_top: c.lookup.heights_top,
-                full: c.lookup.full,
-                ..LookupOptions::DEFAULT
-            },
-            None => LookupOptions::DEFAULT,
+        m.self_check
+            .as_ref()
+            .map_or(LookupOptions::DEFAULT, |c| LookupOptions::of(c.lookup))
+    }
+
+    /// Recorded lookup defaults, with the default number of place hits.
+    pub fn of(d: crate::database::LookupDefaults) -> LookupOptions {
+        LookupOptions {
+            heights_top: d.heights_top,
+            full: d.full,
+            ..LookupOptions::DEFAULT
         }
     }
 }
