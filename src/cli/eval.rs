@@ -5,6 +5,7 @@ use super::common::SearchArgs;
 use super::CliResult;
 use clap::Args;
 use hevpr::eval::{evaluate, queries, EvalOptions, HeadingMode, QueryFormat};
+use hevpr::localise::MatcherChoice;
 use hevpr::search::{DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use hevpr::units::Epsg;
 use std::path::PathBuf;
@@ -63,6 +64,9 @@ pub struct EvalArgs {
     /// Candidates of the default lookup refined against the database's map (0: none, retrieval only).
     #[arg(long, value_name = "K", default_value_t = hevpr::localise::DEFAULT_CANDIDATES, value_parser = parse_refine)]
     pub refine: usize,
+    /// How photos are matched with the map when refined.
+    #[arg(long, value_parser = choice::<MatcherChoice>(), default_value_t = MatcherChoice::Sift)]
+    pub matcher: MatcherChoice,
 }
 
 /// `--refine K`: 0 to MAX_CANDIDATES.
@@ -114,6 +118,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         headings: a.heading.clone(),
         rotations: a.rotations as usize,
         refine: a.refine,
+        matcher: a.matcher,
         lookup: hevpr::eval::DefaultLookup::Database,
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;

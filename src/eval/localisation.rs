@@ -3,7 +3,7 @@
 //! top tile's centre, the searched heading, the tile's level), and the confidence's calibration.
 
 use super::{angle_between, metrics, HeadingMode, Percentiles};
-use crate::localise::{calibration, Calibration, Localisation, Reason, Refiner};
+use crate::localise::{calibration, Calibration, Localisation, Matcher, Reason, Refiner};
 use crate::search::{Answer, LookupOptions, QueryBatch, Searcher};
 use image::Rgb32FImage;
 use rayon::prelude::*;
@@ -106,6 +106,8 @@ pub struct ModeLocalisation {
     pub top: usize,
     /// Candidates refined (K).
     pub refine: usize,
+    /// How photos were matched with the map: `sift` or `dinov2`.
+    pub matcher: &'static str,
     pub refined: Figures,
     pub retrieval_only: Figures,
     /// Refinement time per query, milliseconds.
@@ -125,7 +127,7 @@ pub struct Truths<'a> {
 /// Refines every query's answer of `lookup` in one heading mode; per query outcomes and the mode's
 /// figures.
 pub fn run(
-    (searcher, refiner): (&Searcher, &Refiner),
+    (searcher, (refiner, matcher)): (&Searcher, (&Refiner, Matcher)),
     batch: &QueryBatch,
     truths: &Truths,
     (lookup, k): (LookupOptions, usize),
@@ -137,7 +139,7 @@ pub fn run(
     let located: Vec<Localisation> = answers
         .iter()
         .enumerate()
-        .map(|(i, a)| refiner.localise(&truths.photos[i], a, k))
+        .map(|(i, a)| refiner.localise_with(&truths.photos[i], a, k, matcher))
         .collect();
     let outcomes: Vec<LocalisationOutcome> = (0..answers.len())
         .into_par_iter()
@@ -173,6 +175,7 @@ pub fn run(
         full: lookup.full,
         top: lookup.top,
         refine: k,
+        matcher: matcher.name(),
         refined: figures(outcomes.iter().map(|o| &o.refined)),
         retrieval_only: figures(outcomes.iter().map(|o| &o.retrieval_only)),
         refine_ms: Percentiles {

@@ -84,6 +84,8 @@ pub struct EvalOptions {
     pub rotations: usize,
     /// Candidates of the default lookup refined against the map (0: none).
     pub refine: usize,
+    /// How refinement matches photos with the map.
+    pub matcher: crate::localise::MatcherChoice,
     /// Which lookup is the default one, whose answers are refined.
     pub lookup: DefaultLookup,
 }
@@ -128,6 +130,7 @@ impl Default for EvalOptions {
             headings: Vec::new(),
             rotations: crate::search::DEFAULT_ROTATIONS,
             refine: crate::localise::DEFAULT_CANDIDATES,
+            matcher: crate::localise::MatcherChoice::Sift,
             lookup: DefaultLookup::Database,
         }
     }

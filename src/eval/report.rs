@@ -251,6 +251,9 @@ fn localisation_table(s: &mut String, r: &Report) {
         return;
     }
     let _ = writeln!(s, "## Localisation (the default lookup's answers)\n");
+    if let Some(l) = r.localisation.values().next() {
+        let _ = writeln!(s, "Top {} candidates refined, matched by {}.\n", l.refine, l.matcher);
+    }
     let _ = writeln!(
         s,
         "| Heading | Answer | refined % | median / mean / p90 error (m) | within 5 / 10 / 25 / 50 m (%) | heading error median / p90 (deg) | height error median (%) | precision / coverage at confidence 0.9 (%) | ECE | refine p50 / p95 (ms) |"

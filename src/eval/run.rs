@@ -14,7 +14,7 @@ use crate::encoder::{preprocess, Encoder};
 use crate::error::FileError;
 use crate::heading::{Heading, HeadingSource};
 use crate::imagery::transform_points;
-use crate::localise::Refiner;
+use crate::localise::{Matcher, Refiner};
 use crate::search::{Locator, LookupOptions, Orientation, QueryBatch, QueryPhoto, Searcher};
 use crate::units::Epsg;
 use rayon::prelude::*;
@@ -417,7 +417,7 @@ fn default_lookup(
 /// The localisation stage: each heading mode's `lookup` refined, its figures by mode key, each query's
 /// recorded in `outcomes`.
 fn localise_modes(
-    (searcher, refiner, opts): (&Searcher, &Refiner, &EvalOptions),
+    (searcher, refiner, opts): (&Searcher, (&Refiner, Matcher), &EvalOptions),
     lookup: LookupOptions,
     e: &Encoded,
     truth: &Truth,
@@ -506,7 +506,8 @@ pub(super) fn run(
     let t_refine = Instant::now();
     let refiner = Refiner::open(&searcher.db, m);
     let (lookup, lookup_source) = default_lookup(searcher, (&modes, &outcomes), opts);
-    let located = localise_modes((searcher, &refiner, opts), lookup, &e, &truth, &mut outcomes)?;
+    let matched = (&refiner, opts.matcher.with(encoder));
+    let located = localise_modes((searcher, matched, opts), lookup, &e, &truth, &mut outcomes)?;
     let refine_s = t_refine.elapsed().as_secs_f64();
 
     let no_positive = opts

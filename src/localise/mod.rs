@@ -10,6 +10,7 @@
 //! the top tile's centre, `refined: false` and the reason; never with a made-up position.
 
 pub mod calibration;
+mod dense;
 pub mod features;
 pub mod fit;
 pub mod pose;
@@ -18,6 +19,7 @@ pub use calibration::Calibration;
 
 use crate::camera::Camera;
 use crate::database::{Manifest, MANIFEST};
+use crate::encoder::Encoder;
 use crate::heading::{Heading, HeadingSource};
 use crate::imagery::{self, GroundWindow, MapRaster};
 use crate::search::{Answer, PlaceHit};
@@ -57,6 +59,52 @@ const MIN_INLIERS_SIMILARITY: usize = 8;
 const MAX_SCALE_FACTOR: f64 = 3.0;
 /// A fitted tilt beyond this is not a downward photo.
 const MAX_TILT_DEG: f64 = 30.0;
+
+/// How a photo is matched with the map.
+#[derive(Clone, Copy)]
+pub enum Matcher<'a> {
+    /// SIFT keypoints and Lowe's ratio test: rotation-invariant, the default.
+    Sift,
+    /// DINOv2 patch tokens of this encoder's backbone, coarse, then refined by correlation; the photo
+    /// is turned north-up by the heading its answer was searched with. Slower and less accurate here
+    /// (benches/README.md, "Matchers").
+    Dense(&'a Encoder),
+}
+
+impl Matcher<'_> {
+    /// The matcher's name, as [`MatcherChoice`] spells it.
+    pub fn name(&self) -> &'static str {
+        use crate::choice::Choice;
+        match self {
+            Matcher::Sift => MatcherChoice::Sift.name(),
+            Matcher::Dense(_) => MatcherChoice::Dinov2.name(),
+        }
+    }
+}
+
+/// Which matcher a front end asks for, by name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatcherChoice {
+    #[default]
+    Sift,
+    Dinov2,
+}
+
+crate::choices!(MatcherChoice {
+    Sift => "sift": "SIFT keypoints and Lowe's ratio test (rotation-invariant)",
+    Dinov2 => "dinov2": "DINOv2 patch tokens of the database's encoder, then correlation (the photo turned north-up by its heading)",
+});
+
+impl MatcherChoice {
+    /// The matcher, with `encoder` for the dense one.
+    pub fn with(self, encoder: &Encoder) -> Matcher<'_> {
+        match self {
+            MatcherChoice::Sift => Matcher::Sift,
+            MatcherChoice::Dinov2 => Matcher::Dense(encoder),
+        }
+    }
+}
 
 /// Why an answer is not refined.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -335,13 +383,18 @@ impl Refiner {
 
     /// Localises `photo` from `answer`: its top `k` hits refined against the map (none with `k` 0).
     pub fn localise(&self, photo: &Rgb32FImage, answer: &Answer, k: usize) -> Localisation {
+        self.localise_with(photo, answer, k, Matcher::Sift)
+    }
+
+    /// [`Refiner::localise`] with the photo matched by `matcher`.
+    pub fn localise_with(&self, photo: &Rgb32FImage, answer: &Answer, k: usize, matcher: Matcher) -> Localisation {
         let t = Instant::now();
         let mut out = self.unrefined(answer);
         let reason = match (&self.map, answer.hits.first()) {
             (_, None) => Reason::NoHits,
             _ if k == 0 => Reason::Off,
             (Err(r), _) => r.clone(),
-            (Ok(map), Some(top)) => match self.refine(map, photo, &answer.hits[..k.min(answer.hits.len())], top) {
+            (Ok(map), Some(top)) => match self.refine(map, photo, (answer, k), top, matcher) {
                 Ok((best, times)) => {
                     self.apply(&mut out, &best, times);
                     out.times.total = t.elapsed().as_secs_f64() * 1e3;
@@ -427,14 +480,35 @@ impl Refiner {
         };
     }
 
-    /// Refines `hits` in parallel; the best-supported fit, or why none is usable.
+    /// Refines the answer's top `k` hits, in parallel where the matcher allows; the best-supported fit,
+    /// or why none is usable.
     fn refine(
+        &self,
+        map: &MapSource,
+        photo: &Rgb32FImage,
+        (answer, k): (&Answer, usize),
+        top: &PlaceHit,
+        matcher: Matcher,
+    ) -> Result<(CandidateFit, RefineTimes), (Reason, RefineTimes)> {
+        let hits = &answer.hits[..k.min(answer.hits.len())];
+        let (fits, times) = match matcher {
+            Matcher::Sift => self.refine_sift(map, photo, hits, top)?,
+            Matcher::Dense(encoder) => {
+                let heading = answer.heading.deg.unwrap_or(0.0);
+                self.refine_dense(map, photo, hits, (encoder, heading))?
+            }
+        };
+        pick(fits, times)
+    }
+
+    /// Each candidate's SIFT fit, the photo's features computed once.
+    fn refine_sift(
         &self,
         map: &MapSource,
         photo: &Rgb32FImage,
         hits: &[PlaceHit],
         top: &PlaceHit,
-    ) -> Result<(CandidateFit, RefineTimes), (Reason, RefineTimes)> {
+    ) -> Result<(Vec<CandidateFit>, RefineTimes), (Reason, RefineTimes)> {
         let (w, h) = (photo.width() as f64, photo.height() as f64);
         let focal = self.camera.focal_px.0 * w / self.camera.width_px.0;
         // The working resolution: the photo's own at the top hit's height, coarsened to the map's (up
@@ -446,7 +520,7 @@ impl Refiner {
         let scale = photo_gsd / gsd;
         let t = Instant::now();
         let feats = photo_features(photo, scale);
-        let mut times = RefineTimes {
+        let times = RefineTimes {
             features: t.elapsed().as_secs_f64() * 1e3,
             ..RefineTimes::default()
         };
@@ -463,20 +537,7 @@ impl Refiner {
             .into_par_iter()
             .map(|i| self.candidate(map, &feats, &camera, gsd, i + 1, &hits[i]))
             .collect();
-        for f in &fits {
-            times.read += f.times.read;
-            times.features += f.times.features;
-            times.r#match += f.times.r#match;
-            times.fit += f.times.fit;
-        }
-        let best = fits.iter().filter(|f| f.result.is_ok()).max_by(|a, b| {
-            let (x, y) = (a.result.as_ref().unwrap(), b.result.as_ref().unwrap());
-            x.inliers.cmp(&y.inliers).then(b.rank.cmp(&a.rank))
-        });
-        match best {
-            Some(b) => Ok((b.clone(), times)),
-            None => Err((worst_case(&fits), times)),
-        }
+        Ok((fits, times))
     }
 
     /// One candidate: its map window read, matched and fitted.
@@ -609,6 +670,25 @@ fn fit_pose(
         inliers: f.inlier_count(),
         rms_px: f.rms_px,
     })
+}
+
+/// The best-supported of `fits` (most inliers, then the better retrieval rank) with every stage's time
+/// added to `times`, or the reason none is usable.
+fn pick(fits: Vec<CandidateFit>, mut times: RefineTimes) -> Result<(CandidateFit, RefineTimes), (Reason, RefineTimes)> {
+    for f in &fits {
+        times.read += f.times.read;
+        times.features += f.times.features;
+        times.r#match += f.times.r#match;
+        times.fit += f.times.fit;
+    }
+    let best = fits.iter().filter(|f| f.result.is_ok()).max_by(|a, b| {
+        let (x, y) = (a.result.as_ref().unwrap(), b.result.as_ref().unwrap());
+        x.inliers.cmp(&y.inliers).then(b.rank.cmp(&a.rank))
+    });
+    match best {
+        Some(b) => Ok((b.clone(), times)),
+        None => Err((worst_case(&fits), times)),
+    }
 }
 
 /// The hits whose windows are read, by index: a hit whose centre lies within WINDOW_OVERLAP tile sides

@@ -1,15 +1,15 @@
 //! Localisation: a map window warped by a known homography is recovered; a photo rendered at a known
 //! pose (tilted) refines to its position, heading and height from the database's own COG; photos without
 //! texture, without matches or mirrored answer unrefined with their reason; a database without a map
-//! answers unrefined and says why; `query` and `serve` give the same answer shape, and `--refine 0` turns
+//! answers unrefined and says why; the DINOv2 matcher refines the same photo given its heading; `query` and `serve` give the same answer shape, and `--refine 0` turns
 //! it off.
 
 use crate::common::*;
 use hevpr::database::Manifest;
-use hevpr::heading::Heading;
+use hevpr::heading::{Heading, HeadingSource};
 use hevpr::imagery::{GroundWindow, MapRaster, Mosaic};
 use hevpr::localise::pose::{apply, Mat3};
-use hevpr::localise::{features, fit, Reason, Refiner};
+use hevpr::localise::{features, fit, Matcher, Reason, Refiner};
 use hevpr::recipe::Recipe;
 use hevpr::render::{render_frame, Frame};
 use hevpr::search::{Answer, PlaceHit, StageTimes};
@@ -207,6 +207,41 @@ fn a_tilted_photo_refines_to_its_position_heading_and_height_and_bad_photos_say_
     if l.refined {
         assert!((l.x_m - x).hypot(l.y_m - y) < 5.0, "placed {l:?}");
     }
+}
+
+#[test]
+fn the_dinov2_matcher_refines_a_tilted_photo_given_its_heading_and_a_blank_one_says_why() {
+    let Some(model) = default_model() else { return };
+    let encoder = hevpr::encoder::Encoder::load(&model).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let w = tiny_weights(dir.path());
+    let (db, recipe) = upper_levels_db(dir.path(), &w);
+    let m = Manifest::load(&db).unwrap();
+    let refiner = Refiner::open(&db, &m);
+    let g = m.map.as_ref().unwrap().grid;
+    // The photo of the SIFT test above: 540 m up, pitched 7 and rolled -4 degrees, heading 125.
+    let (x, y) = (g.min_x_m + 1300.0, g.max_y_m - 1000.0);
+    let photo = render(&recipe, &frame(x, y, 540.0, 125.0, 7.0, -4.0));
+    let mut answer = answer_near(&db, x + 45.0, y - 40.0, 5);
+    // Its tokens are not rotation-invariant: the photo is turned by the heading it was searched with.
+    answer.heading = Heading::new(Degrees(125.0), HeadingSource::Explicit);
+    let dense = Matcher::Dense(&encoder);
+    assert_eq!(dense.name(), "dinov2");
+    let l = refiner.localise_with(&photo, &answer, 5, dense);
+    assert!(l.refined, "{:?}", l.reason);
+    let err = (l.x_m - x).hypot(l.y_m - y);
+    assert!(err < 5.0, "{err:.1} m off: {l:?}");
+    let dh = (l.heading.deg.unwrap() - 125.0 + 540.0).rem_euclid(360.0) - 180.0;
+    assert!(dh.abs() < 1.5, "heading {dh:.2} degrees off");
+    assert!((l.height_m - 540.0).abs() < 0.03 * 540.0, "height {}", l.height_m);
+    assert!(l.times.features > 0.0 && l.times.read > 0.0, "{:?}", l.times);
+
+    let blank = Rgb32FImage::from_pixel(400, 300, image::Rgb([0.3, 0.4, 0.5]));
+    let l = refiner.localise_with(&blank, &answer, 5, dense);
+    assert!(matches!(l.reason, Some(Reason::NoTexture { .. })), "{:?}", l.reason);
+    // Mirrored, it is not placed.
+    let l = refiner.localise_with(&image::imageops::flip_horizontal(&photo), &answer, 5, dense);
+    assert!(!l.refined, "a mirrored photo was placed at {}, {}", l.x_m, l.y_m);
 }
 
 #[test]
