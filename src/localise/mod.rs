@@ -5,6 +5,9 @@
 //! pose: the ground point below it is the position, its yaw the heading, its distance to the map plane
 //! the height. The best-supported candidate is the answer, so verification also re-ranks; the answer
 //! keeps the retrieval rank it came from, and a calibrated confidence that it lies within 25 m.
+//! Candidates are fitted in retrieval order, as many at once as there are threads, and a fit with many
+//! inliers settles the answer. A second matcher, DINOv2 patch tokens of the encoder's backbone, is
+//! measured against SIFT (`dense`; benches/README.md, "Matchers").
 //!
 //! Photos that cannot be refined (no map, no texture, too few matches, a degenerate fit) answer with
 //! the top tile's centre, `refined: false` and the reason; never with a made-up position.
@@ -55,6 +58,10 @@ const MIN_MATCHES: usize = 8;
 /// Inliers a fit needs: a homography, a similarity.
 const MIN_INLIERS_HOMOGRAPHY: usize = 12;
 const MIN_INLIERS_SIMILARITY: usize = 8;
+/// A fit that keeps this many inliers settles the answer: candidates after it are not read. Every fit
+/// that passed the checks on 1,161 refined answers of the sample's east half lay within 25 m, and 90%
+/// of them kept at least this many (benches/README.md, "Speed").
+const SETTLED_INLIERS: usize = 32;
 /// A fitted height outside this factor of the candidate level's height is an extreme scale.
 const MAX_SCALE_FACTOR: f64 = 3.0;
 /// A fitted tilt beyond this is not a downward photo.
@@ -501,7 +508,8 @@ impl Refiner {
         pick(fits, times)
     }
 
-    /// Each candidate's SIFT fit, the photo's features computed once.
+    /// The candidates' SIFT fits, the photo's features computed once: in retrieval order, as many at
+    /// once as there are threads, until one settles the answer.
     fn refine_sift(
         &self,
         map: &MapSource,
@@ -533,10 +541,18 @@ impl Refiner {
             cy: h / 2.0,
             scale,
         };
-        let fits: Vec<CandidateFit> = distinct_windows(hits)
-            .into_par_iter()
-            .map(|i| self.candidate(map, &feats, &camera, gsd, i + 1, &hits[i]))
-            .collect();
+        let mut fits: Vec<CandidateFit> = Vec::new();
+        for round in distinct_windows(hits).chunks(rayon::current_num_threads().max(1)) {
+            fits.par_extend(
+                round
+                    .par_iter()
+                    .map(|&i| self.candidate(map, &feats, &camera, gsd, i + 1, &hits[i])),
+            );
+            let settled = |f: &CandidateFit| f.result.as_ref().is_ok_and(|r| r.inliers >= SETTLED_INLIERS);
+            if fits.iter().any(settled) {
+                break;
+            }
+        }
         Ok((fits, times))
     }
 
