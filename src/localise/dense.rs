@@ -385,6 +385,11 @@ fn argmax_f64(v: &[f64]) -> usize {
         .map_or(0, |(i, _)| i)
 }
 
+/// A candidate's window as read: the hit's index, the window, its pixels and coverage or why not.
+type WindowRead = (usize, GroundWindow, Result<(Vec<u8>, f64), String>);
+/// A candidate to match: the hit's index, its window, the window's pixels and tokens or why not.
+type Job<'a> = (usize, &'a GroundWindow, Result<(&'a [u8], Tokens), Reason>);
+
 impl super::Refiner {
     /// Each candidate's dense fit: the windows read (in parallel), the photo and every window encoded
     /// in one backbone pass, then each window matched and fitted (in parallel).
@@ -413,7 +418,7 @@ impl super::Refiner {
             return Err((Reason::NoTexture { features: textured }, times));
         }
         let t = Instant::now();
-        let reads: Vec<(usize, GroundWindow, Result<(Vec<u8>, f64), String>)> = distinct_windows(hits)
+        let reads: Vec<WindowRead> = distinct_windows(hits)
             .into_par_iter()
             .map(|i| {
                 let r = &hits[i].record;
@@ -445,7 +450,7 @@ impl super::Refiner {
         // Working pixels of the rounded working copy, to the unrounded scale the fit maps back through.
         let fix = [w * scale / side.grey.w as f64, h * scale / side.grey.h as f64];
         let mut next = wtoks.into_iter();
-        let jobs: Vec<(usize, &GroundWindow, Result<(&[u8], Tokens), Reason>)> = reads
+        let jobs: Vec<Job> = reads
             .iter()
             .map(|(i, window, read)| {
                 let job = match read {

@@ -17,8 +17,12 @@ mod dense;
 pub mod features;
 pub mod fit;
 pub mod pose;
+mod reason;
+mod view;
 
 pub use calibration::Calibration;
+pub use reason::Reason;
+pub use view::{HeadingOut, LocalisationView, LocatedView, PositionView};
 
 use crate::camera::Camera;
 use crate::database::{Manifest, MANIFEST};
@@ -113,69 +117,6 @@ impl MatcherChoice {
     }
 }
 
-/// Why an answer is not refined.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum Reason {
-    /// Refinement was turned off (`--refine 0`, `?refine=0`).
-    Off,
-    /// The database keeps no map: built with `[refine] map = false`, or by an older hevpr.
-    NoMap,
-    /// The database's map could not be opened.
-    MapUnreadable { message: String },
-    /// The place stage returned no hits.
-    NoHits,
-    /// The photo has too little texture to match (water, a flat field, a blank frame).
-    NoTexture { features: usize },
-    /// No candidate had enough matches to fit.
-    TooFewMatches { best: usize },
-    /// No fit kept enough inliers.
-    TooFewInliers { best: usize },
-    /// Every fit with enough inliers was one no camera over flat ground makes.
-    Degenerate { message: String },
-}
-
-impl Reason {
-    /// The reason's JSON tag (`kind`).
-    pub fn kind(&self) -> &'static str {
-        match self {
-            Reason::Off => "off",
-            Reason::NoMap => "no_map",
-            Reason::MapUnreadable { .. } => "map_unreadable",
-            Reason::NoHits => "no_hits",
-            Reason::NoTexture { .. } => "no_texture",
-            Reason::TooFewMatches { .. } => "too_few_matches",
-            Reason::TooFewInliers { .. } => "too_few_inliers",
-            Reason::Degenerate { .. } => "degenerate",
-        }
-    }
-}
-
-impl std::fmt::Display for Reason {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Reason::Off => write!(f, "refinement is off"),
-            Reason::NoMap => write!(
-                f,
-                "the database keeps no map (built with [refine] map = false or by an older hevpr): answered with the top tile; rebuild to refine"
-            ),
-            Reason::MapUnreadable { message } => write!(f, "the database's map cannot be read: {message}"),
-            Reason::NoHits => write!(f, "the place stage found no tiles"),
-            Reason::NoTexture { features } => {
-                write!(f, "the photo has too little texture to match ({features} keypoints, {MIN_PHOTO_FEATURES} needed)")
-            }
-            Reason::TooFewMatches { best } => {
-                write!(f, "too few matches with the map (best candidate {best}, {MIN_MATCHES} needed)")
-            }
-            Reason::TooFewInliers { best } => write!(
-                f,
-                "no consistent fit with the map (best candidate {best} inliers, {MIN_INLIERS_SIMILARITY} needed)"
-            ),
-            Reason::Degenerate { message } => write!(f, "degenerate fit: {message}"),
-        }
-    }
-}
-
 /// Milliseconds per stage of a refinement, summed over its candidates (which run in parallel, so
 /// `total` may be less than their sum).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
@@ -217,89 +158,6 @@ pub struct Localisation {
     /// left) as fitted, or the top tile's square when not refined.
     pub footprint: Vec<[f64; 2]>,
     pub times: RefineTimes,
-}
-
-/// A position as answers show it.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct PositionView {
-    pub x_m: f64,
-    pub y_m: f64,
-    pub epsg: u32,
-    pub lon: f64,
-    pub lat: f64,
-}
-
-/// A localisation as the command line's JSON and the HTTP API show it, flattened into the answer.
-#[derive(Debug, Clone, Serialize)]
-pub struct LocalisationView<'a> {
-    pub position: PositionView,
-    /// The answer's heading: fitted when refined.
-    pub heading: HeadingOut,
-    pub height_m: f64,
-    pub confidence: f64,
-    pub refined: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason_kind: Option<&'a Reason>,
-    pub tilt_deg: Option<f64>,
-    pub model: Option<Model>,
-    pub matches: usize,
-    pub inliers: usize,
-    pub rank: usize,
-    /// The footprint's corners in `position.epsg`.
-    pub footprint: &'a [[f64; 2]],
-    pub refine_ms: RefineTimes,
-}
-
-/// An answer as front ends show it: the search's fields and the localisation's, flattened together.
-#[derive(Debug, Clone, Serialize)]
-pub struct LocatedView<'a> {
-    #[serde(flatten)]
-    pub answer: crate::search::AnswerView<'a>,
-    #[serde(flatten)]
-    pub localisation: LocalisationView<'a>,
-}
-
-/// A heading as an answer gives it.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct HeadingOut {
-    pub deg: Option<f64>,
-    pub source: &'static str,
-}
-
-impl Localisation {
-    pub fn view(&self) -> LocalisationView<'_> {
-        LocalisationView {
-            position: PositionView {
-                x_m: self.x_m,
-                y_m: self.y_m,
-                epsg: self.epsg,
-                lon: self.lon,
-                lat: self.lat,
-            },
-            heading: HeadingOut {
-                deg: self.heading.deg,
-                source: if self.refined {
-                    "fitted"
-                } else {
-                    self.heading.source.name()
-                },
-            },
-            height_m: self.height_m,
-            confidence: self.confidence,
-            refined: self.refined,
-            reason: self.reason.as_ref().map(|r| r.to_string()),
-            reason_kind: self.reason.as_ref(),
-            tilt_deg: self.tilt_deg,
-            model: self.model,
-            matches: self.matches,
-            inliers: self.inliers,
-            rank: self.rank,
-            footprint: &self.footprint,
-            refine_ms: self.times,
-        }
-    }
 }
 
 /// What one candidate's fit gave.
