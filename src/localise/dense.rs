@@ -114,9 +114,12 @@ impl PhotoSide {
             heading_rad: t,
         };
         let (ww, wh) = (w as f64, h as f64);
+        let mut on_photo = vec![false; size * size];
         for (u, v, px) in side.canvas.enumerate_pixels_mut() {
             let (c, r) = working_of(t, size, ww, wh, u as f64 + 0.5, v as f64 + 0.5);
-            px.0 = if (0.0..ww).contains(&c) && (0.0..wh).contains(&r) {
+            let inside = (0.0..ww).contains(&c) && (0.0..wh).contains(&r);
+            on_photo[v as usize * size + u as usize] = inside;
+            px.0 = if inside {
                 preprocess::bilinear(&work, c, r)
             } else {
                 MEAN
@@ -127,11 +130,7 @@ impl PhotoSide {
             .map(|i| {
                 let (pu, pv) = ((i % g) * patch, (i / g) * patch);
                 let n = (0..patch * patch)
-                    .filter(|&k| {
-                        let (u, v) = ((pu + k % patch) as f64 + 0.5, (pv + k / patch) as f64 + 0.5);
-                        let (c, r) = working_of(t, size, ww, wh, u, v);
-                        (0.0..ww).contains(&c) && (0.0..wh).contains(&r)
-                    })
+                    .filter(|&k| on_photo[(pv + k / patch) * size + pu + k % patch])
                     .count();
                 n as f64 >= MIN_PATCH_INSIDE * (patch * patch) as f64
             })
@@ -199,9 +198,9 @@ pub(super) fn encode(encoder: &Encoder, photo: &PhotoSide, windows: &[&[u8]]) ->
     }
     let b = 1 + windows.len() * WINDOW_CROPS * WINDOW_CROPS;
     let t = Tensor::from_vec(data, (b, 3, size, size), encoder.device()).map_err(|e| e.to_string())?;
-    let blocks = encoder.model().blocks(&t).map_err(|e| e.to_string())?;
-    let x = &blocks[blocks.len().saturating_sub(1 + TOKEN_BLOCK_FROM_END)];
-    let rows = unit_tokens(x).map_err(|e| e.to_string())?;
+    let n = encoder.config.depth.saturating_sub(TOKEN_BLOCK_FROM_END);
+    let x = encoder.model().block(&t, n).map_err(|e| e.to_string())?;
+    let rows = unit_tokens(&x).map_err(|e| e.to_string())?;
     let dim = rows.len() / (b * g * g);
     let row = |img: usize, i: usize| &rows[(img * g * g + i) * dim..(img * g * g + i + 1) * dim];
     let centre = |i: usize| {
@@ -307,63 +306,88 @@ pub(super) fn fine(photo: &Grey, window: &Grey, h: &Mat3) -> Vec<([f64; 2], [f64
     let Some(inv) = pose::inverse(h) else {
         return Vec::new();
     };
-    let r = TEMPLATE_RADIUS_PX;
-    let s = SEARCH_RADIUS_PX;
+    let (r, s) = (TEMPLATE_RADIUS_PX, SEARCH_RADIUS_PX);
     let side = (2 * r + 1) as usize;
+    // The window around a point, read once: every offset's patch is a part of it.
+    let reach = (2 * (r + s) + 1) as usize;
+    let n = (2 * s + 1) as usize;
+    let (mut tpl, mut win) = (vec![0f64; side * side], vec![0f64; side * side]);
+    let mut region: Vec<Option<f64>> = vec![None; reach * reach];
+    let mut scores = vec![f64::MIN; n * n];
     let mut out = Vec::new();
-    let mut tpl = vec![0f64; side * side];
-    for gy in (FINE_STEP_PX / 2..photo.h).step_by(FINE_STEP_PX) {
-        'point: for gx in (FINE_STEP_PX / 2..photo.w).step_by(FINE_STEP_PX) {
-            let p = [gx as f64, gy as f64];
-            let Some(q) = pose::apply(h, p[0], p[1]) else { continue };
-            let (qx, qy) = (q.0.round(), q.1.round());
-            for (k, t) in tpl.iter_mut().enumerate() {
-                let (dx, dy) = ((k % side) as i64 - r, (k / side) as i64 - r);
-                let Some(src) = pose::apply(&inv, qx + dx as f64, qy + dy as f64) else {
-                    continue 'point;
-                };
-                match photo.at(src.0, src.1) {
-                    Some(v) => *t = v,
-                    None => continue 'point,
-                }
-            }
-            let Some(tn) = zero_mean(&mut tpl) else { continue };
-            let score = |ox: i64, oy: i64| -> Option<f64> {
-                let mut win = vec![0f64; side * side];
-                for (k, w) in win.iter_mut().enumerate() {
-                    let (dx, dy) = ((k % side) as i64 - r + ox, (k / side) as i64 - r + oy);
-                    *w = window.at(qx + dx as f64, qy + dy as f64)?;
-                }
-                let wn = zero_mean(&mut win)?;
-                Some(tpl.iter().zip(&win).map(|(a, b)| a * b).sum::<f64>() / (tn * wn))
+    for p in grid(photo) {
+        let Some(q) = pose::apply(h, p[0], p[1]) else { continue };
+        let (qx, qy) = (q.0.round(), q.1.round());
+        let from_photo = |dx: i64, dy: i64| {
+            let src = pose::apply(&inv, qx + dx as f64, qy + dy as f64)?;
+            photo.at(src.0, src.1)
+        };
+        if !fill(&mut tpl, from_photo) {
+            continue;
+        }
+        let Some(tn) = zero_mean(&mut tpl) else { continue };
+        let c = r + s;
+        for (k, v) in region.iter_mut().enumerate() {
+            let (dx, dy) = ((k % reach) as i64 - c, (k / reach) as i64 - c);
+            *v = window.at(qx + dx as f64, qy + dy as f64);
+        }
+        for (k, sc) in scores.iter_mut().enumerate() {
+            let (ox, oy) = ((k % n) as i64 - s, (k / n) as i64 - s);
+            let at = |dx: i64, dy: i64| region[((dy + oy + c) as usize) * reach + (dx + ox + c) as usize];
+            *sc = match fill(&mut win, at).then(|| zero_mean(&mut win)).flatten() {
+                Some(wn) => tpl.iter().zip(&win).map(|(a, b)| a * b).sum::<f64>() / (tn * wn),
+                None => f64::MIN,
             };
-            let n = (2 * s + 1) as usize;
-            let mut scores = vec![f64::MIN; n * n];
-            for (k, sc) in scores.iter_mut().enumerate() {
-                if let Some(v) = score((k % n) as i64 - s, (k / n) as i64 - s) {
-                    *sc = v;
-                }
-            }
-            let best = argmax_f64(&scores);
-            let (bx, by) = (best % n, best / n);
-            if scores[best] < MIN_CORRELATION || bx == 0 || by == 0 || bx == n - 1 || by == n - 1 {
-                continue;
-            }
-            let peak = |a: f64, c: f64, b: f64| {
-                let d = a - 2.0 * c + b;
-                if d.abs() < 1e-12 {
-                    0.0
-                } else {
-                    (0.5 * (a - b) / d).clamp(-0.5, 0.5)
-                }
-            };
-            let ox = peak(scores[best - 1], scores[best], scores[best + 1]);
-            let oy = peak(scores[best - n], scores[best], scores[best + n]);
-            let m = [qx + (bx as i64 - s) as f64 + ox, qy + (by as i64 - s) as f64 + oy];
-            out.push((p, m));
+        }
+        if let Some(m) = peak(&scores, n) {
+            out.push((p, [qx + m[0] - s as f64, qy + m[1] - s as f64]));
         }
     }
     out
+}
+
+/// The fine grid's points on the working photo.
+fn grid(photo: &Grey) -> impl Iterator<Item = [f64; 2]> + '_ {
+    (FINE_STEP_PX / 2..photo.h).step_by(FINE_STEP_PX).flat_map(move |y| {
+        (FINE_STEP_PX / 2..photo.w)
+            .step_by(FINE_STEP_PX)
+            .map(move |x| [x as f64, y as f64])
+    })
+}
+
+/// Fills a square template (offsets -r..=r from its centre, row by row) from `sample`; false when a
+/// sample is missing.
+fn fill(tpl: &mut [f64], sample: impl Fn(i64, i64) -> Option<f64>) -> bool {
+    let side = (tpl.len() as f64).sqrt() as usize;
+    let r = (side / 2) as i64;
+    for (k, t) in tpl.iter_mut().enumerate() {
+        match sample((k % side) as i64 - r, (k / side) as i64 - r) {
+            Some(v) => *t = v,
+            None => return false,
+        }
+    }
+    true
+}
+
+/// The sub-pixel position (offset column, row from the search area's corner) of the best of `n` x `n`
+/// correlation scores, when it reaches MIN_CORRELATION inside the area's border.
+fn peak(scores: &[f64], n: usize) -> Option<[f64; 2]> {
+    let best = argmax_f64(scores);
+    let (bx, by) = (best % n, best / n);
+    if scores[best] < MIN_CORRELATION || bx == 0 || by == 0 || bx == n - 1 || by == n - 1 {
+        return None;
+    }
+    let vertex = |a: f64, c: f64, b: f64| {
+        let d = a - 2.0 * c + b;
+        if d.abs() < 1e-12 {
+            0.0
+        } else {
+            (0.5 * (a - b) / d).clamp(-0.5, 0.5)
+        }
+    };
+    let ox = vertex(scores[best - 1], scores[best], scores[best + 1]);
+    let oy = vertex(scores[best - n], scores[best], scores[best + n]);
+    Some([bx as f64 + ox, by as f64 + oy])
 }
 
 /// Subtracts the mean; the remaining norm, None when the values are too flat to correlate.
@@ -403,8 +427,7 @@ impl super::Refiner {
         let mut times = RefineTimes::default();
         let (size, patch) = (encoder.config.image_size, encoder.config.patch);
         let px = size * WINDOW_CROPS;
-        let (w, h) = (photo.width() as f64, photo.height() as f64);
-        let focal = self.camera.focal_px.0 * w / self.camera.width_px.0;
+        let focal = self.focal_px(photo);
         // Every window spans WINDOW_SIDES of the top hit's tile at one resolution, the photo's working
         // copy at the same: DINOv2's tokens are not scale-invariant.
         let top = &hits[0].record;
@@ -441,14 +464,12 @@ impl super::Refiner {
         let (ptoks, wtoks) =
             encode(encoder, &side, &usable).map_err(|message| (Reason::MapUnreadable { message }, times))?;
         times.features += t.elapsed().as_secs_f64() * 1e3;
-        let camera = Intrinsics {
-            focal,
-            cx: w / 2.0,
-            cy: h / 2.0,
-            scale,
-        };
+        let camera = Intrinsics::new(focal, photo, scale);
         // Working pixels of the rounded working copy, to the unrounded scale the fit maps back through.
-        let fix = [w * scale / side.grey.w as f64, h * scale / side.grey.h as f64];
+        let fix = [
+            photo.width() as f64 * scale / side.grey.w as f64,
+            photo.height() as f64 * scale / side.grey.h as f64,
+        ];
         let mut next = wtoks.into_iter();
         let jobs: Vec<Job> = reads
             .iter()
@@ -522,12 +543,10 @@ impl DenseCandidate<'_> {
             times.r#match = t.elapsed().as_secs_f64() * 1e3;
             return done(pairs.len(), Err(Reason::TooFewInliers { best: 0 }), times);
         };
-        let mask: Vec<bool> = rgb.chunks(3).map(|p| p.iter().any(|&v| v > 0)).collect();
-        let rgbf: Vec<f32> = rgb.iter().map(|&v| v as f32 / 255.0).collect();
         let win = Grey {
             w: self.px,
             h: self.px,
-            v: features::grey(&rgbf, self.px, self.px, Some(&mask)),
+            v: features::window_grey(rgb, self.px),
         };
         let fine_pairs: Vec<([f64; 2], [f64; 2])> = fine(&side.grey, &win, &c.h)
             .into_iter()
@@ -550,23 +569,11 @@ impl DenseCandidate<'_> {
 
 /// How many fine-grid templates of the photo have texture to correlate.
 fn textured_points(photo: &Grey) -> usize {
-    let r = TEMPLATE_RADIUS_PX;
-    let side = (2 * r + 1) as usize;
+    let side = (2 * TEMPLATE_RADIUS_PX + 1) as usize;
     let mut tpl = vec![0f64; side * side];
-    let mut n = 0;
-    for gy in (FINE_STEP_PX / 2..photo.h).step_by(FINE_STEP_PX) {
-        'point: for gx in (FINE_STEP_PX / 2..photo.w).step_by(FINE_STEP_PX) {
-            for (k, t) in tpl.iter_mut().enumerate() {
-                let (dx, dy) = ((k % side) as i64 - r, (k / side) as i64 - r);
-                match photo.at(gx as f64 + dx as f64, gy as f64 + dy as f64) {
-                    Some(v) => *t = v,
-                    None => continue 'point,
-                }
-            }
-            if zero_mean(&mut tpl).is_some() {
-                n += 1;
-            }
-        }
-    }
-    n
+    grid(photo)
+        .filter(|p| {
+            fill(&mut tpl, |dx, dy| photo.at(p[0] + dx as f64, p[1] + dy as f64)) && zero_mean(&mut tpl).is_some()
+        })
+        .count()
 }

@@ -48,6 +48,14 @@ pub fn grey(rgb: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> Vec<f32> 
     g.iter().map(|v| ((v - lo) / span).clamp(0.0, 1.0) * 255.0).collect()
 }
 
+/// [`grey`] of a map window read as RGB bytes (`n` x `n`), its pixels without map (all zero) left out
+/// of the stretch.
+pub fn window_grey(rgb: &[u8], n: usize) -> Vec<f32> {
+    let mask: Vec<bool> = rgb.chunks(3).map(|p| p.iter().any(|&v| v > 0)).collect();
+    let rgbf: Vec<f32> = rgb.iter().map(|&v| v as f32 / 255.0).collect();
+    grey(&rgbf, n, n, Some(&mask))
+}
+
 /// SIFT keypoints and descriptors of a grey image (0..255), a small image doubled first.
 pub fn sift(grey: &[f32], w: usize, h: usize) -> Features {
     let cfg = SiftConfig {

@@ -259,7 +259,7 @@ impl Refiner {
             (_, None) => Reason::NoHits,
             _ if k == 0 => Reason::Off,
             (Err(r), _) => r.clone(),
-            (Ok(map), Some(top)) => match self.refine(map, photo, (answer, k), top, matcher) {
+            (Ok(map), Some(_)) => match self.refine(map, photo, (answer, k), matcher) {
                 Ok((best, times)) => {
                     self.apply(&mut out, &best, times);
                     out.times.total = t.elapsed().as_secs_f64() * 1e3;
@@ -274,6 +274,11 @@ impl Refiner {
         out.reason = Some(reason);
         out.times.total = t.elapsed().as_secs_f64() * 1e3;
         out
+    }
+
+    /// The recipe camera's focal length in `photo`'s pixels (scaled to its width).
+    fn focal_px(&self, photo: &Rgb32FImage) -> f64 {
+        self.camera.focal_px.0 * photo.width() as f64 / self.camera.width_px.0
     }
 
     /// The answer's top tile as a localisation.
@@ -352,12 +357,11 @@ impl Refiner {
         map: &MapSource,
         photo: &Rgb32FImage,
         (answer, k): (&Answer, usize),
-        top: &PlaceHit,
         matcher: Matcher,
     ) -> Result<(CandidateFit, RefineTimes), (Reason, RefineTimes)> {
         let hits = &answer.hits[..k.min(answer.hits.len())];
         let (fits, times) = match matcher {
-            Matcher::Sift => self.refine_sift(map, photo, hits, top)?,
+            Matcher::Sift => self.refine_sift(map, photo, hits)?,
             Matcher::Dense(encoder) => {
                 let heading = answer.heading.deg.unwrap_or(0.0);
                 self.refine_dense(map, photo, hits, (encoder, heading))?
@@ -373,10 +377,9 @@ impl Refiner {
         map: &MapSource,
         photo: &Rgb32FImage,
         hits: &[PlaceHit],
-        top: &PlaceHit,
     ) -> Result<(Vec<CandidateFit>, RefineTimes), (Reason, RefineTimes)> {
-        let (w, h) = (photo.width() as f64, photo.height() as f64);
-        let focal = self.camera.focal_px.0 * w / self.camera.width_px.0;
+        let top = &hits[0];
+        let focal = self.focal_px(photo);
         // The working resolution: the photo's own at the top hit's height, coarsened to the map's (up
         // to MAP_UPSAMPLE finer) and to the top hit's window in MAX_WINDOW_PX.
         let photo_gsd = top.record.height_m / focal;
@@ -393,12 +396,7 @@ impl Refiner {
         if feats.len() < MIN_PHOTO_FEATURES {
             return Err((Reason::NoTexture { features: feats.len() }, times));
         }
-        let camera = Intrinsics {
-            focal,
-            cx: w / 2.0,
-            cy: h / 2.0,
-            scale,
-        };
+        let camera = Intrinsics::new(focal, photo, scale);
         let mut fits: Vec<CandidateFit> = Vec::new();
         for round in distinct_windows(hits).chunks(rayon::current_num_threads().max(1)) {
             fits.par_extend(
@@ -452,9 +450,7 @@ impl Refiner {
         }
         let t = Instant::now();
         let n = px as usize;
-        let mask: Vec<bool> = rgb.chunks(3).map(|p| p.iter().any(|&v| v > 0)).collect();
-        let rgbf: Vec<f32> = rgb.iter().map(|&v| v as f32 / 255.0).collect();
-        let win = features::sift(&features::grey(&rgbf, n, n, Some(&mask)), n, n);
+        let win = features::sift(&features::window_grey(&rgb, n), n, n);
         times.features = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
         let pairs: Vec<([f64; 2], [f64; 2])> = features::matches(photo, &win)
@@ -478,6 +474,18 @@ struct Intrinsics {
     cx: f64,
     cy: f64,
     scale: f64,
+}
+
+impl Intrinsics {
+    /// A camera of focal length `focal` (photo pixels), its principal point at the photo's centre.
+    fn new(focal: f64, photo: &Rgb32FImage, scale: f64) -> Intrinsics {
+        Intrinsics {
+            focal,
+            cx: photo.width() as f64 / 2.0,
+            cy: photo.height() as f64 / 2.0,
+            scale,
+        }
+    }
 }
 
 /// Fits `pairs` (working photo pixels, window pixels) and decomposes the fit into a pose, refusing

@@ -9,7 +9,7 @@ use hevpr::database::Manifest;
 use hevpr::heading::{Heading, HeadingSource};
 use hevpr::imagery::{GroundWindow, MapRaster, Mosaic};
 use hevpr::localise::pose::{apply, Mat3};
-use hevpr::localise::{features, fit, Matcher, Reason, Refiner};
+use hevpr::localise::{features, fit, Localisation, Matcher, Reason, Refiner};
 use hevpr::recipe::Recipe;
 use hevpr::render::{render_frame, Frame};
 use hevpr::search::{Answer, PlaceHit, StageTimes};
@@ -130,27 +130,63 @@ fn a_map_window_warped_by_a_known_homography_is_recovered_within_half_a_pixel() 
     assert!(worst < 0.5, "the fit is {worst:.2} px off at the worst corner");
 }
 
-#[test]
-fn a_tilted_photo_refines_to_its_position_heading_and_height_and_bad_photos_say_why() {
-    let dir = tempfile::tempdir().unwrap();
-    let w = tiny_weights(dir.path());
-    let (db, recipe) = upper_levels_db(dir.path(), &w);
+/// The tilted photo's case: the sample's 500-600 m database with its map and its refiner; a camera 540 m
+/// up over the sample's middle, pitched 7 and rolled -4 degrees, heading 125, its position and photo;
+/// and the candidates, the five tiles nearest a point 60 m off, as retrieval might return them.
+struct Tilted {
+    db: std::path::PathBuf,
+    m: Manifest,
+    refiner: Refiner,
+    at: (f64, f64),
+    photo: Rgb32FImage,
+    answer: Answer,
+}
+
+fn tilted(dir: &Path) -> Tilted {
+    let w = tiny_weights(dir);
+    let (db, recipe) = upper_levels_db(dir, &w);
     let m = Manifest::load(&db).unwrap();
     let refiner = Refiner::open(&db, &m);
-    assert_eq!(refiner.available(), Ok(()));
     let g = m.map.as_ref().unwrap().grid;
-    // A camera 540 m up over the sample's middle, pitched 7 and rolled -4 degrees, heading 125.
     let (x, y) = (g.min_x_m + 1300.0, g.max_y_m - 1000.0);
     let photo = render(&recipe, &frame(x, y, 540.0, 125.0, 7.0, -4.0));
-    // The candidates: the five tiles nearest a point 60 m off, as retrieval might return them.
     let answer = answer_near(&db, x + 45.0, y - 40.0, 5);
-    let l = refiner.localise(&photo, &answer, 5);
+    Tilted {
+        db,
+        m,
+        refiner,
+        at: (x, y),
+        photo,
+        answer,
+    }
+}
+
+/// Asserts `l` places the tilted photo within 5 m of `(x, y)`, its heading within 1.5 degrees and its
+/// height within 3%.
+fn assert_placed(l: &Localisation, (x, y): (f64, f64)) {
     assert!(l.refined, "{:?}", l.reason);
     let err = (l.x_m - x).hypot(l.y_m - y);
     assert!(err < 5.0, "{err:.1} m off: {l:?}");
     let dh = (l.heading.deg.unwrap() - 125.0 + 540.0).rem_euclid(360.0) - 180.0;
     assert!(dh.abs() < 1.5, "heading {dh:.2} degrees off");
     assert!((l.height_m - 540.0).abs() < 0.03 * 540.0, "height {}", l.height_m);
+}
+
+#[test]
+fn a_tilted_photo_refines_to_its_position_heading_and_height_and_bad_photos_say_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let Tilted {
+        db,
+        m,
+        refiner,
+        at: (x, y),
+        photo,
+        answer,
+    } = tilted(dir.path());
+    assert_eq!(refiner.available(), Ok(()));
+    let g = m.map.as_ref().unwrap().grid;
+    let l = refiner.localise(&photo, &answer, 5);
+    assert_placed(&l, (x, y));
     let tilt = (7f64.to_radians().cos() * 4f64.to_radians().cos()).acos().to_degrees();
     assert!(
         (l.tilt_deg.unwrap() - tilt).abs() < 1.5,
@@ -214,26 +250,19 @@ fn the_dinov2_matcher_refines_a_tilted_photo_given_its_heading_and_a_blank_one_s
     let Some(model) = default_model() else { return };
     let encoder = hevpr::encoder::Encoder::load(&model).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let w = tiny_weights(dir.path());
-    let (db, recipe) = upper_levels_db(dir.path(), &w);
-    let m = Manifest::load(&db).unwrap();
-    let refiner = Refiner::open(&db, &m);
-    let g = m.map.as_ref().unwrap().grid;
-    // The photo of the SIFT test above: 540 m up, pitched 7 and rolled -4 degrees, heading 125.
-    let (x, y) = (g.min_x_m + 1300.0, g.max_y_m - 1000.0);
-    let photo = render(&recipe, &frame(x, y, 540.0, 125.0, 7.0, -4.0));
-    let mut answer = answer_near(&db, x + 45.0, y - 40.0, 5);
+    let Tilted {
+        refiner,
+        at,
+        photo,
+        mut answer,
+        ..
+    } = tilted(dir.path());
     // Its tokens are not rotation-invariant: the photo is turned by the heading it was searched with.
     answer.heading = Heading::new(Degrees(125.0), HeadingSource::Explicit);
     let dense = Matcher::Dense(&encoder);
     assert_eq!(dense.name(), "dinov2");
     let l = refiner.localise_with(&photo, &answer, 5, dense);
-    assert!(l.refined, "{:?}", l.reason);
-    let err = (l.x_m - x).hypot(l.y_m - y);
-    assert!(err < 5.0, "{err:.1} m off: {l:?}");
-    let dh = (l.heading.deg.unwrap() - 125.0 + 540.0).rem_euclid(360.0) - 180.0;
-    assert!(dh.abs() < 1.5, "heading {dh:.2} degrees off");
-    assert!((l.height_m - 540.0).abs() < 0.03 * 540.0, "height {}", l.height_m);
+    assert_placed(&l, at);
     assert!(l.times.features > 0.0 && l.times.read > 0.0, "{:?}", l.times);
 
     let blank = Rgb32FImage::from_pixel(400, 300, image::Rgb([0.3, 0.4, 0.5]));

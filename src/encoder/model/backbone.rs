@@ -184,9 +184,14 @@ impl Backbone {
 
     /// Every block's output, x_1 ..= x_depth.
     pub(super) fn blocks(&self, images: &Tensor) -> Result<Vec<Tensor>> {
+        self.blocks_to(images, self.blocks.len())
+    }
+
+    /// The outputs of the first `n` blocks only (all of them when `n` exceeds the depth).
+    pub(super) fn blocks_to(&self, images: &Tensor, n: usize) -> Result<Vec<Tensor>> {
         let mut x = self.embed(images)?;
-        let mut outs = Vec::with_capacity(self.blocks.len());
-        for blk in &self.blocks {
+        let mut outs = Vec::with_capacity(n.min(self.blocks.len()));
+        for blk in self.blocks.iter().take(n) {
             x = blk.forward(&x)?;
             outs.push(x.clone());
         }

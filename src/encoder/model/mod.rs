@@ -112,6 +112,14 @@ impl HeVpr {
         self.backbone.blocks(images)
     }
 
+    /// Block `n`'s output x_n (1-based, at most the depth), running only the blocks up to it.
+    pub fn block(&self, images: &Tensor, n: usize) -> Result<Tensor> {
+        let outs = self.backbone.blocks_to(images, n.max(1))?;
+        outs.into_iter()
+            .last()
+            .ok_or_else(|| candle_core::Error::msg("the backbone has no blocks"))
+    }
+
     /// The branches and heads.
     pub fn branches(&self) -> &Branches {
         &self.branches
