@@ -1,7 +1,7 @@
 //! Photo headings. One convention everywhere: degrees clockwise from north to the photo's top edge, as
 //! `hevpr synth-queries` records it, DJI's `GimbalYawDegree` says it and UAV-VisLoc's yaw column holds
 //! it. A lookup's heading comes from one place, in this order: given explicitly (a flag, a query-set
-//! column, a request parameter), the photo's XMP packet, or none; with none, a rotation search
+//! column, a request parameter), the photo's metadata (`photo`), or none; with none, a rotation search
 //! estimates it.
 
 use crate::units::Degrees;
@@ -13,8 +13,10 @@ use serde::Serialize;
 pub enum HeadingSource {
     /// Given with the lookup (`--yaw-deg`, `?yaw_deg=`).
     Explicit,
-    /// The photo's XMP packet (DJI `GimbalYawDegree`, else `FlightYawDegree`).
+    /// The photo's XMP packet (the gimbal's or camera's yaw, else the airframe's).
     Xmp,
+    /// The photo's EXIF GPSImgDirection.
+    Exif,
     /// The query set's heading column.
     Csv,
     /// The best rotation of a rotation search.
@@ -31,6 +33,7 @@ impl HeadingSource {
         match self {
             HeadingSource::Explicit => "explicit",
             HeadingSource::Xmp => "xmp",
+            HeadingSource::Exif => "exif",
             HeadingSource::Csv => "csv",
             HeadingSource::Estimated => "estimated",
             HeadingSource::Fitted => "fitted",
@@ -73,95 +76,9 @@ pub fn check(deg: f64) -> Result<Degrees, String> {
     }
 }
 
-/// What a photo's XMP packet says of its heading.
-#[derive(Debug, Clone, PartialEq)]
-pub enum XmpHeading {
-    Found(Degrees),
-    /// No XMP packet, or one without a yaw.
-    Absent,
-    /// A packet whose yaw is unreadable: why. Not an error; the lookup goes on without it.
-    Malformed(String),
-}
-
-/// The heading in the XMP packet of an image file's bytes (JPEG APP1, or any file that embeds the
-/// packet as text): `drone-dji:GimbalYawDegree`, else `drone-dji:FlightYawDegree`, as an attribute
-/// (`drone-dji:GimbalYawDegree="+12.30"`) or an element. XMP is plain text in the file, so a scan for
-/// the packet and the two property names is all it takes.
-pub fn from_xmp(bytes: &[u8]) -> XmpHeading {
-    let Some(start) = find(bytes, b"<x:xmpmeta") else {
-        return XmpHeading::Absent;
-    };
-    let end = find(&bytes[start..], b"</x:xmpmeta>").map_or(bytes.len(), |e| start + e);
-    let packet = String::from_utf8_lossy(&bytes[start..end]);
-    for key in ["drone-dji:GimbalYawDegree", "drone-dji:FlightYawDegree"] {
-        if let Some(value) = property(&packet, key) {
-            return match value.trim().trim_start_matches('+').parse::<f64>() {
-                Ok(v) => match check(v) {
-                    Ok(d) => XmpHeading::Found(d),
-                    Err(e) => XmpHeading::Malformed(format!("XMP {key}: {e}")),
-                },
-                Err(_) => XmpHeading::Malformed(format!("XMP {key}: {value:?} is not a number")),
-            };
-        }
-    }
-    XmpHeading::Absent
-}
-
-fn find(haystack: &[u8], needle: &[u8]) -> Option<usize> {
-    haystack.windows(needle.len()).position(|w| w == needle)
-}
-
-/// The value of `key` in an XMP packet, as an attribute or an element.
-fn property<'a>(packet: &'a str, key: &str) -> Option<&'a str> {
-    let mut from = 0;
-    while let Some(i) = packet[from..].find(key) {
-        let at = from + i + key.len();
-        let rest = &packet[at..];
-        if let Some(r) = rest.trim_start().strip_prefix('=') {
-            let r = r.trim_start();
-            let quote = r.chars().next()?;
-            if quote == '"' || quote == '\'' {
-                let body = &r[1..];
-                return body.find(quote).map(|e| &body[..e]);
-            }
-        } else if let Some(body) = rest.strip_prefix('>') {
-            return body.find('<').map(|e| &body[..e]);
-        }
-        from = at;
-    }
-    None
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn packet(body: &str) -> Vec<u8> {
-        let mut b = b"\xff\xd8\xff\xe1junkhttp://ns.adobe.com/xap/1.0/\0".to_vec();
-        b.extend(format!("<x:xmpmeta xmlns:x=\"adobe:ns:meta/\"><rdf:RDF><rdf:Description {body}</rdf:Description></rdf:RDF></x:xmpmeta>").as_bytes());
-        b.extend(b"\xff\xd9");
-        b
-    }
-
-    #[test]
-    fn dji_attributes_and_elements() {
-        let a = packet("drone-dji:FlightYawDegree=\"+10.5\" drone-dji:GimbalYawDegree=\"-93.20\">");
-        assert_eq!(from_xmp(&a), XmpHeading::Found(Degrees(-93.2)));
-        let e = packet("><drone-dji:FlightYawDegree>171.3</drone-dji:FlightYawDegree>");
-        assert_eq!(from_xmp(&e), XmpHeading::Found(Degrees(171.3)));
-        assert_eq!(from_xmp(b"\xff\xd8 no packet \xff\xd9"), XmpHeading::Absent);
-        assert_eq!(from_xmp(&packet("tiff:Make=\"DJI\">")), XmpHeading::Absent);
-    }
-
-    #[test]
-    fn broken_packets_are_not_errors() {
-        let bad = packet("drone-dji:GimbalYawDegree=\"north-ish\">");
-        assert!(matches!(from_xmp(&bad), XmpHeading::Malformed(m) if m.contains("not a number")));
-        let far = packet("drone-dji:GimbalYawDegree=\"1e9\">");
-        assert!(matches!(from_xmp(&far), XmpHeading::Malformed(_)));
-        let cut = b"<x:xmpmeta drone-dji:GimbalYawDegree=\"12".to_vec();
-        assert_eq!(from_xmp(&cut), XmpHeading::Absent);
-    }
 
     #[test]
     fn user_headings_are_checked() {

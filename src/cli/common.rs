@@ -12,7 +12,7 @@ use hevpr::error::{Remedy, Setting};
 use hevpr::eval::queries::QueryError;
 use hevpr::eval::EvalError;
 use hevpr::indexer::BuildError;
-use hevpr::search::{Locator, LookupError};
+use hevpr::search::{Locator, LookupError, PhotoOptions};
 use hevpr::tiles::TilesError;
 use hevpr::train::TrainError;
 use std::error::Error;
@@ -155,5 +155,95 @@ impl Failures {
             .iter()
             .map(|(p, e)| serde_json::json!({"image": p, "error": e}))
             .collect()
+    }
+}
+
+/// How query photos are read: their camera, tilt and height prior.
+#[derive(Args, Debug, Clone)]
+#[command(next_help_heading = "Photos")]
+pub struct PhotoArgs {
+    /// The photos' focal length in pixels of the files, before anything their metadata says.
+    #[arg(long, value_name = "PX", conflicts_with = "hfov_deg")]
+    pub focal_px: Option<f64>,
+    /// The photos' horizontal field of view in degrees, before anything their metadata says.
+    #[arg(long, value_name = "DEG")]
+    pub hfov_deg: Option<f64>,
+    /// Read no metadata: every photo is taken as the recipe camera's, looking straight down, with no
+    /// heading of its own.
+    #[arg(long)]
+    pub ignore_metadata: bool,
+    /// Photos tilted further off straight down than this are refused.
+    #[arg(long, value_name = "DEG", default_value_t = hevpr::photo::MAX_TILT_DEG)]
+    pub max_tilt_deg: f64,
+    /// The flight height above the ground in metres: the height stage picks only among the levels
+    /// near it.
+    #[arg(long, value_name = "M", conflicts_with = "relative_altitude")]
+    pub height_m: Option<f64>,
+    /// Take each photo's height from its height above take-off (DJI RelativeAltitude).
+    #[arg(long)]
+    pub relative_altitude: bool,
+    /// How far the take-off point lies above the ground the photos see, metres (negative: below).
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.0,
+        allow_negative_numbers = true,
+        requires = "relative_altitude"
+    )]
+    pub takeoff_ground_m: f64,
+    /// How far a searched level may lie from the height prior, metres.
+    #[arg(long, value_name = "M", default_value_t = hevpr::search::HeightPrior::DEFAULT_TOLERANCE_M)]
+    pub height_tolerance_m: f64,
+}
+
+impl PhotoArgs {
+    /// The options of photos for a database of `camera`, searched at `rotations` rotations when their
+    /// heading is unknown; each flag checked.
+    pub fn options(&self, camera: hevpr::camera::Camera, rotations: usize) -> Result<PhotoOptions, String> {
+        use hevpr::photo::{FocalGiven, FrameOptions};
+        use hevpr::units::{Degrees, Pixels};
+        let focal = match (self.focal_px, self.hfov_deg) {
+            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
+                return Err(format!("--focal-px: {f} is not a positive number of pixels"))
+            }
+            (Some(f), _) => Some(FocalGiven::Px(Pixels(f))),
+            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
+                return Err(format!("--hfov-deg: {a} is not a field of view in (1, 179) degrees"))
+            }
+            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
+            _ => None,
+        };
+        if !(0.0..=89.0).contains(&self.max_tilt_deg) {
+            return Err(format!(
+                "--max-tilt-deg: {} is not in [0, 89] degrees",
+                self.max_tilt_deg
+            ));
+        }
+        if let Some(h) = self.height_m {
+            if !(h.is_finite() && h > 0.0) {
+                return Err(format!("--height-m: {h} is not a positive height in metres"));
+            }
+        }
+        if !(self.height_tolerance_m.is_finite() && self.height_tolerance_m >= 0.0)
+            || !self.takeoff_ground_m.is_finite()
+        {
+            return Err(
+                "--height-tolerance-m must be metres of 0 or more, --takeoff-ground-m a number of metres".into(),
+            );
+        }
+        Ok(PhotoOptions {
+            frame: FrameOptions {
+                recipe: camera,
+                focal,
+                max_tilt: Degrees(self.max_tilt_deg),
+                metadata: !self.ignore_metadata,
+            },
+            heading: None,
+            rotations,
+            height_m: self.height_m,
+            relative_altitude: self.relative_altitude,
+            takeoff_above_ground_m: self.takeoff_ground_m,
+            prior_tolerance_m: self.height_tolerance_m,
+        })
     }
 }

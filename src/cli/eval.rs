@@ -67,6 +67,79 @@ pub struct EvalArgs {
     /// How photos are matched with the map when refined.
     #[arg(long, value_parser = choice::<MatcherChoice>(), default_value_t = MatcherChoice::Sift)]
     pub matcher: MatcherChoice,
+    #[command(flatten)]
+    pub photos: EvalPhotoArgs,
+}
+
+/// How the query photos' metadata is read, and the labels of sets that lack them.
+#[derive(Args, Debug)]
+#[command(next_help_heading = "Photos")]
+pub struct EvalPhotoArgs {
+    /// The photos' focal length in pixels of the files, before anything their metadata says.
+    #[arg(long, value_name = "PX", conflicts_with = "hfov_deg")]
+    pub focal_px: Option<f64>,
+    /// The photos' horizontal field of view in degrees, before anything their metadata says.
+    #[arg(long, value_name = "DEG")]
+    pub hfov_deg: Option<f64>,
+    /// Read no metadata: every photo is the recipe camera's, looking straight down (the labels of a
+    /// folder of geotagged photos are still read from it).
+    #[arg(long)]
+    pub ignore_metadata: bool,
+    /// Photos tilted further off straight down than this are left out, with the reason.
+    #[arg(long, value_name = "DEG", default_value_t = hevpr::photo::MAX_TILT_DEG)]
+    pub max_tilt_deg: f64,
+    /// The flight height of photos whose set does not give one (geotagged photos, VPAir, AerialVL),
+    /// before their height above take-off.
+    #[arg(long, value_name = "M")]
+    pub height_m: Option<f64>,
+    /// How far the take-off point lies above the ground geotagged photos see, metres (negative: below).
+    #[arg(long, value_name = "M", default_value_t = 0.0, allow_negative_numbers = true)]
+    pub takeoff_ground_m: f64,
+    /// Add HE-VPR(K) modes whose height stage picks only among the levels within this many metres of
+    /// each photo's height label (a height prior, as from an altimeter).
+    #[arg(long, value_name = "TOLERANCE_M", num_args = 0..=1, default_missing_value = "25")]
+    pub height_prior: Option<f64>,
+}
+
+impl EvalPhotoArgs {
+    fn reading(&self) -> Result<hevpr::eval::PhotoReading, String> {
+        use hevpr::photo::FocalGiven;
+        use hevpr::units::{Degrees, Pixels};
+        let focal = match (self.focal_px, self.hfov_deg) {
+            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
+                return Err(format!("--focal-px: {f} is not a positive number of pixels"))
+            }
+            (Some(f), _) => Some(FocalGiven::Px(Pixels(f))),
+            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
+                return Err(format!("--hfov-deg: {a} is not a field of view in (1, 179) degrees"))
+            }
+            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
+            _ => None,
+        };
+        if !(0.0..=89.0).contains(&self.max_tilt_deg) {
+            return Err(format!(
+                "--max-tilt-deg: {} is not in [0, 89] degrees",
+                self.max_tilt_deg
+            ));
+        }
+        match (self.height_m, self.height_prior) {
+            (Some(h), _) if !(h.is_finite() && h > 0.0) => {
+                return Err(format!("--height-m: {h} is not a positive height"))
+            }
+            (_, Some(t)) if !(t.is_finite() && t >= 0.0) => {
+                return Err(format!("--height-prior: {t} is not metres of 0 or more"))
+            }
+            _ => {}
+        }
+        if !self.takeoff_ground_m.is_finite() {
+            return Err("--takeoff-ground-m: not a number of metres".into());
+        }
+        Ok(hevpr::eval::PhotoReading {
+            focal,
+            max_tilt: Degrees(self.max_tilt_deg),
+            metadata: !self.ignore_metadata,
+        })
+    }
 }
 
 /// `--refine K`: 0 to MAX_CANDIDATES.
@@ -104,7 +177,12 @@ pub fn run(a: EvalArgs) -> CliResult {
     if a.batch_size == 0 || a.thresholds.iter().any(|t| !(t.is_finite() && *t > 0.0)) || a.ks.contains(&0) {
         return Err("--batch-size and --ks must be at least 1, --thresholds positive metres".into());
     }
-    let set = queries::read(&a.queries, a.format, a.zone)?;
+    let reading = a.photos.reading()?;
+    let labels = hevpr::eval::formats::PhotoLabels {
+        height_m: a.photos.height_m,
+        takeoff_above_ground_m: a.photos.takeoff_ground_m,
+    };
+    let set = queries::read_with(&a.queries, a.format, a.zone, &labels)?;
     let locator = a.search.open(&a.db)?;
     let opts = EvalOptions {
         thresholds_m: a.thresholds.clone(),
@@ -120,6 +198,8 @@ pub fn run(a: EvalArgs) -> CliResult {
         refine: a.refine,
         matcher: a.matcher,
         lookup: hevpr::eval::DefaultLookup::Database,
+        photo: reading,
+        height_prior_m: a.photos.height_prior,
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;
     for s in &r.skipped {

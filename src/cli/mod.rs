@@ -5,6 +5,7 @@ mod check;
 mod common;
 mod encode;
 mod eval;
+mod photo;
 mod plan;
 mod query;
 mod serve;
@@ -44,6 +45,7 @@ pub enum Command {
     Rollback(update::RollbackArgs),
     Gc(update::GcArgs),
     Query(query::QueryArgs),
+    Photo(photo::PhotoArgs),
     Serve(serve::ServeArgs),
     Eval(eval::EvalArgs),
     SynthQueries(synth::SynthArgs),
@@ -112,6 +114,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::Rollback(a) => update::run_rollback(a),
         Command::Gc(a) => update::run_gc(a),
         Command::Query(a) => query::run(a),
+        Command::Photo(a) => photo::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Train(a) => train::run(a),

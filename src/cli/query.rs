@@ -1,13 +1,14 @@
 //! `hevpr query`: two-stage lookups of images in a database.
 
-use super::common::{human_bytes, Failures, SearchArgs};
+use super::common::{human_bytes, Failures, PhotoArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
-use hevpr::encoder::preprocess;
 use hevpr::heading::{self, Heading, HeadingSource};
 use hevpr::localise::{Localisation, LocatedView, Refiner, DEFAULT_CANDIDATES};
+use hevpr::photo::open_photos;
 use hevpr::search::{LookupOptions, QueryBatch, QueryPhoto, Searcher, DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use hevpr::units::Degrees;
+use hevpr::units::Epsg;
 use std::path::PathBuf;
 
 /// Find where photos were taken: the height stage picks levels, the place stage searches them.
@@ -23,6 +24,8 @@ pub struct QueryArgs {
     pub images: Vec<PathBuf>,
     #[command(flatten)]
     pub search: SearchArgs,
+    #[command(flatten)]
+    pub photo: PhotoArgs,
     /// Height hits whose distinct levels are searched (K) [default: the database's self-check choice, else
     /// 5].
     #[arg(long)]
@@ -43,7 +46,8 @@ pub struct QueryArgs {
     #[arg(long)]
     pub fail_fast: bool,
     /// The photo's heading: degrees clockwise from north to its top edge (one image only). Without it the
-    /// photo's XMP heading (DJI GimbalYawDegree, else FlightYawDegree) is used, else a rotation search.
+    /// heading of the photo's metadata is used (the gimbal's yaw, else the airframe's, else EXIF
+    /// GPSImgDirection), else a rotation search.
     #[arg(long, value_name = "DEG", allow_negative_numbers = true, value_parser = parse_heading)]
     pub yaw_deg: Option<Degrees>,
     /// Rotations searched when a photo's heading is unknown (1: search it as it is).
@@ -70,9 +74,10 @@ pub fn run(a: QueryArgs) -> CliResult {
     if a.yaw_deg.is_some() && a.images.len() != 1 {
         return Err("--yaw-deg: gives the heading of one image; query the others separately".into());
     }
-    let explicit = a.yaw_deg.map(|d| Heading::new(d, HeadingSource::Explicit));
     let locator = a.search.open(&a.db)?;
     let searcher = locator.searcher();
+    let mut photo_opts = a.photo.options(searcher.manifest.camera, a.rotations as usize)?;
+    photo_opts.heading = a.yaw_deg.map(|d| Heading::new(d, HeadingSource::Explicit));
     let refiner = Refiner::open(&a.db, &searcher.manifest);
     let mut features = Vec::new();
     let defaults = LookupOptions::for_database(&searcher.manifest);
@@ -80,16 +85,20 @@ pub fn run(a: QueryArgs) -> CliResult {
         heights_top: a.heights_top.unwrap_or(defaults.heights_top),
         top: a.top,
         full: a.full || (defaults.full && a.heights_top.is_none()),
+        use_prior: true,
     };
     let mut answers = Vec::new();
     let mut failures = Failures::default();
     for paths in a.images.chunks(a.batch_size) {
         let mut photos = Vec::new();
         let mut good = Vec::new();
-        for (path, r) in paths.iter().zip(preprocess::open_photos(paths)) {
-            match r {
+        for (path, r) in paths.iter().zip(open_photos(paths)) {
+            let framed = r.and_then(|p| {
+                QueryPhoto::from_photo(p, &photo_opts).map_err(|e| hevpr::error::FileError::new(path, e))
+            });
+            match framed {
                 Ok(p) => {
-                    photos.push(QueryPhoto::new(p, explicit, a.rotations as usize));
+                    photos.push(p);
                     good.push(path);
                 }
                 Err(e) if a.fail_fast => return Err(e.into()),
@@ -112,6 +121,12 @@ pub fn run(a: QueryArgs) -> CliResult {
             };
             let mut v = serde_json::to_value(view)?;
             v["image"] = serde_json::json!(path);
+            if let Some(t) = truth(searcher, photo, &l, path)? {
+                if !a.json {
+                    println!("  {}", t["said"].as_str().unwrap_or_default());
+                }
+                v["truth"] = t;
+            }
             answers.push(v);
             features.extend(geojson_features(path, &l, searcher.manifest.epsg)?);
         }
@@ -128,6 +143,43 @@ pub fn run(a: QueryArgs) -> CliResult {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(failures.exit_code())
+}
+
+/// The photo's own GPS position in the database's CRS and the answer's distance from it, or why it
+/// cannot be compared (outside the database's area).
+fn truth(
+    searcher: &Searcher,
+    photo: &QueryPhoto,
+    l: &Localisation,
+    path: &std::path::Path,
+) -> Result<Option<serde_json::Value>, Box<dyn std::error::Error>> {
+    let Some(gps) = photo.framing.as_ref().and_then(|f| f.gps.clone()) else {
+        return Ok(None);
+    };
+    let m = &searcher.manifest;
+    let pt = [(gps.value.lon.0, gps.value.lat.0)];
+    let (x, y) = hevpr::imagery::transform_points(Epsg::WGS84, Epsg(m.epsg), &pt, path)?[0];
+    let inside = m
+        .area_bounds_m
+        .is_none_or(|[x0, y0, x1, y1]| (x0..=x1).contains(&x) && (y0..=y1).contains(&y));
+    let error_m = (l.x_m - x).hypot(l.y_m - y);
+    let said = if !inside {
+        format!(
+            "the photo's GPS position ({}) lies outside the database's area: not compared",
+            gps.source
+        )
+    } else if error_m.is_finite() {
+        format!("{error_m:.1} m from the photo's GPS position ({})", gps.source)
+    } else {
+        format!(
+            "not placed; the photo's GPS position is x {x:.1}, y {y:.1} ({})",
+            gps.source
+        )
+    };
+    Ok(Some(serde_json::json!({
+        "lon": gps.value.lon.0, "lat": gps.value.lat.0, "x": x, "y": y, "source": gps.source,
+        "inside_area": inside, "error_m": (inside && error_m.is_finite()).then_some(error_m), "said": said,
+    })))
 }
 
 /// A photo's answer as GeoJSON features in WGS 84: its position (a point) and its footprint.
@@ -188,6 +240,35 @@ fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search:
         t.height_ms,
         t.place_ms
     );
+    if let Some(f) = &ans.framing {
+        println!(
+            "  photo: focal {:.1} px ({}); {}",
+            f.camera.focal_px,
+            f.camera.focal_source,
+            f.actions.join("; ")
+        );
+        for n in &f.notes {
+            println!("  note: {n}");
+        }
+    }
+    if let Some(p) = &ans.prior {
+        let m = |ls: &[usize]| {
+            let v: Vec<String> = ls
+                .iter()
+                .map(|&l| format!("{:.0}", searcher.manifest.levels[l].centre_m))
+                .collect();
+            v.join(", ")
+        };
+        println!(
+            "  height prior {:.0} +- {:.0} m ({}): levels {} m; the height stage alone picks {} m{}",
+            p.prior.height_m,
+            p.prior.tolerance_m,
+            p.prior.source,
+            m(&p.levels),
+            m(&p.height_stage_levels),
+            p.note.as_ref().map_or(String::new(), |n| format!(" ({n})"))
+        );
+    }
     let heading = l.heading.deg.map_or("none".into(), |d| format!("{d:.1} deg"));
     if l.refined {
         println!(

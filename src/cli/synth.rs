@@ -3,11 +3,12 @@
 use super::common::choice;
 use super::CliResult;
 use clap::Args;
+use hevpr::camera::Camera;
 use hevpr::eval::synth::{synth_queries, SynthOptions};
 use hevpr::levels::MAX_HEIGHT_M;
 use hevpr::recipe::Recipe;
 use hevpr::render::{Realism, RealismLevel};
-use hevpr::units::{Degrees, Metres};
+use hevpr::units::{Degrees, Metres, Pixels};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -50,15 +51,17 @@ pub struct SynthArgs {
     pub within: Option<hevpr::tiles::Region>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Camera image width in pixels, for an imagery SOURCE.
-    #[arg(long, default_value_t = 4000.0)]
-    pub camera_width_px: f64,
-    /// Camera image height in pixels, for an imagery SOURCE.
-    #[arg(long, default_value_t = 3000.0)]
-    pub camera_height_px: f64,
-    /// Camera horizontal field of view in degrees, for an imagery SOURCE.
-    #[arg(long, default_value_t = 70.0)]
-    pub hfov_deg: f64,
+    /// Camera image width in pixels [default: the recipe's, 4000 for an imagery SOURCE]. With a recipe it
+    /// makes photos of another camera than the recipe's.
+    #[arg(long)]
+    pub camera_width_px: Option<f64>,
+    /// Camera image height in pixels [default: the recipe's, 3000 for an imagery SOURCE].
+    #[arg(long)]
+    pub camera_height_px: Option<f64>,
+    /// Camera horizontal field of view in degrees [default: the recipe's, 70 for an imagery SOURCE].
+    /// With a recipe it makes photos of another camera than the recipe's, their focal length in EXIF.
+    #[arg(long)]
+    pub hfov_deg: Option<f64>,
     #[command(flatten)]
     pub realism: RealismArgs,
 }
@@ -127,6 +130,23 @@ impl RealismArgs {
     }
 }
 
+/// The photos' camera when the flags make it differ from the recipe's.
+fn photo_camera(a: &SynthArgs, recipe: &Recipe, is_recipe: bool) -> Result<Option<Camera>, String> {
+    if !is_recipe || (a.camera_width_px.is_none() && a.camera_height_px.is_none() && a.hfov_deg.is_none()) {
+        return Ok(None);
+    }
+    let r = recipe.camera();
+    let w = a.camera_width_px.unwrap_or(r.width_px.0);
+    let h = a.camera_height_px.unwrap_or(r.height_px.0);
+    let hfov = a.hfov_deg.unwrap_or(r.hfov().0);
+    if !(w >= 16.0 && h >= 16.0 && hfov > 1.0 && hfov < 179.0) {
+        return Err(format!(
+            "--camera-width-px, --camera-height-px, --hfov-deg: {w} x {h} px at {hfov} degrees is not a camera"
+        ));
+    }
+    Ok(Some(Camera::from_hfov(Pixels(w), Pixels(h), Degrees(hfov))))
+}
+
 pub fn run(a: SynthArgs) -> CliResult {
     if a.heights.iter().any(|&h| !(h > 0.0 && Metres(h) <= MAX_HEIGHT_M)) {
         return Err(format!("--heights: heights must be positive metres up to {}", MAX_HEIGHT_M).into());
@@ -143,9 +163,9 @@ pub fn run(a: SynthArgs) -> CliResult {
         let text = format!(
             "[area]\nname = \"synth\"\n[[imagery]]\npath = {:?}\n[camera]\nwidth_px = {}\nheight_px = {}\nhfov_deg = {}\n[levels]\nmin_height_m = 1\nmax_height_m = {}\ninterval_m = 50\n",
             path.display().to_string(),
-            a.camera_width_px,
-            a.camera_height_px,
-            a.hfov_deg,
+            a.camera_width_px.unwrap_or(4000.0),
+            a.camera_height_px.unwrap_or(3000.0),
+            a.hfov_deg.unwrap_or(70.0),
             top + 50.0
         );
         Recipe::parse(&path.with_extension("synth.toml"), &text)?
@@ -160,6 +180,7 @@ pub fn run(a: SynthArgs) -> CliResult {
         within: a.within,
         seed: a.seed,
         realism: a.realism.realism()?,
+        camera: photo_camera(&a, &recipe, is_recipe)?,
     };
     let made = synth_queries(&recipe, a.imagery.as_deref(), &a.out, &opts)?;
     println!(

@@ -2,7 +2,6 @@
 //! like torchvision's Resize on PIL images), scaling to [0, 1] and ImageNet normalisation.
 
 use crate::error::FileError;
-use crate::heading::{from_xmp, XmpHeading};
 use crate::units::Degrees;
 use candle_core::{Device, Tensor};
 use image::{imageops, DynamicImage, Rgb32FImage};
@@ -12,12 +11,6 @@ use std::path::Path;
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations.
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
-
-/// A photo as read: its pixels and what its XMP packet says of its heading.
-pub struct Photo {
-    pub image: Rgb32FImage,
-    pub xmp: XmpHeading,
-}
 
 /// The most pixels an image file may declare (width x height) before it is decoded: a 250-megapixel
 /// aerial frame decodes; a decompression bomb's header is refused. `hevpr serve` sets its own limit.
@@ -78,29 +71,6 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::DynamicImage
     limits.max_alloc = Some(pixels * 8 + (64 << 20));
     r.limits(limits);
     r.decode().map_err(|e| DecodeError::Unreadable(e.to_string()))
-}
-
-/// Decodes image bytes (JPEG, PNG or TIFF, at most [`MAX_PIXELS`]) as RGB in [0, 1], with the heading of
-/// their XMP packet.
-pub fn decode_photo(bytes: &[u8]) -> Result<Photo, DecodeError> {
-    let img = decode_image(bytes, MAX_PIXELS)?;
-    Ok(Photo {
-        image: to_rgb32f(&img),
-        xmp: from_xmp(bytes),
-    })
-}
-
-/// [`decode_photo`] of several files, decoded in parallel; each error names its file.
-pub fn open_photos<P: AsRef<Path> + Sync>(paths: &[P]) -> Vec<Result<Photo, FileError>> {
-    use rayon::prelude::*;
-    paths
-        .par_iter()
-        .map(|p| {
-            let p = p.as_ref();
-            let bytes = std::fs::read(p).map_err(|e| FileError::new(p, e))?;
-            decode_photo(&bytes).map_err(|e| FileError::new(p, format!("not a readable image: {e}")))
-        })
-        .collect()
 }
 
 /// Bilinear sample of `img` at pixel-centre coordinates (col, row), clamped at the edges.

@@ -2,6 +2,7 @@
 //! (the HE-VPR paper's evaluation conventions) into a report folder: report.json, report.md, PNG plots, a
 //! picture grid of examples, and the query descriptors (descriptors.parquet) for independent checks.
 
+pub mod formats;
 pub mod localisation;
 pub mod metrics;
 mod plots;
@@ -88,6 +89,30 @@ pub struct EvalOptions {
     pub matcher: crate::localise::MatcherChoice,
     /// Which lookup is the default one, whose answers are refined.
     pub lookup: DefaultLookup,
+    /// How the photos' metadata is read (their camera, tilt), for the database's camera.
+    pub photo: PhotoReading,
+    /// Add HE-VPR(K) modes whose height stage is restricted to each photo's height label (the query set's
+    /// height, or the photo's height above take-off) within this tolerance, metres.
+    pub height_prior_m: Option<f64>,
+}
+
+/// How an evaluation reads its photos: framed for the database's camera as [`crate::photo::FrameOptions`]
+/// says, with these of its fields.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhotoReading {
+    pub focal: Option<crate::photo::FocalGiven>,
+    pub max_tilt: crate::units::Degrees,
+    pub metadata: bool,
+}
+
+impl Default for PhotoReading {
+    fn default() -> Self {
+        PhotoReading {
+            focal: None,
+            max_tilt: crate::units::Degrees(crate::photo::MAX_TILT_DEG),
+            metadata: true,
+        }
+    }
 }
 
 /// The lookup an evaluation takes as the default one: the lookup its localisation stage refines.
@@ -132,6 +157,8 @@ impl Default for EvalOptions {
             refine: crate::localise::DEFAULT_CANDIDATES,
             matcher: crate::localise::MatcherChoice::Sift,
             lookup: DefaultLookup::Database,
+            photo: PhotoReading::default(),
+            height_prior_m: None,
         }
     }
 }
@@ -167,6 +194,24 @@ pub struct ModeReport {
     pub fallbacks: usize,
     /// Per stage (encode, height, place, total); encode is a batch's time over its size.
     pub latency_ms: BTreeMap<String, Percentiles>,
+    /// In a mode restricted by height priors: how often each pick holds the photo's true level.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prior: Option<PriorReport>,
+}
+
+/// The levels of a mode with height priors against the height stage's own, over queries with a prior
+/// and a true height inside the levels.
+#[derive(Debug, Clone, Serialize)]
+pub struct PriorReport {
+    pub tolerance_m: f64,
+    pub queries: usize,
+    /// Share of queries whose true level is among the levels the prior allowed.
+    pub true_level_in_prior: f64,
+    /// Share of queries whose true level is among the levels searched (the prior's, picked by the
+    /// height stage).
+    pub true_level_searched: f64,
+    /// Share of queries whose true level is among the levels the height stage picks on its own.
+    pub true_level_in_height_stage: f64,
 }
 
 /// Height estimation results.

@@ -1,7 +1,9 @@
 //! Labelled query sets: where each query photo was taken and from what height. Readers for hevpr's CSV
 //! (what `hevpr synth-queries` writes), VPR-methods-evaluation folders, the HE-VPR datasets' file names
-//! (GEStudio, MHFlight) and UAV-VisLoc's CSV.
+//! (GEStudio, MHFlight), UAV-VisLoc's CSV, VPAir's poses, AerialVL's names and folders of geotagged
+//! photos (`formats`).
 
+use super::formats::{self, PhotoLabels};
 use crate::error::{FileError, FileProblem};
 use crate::levels::MAX_HEIGHT_M;
 use crate::units::{Degrees, Epsg, Metres};
@@ -23,16 +25,31 @@ pub enum QueryFormat {
     Mhflight,
     /// UAV-VisLoc: `num, filename, date, lat, lon, height, ...`; images beside the CSV or in `drone/`.
     Visloc,
+    /// VPAir: `poses.csv` of `filename, lat, lon, altitude, ...`; images beside it or in `queries/`.
+    Vpair,
+    /// AerialVL: `@Longitude@Latitude@.png` or `@UTCTimeStamp@Longitude@Latitude@.png`.
+    Aerialvl,
+    /// A folder of geotagged photos: each photo's GPS, height above take-off and heading.
+    Photos,
 }
 
 crate::choices!(QueryFormat {
-    Auto => "auto": "a CSV's kind by its header; a folder as VPR-methods-evaluation",
+    Auto => "auto": "a CSV's kind by its header; a folder by its file names, else as geotagged photos",
     Csv => "csv": "image, lat, lon or image, x, y, epsg, then height_m, optional yaw_deg",
     Vpr => "vpr": "VPR-methods-evaluation file names",
     Gestudio => "gestudio": "GEStudio file names (@..@lat@lon@alt@...)",
     Mhflight => "mhflight": "MHFlight file names (@..@lon@lat@alt@...)",
     Visloc => "visloc": "UAV-VisLoc's CSV",
+    Vpair => "vpair": "VPAir's poses.csv",
+    Aerialvl => "aerialvl": "AerialVL file names (@lon@lat@.png)",
+    Photos => "photos": "a folder of geotagged photos, labelled by their metadata",
 });
+
+/// By label (position, height, heading), how many queries each source gave it.
+pub type LabelCount = std::collections::BTreeMap<String, std::collections::BTreeMap<String, usize>>;
+
+/// A photo left out of a set as it was read, and why.
+pub type SkippedPhoto = (PathBuf, String);
 
 /// Where a query was taken.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -57,6 +74,10 @@ pub struct QuerySet {
     pub source: PathBuf,
     pub format: QueryFormat,
     pub queries: Vec<QueryRecord>,
+    /// Photos left out as the set was read (no position), with the reason.
+    pub skipped: Vec<SkippedPhoto>,
+    /// Which field gave each label, by label, with its count of queries.
+    pub labels: LabelCount,
 }
 
 /// A problem with a query set, naming the file (and line or field).
@@ -81,7 +102,7 @@ impl QueryError {
 
 const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
 
-fn is_image(p: &Path) -> bool {
+pub(super) fn is_image(p: &Path) -> bool {
     p.extension()
         .and_then(|e| e.to_str())
         .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
@@ -89,35 +110,130 @@ fn is_image(p: &Path) -> bool {
 
 /// Reads a query set. `zone` gives the UTM zone of VPR names that lack one (or overrides theirs).
 pub fn read(path: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<QuerySet, QueryError> {
+    read_with(path, format, zone, &PhotoLabels::default())
+}
+
+/// [`read`], with `labels` for what geotagged photos (and sets without heights) do not say.
+pub fn read_with(
+    path: &Path,
+    format: QueryFormat,
+    zone: Option<Epsg>,
+    labels: &PhotoLabels,
+) -> Result<QuerySet, QueryError> {
     if !path.exists() {
         return Err(QueryError::file(path, "no such file or folder"));
     }
     let format = match format {
-        QueryFormat::Auto if path.is_dir() => QueryFormat::Vpr,
+        QueryFormat::Auto if path.is_dir() => folder_format(path)?,
         QueryFormat::Auto => {
             let header = csv_header(path)?;
-            if header.iter().any(|h| h == "filename") && header.iter().any(|h| h == "num") {
+            let has = |c: &str| header.iter().any(|h| h == c);
+            if has("filename") && has("num") {
                 QueryFormat::Visloc
+            } else if has("filename") && has("altitude") {
+                QueryFormat::Vpair
             } else {
                 QueryFormat::Csv
             }
         }
         f => f,
     };
+    let mut skipped = Vec::new();
+    let mut counted = None;
     let queries = match format {
         QueryFormat::Csv => read_csv(path)?,
         QueryFormat::Visloc => read_visloc(path)?,
+        QueryFormat::Vpair => formats::read_vpair(path, labels.height_m)?,
+        QueryFormat::Photos => {
+            let (q, s, c) = formats::read_photos(path, labels)?;
+            skipped = s;
+            counted = Some(c);
+            q
+        }
+        QueryFormat::Aerialvl => {
+            need_folder(path, format)?;
+            let files = formats::images_in(path)?;
+            files
+                .iter()
+                .map(|f| formats::parse_aerialvl(f, labels.height_m))
+                .collect::<Result<_, _>>()?
+        }
         QueryFormat::Vpr | QueryFormat::Gestudio | QueryFormat::Mhflight => read_folder(path, format, zone)?,
         QueryFormat::Auto => unreachable!("resolved above"),
     };
     if queries.is_empty() {
-        return Err(QueryError::file(path, "holds no queries"));
+        let why = match skipped.first() {
+            Some((p, e)) => format!("holds no queries ({} skipped; {}: {e})", skipped.len(), p.display()),
+            None => "holds no queries".to_string(),
+        };
+        return Err(QueryError::file(path, why));
     }
+    let labels = counted.unwrap_or_else(|| label_count(format, &queries));
     Ok(QuerySet {
         source: path.to_path_buf(),
         format,
         queries,
+        skipped,
+        labels,
     })
+}
+
+/// A folder's format by its first image's name: VPR-methods-evaluation's, else AerialVL's, else a
+/// folder of geotagged photos.
+fn folder_format(dir: &Path) -> Result<QueryFormat, QueryError> {
+    let files = formats::images_in(dir)?;
+    let Some(first) = files.first() else {
+        return Ok(QueryFormat::Vpr);
+    };
+    if parse_name(first, QueryFormat::Vpr, None).is_ok()
+        || matches!(
+            parse_name(first, QueryFormat::Vpr, None),
+            Err(QueryError::NoZone { .. })
+        )
+    {
+        Ok(QueryFormat::Vpr)
+    } else if formats::parse_aerialvl(first, None).is_ok() {
+        Ok(QueryFormat::Aerialvl)
+    } else {
+        Ok(QueryFormat::Photos)
+    }
+}
+
+/// Each label's source in a set whose format names them.
+fn label_count(format: QueryFormat, queries: &[QueryRecord]) -> LabelCount {
+    let (position, height, heading) = match format {
+        QueryFormat::Csv => ("CSV lat, lon or x, y, epsg", "CSV height_m", "CSV yaw_deg"),
+        QueryFormat::Visloc => ("CSV lat, lon", "CSV height", "CSV phi1"),
+        QueryFormat::Vpair => ("poses.csv lat, lon", "given", "none"),
+        QueryFormat::Aerialvl => ("file name", "given", "AerialVL's frames face east"),
+        _ => ("file name", "file name", "none"),
+    };
+    let mut out = LabelCount::new();
+    let n = queries.len();
+    out.entry("position".into()).or_default().insert(position.into(), n);
+    let heights = queries.iter().filter(|q| q.height.is_some()).count();
+    let yaws = queries.iter().filter(|q| q.yaw.is_some()).count();
+    for (label, source, k) in [("height", height, heights), ("heading", heading, yaws)] {
+        let e = out.entry(label.into()).or_default();
+        if k > 0 {
+            e.insert(source.into(), k);
+        }
+        if k < n {
+            e.insert("none".into(), n - k);
+        }
+    }
+    out
+}
+
+fn need_folder(dir: &Path, format: QueryFormat) -> Result<(), QueryError> {
+    if dir.is_dir() {
+        Ok(())
+    } else {
+        Err(QueryError::file(
+            dir,
+            format!("{format:?} query sets are folders of images"),
+        ))
+    }
 }
 
 fn csv_reader(path: &Path) -> Result<csv::Reader<std::fs::File>, QueryError> {
@@ -127,6 +243,11 @@ fn csv_reader(path: &Path) -> Result<csv::Reader<std::fs::File>, QueryError> {
         .map_err(|e| QueryError::file(path, e))
 }
 
+/// A CSV's rows, for the readers beside this module's.
+pub(super) fn csv_rows(path: &Path) -> Result<Rows, QueryError> {
+    Rows::open(path)
+}
+
 fn csv_header(path: &Path) -> Result<Vec<String>, QueryError> {
     let mut r = csv_reader(path)?;
     let h = r.headers().map_err(|e| QueryError::file(path, e))?;
@@ -134,10 +255,10 @@ fn csv_header(path: &Path) -> Result<Vec<String>, QueryError> {
 }
 
 /// Rows of a CSV as (line, field getter by column name).
-struct Rows {
+pub(super) struct Rows {
     path: PathBuf,
     columns: Vec<String>,
-    records: Vec<(u64, csv::StringRecord)>,
+    pub(super) records: Vec<(u64, csv::StringRecord)>,
 }
 
 impl Rows {
@@ -160,7 +281,7 @@ impl Rows {
         self.columns.iter().any(|c| c == name)
     }
 
-    fn need(&self, names: &[&str]) -> Result<(), QueryError> {
+    pub(super) fn need(&self, names: &[&str]) -> Result<(), QueryError> {
         for n in names {
             if !self.has(n) {
                 return Err(QueryError::file(
@@ -172,7 +293,7 @@ impl Rows {
         Ok(())
     }
 
-    fn text<'r>(&self, row: &'r (u64, csv::StringRecord), name: &str) -> Result<&'r str, QueryError> {
+    pub(super) fn text<'r>(&self, row: &'r (u64, csv::StringRecord), name: &str) -> Result<&'r str, QueryError> {
         let i = self.columns.iter().position(|c| c == name).expect("checked by need");
         match row.1.get(i) {
             Some(v) if !v.is_empty() => Ok(v),
@@ -185,7 +306,12 @@ impl Rows {
         row.1.get(i).filter(|v| !v.is_empty())
     }
 
-    fn number(&self, row: &(u64, csv::StringRecord), name: &str, range: (f64, f64)) -> Result<f64, QueryError> {
+    pub(super) fn number(
+        &self,
+        row: &(u64, csv::StringRecord),
+        name: &str,
+        range: (f64, f64),
+    ) -> Result<f64, QueryError> {
         let t = self.text(row, name)?;
         self.parse(row.0, name, t, range)
     }
@@ -204,10 +330,10 @@ impl Rows {
     }
 }
 
-const LAT: (f64, f64) = (-90.0, 90.0);
-const LON: (f64, f64) = (-180.0, 180.0);
+pub(super) const LAT: (f64, f64) = (-90.0, 90.0);
+pub(super) const LON: (f64, f64) = (-180.0, 180.0);
 const ANY: (f64, f64) = (f64::MIN, f64::MAX);
-const HEIGHT: (f64, f64) = (0.0, MAX_HEIGHT_M.0);
+pub(super) const HEIGHT: (f64, f64) = (0.0, MAX_HEIGHT_M.0);
 
 fn read_csv(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     let rows = Rows::open(path)?;
@@ -331,18 +457,8 @@ fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
 }
 
 fn read_folder(dir: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Vec<QueryRecord>, QueryError> {
-    if !dir.is_dir() {
-        return Err(QueryError::file(
-            dir,
-            format!("{format:?} query sets are folders of images"),
-        ));
-    }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| QueryError::file(dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && is_image(p))
-        .collect();
-    files.sort();
+    need_folder(dir, format)?;
+    let files = formats::images_in(dir)?;
     files.iter().map(|f| parse_name(f, format, zone)).collect()
 }
 

@@ -5,17 +5,17 @@
 use super::queries::Position;
 use super::{
     angle_between, localisation, metrics, report, selfcheck, threshold_key, DefaultLookup, EvalError, EvalOptions,
-    HeadingMode, HeightReport, ModeHits, ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report,
-    SkippedQuery, Timing, HEIGHT_NS, HEIGHT_THRESHOLDS_M, RECALL_NS,
+    HeadingMode, HeightReport, ModeHits, ModeReport, Percentiles, PriorReport, QueryOutcome, QueryRecord, QuerySet,
+    Report, SkippedQuery, Timing, HEIGHT_NS, HEIGHT_THRESHOLDS_M, RECALL_NS,
 };
 use crate::checksum::sha256_hex;
 use crate::database::{Manifest, MANIFEST};
-use crate::encoder::{preprocess, Encoder};
+use crate::encoder::Encoder;
 use crate::error::FileError;
 use crate::heading::{Heading, HeadingSource};
 use crate::imagery::transform_points;
 use crate::localise::{Matcher, Refiner};
-use crate::search::{Locator, LookupOptions, Orientation, QueryBatch, QueryPhoto, Searcher};
+use crate::search::{HeightPrior, Locator, LookupOptions, Orientation, QueryBatch, QueryPhoto, Searcher};
 use crate::units::Epsg;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -48,6 +48,36 @@ fn ground_truth(set: &QuerySet, epsg: Epsg) -> Result<Vec<(f64, f64)>, EvalError
     Ok(out)
 }
 
+/// A set of geotagged photos split into those inside the database's area and, skipped with the
+/// reason, those whose GPS position lies outside it. Other sets are kept whole.
+fn inside_area(set: &QuerySet, m: &Manifest) -> Result<(QuerySet, Vec<SkippedQuery>), EvalError> {
+    let Some([x0, y0, x1, y1]) = m.area_bounds_m.filter(|_| set.format == super::QueryFormat::Photos) else {
+        return Ok((set.clone(), Vec::new()));
+    };
+    let xy = ground_truth(set, Epsg(m.epsg))?;
+    let (mut kept, mut outside) = (Vec::new(), Vec::new());
+    for (q, (x, y)) in set.queries.iter().zip(xy) {
+        if (x0..=x1).contains(&x) && (y0..=y1).contains(&y) {
+            kept.push(q.clone());
+        } else {
+            outside.push(SkippedQuery {
+                image: q.image.clone(),
+                error: format!(
+                    "its GPS position (x {x:.0}, y {y:.0} in EPSG:{}) lies outside the database's area ({x0:.0}, {y0:.0} to {x1:.0}, {y1:.0})",
+                    m.epsg
+                ),
+            });
+        }
+    }
+    Ok((
+        QuerySet {
+            queries: kept,
+            ..set.clone()
+        },
+        outside,
+    ))
+}
+
 /// The readable queries encoded once per heading mode.
 struct Encoded {
     headings: Vec<HeadingMode>,
@@ -76,7 +106,21 @@ fn heading_modes(set: &QuerySet, opts: &EvalOptions) -> Vec<HeadingMode> {
 
 /// Reads the query images in batches (decoding in parallel) and encodes each once per heading mode.
 /// Unreadable images are left out and listed, or stop the run with `fail_fast`.
-fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encoded, EvalError> {
+fn encode(
+    encoder: &Encoder,
+    camera: crate::camera::Camera,
+    set: &QuerySet,
+    opts: &EvalOptions,
+) -> Result<Encoded, EvalError> {
+    let photo_opts = crate::search::PhotoOptions::new(
+        crate::photo::FrameOptions {
+            recipe: camera,
+            focal: opts.photo.focal,
+            max_tilt: opts.photo.max_tilt,
+            metadata: opts.photo.metadata,
+        },
+        1,
+    );
     let bar = crate::progress::bar(opts.progress, set.queries.len() as u64, "encoding queries");
     let batch = opts.batch_size.max(1);
     let headings = heading_modes(set, opts);
@@ -85,6 +129,14 @@ fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encod
         (HeadingMode::Known, Some(y)) => Orientation::Known(Heading::new(y, HeadingSource::Csv)),
         (HeadingMode::Known, None) => Orientation::Unknown { rotations: 1 },
         (HeadingMode::Unknown, _) => Orientation::Unknown { rotations },
+    };
+    let prior_of = |q: &QueryRecord| {
+        let tolerance_m = opts.height_prior_m?;
+        q.height.map(|h| HeightPrior {
+            height_m: h.0,
+            tolerance_m,
+            source: "the query set's height".into(),
+        })
     };
     let mut batches: Vec<QueryBatch> = headings
         .iter()
@@ -98,10 +150,12 @@ fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encod
         let t = Instant::now();
         let paths: Vec<&Path> = chunk.iter().map(|q| q.image.as_path()).collect();
         let mut photos = Vec::new();
-        for (q, r) in chunk.iter().zip(preprocess::open_photos(&paths)) {
-            match r {
+        for (q, r) in chunk.iter().zip(crate::photo::open_photos(&paths)) {
+            let framed =
+                r.and_then(|p| QueryPhoto::from_photo(p, &photo_opts).map_err(|e| FileError::new(&q.image, e)));
+            match framed {
                 Ok(p) => {
-                    photos.push((q, p.image));
+                    photos.push((q, p));
                     kept.push(q.clone());
                 }
                 Err(e) if opts.fail_fast => return Err(e.into()),
@@ -116,16 +170,18 @@ fn encode(encoder: &Encoder, set: &QuerySet, opts: &EvalOptions) -> Result<Encod
         for (mode, enc) in headings.iter().zip(&mut batches) {
             let oriented: Vec<QueryPhoto> = photos
                 .iter()
-                .map(|(q, image)| QueryPhoto {
-                    image: image.clone(),
+                .map(|(q, p)| QueryPhoto {
+                    image: p.image.clone(),
                     orientation: orient(*mode, q),
                     note: None,
+                    framing: p.framing.clone(),
+                    prior: prior_of(q),
                 })
                 .collect();
             enc.append(QueryBatch::encode(encoder, &oriented, batch)?);
         }
         encode_s += t.elapsed().as_secs_f64();
-        kept_photos.extend(photos.into_iter().map(|(_, image)| image));
+        kept_photos.extend(photos.into_iter().map(|(_, p)| p.image));
         bar.inc(chunk.len() as u64);
     }
     bar.finish_and_clear();
@@ -172,7 +228,7 @@ struct Mode {
 }
 
 /// Full search and HE-VPR(K) for each K, in each heading mode.
-fn search_modes(e: &Encoded, ks: &[usize]) -> Vec<Mode> {
+fn search_modes(e: &Encoded, ks: &[usize], prior: bool) -> Vec<Mode> {
     let top = *RECALL_NS.iter().max().expect("non-empty");
     let mut modes = Vec::new();
     for (hi, &mode) in e.headings.iter().enumerate() {
@@ -184,6 +240,7 @@ fn search_modes(e: &Encoded, ks: &[usize]) -> Vec<Mode> {
             heights_top: 1,
             top,
             full: true,
+            use_prior: false,
         };
         modes.push(Mode {
             name: format!("full{suffix}"),
@@ -198,6 +255,19 @@ fn search_modes(e: &Encoded, ks: &[usize]) -> Vec<Mode> {
                 lookup: LookupOptions {
                     heights_top: k,
                     full: false,
+                    ..full
+                },
+                heading: hi,
+            });
+        }
+        for &k in ks.iter().filter(|_| prior) {
+            modes.push(Mode {
+                name: format!("HE-VPR({k}), height prior{suffix}"),
+                k: Some(k),
+                lookup: LookupOptions {
+                    heights_top: k,
+                    full: false,
+                    use_prior: true,
                     ..full
                 },
                 heading: hi,
@@ -235,6 +305,11 @@ fn run_mode(
     let (mut usage, mut levels_n, mut fallbacks) = (0.0, 0.0, 0);
     let mut heading_errors = Vec::new();
     let answers = e.batches[mode.heading].answer_in_batches(searcher, mode.lookup, opts.batch_size.max(1))?;
+    let prior = mode
+        .lookup
+        .use_prior
+        .then(|| prior_report(searcher, &answers, outcomes))
+        .flatten();
     for (i, a) in answers.into_iter().enumerate() {
         let (x, y) = truth.xy[i];
         usage += a.bytes_searched as f64 / full_bytes;
@@ -311,6 +386,43 @@ fn run_mode(
         levels_searched_mean: levels_n / n as f64,
         fallbacks,
         latency_ms,
+        prior,
+    })
+}
+
+/// How often the levels of answers with a height prior hold the query's true level, against the height
+/// stage's own pick; `None` when no answer had a usable prior.
+fn prior_report(
+    searcher: &Searcher,
+    answers: &[crate::search::Answer],
+    outcomes: &[QueryOutcome],
+) -> Option<PriorReport> {
+    let levels = &searcher.manifest.levels;
+    let (mut n, mut within, mut searched, mut own) = (0usize, 0usize, 0usize, 0usize);
+    let mut tolerance_m = 0.0;
+    for (a, o) in answers.iter().zip(outcomes) {
+        let (Some(p), Some(h)) = (&a.prior, o.height_m) else {
+            continue;
+        };
+        let Some(truth) = levels.iter().find(|l| h >= l.min_m && h < l.max_m).map(|l| l.index) else {
+            continue;
+        };
+        if p.note.is_some() {
+            continue;
+        }
+        tolerance_m = p.prior.tolerance_m;
+        n += 1;
+        within += p.levels.contains(&truth) as usize;
+        searched += a.levels_searched.contains(&truth) as usize;
+        own += p.height_stage_levels.contains(&truth) as usize;
+    }
+    let share = |k: usize| k as f64 / n as f64;
+    (n > 0).then(|| PriorReport {
+        tolerance_m,
+        queries: n,
+        true_level_in_prior: share(within),
+        true_level_searched: share(searched),
+        true_level_in_height_stage: share(own),
     })
 }
 
@@ -381,7 +493,7 @@ fn search_every_mode(
         ks.push(own.heights_top);
         ks.sort_unstable();
     }
-    search_modes(e, &ks)
+    search_modes(e, &ks, opts.height_prior_m.is_some())
         .iter()
         .map(|mode| run_mode(mode, e, (searcher, opts), truth, outcomes, &mut full_recall))
         .collect()
@@ -475,7 +587,13 @@ pub(super) fn run(
         let manifest = searcher.db.join(MANIFEST);
         return Err(FileError::new(&manifest, "holds no tiles: there is nothing to evaluate against").into());
     }
-    let mut e = encode(encoder, set, opts)?;
+    let (set, outside) = &inside_area(set, m)?;
+    let mut e = encode(encoder, m.camera, set, opts)?;
+    e.skipped.extend(outside.iter().cloned());
+    e.skipped.extend(set.skipped.iter().map(|(image, error)| SkippedQuery {
+        image: image.clone(),
+        error: error.clone(),
+    }));
     let set = &QuerySet {
         queries: std::mem::take(&mut e.kept),
         ..set.clone()
@@ -505,7 +623,9 @@ pub(super) fn run(
 
     let t_refine = Instant::now();
     let refiner = Refiner::open(&searcher.db, m);
-    let (lookup, lookup_source) = default_lookup(searcher, (&modes, &outcomes), opts);
+    let (mut lookup, lookup_source) = default_lookup(searcher, (&modes, &outcomes), opts);
+    // The refined lookup is the database's own, comparable across runs with and without priors.
+    lookup.use_prior = false;
     let matched = (&refiner, opts.matcher.with(encoder));
     let located = localise_modes((searcher, matched, opts), lookup, &e, &truth, &mut outcomes)?;
     let refine_s = t_refine.elapsed().as_secs_f64();
@@ -524,7 +644,7 @@ pub(super) fn run(
         encoder: m.encoder.clone(),
         queries: serde_json::json!({
             "source": set.source, "format": set.format, "count": n, "precision": encoder.precision,
-            "with_height": with_height,
+            "with_height": with_height, "labels": set.labels,
         }),
         thresholds_m: opts.thresholds_m.clone(),
         recall_ns: RECALL_NS.to_vec(),

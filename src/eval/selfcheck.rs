@@ -170,6 +170,7 @@ fn measure(recipe: &Recipe, locator: &Locator, opts: &CheckOptions, work: &Path)
         within: None,
         seed: opts.spec.seed,
         realism: opts.spec.realism.realism(),
+        camera: None,
     };
     synth_queries(recipe, None, &photos, &synth)?;
     let set = queries::read(&photos.join(QUERIES_CSV), queries::QueryFormat::Csv, None)?;
@@ -346,6 +347,7 @@ mod tests {
             levels_searched_mean: 0.0,
             fallbacks: 0,
             latency_ms: BTreeMap::from([("total".into(), Percentiles { p50: 0.0, p95: 0.0 })]),
+            prior: None,
         };
         let hits = |d: f64| ModeHits {
             tile_ids: vec![],

@@ -1,10 +1,14 @@
-//! Simulated query sets: nadir drone photos at chosen heights, cut from georeferenced imagery with a
-//! random centre in the mission area, a random yaw, the camera's frame (width x height footprint at that
-//! height) and photometric jitter, written with the CSV `hevpr eval` reads.
+//! Simulated query sets: drone photos at chosen heights, cut from georeferenced imagery with a random
+//! centre in the mission area, a random yaw, the camera's frame (width x height footprint at that
+//! height) and photometric jitter, written with the CSV `hevpr eval` reads. Each JPEG carries the
+//! metadata a drone writes (EXIF size, focal length, GPS and time; DJI-style XMP gimbal angles and
+//! height above take-off), so the folder also reads as a real flight's.
 
 use super::EvalError;
 use crate::error::{AtPath, FileProblem};
 use crate::imagery::{Mosaic, TileReader};
+use crate::photo::write::{with_metadata, PhotoRecord};
+use crate::photo::Attitude;
 use crate::recipe::Recipe;
 use crate::render::{degrade, develop, render_frame, Frame, Jitter, Look, Realism};
 use crate::staging::Staged;
@@ -55,6 +59,13 @@ fn csv_row(
     )
 }
 
+/// The time simulated photo `i` is taken: one a second from 10:00 on 1 June 2026, as EXIF writes it.
+fn capture_time(i: usize) -> String {
+    let s = 10 * 3600 + i;
+    let (day, s) = (1 + s / 86_400, s % 86_400);
+    format!("2026:06:{day:02} {:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
 /// How queries are simulated.
 #[derive(Debug, Clone)]
 pub struct SynthOptions {
@@ -75,6 +86,8 @@ pub struct SynthOptions {
     pub seed: u64,
     /// How far the photos differ from the map.
     pub realism: Realism,
+    /// The camera the photos are taken with; the recipe's when `None`.
+    pub camera: Option<crate::camera::Camera>,
 }
 
 /// One simulated query.
@@ -205,7 +218,7 @@ pub fn synth_queries(
     crate::tiles::check_scale(recipe, &planned, &area.rect)?;
     let mosaic = source_mosaic(recipe, imagery, planned.epsg)?;
     let mut reader = mosaic.reader()?;
-    let camera = recipe.camera();
+    let camera = opts.camera.unwrap_or_else(|| recipe.camera());
     let aspect = camera.height_px.0 / camera.width_px.0;
     let staged = Staged::begin(out, QUERIES_CSV, "a query set")?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
@@ -251,12 +264,28 @@ pub fn synth_queries(
         let photo = develop(&img, &jitter, &mut rng);
         let name = format!("q{i:04}.jpg");
         let path = staged.dir.join(&name);
-        let mut jpeg = std::io::BufWriter::new(std::fs::File::create(&path).at(&path)?);
+        let mut jpeg = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, look.jpeg_quality)
             .encode_image(&photo)
             .at(&path)?;
-        let (cx, cy, yaw) = (frame.centre_x.0, frame.centre_y.0, frame.yaw.0);
+        let (cx, cy) = (frame.centre_x.0, frame.centre_y.0);
         let (lon, lat) = mosaic.to_lonlat(&[(Metres(cx), Metres(cy))])?[0];
+        let attitude = Attitude::from_frame(frame.yaw, frame.pitch, frame.roll);
+        // The heading of the image's top edge seen from above: the frame's yaw, less what pitch and
+        // roll together turn it by.
+        let yaw = attitude.heading().0;
+        let record = PhotoRecord {
+            width_px: photo.width(),
+            height_px: photo.height(),
+            focal_px: camera.focal_px.0 * photo.width() as f64 / camera.width_px.0,
+            lat,
+            lon,
+            relative_altitude: h,
+            time: capture_time(i),
+            attitude,
+        };
+        let bytes = with_metadata(&jpeg, &record).at(&path)?;
+        std::fs::write(&path, bytes).at(&path)?;
         let at = (Metres(cx), Metres(cy), lon, lat);
         csv.push_str(&csv_row(&name, at, mosaic.epsg, h, Degrees(yaw), &look));
         made.push(SynthQuery {

@@ -3,14 +3,16 @@
 //! encoded in batches ([`QueryBatch`]) and each query is searched with its own options, queries that
 //! share options as one batch.
 
-use super::{Answer, LookupOptions, PlaceHit, Searcher};
+use super::{Answer, HeightPrior, LookupOptions, PlaceHit, Searcher};
 use crate::database::{DatabaseError, Manifest};
 use crate::encoder::{preprocess, weights};
 use crate::encoder::{Descriptors, Encoder, EncoderError, Precision};
-use crate::heading::{Heading, HeadingSource, XmpHeading};
+use crate::heading::{Heading, HeadingSource};
+use crate::photo::{frame_photo, FrameError, FrameOptions, Framed, Framing, Photo, Sourced};
 use crate::units::Degrees;
 use image::Rgb32FImage;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// A lookup problem.
@@ -181,20 +183,105 @@ pub enum Orientation {
 pub struct QueryPhoto {
     pub image: Rgb32FImage,
     pub orientation: Orientation,
-    /// Why a heading the photo carries was not used (a malformed XMP value), said in its answer.
+    /// Why a heading the photo carries was not used (an unreadable yaw field), said in its answer.
     pub note: Option<String>,
+    /// What was done to the photo before it was encoded; `None` for an image used as it is.
+    pub framing: Option<Arc<Framing>>,
+    /// A height the height stage is restricted to, when one is known.
+    pub prior: Option<HeightPrior>,
+}
+
+/// How query photos are read: how they are framed, their heading and their height prior.
+#[derive(Debug, Clone)]
+pub struct PhotoOptions {
+    pub frame: FrameOptions,
+    /// A heading given with the lookup, before the photo's own.
+    pub heading: Option<Heading>,
+    /// Rotations searched when no heading is known.
+    pub rotations: usize,
+    /// A height given with the lookup.
+    pub height_m: Option<f64>,
+    /// Take the height from the photo's height above take-off (DJI RelativeAltitude).
+    pub relative_altitude: bool,
+    /// How far the take-off point lies above the ground the photos see, metres (negative: below).
+    pub takeoff_above_ground_m: f64,
+    /// How far the prior's levels may lie from its height.
+    pub prior_tolerance_m: f64,
+}
+
+impl PhotoOptions {
+    /// Metadata read, no heading or height given, `rotations` rotations when the heading is unknown.
+    pub fn new(frame: FrameOptions, rotations: usize) -> PhotoOptions {
+        PhotoOptions {
+            frame,
+            heading: None,
+            rotations,
+            height_m: None,
+            relative_altitude: false,
+            takeoff_above_ground_m: 0.0,
+            prior_tolerance_m: HeightPrior::DEFAULT_TOLERANCE_M,
+        }
+    }
 }
 
 impl QueryPhoto {
-    /// The photo with a heading from `explicit`, else its XMP packet, else a search of `rotations`
-    /// rotations; a malformed XMP heading is noted in the answer and otherwise ignored.
-    pub fn new(photo: preprocess::Photo, explicit: Option<Heading>, rotations: usize) -> QueryPhoto {
-        let (orientation, note) = Orientation::of(explicit, photo.xmp, rotations);
-        QueryPhoto {
-            image: photo.image,
+    /// The photo framed for the database's camera, with a heading from `opts`, else its metadata,
+    /// else a search of rotations, and the height prior `opts` asks for.
+    pub fn from_photo(photo: Photo, opts: &PhotoOptions) -> Result<QueryPhoto, FrameError> {
+        let meta = photo.meta;
+        let Framed {
+            image,
+            heading,
+            mut framing,
+        } = frame_photo(photo.image, &meta, &opts.frame)?;
+        let metadata_heading = heading.filter(|_| opts.frame.metadata);
+        let (orientation, note) = Orientation::of(opts.heading, metadata_heading, opts.rotations);
+        let note = note.or_else(|| {
+            let unused = matches!(orientation, Orientation::Unknown { .. });
+            framing
+                .notes
+                .iter()
+                .find(|n| unused && (n.contains("Yaw") || n.contains("GPSImgDirection")))
+                .map(|n| format!("{n}; searched without it"))
+        });
+        let tolerance_m = opts.prior_tolerance_m;
+        let prior = if let Some(h) = opts.height_m {
+            Some(HeightPrior {
+                height_m: h,
+                tolerance_m,
+                source: "given".into(),
+            })
+        } else if opts.relative_altitude {
+            match meta.relative_altitude.as_ref().filter(|_| opts.frame.metadata) {
+                Some(r) => Some(HeightPrior {
+                    height_m: r.value.0 + opts.takeoff_above_ground_m,
+                    tolerance_m,
+                    source: if opts.takeoff_above_ground_m == 0.0 {
+                        r.source.clone()
+                    } else {
+                        format!(
+                            "{} + {} m of take-off above the ground",
+                            r.source, opts.takeoff_above_ground_m
+                        )
+                    },
+                }),
+                None => {
+                    framing
+                        .notes
+                        .push("no height above take-off (RelativeAltitude) in the metadata: no height prior".into());
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        Ok(QueryPhoto {
+            image,
             orientation,
             note,
-        }
+            framing: Some(Arc::new(framing)),
+            prior,
+        })
     }
 
     /// The photo turned and squared for the encoder, `size` pixels a side.
@@ -221,21 +308,30 @@ impl QueryPhoto {
             headings,
             heading,
             note: self.note.clone(),
+            framing: self.framing.clone(),
+            prior: self.prior.clone(),
         }
     }
 }
 
 impl Orientation {
-    /// The orientation of a photo with an `explicit` heading, else its XMP heading, else a search of
-    /// `rotations` rotations; and why an XMP heading it carries was not used.
-    pub fn of(explicit: Option<Heading>, xmp: XmpHeading, rotations: usize) -> (Orientation, Option<String>) {
-        match (explicit, xmp) {
+    /// The orientation of a photo with an `explicit` heading, else the heading of its metadata, else
+    /// a search of `rotations` rotations; and why a heading it carries was not used.
+    pub fn of(
+        explicit: Option<Heading>,
+        metadata: Option<Sourced<Degrees>>,
+        rotations: usize,
+    ) -> (Orientation, Option<String>) {
+        match (explicit, metadata) {
             (Some(h), _) if h.deg.is_some() => (Orientation::Known(h), None),
-            (_, XmpHeading::Found(d)) => (Orientation::Known(Heading::new(d, HeadingSource::Xmp)), None),
-            (_, XmpHeading::Malformed(why)) => (
-                Orientation::Unknown { rotations },
-                Some(format!("{why}; searched without it")),
-            ),
+            (_, Some(d)) => {
+                let source = if d.source.starts_with("EXIF") {
+                    HeadingSource::Exif
+                } else {
+                    HeadingSource::Xmp
+                };
+                (Orientation::Known(Heading::new(d.value, source)), None)
+            }
             _ => (Orientation::Unknown { rotations }, None),
         }
     }
@@ -249,6 +345,8 @@ pub struct PreparedPhoto {
     pub headings: Vec<Option<f64>>,
     pub heading: Heading,
     pub note: Option<String>,
+    pub framing: Option<Arc<Framing>>,
+    pub prior: Option<HeightPrior>,
 }
 /// Which descriptor rows belong to one query, and the heading each row was turned to (`None`: as
 /// taken).
@@ -259,6 +357,8 @@ struct QueryRows {
     /// The heading of a query with one row.
     heading: Heading,
     note: Option<String>,
+    framing: Option<Arc<Framing>>,
+    prior: Option<HeightPrior>,
 }
 
 /// Encoded query photos: their descriptors (one row per rotation searched) and each query's share of
@@ -293,6 +393,8 @@ impl QueryBatch {
                 headings: p.headings.clone(),
                 heading: p.heading,
                 note: p.note.clone(),
+                framing: p.framing.clone(),
+                prior: p.prior.clone(),
             });
             images.extend(p.images.iter().cloned());
         }
@@ -348,9 +450,11 @@ impl QueryBatch {
         assert_eq!(opts.len(), self.len(), "one set of options per query");
         let n_rows = self.descriptors.count();
         let mut row_opts = vec![LookupOptions::default(); n_rows];
+        let mut priors = vec![None; n_rows];
         for (r, o) in self.rows.iter().zip(opts) {
             for k in 0..r.headings.len() {
                 row_opts[r.first + k] = *o;
+                priors[r.first + k] = r.prior.clone();
             }
         }
         let mut by_row: Vec<Option<Answer>> = vec![None; n_rows];
@@ -362,7 +466,9 @@ impl QueryBatch {
         }
         for g in groups {
             let who: Vec<usize> = (0..n_rows).filter(|&i| row_opts[i] == g).collect();
-            let answers = searcher.locate_batch(&self.descriptors.select(who.iter().copied()), g)?;
+            let group_priors: Vec<Option<HeightPrior>> = who.iter().map(|&i| priors[i].clone()).collect();
+            let answers =
+                searcher.locate_batch_with(&self.descriptors.select(who.iter().copied()), g, &group_priors)?;
             for (&i, a) in who.iter().zip(answers) {
                 by_row[i] = Some(a);
             }
@@ -422,6 +528,7 @@ fn merge(mut answers: Vec<Answer>, rows: &QueryRows, top: usize) -> Answer {
         let mut a = answers.pop().expect("one");
         a.heading = rows.heading;
         a.heading_note = rows.note.clone();
+        a.framing = rows.framing.clone();
         return a;
     }
     let mut hits: Vec<(PlaceHit, usize)> = Vec::new();
@@ -460,5 +567,6 @@ fn merge(mut answers: Vec<Answer>, rows: &QueryRows, top: usize) -> Answer {
     };
     out.hits = hits.into_iter().take(top).map(|(h, _)| h).collect();
     out.heading_note = rows.note.clone();
+    out.framing = rows.framing.clone();
     out
 }

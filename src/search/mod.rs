@@ -11,7 +11,8 @@ pub mod lookup;
 pub use cache::{CacheStats, LevelCache};
 pub use kernel::{dot, dot_f16, products_into, scores, scores_batch, top_n};
 pub use lookup::{
-    Locator, LookupError, Orientation, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
+    Locator, LookupError, Orientation, PhotoOptions, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS,
+    MAX_ROTATIONS,
 };
 
 use crate::database::{DatabaseError, Manifest, MANIFEST};
@@ -79,6 +80,8 @@ pub struct LookupOptions {
     pub top: usize,
     /// Search every level, skipping the height stage.
     pub full: bool,
+    /// Restrict the height stage to each photo's height prior, where it has one.
+    pub use_prior: bool,
 }
 
 impl LookupOptions {
@@ -87,6 +90,7 @@ impl LookupOptions {
         heights_top: 5,
         top: 5,
         full: false,
+        use_prior: true,
     };
 }
 
@@ -132,6 +136,48 @@ pub struct Answer {
     pub heading: Heading,
     /// Why a heading the photo carried was not used.
     pub heading_note: Option<String>,
+    /// The height prior the height stage was restricted by, and its own pick beside.
+    pub prior: Option<PriorUse>,
+    /// What was done to the photo before it was encoded.
+    pub framing: Option<std::sync::Arc<crate::photo::Framing>>,
+}
+
+/// A height known before the lookup (given, or from the photo's height above take-off): the height
+/// stage then picks only among the levels within `tolerance_m` of it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct HeightPrior {
+    pub height_m: f64,
+    pub tolerance_m: f64,
+    /// Where it came from (`given`, `XMP drone-dji:RelativeAltitude`, the query set's `height_m`).
+    pub source: String,
+}
+
+impl HeightPrior {
+    /// The tolerance a prior gets unless told: half the sample's 50 m level interval.
+    pub const DEFAULT_TOLERANCE_M: f64 = 25.0;
+
+    /// The levels whose height band meets [height - tolerance, height + tolerance].
+    pub fn levels(&self, m: &Manifest) -> Vec<usize> {
+        let (lo, hi) = (self.height_m - self.tolerance_m, self.height_m + self.tolerance_m);
+        m.levels
+            .iter()
+            .filter(|l| l.max_m > lo && l.min_m <= hi)
+            .map(|l| l.index)
+            .collect()
+    }
+}
+
+/// How a lookup used its height prior.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PriorUse {
+    #[serde(flatten)]
+    pub prior: HeightPrior,
+    /// The levels within the prior's tolerance that hold tiles.
+    pub levels: Vec<usize>,
+    /// The levels the height stage picks on its own, with the same K (empty for a full search).
+    pub height_stage_levels: Vec<usize>,
+    /// Why the prior was not used (no level holds tiles within its tolerance).
+    pub note: Option<String>,
 }
 
 /// An opened database snapshot: its manifest and height matrix, with level matrices loaded on first use.
@@ -250,20 +296,99 @@ impl Searcher {
             .collect()
     }
 
-    /// The distinct levels among the top `k` height hits of each of `count` queries, best first.
-    pub fn height_levels(&self, height: &[f32], count: usize, k: usize) -> Vec<Vec<usize>> {
-        self.height_hits(height, count, k)
-            .into_iter()
-            .map(|hits| {
-                let mut out = Vec::new();
-                for h in hits {
-                    if !out.contains(&h.level) {
-                        out.push(h.level);
-                    }
-                }
-                out
+    /// How each query's prior applies: its levels, or why it cannot be used; `None` without one or when
+    /// `opts` does not use priors.
+    fn prior_uses(&self, priors: &[Option<HeightPrior>], opts: LookupOptions, count: usize) -> Vec<Option<PriorUse>> {
+        let existing = self.existing_levels();
+        (0..count)
+            .map(|i| {
+                let p = priors.get(i)?.as_ref().filter(|_| opts.use_prior)?;
+                let levels: Vec<usize> = p
+                    .levels(&self.manifest)
+                    .into_iter()
+                    .filter(|l| existing.contains(l))
+                    .collect();
+                let note = levels.is_empty().then(|| {
+                    format!(
+                        "no level holds tiles within {:.0} m of {:.0} m: the height stage searched without the prior",
+                        p.tolerance_m, p.height_m
+                    )
+                });
+                Some(PriorUse {
+                    prior: p.clone(),
+                    levels,
+                    height_stage_levels: Vec::new(),
+                    note,
+                })
             })
             .collect()
+    }
+
+    /// Each query's levels to search, as an empty answer: every level for a full search (those
+    /// `within` its prior when it has one), else the distinct levels among its top-K height hits (hits
+    /// of the levels `within` its prior when it has one; every level when none of them exists). Beside
+    /// them, the levels the height stage picks on its own for each query with a prior.
+    fn pick_levels(
+        &self,
+        height: &[f32],
+        opts: LookupOptions,
+        within: &[Option<Vec<usize>>],
+    ) -> (Vec<Answer>, Vec<Vec<usize>>) {
+        let count = within.len();
+        let existing = self.existing_levels();
+        if opts.full {
+            let answers = within
+                .iter()
+                .map(|w| empty_answer(w.clone().unwrap_or_else(|| existing.clone()), false))
+                .collect();
+            return (answers, vec![Vec::new(); count]);
+        }
+        let rows = self.height.rows();
+        let all = if rows == 0 {
+            Vec::new()
+        } else {
+            scores_batch(&self.height, height, count)
+        };
+        let distinct = |hits: Vec<(usize, f32)>| {
+            let mut out: Vec<usize> = Vec::new();
+            for (row, score) in hits {
+                let l = self.height_levels[row];
+                if score.is_finite() && !out.contains(&l) {
+                    out.push(l);
+                }
+            }
+            out
+        };
+        let mut answers = Vec::with_capacity(count);
+        let mut own_picks = Vec::with_capacity(count);
+        for (i, w) in within.iter().enumerate() {
+            let scores = if rows == 0 {
+                &[][..]
+            } else {
+                &all[i * rows..(i + 1) * rows]
+            };
+            let own = distinct(top_n(scores, opts.heights_top));
+            let picked = match w {
+                Some(allowed) => {
+                    let masked: Vec<f32> = scores
+                        .iter()
+                        .zip(&self.height_levels)
+                        .map(|(&s, l)| if allowed.contains(l) { s } else { f32::NEG_INFINITY })
+                        .collect();
+                    distinct(top_n(&masked, opts.heights_top))
+                }
+                None => own.clone(),
+            };
+            let mut levels: Vec<usize> = picked.into_iter().filter(|l| existing.contains(l)).collect();
+            let fallback = levels.is_empty() && !existing.is_empty();
+            if fallback {
+                levels = existing.clone();
+            }
+            levels.sort_unstable();
+            answers.push(empty_answer(levels, fallback));
+            own_picks.push(if w.is_some() { own } else { Vec::new() });
+        }
+        (answers, own_picks)
     }
 
     /// Two-stage lookup (or a full search) of one query.
@@ -276,6 +401,16 @@ impl Searcher {
     /// Two-stage lookups of a batch: the height stage is one matrix product for the batch, and each level
     /// is scored once against every query that picked it.
     pub fn locate_batch(&self, q: &Descriptors, opts: LookupOptions) -> Result<Vec<Answer>, DatabaseError> {
+        self.locate_batch_with(q, opts, &vec![None; q.count()])
+    }
+
+    /// [`Searcher::locate_batch`] with each query's height prior (`priors[i]`, used when `opts` says).
+    pub fn locate_batch_with(
+        &self,
+        q: &Descriptors,
+        opts: LookupOptions,
+        priors: &[Option<HeightPrior>],
+    ) -> Result<Vec<Answer>, DatabaseError> {
         let (hd, pd) = (self.manifest.encoder.height_dims, self.manifest.encoder.place_dims);
         if q.height_dim != hd || q.place_dim != pd {
             return Err(DatabaseError::file(
@@ -287,24 +422,19 @@ impl Searcher {
             ));
         }
         let count = q.count();
-        let existing = self.existing_levels();
         let t = Instant::now();
-        let mut answers: Vec<Answer> = if opts.full {
-            (0..count).map(|_| empty_answer(existing.clone(), false)).collect()
-        } else {
-            self.height_levels(&q.height, count, opts.heights_top)
-                .into_iter()
-                .map(|picked| {
-                    let mut levels: Vec<usize> = picked.into_iter().filter(|l| existing.contains(l)).collect();
-                    let fallback = levels.is_empty() && !existing.is_empty();
-                    if fallback {
-                        levels = existing.clone();
-                    }
-                    levels.sort_unstable();
-                    empty_answer(levels, fallback)
-                })
-                .collect()
-        };
+        let uses = self.prior_uses(priors, opts, count);
+        let within: Vec<Option<Vec<usize>>> = uses
+            .iter()
+            .map(|u| u.as_ref().filter(|u| u.note.is_none()).map(|u| u.levels.clone()))
+            .collect();
+        let (mut answers, own) = self.pick_levels(&q.height, opts, &within);
+        for ((a, mut u), own) in answers.iter_mut().zip(uses).zip(own) {
+            if let Some(u) = u.as_mut() {
+                u.height_stage_levels = own;
+            }
+            a.prior = u;
+        }
         let height_ms = if opts.full { 0.0 } else { per_query_ms(t, count) };
 
         let t = Instant::now();
@@ -407,6 +537,12 @@ pub struct AnswerView<'a> {
     pub bytes_searched: u64,
     pub bytes_loaded: u64,
     pub time_ms: TimesView,
+    /// The height prior and the height stage's own pick, when the lookup had a prior.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub height_prior: Option<&'a PriorUse>,
+    /// What was done to the photo before it was encoded: its camera, tilt, crop or warp, and notes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub photo: Option<&'a crate::photo::Framing>,
 }
 
 impl Answer {
@@ -453,6 +589,8 @@ impl Answer {
             },
             bytes_searched: self.bytes_searched,
             bytes_loaded: self.bytes_loaded,
+            height_prior: self.prior.as_ref(),
+            photo: self.framing.as_deref(),
             time_ms: TimesView {
                 decode: None,
                 queue: None,
@@ -490,6 +628,8 @@ fn empty_answer(levels_searched: Vec<usize>, fallback: bool) -> Answer {
         times: StageTimes::default(),
         heading: Heading::NONE,
         heading_note: None,
+        prior: None,
+        framing: None,
     }
 }
 

@@ -15,7 +15,11 @@ pub use snapshot::{Refresh, Snapshots};
 use crate::encoder::preprocess::{self, DecodeError};
 use crate::heading::{self, Heading, HeadingSource};
 use crate::localise::LocatedView;
-use crate::search::{Locator, LookupOptions, Orientation, PreparedPhoto, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS};
+use crate::photo::{FocalGiven, FrameOptions, Photo, PhotoMeta};
+use crate::search::{
+    Locator, LookupOptions, PhotoOptions, PreparedPhoto, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
+};
+use crate::units::{Degrees, Pixels};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
 use axum::http::{header, StatusCode};
@@ -253,24 +257,43 @@ struct LocateParams {
     rotations: Option<usize>,
     /// Candidates refined against the map (0: none).
     refine: Option<usize>,
+    /// The photo's focal length in pixels of the file, before its metadata's.
+    focal_px: Option<f64>,
+    /// The photo's horizontal field of view in degrees, before its metadata's.
+    hfov_deg: Option<f64>,
+    /// Read no metadata: the photo is the recipe camera's, looking straight down.
+    ignore_metadata: Option<bool>,
+    /// The flight height above the ground, metres: the height stage picks among the levels near it.
+    height_m: Option<f64>,
+    /// Take the height from the photo's height above take-off (DJI RelativeAltitude).
+    relative_altitude: Option<bool>,
+    /// How far the take-off point lies above the ground the photo sees, metres.
+    takeoff_ground_m: Option<f64>,
 }
 
 /// A locate request's query string, checked.
 struct Checked {
     opts: LookupOptions,
-    explicit: Option<Heading>,
-    rotations: usize,
+    photo: PhotoOptions,
+    /// The focal length given in pixels of the file, scaled once the photo is shrunk.
+    focal_px: Option<f64>,
     refine: usize,
 }
 
 impl LocateParams {
     /// The lookup the query string asks for, over the database's `defaults` (a `heights_top` alone asks
     /// for a two-stage lookup), or a 400 naming the parameter out of range.
-    fn check(&self, max_top: usize, defaults: LookupOptions) -> Result<Checked, ApiError> {
+    fn check(
+        &self,
+        max_top: usize,
+        defaults: LookupOptions,
+        camera: crate::camera::Camera,
+    ) -> Result<Checked, ApiError> {
         let opts = LookupOptions {
             heights_top: self.heights_top.unwrap_or(defaults.heights_top),
             top: self.top.unwrap_or(defaults.top),
             full: self.full.unwrap_or(defaults.full && self.heights_top.is_none()),
+            use_prior: true,
         };
         for (name, v) in [("heights_top", opts.heights_top), ("top", opts.top)] {
             if v == 0 || v > max_top {
@@ -301,10 +324,41 @@ impl LocateParams {
                 crate::localise::MAX_CANDIDATES
             )));
         }
+        let bad = |what: String| Err(ApiError::bad_request(format!("query string: {what}")));
+        let focal = match (self.focal_px, self.hfov_deg) {
+            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
+                return bad(format!("focal_px: {f} is not a positive number of pixels"))
+            }
+            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
+                return bad(format!("hfov_deg: {a} is not a field of view in (1, 179) degrees"))
+            }
+            (Some(_), Some(_)) => return bad("give focal_px or hfov_deg, not both".into()),
+            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
+            _ => None,
+        };
+        match (self.height_m, self.takeoff_ground_m) {
+            (Some(h), _) if !(h.is_finite() && h > 0.0) => {
+                return bad(format!("height_m: {h} is not a positive height"))
+            }
+            (_, Some(t)) if !t.is_finite() => return bad(format!("takeoff_ground_m: {t} is not a number of metres")),
+            _ => {}
+        }
+        let mut photo = PhotoOptions::new(
+            FrameOptions {
+                focal,
+                metadata: !self.ignore_metadata.unwrap_or(false),
+                ..FrameOptions::new(camera)
+            },
+            rotations,
+        );
+        photo.heading = explicit;
+        photo.height_m = self.height_m;
+        photo.relative_altitude = self.relative_altitude.unwrap_or(false);
+        photo.takeoff_above_ground_m = self.takeoff_ground_m.unwrap_or(0.0);
         Ok(Checked {
             opts,
-            explicit,
-            rotations,
+            photo,
+            focal_px: self.focal_px,
             refine,
         })
     }
@@ -318,15 +372,18 @@ async fn locate(
     let t0 = Instant::now();
     let Query(p) = params?;
     let body = body?;
+    let current = state.snapshots.current();
     let Checked {
         opts,
-        explicit,
-        rotations,
+        photo: photo_opts,
+        focal_px,
         refine,
     } = p.check(
         state.limits.max_top,
-        LookupOptions::for_database(&state.snapshots.current().manifest),
+        LookupOptions::for_database(&current.manifest),
+        current.manifest.camera,
     )?;
+    drop(current);
     if body.is_empty() {
         return Err(ApiError::bad_request(
             "request body: empty; send a JPEG, PNG or TIFF image",
@@ -337,10 +394,7 @@ async fn locate(
     let (size, max_pixels) = (state.image_size, state.limits.max_pixels);
     let (prepared, photo) = tokio::task::spawn_blocking(move || {
         let img = decode(&body, max_pixels)?;
-        Ok::<_, ApiError>((
-            prepare(&img, &body, explicit, rotations, size),
-            preprocess::shrunk(&img, size),
-        ))
+        prepare(&img, &body, photo_opts, focal_px, size)
     })
     .await
     .map_err(ApiError::internal)??;
@@ -412,21 +466,26 @@ struct LocateResponse<'a> {
     batch: usize,
 }
 
-/// The encoder's square inputs of a decoded photo: turned north-up by the explicit heading, else by its
-/// XMP heading, else at `rotations` rotations (one: the centre crop of the photo as taken). The photo is
-/// shrunk before it is widened to f32, so a large one is never held as f32 whole.
-fn prepare(img: &DynamicImage, body: &[u8], explicit: Option<Heading>, rotations: usize, size: u32) -> PreparedPhoto {
-    let (orientation, note) = Orientation::of(explicit, heading::from_xmp(body), rotations);
-    let image = match orientation {
-        Orientation::Unknown { rotations: 1 } => preprocess::square_from(img, size),
-        _ => preprocess::shrunk(img, size),
-    };
-    QueryPhoto {
-        image,
-        orientation,
-        note,
+/// The encoder's square inputs of a decoded photo and the framed view refinement matches: the photo is
+/// shrunk before it is widened to f32 (so a large one is never held as f32 whole), its metadata read
+/// from the body, then framed, oriented and given its height prior as `opts` says.
+fn prepare(
+    img: &DynamicImage,
+    body: &[u8],
+    mut opts: PhotoOptions,
+    focal_px: Option<f64>,
+    size: u32,
+) -> Result<(PreparedPhoto, image::Rgb32FImage), ApiError> {
+    let image = preprocess::shrunk(img, size);
+    let mut meta = PhotoMeta::read(body, image.width(), image.height());
+    // The metadata's pixel values refer to the file as sent.
+    meta.exif_size = meta.exif_size.or(Some((img.width(), img.height())));
+    if let Some(f) = focal_px {
+        opts.frame.focal = Some(FocalGiven::Px(Pixels(f * image.width() as f64 / img.width() as f64)));
     }
-    .prepare(size)
+    let q = QueryPhoto::from_photo(Photo { image, meta }, &opts)
+        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("image: {e}")))?;
+    Ok((q.prepare(size), q.image))
 }
 
 /// Decodes an image body through the one photo decoder ([`preprocess::decode_image`]), its problems as

@@ -51,6 +51,7 @@ impl Holdout<'_> {
             within: Some(Region::Bbox(self.bbox())),
             seed: o.schedule.seed.wrapping_add(1_000_003),
             realism: o.sampling.realism.realism(),
+            camera: None,
         };
         synth_queries(self.recipe, None, &queries, &synth)?;
         let set = crate::eval::queries::read(&queries.join(QUERIES_CSV), QueryFormat::Auto, None)
