@@ -235,6 +235,7 @@ fn main() {
                 heights_top: k,
                 top: 5,
                 full,
+                use_prior: false,
             };
             let a = s.locate_batch(&d, opts).unwrap();
             let frac = a.iter().map(|a| a.bytes_searched as f64 / full_bytes).sum::<f64>() / a.len() as f64;

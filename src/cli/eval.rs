@@ -208,7 +208,7 @@ pub fn run(a: EvalArgs) -> CliResult {
     let t0 = hevpr::eval::threshold_key(r.thresholds_m[0]);
     println!(
         "{} queries ({:?}) against {} in {:.1} s ({:.2} queries/s); report in {}",
-        set.queries.len() - r.skipped.len(),
+        r.queries["count"].as_u64().unwrap_or_default(),
         set.format,
         a.db.display(),
         r.timing.total_s,
@@ -252,7 +252,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         Ok(ExitCode::SUCCESS)
     } else {
         eprintln!(
-            "hevpr: {} query image(s) could not be read and were left out of the report",
+            "hevpr: {} query image(s) were left out of the report (unreadable, unlabelled or refused, each said above)",
             r.skipped.len()
         );
         Ok(ExitCode::from(1))

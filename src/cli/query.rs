@@ -259,13 +259,17 @@ fn print_table(searcher: &Searcher, path: &std::path::Path, ans: &hevpr::search:
                 .collect();
             v.join(", ")
         };
+        let own = if p.height_stage_levels.is_empty() {
+            "every level of the prior's is searched (full search)".to_string()
+        } else {
+            format!("the height stage alone picks {} m", m(&p.height_stage_levels))
+        };
         println!(
-            "  height prior {:.0} +- {:.0} m ({}): levels {} m; the height stage alone picks {} m{}",
+            "  height prior {:.0} +- {:.0} m ({}): levels {} m; {own}{}",
             p.prior.height_m,
             p.prior.tolerance_m,
             p.prior.source,
             m(&p.levels),
-            m(&p.height_stage_levels),
             p.note.as_ref().map_or(String::new(), |n| format!(" ({n})"))
         );
     }

@@ -150,7 +150,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
         actions.push("used as taken: its frame is the recipe camera's".into());
         image
     } else {
-        if !camera.assumed {
+        if !camera.assumed && (size_px != (w, h) || !centred) {
             let (cw, ch) = (w as f64 * fo / camera.focal_px, h as f64 * fo / camera.focal_px);
             let fit = if size.0 <= cw + 0.5 && size.1 <= ch + 0.5 {
                 "cropped"

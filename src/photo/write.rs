@@ -105,8 +105,8 @@ fn xmp_packet(r: &PhotoRecord) -> String {
 <rdf:Description rdf:about=\"\" xmlns:tiff=\"http://ns.adobe.com/tiff/1.0/\" \
 xmlns:drone-dji=\"http://www.dji.com/drone-dji/1.0/\" tiff:Make=\"hevpr\" tiff:Model=\"synth-queries\" \
 drone-dji:GpsLatitude=\"{:+.8}\" drone-dji:GpsLongitude=\"{:+.8}\" drone-dji:RelativeAltitude=\"{:+.2}\" \
-drone-dji:GimbalYawDegree=\"{:+.2}\" drone-dji:GimbalPitchDegree=\"{:+.2}\" drone-dji:GimbalRollDegree=\"{:+.2}\" \
-drone-dji:FlightYawDegree=\"{:+.2}\" drone-dji:FlightPitchDegree=\"+0.00\" drone-dji:FlightRollDegree=\"+0.00\"/>\
+drone-dji:GimbalYawDegree=\"{:+.6}\" drone-dji:GimbalPitchDegree=\"{:+.6}\" drone-dji:GimbalRollDegree=\"{:+.6}\" \
+drone-dji:FlightYawDegree=\"{:+.6}\" drone-dji:FlightPitchDegree=\"+0.00\" drone-dji:FlightRollDegree=\"+0.00\"/>\
 </rdf:RDF></x:xmpmeta><?xpacket end=\"w\"?>",
         r.lat.0, r.lon.0, r.relative_altitude.0, yaw.0, pitch.0, roll.0, heading.0
     )

@@ -69,6 +69,26 @@ fn readers_take_each_format() {
     let m = read(&fixture("mhflight"), QueryFormat::Mhflight, None).unwrap();
     assert_eq!(m.queries[0].position, lonlat(120.381620, 36.067082));
     assert_eq!(m.queries[0].height, Some(Metres(412.5)));
+
+    // VPAir's poses.csv: its altitude is above sea level, so heights come only from a given height.
+    let v = read(&fixture("vpair/poses.csv"), QueryFormat::Auto, None).unwrap();
+    assert_eq!(v.format, QueryFormat::Vpair);
+    assert_eq!(v.queries[0].image, fixture("vpair/queries/00001.png"));
+    assert_eq!(v.queries[0].position, lonlat(-72.2116584, 18.5158806));
+    assert_eq!((v.queries[0].height, v.queries[0].yaw), (None, None));
+    let labels = hevpr::eval::formats::PhotoLabels {
+        height_m: Some(550.0),
+        ..Default::default()
+    };
+    let v = hevpr::eval::queries::read_with(&fixture("vpair/poses.csv"), QueryFormat::Auto, None, &labels).unwrap();
+    assert_eq!(v.queries[1].height, Some(Metres(550.0)));
+    // AerialVL's names, both forms; its frames face east.
+    let a = read(&fixture("aerialvl"), QueryFormat::Auto, None).unwrap();
+    assert_eq!(a.format, QueryFormat::Aerialvl);
+    assert_eq!(a.queries.len(), 2);
+    assert!(a.queries.iter().all(|q| q.yaw == Some(Degrees(90.0))));
+    assert!(a.queries.iter().any(|q| q.position == lonlat(-72.2116584, 18.5158806)));
+    assert!(a.queries.iter().any(|q| q.position == lonlat(-72.2106, 18.5162)));
 }
 
 #[test]

@@ -44,6 +44,8 @@ fn answer_near(db: &Path, x: f64, y: f64, n: usize) -> Answer {
         times: StageTimes::default(),
         heading: Heading::NONE,
         heading_note: None,
+        prior: None,
+        framing: None,
     }
 }
 

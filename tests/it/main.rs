@@ -12,6 +12,7 @@ mod hostile;
 mod localise;
 mod map;
 mod parts;
+mod photo;
 mod precision;
 mod realism;
 mod recipe_schema;

@@ -38,6 +38,7 @@ fn tiles_find_themselves_and_two_stage_covers_full() {
         heights_top: k,
         top: 5,
         full,
+        use_prior: false,
     };
     let (mut heights, mut places) = (Vec::new(), Vec::new());
     let mut singles = Vec::new();

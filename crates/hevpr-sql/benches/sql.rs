@@ -98,6 +98,7 @@ fn main() {
         heights_top: 1,
         top: 10,
         full: true,
+        use_prior: false,
     };
     let (s_cold, s_warm, answer) = cold_warm(|| searcher.locate(&d.height, &d.place, opts).unwrap());
     let s_ids: Vec<String> = answer.hits.iter().map(|h| h.record.tile_id.clone()).collect();
