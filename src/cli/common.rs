@@ -158,23 +158,61 @@ impl Failures {
     }
 }
 
-/// How query photos are read: their camera, tilt and height prior.
+/// How query photos are framed: their camera and tilt, from their metadata unless told.
 #[derive(Args, Debug, Clone)]
 #[command(next_help_heading = "Photos")]
-pub struct PhotoArgs {
+pub struct FrameArgs {
     /// The photos' focal length in pixels of the files, before anything their metadata says.
     #[arg(long, value_name = "PX", conflicts_with = "hfov_deg")]
     pub focal_px: Option<f64>,
     /// The photos' horizontal field of view in degrees, before anything their metadata says.
     #[arg(long, value_name = "DEG")]
     pub hfov_deg: Option<f64>,
-    /// Read no metadata: every photo is taken as the recipe camera's, looking straight down, with no
-    /// heading of its own.
+    /// Read no metadata for framing: every photo is taken as the recipe camera's, looking straight
+    /// down, with no heading of its own.
     #[arg(long)]
     pub ignore_metadata: bool,
-    /// Photos tilted further off straight down than this are refused.
+    /// Photos tilted further off straight down than this are refused, with the reason.
     #[arg(long, value_name = "DEG", default_value_t = hevpr::photo::MAX_TILT_DEG)]
     pub max_tilt_deg: f64,
+}
+
+impl FrameArgs {
+    /// The focal length given, the tilt limit and whether metadata is read; each flag checked.
+    pub fn reading(&self) -> Result<hevpr::eval::PhotoReading, String> {
+        use hevpr::photo::FocalGiven;
+        use hevpr::units::{Degrees, Pixels};
+        let focal = match (self.focal_px, self.hfov_deg) {
+            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
+                return Err(format!("--focal-px: {f} is not a positive number of pixels"))
+            }
+            (Some(f), _) => Some(FocalGiven::Px(Pixels(f))),
+            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
+                return Err(format!("--hfov-deg: {a} is not a field of view in (1, 179) degrees"))
+            }
+            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
+            _ => None,
+        };
+        if !(0.0..=89.0).contains(&self.max_tilt_deg) {
+            return Err(format!(
+                "--max-tilt-deg: {} is not in [0, 89] degrees",
+                self.max_tilt_deg
+            ));
+        }
+        Ok(hevpr::eval::PhotoReading {
+            focal,
+            max_tilt: Degrees(self.max_tilt_deg),
+            metadata: !self.ignore_metadata,
+        })
+    }
+}
+
+/// How query photos are read: their framing and height prior.
+#[derive(Args, Debug, Clone)]
+#[command(next_help_heading = "Photos")]
+pub struct PhotoArgs {
+    #[command(flatten)]
+    pub frame: FrameArgs,
     /// The flight height above the ground in metres: the height stage picks only among the levels
     /// near it.
     #[arg(long, value_name = "M", conflicts_with = "relative_altitude")]
@@ -200,43 +238,24 @@ impl PhotoArgs {
     /// The options of photos for a database of `camera`, searched at `rotations` rotations when their
     /// heading is unknown; each flag checked.
     pub fn options(&self, camera: hevpr::camera::Camera, rotations: usize) -> Result<PhotoOptions, String> {
-        use hevpr::photo::{FocalGiven, FrameOptions};
-        use hevpr::units::{Degrees, Pixels};
-        let focal = match (self.focal_px, self.hfov_deg) {
-            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
-                return Err(format!("--focal-px: {f} is not a positive number of pixels"))
-            }
-            (Some(f), _) => Some(FocalGiven::Px(Pixels(f))),
-            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
-                return Err(format!("--hfov-deg: {a} is not a field of view in (1, 179) degrees"))
-            }
-            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
-            _ => None,
-        };
-        if !(0.0..=89.0).contains(&self.max_tilt_deg) {
-            return Err(format!(
-                "--max-tilt-deg: {} is not in [0, 89] degrees",
-                self.max_tilt_deg
-            ));
-        }
+        let r = self.frame.reading()?;
         if let Some(h) = self.height_m {
             if !(h.is_finite() && h > 0.0) {
                 return Err(format!("--height-m: {h} is not a positive height in metres"));
             }
         }
-        if !(self.height_tolerance_m.is_finite() && self.height_tolerance_m >= 0.0)
-            || !self.takeoff_ground_m.is_finite()
-        {
+        let tolerance_ok = self.height_tolerance_m.is_finite() && self.height_tolerance_m >= 0.0;
+        if !(tolerance_ok && self.takeoff_ground_m.is_finite()) {
             return Err(
                 "--height-tolerance-m must be metres of 0 or more, --takeoff-ground-m a number of metres".into(),
             );
         }
         Ok(PhotoOptions {
-            frame: FrameOptions {
+            frame: hevpr::photo::FrameOptions {
                 recipe: camera,
-                focal,
-                max_tilt: Degrees(self.max_tilt_deg),
-                metadata: !self.ignore_metadata,
+                focal: r.focal,
+                max_tilt: r.max_tilt,
+                metadata: r.metadata,
             },
             heading: None,
             rotations,

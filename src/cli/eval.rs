@@ -1,7 +1,7 @@
 //! `hevpr eval`: offline evaluation of a labelled query set.
 
 use super::common::choice;
-use super::common::SearchArgs;
+use super::common::{FrameArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
 use hevpr::eval::{evaluate, queries, EvalOptions, HeadingMode, QueryFormat};
@@ -71,23 +71,12 @@ pub struct EvalArgs {
     pub photos: EvalPhotoArgs,
 }
 
-/// How the query photos' metadata is read, and the labels of sets that lack them.
+/// How the query photos are framed, and the labels of sets that lack them.
 #[derive(Args, Debug)]
 #[command(next_help_heading = "Photos")]
 pub struct EvalPhotoArgs {
-    /// The photos' focal length in pixels of the files, before anything their metadata says.
-    #[arg(long, value_name = "PX", conflicts_with = "hfov_deg")]
-    pub focal_px: Option<f64>,
-    /// The photos' horizontal field of view in degrees, before anything their metadata says.
-    #[arg(long, value_name = "DEG")]
-    pub hfov_deg: Option<f64>,
-    /// Read no metadata: every photo is the recipe camera's, looking straight down (the labels of a
-    /// folder of geotagged photos are still read from it).
-    #[arg(long)]
-    pub ignore_metadata: bool,
-    /// Photos tilted further off straight down than this are left out, with the reason.
-    #[arg(long, value_name = "DEG", default_value_t = hevpr::photo::MAX_TILT_DEG)]
-    pub max_tilt_deg: f64,
+    #[command(flatten)]
+    pub frame: FrameArgs,
     /// The flight height of photos whose set does not give one (geotagged photos, VPAir, AerialVL),
     /// before their height above take-off.
     #[arg(long, value_name = "M")]
@@ -103,25 +92,6 @@ pub struct EvalPhotoArgs {
 
 impl EvalPhotoArgs {
     fn reading(&self) -> Result<hevpr::eval::PhotoReading, String> {
-        use hevpr::photo::FocalGiven;
-        use hevpr::units::{Degrees, Pixels};
-        let focal = match (self.focal_px, self.hfov_deg) {
-            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
-                return Err(format!("--focal-px: {f} is not a positive number of pixels"))
-            }
-            (Some(f), _) => Some(FocalGiven::Px(Pixels(f))),
-            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
-                return Err(format!("--hfov-deg: {a} is not a field of view in (1, 179) degrees"))
-            }
-            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
-            _ => None,
-        };
-        if !(0.0..=89.0).contains(&self.max_tilt_deg) {
-            return Err(format!(
-                "--max-tilt-deg: {} is not in [0, 89] degrees",
-                self.max_tilt_deg
-            ));
-        }
         match (self.height_m, self.height_prior) {
             (Some(h), _) if !(h.is_finite() && h > 0.0) => {
                 return Err(format!("--height-m: {h} is not a positive height"))
@@ -134,11 +104,7 @@ impl EvalPhotoArgs {
         if !self.takeoff_ground_m.is_finite() {
             return Err("--takeoff-ground-m: not a number of metres".into());
         }
-        Ok(hevpr::eval::PhotoReading {
-            focal,
-            max_tilt: Degrees(self.max_tilt_deg),
-            metadata: !self.ignore_metadata,
-        })
+        self.frame.reading()
     }
 }
 

@@ -2,7 +2,8 @@
 //! from each photo's own metadata), VPAir's `poses.csv` and AerialVL's file names.
 
 use super::queries::{
-    csv_rows, is_image, LabelCount, Position, QueryError, QueryRecord, SkippedPhoto, HEIGHT, LAT, LON,
+    csv_rows, is_image, name_field, LabelCount, Position, QueryError, QueryFormat, QueryRecord, SkippedPhoto, HEIGHT,
+    LAT, LON,
 };
 use crate::error::FileProblem;
 use crate::photo::read_meta;
@@ -140,22 +141,8 @@ pub fn parse_aerialvl(file: &Path, height_m: Option<f64>) -> Result<QueryRecord,
             ))
         }
     };
-    let num = |i: usize, what: &str, range: (f64, f64)| -> Result<f64, QueryError> {
-        let t = fields[i];
-        let v: f64 = t
-            .parse()
-            .map_err(|_| QueryError::file(file, format!("file name: field {i} ({what}): {t:?} is not a number")))?;
-        if !(range.0..=range.1).contains(&v) {
-            return Err(QueryError::file(
-                file,
-                format!(
-                    "file name: field {i} ({what}): {v} is outside [{}, {}]",
-                    range.0, range.1
-                ),
-            ));
-        }
-        Ok(v)
-    };
+    let num =
+        |i: usize, what: &str, range: (f64, f64)| name_field(file, &fields, i, what, range, QueryFormat::Aerialvl);
     if let Some(h) = height_m {
         if !(HEIGHT.0..=HEIGHT.1).contains(&h) {
             return Err(QueryError::file(

@@ -462,29 +462,40 @@ fn read_folder(dir: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Ve
     files.iter().map(|f| parse_name(f, format, zone)).collect()
 }
 
+/// Field `i` of an @-separated file name as a number in `range`, or an error naming it (and `format`,
+/// the naming expected).
+pub(super) fn name_field(
+    file: &Path,
+    fields: &[&str],
+    i: usize,
+    what: &str,
+    range: (f64, f64),
+    format: QueryFormat,
+) -> Result<f64, QueryError> {
+    let t = fields.get(i).copied().unwrap_or_default();
+    let v: f64 = t.parse().map_err(|_| {
+        QueryError::file(
+            file,
+            format!("file name: field {i} ({what}): {t:?} is not a number (the {format:?} naming is expected)"),
+        )
+    })?;
+    if !(range.0..=range.1).contains(&v) {
+        return Err(QueryError::file(
+            file,
+            format!(
+                "file name: field {i} ({what}): {v} is outside [{}, {}]",
+                range.0, range.1
+            ),
+        ));
+    }
+    Ok(v)
+}
+
 /// The query a file name describes.
 pub fn parse_name(file: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<QueryRecord, QueryError> {
     let name = file.file_name().and_then(|n| n.to_str()).unwrap_or_default();
     let fields: Vec<&str> = name.split('@').collect();
-    let num = |i: usize, what: &str, range: (f64, f64)| -> Result<f64, QueryError> {
-        let t = fields.get(i).copied().unwrap_or_default();
-        let v: f64 = t.parse().map_err(|_| {
-            QueryError::file(
-                file,
-                format!("file name: field {i} ({what}): {t:?} is not a number (the {format:?} naming is expected)"),
-            )
-        })?;
-        if !(range.0..=range.1).contains(&v) {
-            return Err(QueryError::file(
-                file,
-                format!(
-                    "file name: field {i} ({what}): {v} is outside [{}, {}]",
-                    range.0, range.1
-                ),
-            ));
-        }
-        Ok(v)
-    };
+    let num = |i: usize, what: &str, range: (f64, f64)| name_field(file, &fields, i, what, range, format);
     if fields.len() < 5 || !fields[0].is_empty() {
         return Err(QueryError::file(
             file,

@@ -78,6 +78,28 @@ fn inside_area(set: &QuerySet, m: &Manifest) -> Result<(QuerySet, Vec<SkippedQue
     ))
 }
 
+/// The set's queries inside the database's area encoded, and the set of those kept; every query left
+/// out (unreadable, unlabelled, outside the area, refused) is in the encoding's `skipped`, with why.
+fn encode_set(
+    encoder: &Encoder,
+    m: &Manifest,
+    set: &QuerySet,
+    opts: &EvalOptions,
+) -> Result<(Encoded, QuerySet), EvalError> {
+    let (inside, outside) = inside_area(set, m)?;
+    let mut e = encode(encoder, m.camera, &inside, opts)?;
+    e.skipped.extend(outside);
+    e.skipped.extend(set.skipped.iter().map(|(image, error)| SkippedQuery {
+        image: image.clone(),
+        error: error.clone(),
+    }));
+    let kept = QuerySet {
+        queries: std::mem::take(&mut e.kept),
+        ..inside
+    };
+    Ok((e, kept))
+}
+
 /// The readable queries encoded once per heading mode.
 struct Encoded {
     headings: Vec<HeadingMode>,
@@ -587,17 +609,8 @@ pub(super) fn run(
         let manifest = searcher.db.join(MANIFEST);
         return Err(FileError::new(&manifest, "holds no tiles: there is nothing to evaluate against").into());
     }
-    let (set, outside) = &inside_area(set, m)?;
-    let mut e = encode(encoder, m.camera, set, opts)?;
-    e.skipped.extend(outside.iter().cloned());
-    e.skipped.extend(set.skipped.iter().map(|(image, error)| SkippedQuery {
-        image: image.clone(),
-        error: error.clone(),
-    }));
-    let set = &QuerySet {
-        queries: std::mem::take(&mut e.kept),
-        ..set.clone()
-    };
+    let (e, set) = encode_set(encoder, m, set, opts)?;
+    let set = &set;
     let n = set.queries.len();
     let xy = ground_truth(set, Epsg(m.epsg))?;
     let truth = Truth {

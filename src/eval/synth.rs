@@ -66,6 +66,17 @@ fn capture_time(i: usize) -> String {
     format!("2026:06:{day:02} {:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
 
+/// Writes `photo` to `path` as a JPEG of `quality` carrying `record`'s metadata.
+fn write_photo(path: &Path, photo: &image::RgbImage, quality: u8, record: &PhotoRecord) -> Result<(), EvalError> {
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality)
+        .encode_image(photo)
+        .at(path)?;
+    let bytes = with_metadata(&jpeg, record).at(path)?;
+    std::fs::write(path, bytes).at(path)?;
+    Ok(())
+}
+
 /// How queries are simulated.
 #[derive(Debug, Clone)]
 pub struct SynthOptions {
@@ -264,10 +275,6 @@ pub fn synth_queries(
         let photo = develop(&img, &jitter, &mut rng);
         let name = format!("q{i:04}.jpg");
         let path = staged.dir.join(&name);
-        let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, look.jpeg_quality)
-            .encode_image(&photo)
-            .at(&path)?;
         let (cx, cy) = (frame.centre_x.0, frame.centre_y.0);
         let (lon, lat) = mosaic.to_lonlat(&[(Metres(cx), Metres(cy))])?[0];
         let attitude = Attitude::from_frame(frame.yaw, frame.pitch, frame.roll);
@@ -284,8 +291,7 @@ pub fn synth_queries(
             time: capture_time(i),
             attitude,
         };
-        let bytes = with_metadata(&jpeg, &record).at(&path)?;
-        std::fs::write(&path, bytes).at(&path)?;
+        write_photo(&path, &photo, look.jpeg_quality, &record)?;
         let at = (Metres(cx), Metres(cy), lon, lat);
         csv.push_str(&csv_row(&name, at, mosaic.epsg, h, Degrees(yaw), &look));
         made.push(SynthQuery {

@@ -85,11 +85,7 @@ pub enum FrameError {
 /// Frames `image` (decoded; `meta` read from the same file) for a database of `opts.recipe`'s camera.
 pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) -> Result<Framed, FrameError> {
     let (w, h) = image.dimensions();
-    let blank = PhotoMeta {
-        width_px: w,
-        height_px: h,
-        ..PhotoMeta::default()
-    };
+    let blank = PhotoMeta::of_size(w, h);
     let meta = if opts.metadata { meta } else { &blank };
     let camera = PhotoCamera::of(meta, opts.focal, &opts.recipe);
     let mut notes = meta.problems.clone();
@@ -239,19 +235,11 @@ mod tests {
         })
     }
 
-    fn meta(w: u32, h: u32) -> PhotoMeta {
-        PhotoMeta {
-            width_px: w,
-            height_px: h,
-            ..PhotoMeta::default()
-        }
-    }
-
     #[test]
     fn a_photo_of_the_recipe_camera_is_used_as_taken() {
         let recipe = Camera::new(Pixels(400.0), Pixels(300.0), Pixels(285.0));
         let img = checker(400, 300);
-        let f = frame_photo(img.clone(), &meta(400, 300), &FrameOptions::new(recipe)).unwrap();
+        let f = frame_photo(img.clone(), &PhotoMeta::of_size(400, 300), &FrameOptions::new(recipe)).unwrap();
         assert_eq!(f.image, img);
         assert!(f.framing.actions[0].starts_with("used as taken"));
         assert!(f.framing.notes[0].contains("no focal length"), "{:?}", f.framing.notes);
@@ -267,7 +255,7 @@ mod tests {
             focal: Some(FocalGiven::Px(wide.focal_px)),
             ..FrameOptions::new(recipe)
         };
-        let f = frame_photo(img.clone(), &meta(400, 300), &opts).unwrap();
+        let f = frame_photo(img.clone(), &PhotoMeta::of_size(400, 300), &opts).unwrap();
         let s = wide.focal_px.0 / recipe.focal_px.0;
         assert_eq!(f.image.width(), (400.0 * s).round() as u32);
         assert!(f.framing.actions[0].starts_with("cropped"), "{:?}", f.framing.actions);
@@ -284,7 +272,7 @@ mod tests {
     #[test]
     fn a_tilt_is_warped_to_nadir_and_a_steep_one_refused() {
         let recipe = Camera::new(Pixels(400.0), Pixels(300.0), Pixels(300.0));
-        let mut m = meta(400, 300);
+        let mut m = PhotoMeta::of_size(400, 300);
         m.camera = Some(Angles {
             yaw_deg: Some(30.0),
             pitch_deg: Some(-80.0),

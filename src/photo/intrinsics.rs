@@ -134,18 +134,10 @@ mod tests {
     use super::*;
     use crate::photo::Dewarp;
 
-    fn meta(w: u32, h: u32) -> PhotoMeta {
-        PhotoMeta {
-            width_px: w,
-            height_px: h,
-            ..PhotoMeta::default()
-        }
-    }
-
     #[test]
     fn the_first_source_found_wins_and_is_scaled_to_the_file() {
         let recipe = Camera::new(Pixels(4000.0), Pixels(3000.0), Pixels(2857.0));
-        let mut m = meta(1000, 750);
+        let mut m = PhotoMeta::of_size(1000, 750);
         let cam = PhotoCamera::of(&m, None, &recipe);
         assert!(cam.assumed && (cam.focal_px - 714.25).abs() < 1e-9);
         // 35 mm equivalent 24 mm on a 4:3 frame: 24 x 1250 / 43.27 = 693.4 px (36 mm rule: 666.7).

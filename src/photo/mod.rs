@@ -113,13 +113,18 @@ pub struct PhotoMeta {
 }
 
 impl PhotoMeta {
-    /// The metadata of image file bytes whose decoded size is `width_px` x `height_px`.
-    pub fn read(bytes: &[u8], width_px: u32, height_px: u32) -> PhotoMeta {
-        let mut m = PhotoMeta {
+    /// No metadata, for an image of `width_px` x `height_px`.
+    pub fn of_size(width_px: u32, height_px: u32) -> PhotoMeta {
+        PhotoMeta {
             width_px,
             height_px,
             ..PhotoMeta::default()
-        };
+        }
+    }
+
+    /// The metadata of image file bytes whose decoded size is `width_px` x `height_px`.
+    pub fn read(bytes: &[u8], width_px: u32, height_px: u32) -> PhotoMeta {
+        let mut m = PhotoMeta::of_size(width_px, height_px);
         exif::read(bytes, &mut m);
         xmp::read(bytes, &mut m);
         m
