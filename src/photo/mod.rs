@@ -3,7 +3,7 @@
 //! into one [`PhotoMeta`], each value with the field that gave it, as OpenDroneMap's photo reader
 //! does across drone makers. From it come the photo's own camera ([`intrinsics`]), its attitude
 //! ([`attitude`]) and the view of it that lines up with the database's tiles ([`frame`]).
-//! `hevpr synth-queries` writes the same fields into its photos ([`write`]).
+//! `hevpr synth-queries` writes the same fields into its photos ([`mod@write`]).
 //!
 //! Nothing here fails a photo: an unreadable block or a value that cannot be true (a focal length of
 //! 0, a yaw of 720 degrees, a latitude past 90) is left out and said in [`PhotoMeta::problems`],
