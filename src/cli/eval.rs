@@ -182,7 +182,7 @@ pub fn run(a: EvalArgs) -> CliResult {
         a.out.display()
     );
     println!(
-        "{:<36} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8} {:>9}",
+        "{:<48} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8} {:>9}",
         "mode",
         format!("R@1 {t0}m"),
         "R@5",
@@ -195,7 +195,7 @@ pub fn run(a: EvalArgs) -> CliResult {
     for m in &r.modes {
         let rec = &m.place_recall[&t0];
         println!(
-            "{:<36} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}% {:>8} {:>9}",
+            "{:<48} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}% {:>8} {:>9}",
             m.name,
             100.0 * rec[0],
             100.0 * rec[1],

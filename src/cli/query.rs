@@ -111,7 +111,7 @@ pub fn run(a: QueryArgs) -> CliResult {
             if let Some(note) = &ans.heading_note {
                 eprintln!("hevpr: {}: {note}", path.display());
             }
-            let l = refiner.localise(&photo.image, &ans, a.refine);
+            let l = refiner.localise(photo.refine_view(), &ans, a.refine);
             if !a.json {
                 print_table(searcher, path, &ans, &l);
             }

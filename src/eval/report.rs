@@ -150,6 +150,34 @@ fn header_list(s: &mut String, r: &Report) {
         r.queries["count"],
         r.queries["with_height"]
     );
+    if let Some(labels) = r.queries["labels"].as_object() {
+        let said: Vec<String> = labels
+            .iter()
+            .map(|(label, sources)| {
+                let by: Vec<String> = sources
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .map(|(source, n)| format!("{source} ({n})"))
+                    .collect();
+                format!("{label} from {}", by.join(", "))
+            })
+            .collect();
+        let _ = writeln!(s, "- Labels: {}", said.join("; "));
+    }
+    for m in r.modes.iter().filter_map(|m| m.prior.as_ref().map(|p| (m, p))) {
+        let (mode, p) = m;
+        let _ = writeln!(
+            s,
+            "- {}: the true level among the prior's levels (+-{:.0} m) for {:.1}% of {} photos, among those searched {:.1}%, among the height stage's own pick {:.1}%",
+            mode.name,
+            p.tolerance_m,
+            100.0 * p.true_level_in_prior,
+            p.queries,
+            100.0 * p.true_level_searched,
+            100.0 * p.true_level_in_height_stage
+        );
+    }
     let _ = writeln!(s, "- Command: `{}`", r.command.join(" "));
     let _ = writeln!(
         s,

@@ -198,12 +198,13 @@ fn encode(
                     note: None,
                     framing: p.framing.clone(),
                     prior: prior_of(q),
+                    refine: None,
                 })
                 .collect();
             enc.append(QueryBatch::encode(encoder, &oriented, batch)?);
         }
         encode_s += t.elapsed().as_secs_f64();
-        kept_photos.extend(photos.into_iter().map(|(_, p)| p.image));
+        kept_photos.extend(photos.into_iter().map(|(_, p)| p.refine.unwrap_or(p.image)));
         bar.inc(chunk.len() as u64);
     }
     bar.finish_and_clear();

@@ -69,7 +69,11 @@ pub struct Framing {
 /// A photo framed for the encoder.
 #[derive(Debug, Clone)]
 pub struct Framed {
+    /// The view the encoder gets.
     pub image: Rgb32FImage,
+    /// For a warped photo, the photo framed for the recipe camera but not warped: what refinement
+    /// matches, since it fits the camera's tilt itself.
+    pub refine_image: Option<Rgb32FImage>,
     /// The heading of the view's top edge from the metadata.
     pub heading: Option<Sourced<Degrees>>,
     pub framing: Framing,
@@ -107,19 +111,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
     }
     let mut heading = meta.heading();
     let mut actions = Vec::new();
-    // The input's rotation relative to the view's (both in NED); identity when no tilt is known.
-    let (from, to) = match &attitude {
-        Some(a) if a.value.tilt().0 >= 0.05 => {
-            let view = Attitude::nadir(a.value.heading());
-            actions.push(format!(
-                "warped to straight down from {:.1} degrees of tilt ({})",
-                a.value.tilt().0,
-                a.source
-            ));
-            (a.value, view)
-        }
-        _ => (Attitude::nadir(Degrees(0.0)), Attitude::nadir(Degrees(0.0))),
-    };
+    let tilted = attitude.as_ref().filter(|a| a.value.tilt().0 >= 0.05);
     if let (Some(a), Some(hd)) = (&attitude, heading.as_mut()) {
         hd.value = a.value.heading();
     }
@@ -142,9 +134,12 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
     let size_px = ((size.0.round() as u32).max(1), (size.1.round() as u32).max(1));
     let centred =
         (camera.principal_px.0 - w as f64 / 2.0).abs() < 0.01 && (camera.principal_px.1 - h as f64 / 2.0).abs() < 0.01;
-    let image = if actions.is_empty() && size_px == (w, h) && centred && (fo - camera.focal_px).abs() < 1e-9 {
-        actions.push("used as taken: its frame is the recipe camera's".into());
-        image
+    let level = Attitude::nadir(Degrees(0.0));
+    let framed = if size_px == (w, h) && centred && (fo - camera.focal_px).abs() < 1e-9 {
+        if tilted.is_none() {
+            actions.push("used as taken: its frame is the recipe camera's".into());
+        }
+        None
     } else {
         if !camera.assumed && (size_px != (w, h) || !centred) {
             let (cw, ch) = (w as f64 * fo / camera.focal_px, h as f64 * fo / camera.focal_px);
@@ -158,14 +153,30 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
                 size_px.0, size_px.1
             ));
         }
-        let view = View {
-            focal: fo,
-            size: size_px,
-        };
-        warp(&image, &camera, (&from, &to), &view)
+        Some(warp(&image, &camera, &level, &View::level(fo, size_px)))
+    };
+    // A tilted photo's view looks straight down on the ground its camera looked at, so it keeps what the
+    // photo shows; refinement, which fits the tilt itself, gets the photo as framed but not warped.
+    let (image, refine_image) = match tilted {
+        Some(a) => {
+            let ahead = a.value.tilt().to_radians().tan();
+            actions.insert(
+                0,
+                format!(
+                    "warped to straight down from {:.1} degrees of tilt ({}), centred on the ground its camera looked at, {ahead:.2} x the height ahead of the point below it",
+                    a.value.tilt().0,
+                    a.source
+                ),
+            );
+            let view = View::looking_down(&a.value, fo, size_px);
+            let warped = warp(&image, &camera, &a.value, &view);
+            (warped, Some(framed.unwrap_or(image)))
+        }
+        None => (framed.unwrap_or(image), None),
     };
     Ok(Framed {
         image,
+        refine_image,
         heading,
         framing: Framing {
             camera,
@@ -180,31 +191,59 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
     })
 }
 
-/// The framed view's pinhole: its focal length and size, principal point at its centre.
+/// The framed view: a camera looking straight down at `ground` (NED, in units of the photo camera's
+/// height, from the photo camera), its image axes `right` and `down`, its focal length and size with
+/// the principal point at its centre.
 struct View {
+    ground: DVec3,
+    right: DVec3,
+    down: DVec3,
     focal: f64,
     size: (u32, u32),
 }
 
-/// The view seen by a camera of rotation `to` from `img`, taken by `camera` at rotation `from`: each
-/// view pixel's ray is turned into the photo's camera (K_photo R_from^T R_to K_view^-1) and sampled
-/// bilinearly. Rays outside the photo get the ImageNet mean colour, which the encoder's normalisation
-/// makes zero.
-fn warp(img: &Rgb32FImage, camera: &PhotoCamera, (from, to): (&Attitude, &Attitude), view: &View) -> Rgb32FImage {
+impl View {
+    /// Straight down from the photo's own camera, the image axes the photo's (an untilted photo).
+    fn level(focal: f64, size: (u32, u32)) -> View {
+        let n = Attitude::nadir(Degrees(0.0)).0;
+        View {
+            ground: DVec3::Z,
+            right: n.x_axis,
+            down: n.y_axis,
+            focal,
+            size,
+        }
+    }
+
+    /// Straight down on the ground point `a`'s optical axis meets, the top edge toward `a`'s heading.
+    fn looking_down(a: &Attitude, focal: f64, size: (u32, u32)) -> View {
+        let axis = a.0.z_axis;
+        let n = Attitude::nadir(a.heading()).0;
+        View {
+            ground: axis / axis.z,
+            right: n.x_axis,
+            down: n.y_axis,
+            focal,
+            size,
+        }
+    }
+}
+
+/// `view` as the photo `img` shows it, taken by `camera` at rotation `from`: each view pixel's ground
+/// point (the plane below the camera) is projected into the photo (a plane-induced homography;
+/// K_photo R_from^T K_view^-1 for a view below the camera) and sampled bilinearly. Ground outside the
+/// photo gets the ImageNet mean colour, which the encoder's normalisation makes zero.
+fn warp(img: &Rgb32FImage, camera: &PhotoCamera, from: &Attitude, view: &View) -> Rgb32FImage {
     let (w, h) = (img.width() as f64, img.height() as f64);
-    let turn = from.0.transpose() * to.0;
+    let back = from.0.transpose();
     let (vw, vh) = view.size;
     let (cx, cy) = (vw as f64 / 2.0, vh as f64 / 2.0);
     let (px, py) = camera.principal_px;
     let mut data = vec![0f32; vw as usize * vh as usize * 3];
     data.par_chunks_mut(vw as usize * 3).enumerate().for_each(|(v, row)| {
         for u in 0..vw as usize {
-            let ray = DVec3::new(
-                (u as f64 + 0.5 - cx) / view.focal,
-                (v as f64 + 0.5 - cy) / view.focal,
-                1.0,
-            );
-            let r = turn * ray;
+            let (a, b) = ((u as f64 + 0.5 - cx) / view.focal, (v as f64 + 0.5 - cy) / view.focal);
+            let r = back * (view.ground + a * view.right + b * view.down);
             let rgb = if r.z > 1e-6 {
                 let col = px + camera.focal_px * r.x / r.z;
                 let rw = py + camera.focal_px * r.y / r.z;
@@ -286,10 +325,17 @@ mod tests {
         assert!((f.framing.tilt_deg.unwrap() - 10.0).abs() < 1e-9);
         assert!(f.framing.actions[0].starts_with("warped"), "{:?}", f.framing.actions);
         assert!((f.heading.unwrap().value.0 - 30.0).abs() < 1e-9);
-        // Pitched toward the top edge: the nadir view's centre ray meets the photo below its centre.
-        let got = f.image.get_pixel(200, 150).0;
-        let expected_row = 150.0 + 300.0 * 10f64.to_radians().tan();
-        assert!((got[2] as f64 * 300.0 - expected_row).abs() < 1.5, "{got:?}");
+        // The view looks down on the ground the photo's centre shows; the point below the camera lies
+        // behind it, where the photo (pitched toward its top edge) shows it below its centre.
+        let row = |p: [f32; 3]| p[2] as f64 * 300.0;
+        assert!((row(f.image.get_pixel(200, 150).0) - 150.0).abs() < 1.5);
+        let below = 150.0 + 300.0 * 10f64.to_radians().tan();
+        assert!((row(f.image.get_pixel(200, below as u32).0) - below).abs() < 1.5);
+        assert_eq!(
+            f.refine_image.as_ref(),
+            Some(&img),
+            "refinement gets the photo unwarped"
+        );
         m.camera.as_mut().unwrap().pitch_deg = Some(-60.0);
         let err = frame_photo(img, &m, &FrameOptions::new(recipe)).unwrap_err();
         assert!(

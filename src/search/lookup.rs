@@ -189,6 +189,8 @@ pub struct QueryPhoto {
     pub framing: Option<Arc<Framing>>,
     /// A height the height stage is restricted to, when one is known.
     pub prior: Option<HeightPrior>,
+    /// What refinement matches when it differs from `image`: a tilted photo framed but not warped.
+    pub refine: Option<Rgb32FImage>,
 }
 
 /// How query photos are read: how they are framed, their heading and their height prior.
@@ -231,6 +233,7 @@ impl QueryPhoto {
         let meta = photo.meta;
         let Framed {
             image,
+            refine_image,
             heading,
             mut framing,
         } = frame_photo(photo.image, &meta, &opts.frame)?;
@@ -281,7 +284,13 @@ impl QueryPhoto {
             note,
             framing: Some(Arc::new(framing)),
             prior,
+            refine: refine_image,
         })
+    }
+
+    /// The image refinement matches with the map.
+    pub fn refine_view(&self) -> &Rgb32FImage {
+        self.refine.as_ref().unwrap_or(&self.image)
     }
 
     /// The photo turned and squared for the encoder, `size` pixels a side.

@@ -161,7 +161,7 @@ impl HeightPrior {
         let (lo, hi) = (self.height_m - self.tolerance_m, self.height_m + self.tolerance_m);
         m.levels
             .iter()
-            .filter(|l| l.max_m > lo && l.min_m <= hi)
+            .filter(|l| l.max_m > lo && l.min_m < hi)
             .map(|l| l.index)
             .collect()
     }

@@ -485,7 +485,8 @@ fn prepare(
     }
     let q = QueryPhoto::from_photo(Photo { image, meta }, &opts)
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("image: {e}")))?;
-    Ok((q.prepare(size), q.image))
+    let prepared = q.prepare(size);
+    Ok((prepared, q.refine.unwrap_or(q.image)))
 }
 
 /// Decodes an image body through the one photo decoder ([`preprocess::decode_image`]), its problems as
