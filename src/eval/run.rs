@@ -351,7 +351,14 @@ fn run_mode(
             mode.name.clone(),
             ModeHits {
                 tile_ids: a.hits.iter().map(|h| h.record.tile_id.clone()).collect(),
-                distances_m: a.hits.iter().map(|h| (h.record.x - x).hypot(h.record.y - y)).collect(),
+                distances_m: a
+                    .hits
+                    .iter()
+                    .map(|h| {
+                        let (px, py) = a.photo_position(h);
+                        (px - x).hypot(py - y)
+                    })
+                    .collect(),
                 levels_searched: a.levels_searched.clone(),
                 bytes_searched: a.bytes_searched,
                 heading: a.heading,

@@ -281,17 +281,30 @@ impl Refiner {
         self.camera.focal_px.0 * photo.width() as f64 / self.camera.width_px.0
     }
 
-    /// The answer's top tile as a localisation.
+    /// The answer's top tile as a localisation: its centre, or where a tilted photo was taken if it is
+    /// the photo's tile.
     fn unrefined(&self, answer: &Answer) -> Localisation {
         let top = answer.hits.first().map(|h| &h.record);
+        let (x, y) = answer
+            .hits
+            .first()
+            .map_or((f64::NAN, f64::NAN), |h| answer.photo_position(h));
+        let (lon, lat) = match top {
+            Some(r) if (x, y) != (r.x, r.y) => {
+                imagery::transform_points(self.epsg, Epsg::WGS84, &[(x, y)], Path::new("answer"))
+                    .map_or((r.lon, r.lat), |p| p[0])
+            }
+            Some(r) => (r.lon, r.lat),
+            None => (f64::NAN, f64::NAN),
+        };
         Localisation {
             refined: false,
             reason: None,
-            x_m: top.map_or(f64::NAN, |r| r.x),
-            y_m: top.map_or(f64::NAN, |r| r.y),
+            x_m: x,
+            y_m: y,
             epsg: self.epsg.0,
-            lon: top.map_or(f64::NAN, |r| r.lon),
-            lat: top.map_or(f64::NAN, |r| r.lat),
+            lon,
+            lat,
             heading: answer.heading,
             height_m: top.map_or(f64::NAN, |r| r.height_m),
             tilt_deg: None,

@@ -58,6 +58,10 @@ pub struct Framing {
     pub actions: Vec<String>,
     /// Size of the view encoded, pixels.
     pub size_px: (u32, u32),
+    /// Where the view's centre lies from the point below the camera, (east, north) per metre of
+    /// height: zero unless a tilted photo's view looks down on the ground ahead. A tile found for the
+    /// view is this far (times its height) from where the photo was taken.
+    pub ground_ahead: [f64; 2],
     /// Metadata problems (fields left out) and assumptions made.
     pub notes: Vec<String>,
     /// The photo's own GPS position, to compare answers with.
@@ -112,6 +116,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
     let mut heading = meta.heading();
     let mut actions = Vec::new();
     let tilted = attitude.as_ref().filter(|a| a.value.tilt().0 >= 0.05);
+    let mut ground_ahead = [0.0; 2];
     if let (Some(a), Some(hd)) = (&attitude, heading.as_mut()) {
         hd.value = a.value.heading();
     }
@@ -169,6 +174,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
                 ),
             );
             let view = View::looking_down(&a.value, fo, size_px);
+            ground_ahead = [view.ground.y, view.ground.x];
             let warped = warp(&image, &camera, &a.value, &view);
             (warped, Some(framed.unwrap_or(image)))
         }
@@ -184,6 +190,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
             tilt_source: attitude.map(|a| a.source),
             actions,
             size_px,
+            ground_ahead,
             notes,
             gps: meta.gps.clone(),
             time: meta.time.clone(),
@@ -336,6 +343,10 @@ mod tests {
             Some(&img),
             "refinement gets the photo unwarped"
         );
+        // That ground lies tan(10 degrees) x the height ahead, toward the heading of 30 degrees.
+        let [east, north] = f.framing.ground_ahead;
+        let ahead = 10f64.to_radians().tan();
+        assert!((east - ahead * 0.5).abs() < 1e-9 && (north - ahead * 0.75f64.sqrt()).abs() < 1e-9);
         m.camera.as_mut().unwrap().pitch_deg = Some(-60.0);
         let err = frame_photo(img, &m, &FrameOptions::new(recipe)).unwrap_err();
         assert!(

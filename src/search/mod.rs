@@ -500,6 +500,12 @@ pub struct HitView<'a> {
     pub footprint: FootprintView,
     pub source: &'a str,
     pub score: f32,
+    /// Where the photo was taken if this is its tile, when that is not the tile's centre (a tilted
+    /// photo, whose view was centred on the ground ahead of the camera); metres in the same CRS.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub photo_x: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub photo_y: Option<f64>,
 }
 
 /// The heading an answer searched with, where it came from, and why one the photo carried was not used.
@@ -546,6 +552,16 @@ pub struct AnswerView<'a> {
 }
 
 impl Answer {
+    /// Where the photo was taken if `hit` is its tile: the tile's centre, less the ground ahead of the
+    /// camera that a tilted photo's view was centred on (at the tile's height), in the database's CRS.
+    pub fn photo_position(&self, hit: &PlaceHit) -> (f64, f64) {
+        let r = &hit.record;
+        match self.framing.as_deref().map(|f| f.ground_ahead) {
+            Some([east, north]) => (r.x - east * r.height_m, r.y - north * r.height_m),
+            None => (r.x, r.y),
+        }
+    }
+
     /// The answer's view: per hit the tile, its level and height, its centre in the database's metric
     /// CRS (`manifest.epsg`) and in WGS 84, and its square footprint as a bbox in that CRS.
     pub fn view<'a>(&'a self, manifest: &Manifest) -> AnswerView<'a> {
@@ -555,7 +571,11 @@ impl Answer {
             .map(|h| {
                 let r = &h.record;
                 let half = r.footprint_m / 2.0;
+                let (px, py) = self.photo_position(h);
+                let shifted = (px, py) != (r.x, r.y);
                 HitView {
+                    photo_x: shifted.then_some(px),
+                    photo_y: shifted.then_some(py),
                     tile_id: &r.tile_id,
                     level: r.level,
                     height_m: r.height_m,
