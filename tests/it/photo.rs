@@ -225,7 +225,10 @@ fn other_cameras_tilts_priors_and_bad_metadata() {
     let behind = (hit["x"].as_f64().unwrap() - hit["photo_x"].as_f64().unwrap())
         .hypot(hit["y"].as_f64().unwrap() - hit["photo_y"].as_f64().unwrap());
     let tilt = a["photo"]["tilt_deg"].as_f64().unwrap().to_radians();
-    assert!((behind - hit["height_m"].as_f64().unwrap() * tilt.tan()).abs() < 1e-6, "{hit}");
+    assert!(
+        (behind - hit["height_m"].as_f64().unwrap() * tilt.tan()).abs() < 1e-6,
+        "{hit}"
+    );
     let photos: Vec<PathBuf> = (0..4).map(|i| tilted.join(format!("q{i:04}.jpg"))).collect();
     let mut args: Vec<&str> = vec![
         "query",
