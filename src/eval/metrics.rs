@@ -1,5 +1,6 @@
 //! The paper's metrics on per-query outcomes: place recall at metre thresholds, height recall and mean
-//! error, memory usage, performance ratio, latency percentiles.
+//! error, memory usage, performance ratio, latency percentiles; and how often height priors hold the
+//! true level.
 
 /// Place recall@N for each N in `ns`: the share of queries that have a positive (some tile within
 /// `threshold_m`) whose top N hits include a tile within `threshold_m`. `distances_m[q]` are query q's hit
@@ -68,6 +69,42 @@ fn ratio(a: usize, b: usize) -> f64 {
     } else {
         a as f64 / b as f64
     }
+}
+
+/// How often the levels of answers with a height prior hold the query's true level, against the height
+/// stage's own pick; `None` when no answer had a usable prior.
+pub(super) fn prior_report(
+    m: &crate::database::Manifest,
+    answers: &[crate::search::Answer],
+    outcomes: &[super::QueryOutcome],
+) -> Option<super::PriorReport> {
+    let levels = &m.levels;
+    let (mut n, mut within, mut searched, mut own) = (0usize, 0usize, 0usize, 0usize);
+    let mut tolerance_m = 0.0;
+    for (a, o) in answers.iter().zip(outcomes) {
+        let (Some(p), Some(h)) = (&a.prior, o.height_m) else {
+            continue;
+        };
+        let Some(truth) = levels.iter().find(|l| h >= l.min_m && h < l.max_m).map(|l| l.index) else {
+            continue;
+        };
+        if p.note.is_some() {
+            continue;
+        }
+        tolerance_m = p.prior.tolerance_m;
+        n += 1;
+        within += p.levels.contains(&truth) as usize;
+        searched += a.levels_searched.contains(&truth) as usize;
+        own += p.height_stage_levels.contains(&truth) as usize;
+    }
+    let share = |k: usize| k as f64 / n as f64;
+    (n > 0).then(|| super::PriorReport {
+        tolerance_m,
+        queries: n,
+        true_level_in_prior: share(within),
+        true_level_searched: share(searched),
+        true_level_in_height_stage: share(own),
+    })
 }
 
 #[cfg(test)]

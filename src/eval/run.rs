@@ -5,8 +5,8 @@
 use super::queries::Position;
 use super::{
     angle_between, localisation, metrics, report, selfcheck, threshold_key, DefaultLookup, EvalError, EvalOptions,
-    HeadingMode, HeightReport, ModeHits, ModeReport, Percentiles, PriorReport, QueryOutcome, QueryRecord, QuerySet,
-    Report, SkippedQuery, Timing, HEIGHT_NS, HEIGHT_THRESHOLDS_M, RECALL_NS,
+    HeadingMode, HeightReport, ModeHits, ModeReport, Percentiles, QueryOutcome, QueryRecord, QuerySet, Report,
+    SkippedQuery, Timing, HEIGHT_NS, HEIGHT_THRESHOLDS_M, RECALL_NS,
 };
 use crate::checksum::sha256_hex;
 use crate::database::{Manifest, MANIFEST};
@@ -331,7 +331,7 @@ fn run_mode(
     let prior = mode
         .lookup
         .use_prior
-        .then(|| prior_report(searcher, &answers, outcomes))
+        .then(|| metrics::prior_report(&searcher.manifest, &answers, outcomes))
         .flatten();
     for (i, a) in answers.into_iter().enumerate() {
         let (x, y) = truth.xy[i];
@@ -347,23 +347,7 @@ fn run_mode(
         ] {
             stage.entry(s).or_default().push(v);
         }
-        outcomes[i].modes.insert(
-            mode.name.clone(),
-            ModeHits {
-                tile_ids: a.hits.iter().map(|h| h.record.tile_id.clone()).collect(),
-                distances_m: a
-                    .hits
-                    .iter()
-                    .map(|h| {
-                        let (px, py) = a.photo_position(h);
-                        (px - x).hypot(py - y)
-                    })
-                    .collect(),
-                levels_searched: a.levels_searched.clone(),
-                bytes_searched: a.bytes_searched,
-                heading: a.heading,
-            },
-        );
+        outcomes[i].modes.insert(mode.name.clone(), mode_hits(&a, (x, y)));
         if let (HeadingSource::Estimated, Some(est), Some(yaw)) =
             (a.heading.source, a.heading.deg, truth.set.queries[i].yaw)
         {
@@ -420,42 +404,6 @@ fn run_mode(
     })
 }
 
-/// How often the levels of answers with a height prior hold the query's true level, against the height
-/// stage's own pick; `None` when no answer had a usable prior.
-fn prior_report(
-    searcher: &Searcher,
-    answers: &[crate::search::Answer],
-    outcomes: &[QueryOutcome],
-) -> Option<PriorReport> {
-    let levels = &searcher.manifest.levels;
-    let (mut n, mut within, mut searched, mut own) = (0usize, 0usize, 0usize, 0usize);
-    let mut tolerance_m = 0.0;
-    for (a, o) in answers.iter().zip(outcomes) {
-        let (Some(p), Some(h)) = (&a.prior, o.height_m) else {
-            continue;
-        };
-        let Some(truth) = levels.iter().find(|l| h >= l.min_m && h < l.max_m).map(|l| l.index) else {
-            continue;
-        };
-        if p.note.is_some() {
-            continue;
-        }
-        tolerance_m = p.prior.tolerance_m;
-        n += 1;
-        within += p.levels.contains(&truth) as usize;
-        searched += a.levels_searched.contains(&truth) as usize;
-        own += p.height_stage_levels.contains(&truth) as usize;
-    }
-    let share = |k: usize| k as f64 / n as f64;
-    (n > 0).then(|| PriorReport {
-        tolerance_m,
-        queries: n,
-        true_level_in_prior: share(within),
-        true_level_searched: share(searched),
-        true_level_in_height_stage: share(own),
-    })
-}
-
 /// The height figures: recall of the top height hits, their mean error and the confusion matrix of
 /// true level against the top hit's.
 fn height_report(m: &Manifest, height_hits: &[Vec<f64>], outcomes: &[QueryOutcome]) -> HeightReport {
@@ -487,6 +435,25 @@ fn height_report(m: &Manifest, height_hits: &[Vec<f64>], outcomes: &[QueryOutcom
         levels_m,
         confusion,
         outside_levels,
+    }
+}
+
+/// One answer's hits as an outcome: tile ids, the distance of each hit's photo position from the truth
+/// `xy`, the levels and bytes searched, the heading.
+fn mode_hits(a: &crate::search::Answer, (x, y): (f64, f64)) -> ModeHits {
+    ModeHits {
+        tile_ids: a.hits.iter().map(|h| h.record.tile_id.clone()).collect(),
+        distances_m: a
+            .hits
+            .iter()
+            .map(|h| {
+                let (px, py) = a.photo_position(h);
+                (px - x).hypot(py - y)
+            })
+            .collect(),
+        levels_searched: a.levels_searched.clone(),
+        bytes_searched: a.bytes_searched,
+        heading: a.heading,
     }
 }
 

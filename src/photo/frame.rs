@@ -120,23 +120,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
     if let (Some(a), Some(hd)) = (&attitude, heading.as_mut()) {
         hd.value = a.value.heading();
     }
-    // The view: the recipe camera's frame at the photo's scale, unless nothing says the photo's camera.
-    let (mut fo, mut size) = if camera.assumed {
-        (camera.focal_px, (w as f64, h as f64))
-    } else {
-        let s = camera.focal_px / opts.recipe.focal_px.0;
-        (
-            camera.focal_px,
-            (opts.recipe.width_px.0 * s, opts.recipe.height_px.0 * s),
-        )
-    };
-    let longest = size.0.max(size.1);
-    if longest > MAX_SIDE_PX {
-        let k = MAX_SIDE_PX / longest;
-        fo *= k;
-        size = (size.0 * k, size.1 * k);
-    }
-    let size_px = ((size.0.round() as u32).max(1), (size.1.round() as u32).max(1));
+    let (fo, size, size_px) = view_size(&camera, &opts.recipe, (w, h));
     let centred =
         (camera.principal_px.0 - w as f64 / 2.0).abs() < 0.01 && (camera.principal_px.1 - h as f64 / 2.0).abs() < 0.01;
     let level = Attitude::nadir(Degrees(0.0));
@@ -196,6 +180,25 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
             time: meta.time.clone(),
         },
     })
+}
+
+/// The view's focal length and size (exact and in whole pixels): the recipe camera's frame at the photo's
+/// scale, unless nothing says the photo's camera (then the photo's own size); at most MAX_SIDE_PX.
+fn view_size(camera: &PhotoCamera, recipe: &Camera, (w, h): (u32, u32)) -> (f64, (f64, f64), (u32, u32)) {
+    let (mut fo, mut size) = if camera.assumed {
+        (camera.focal_px, (w as f64, h as f64))
+    } else {
+        let s = camera.focal_px / recipe.focal_px.0;
+        (camera.focal_px, (recipe.width_px.0 * s, recipe.height_px.0 * s))
+    };
+    let longest = size.0.max(size.1);
+    if longest > MAX_SIDE_PX {
+        let k = MAX_SIDE_PX / longest;
+        fo *= k;
+        size = (size.0 * k, size.1 * k);
+    }
+    let size_px = ((size.0.round() as u32).max(1), (size.1.round() as u32).max(1));
+    (fo, size, size_px)
 }
 
 /// The framed view: a camera looking straight down at `ground` (NED, in units of the photo camera's
