@@ -179,18 +179,12 @@ pub struct FrameArgs {
 
 impl FrameArgs {
     /// The focal length given, the tilt limit and whether metadata is read; each flag checked.
-    pub fn reading(&self) -> Result<hevpr::eval::PhotoReading, String> {
+    pub fn reading(&self) -> Result<hevpr::photo::PhotoReading, String> {
         use hevpr::photo::FocalGiven;
-        use hevpr::units::{Degrees, Pixels};
+        use hevpr::units::Degrees;
         let focal = match (self.focal_px, self.hfov_deg) {
-            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
-                return Err(format!("--focal-px: {f} is not a positive number of pixels"))
-            }
-            (Some(f), _) => Some(FocalGiven::Px(Pixels(f))),
-            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
-                return Err(format!("--hfov-deg: {a} is not a field of view in (1, 179) degrees"))
-            }
-            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
+            (Some(f), _) => Some(FocalGiven::px(f).map_err(|e| format!("--focal-px: {e}"))?),
+            (_, Some(a)) => Some(FocalGiven::hfov(a).map_err(|e| format!("--hfov-deg: {e}"))?),
             _ => None,
         };
         if !(0.0..=89.0).contains(&self.max_tilt_deg) {
@@ -199,7 +193,7 @@ impl FrameArgs {
                 self.max_tilt_deg
             ));
         }
-        Ok(hevpr::eval::PhotoReading {
+        Ok(hevpr::photo::PhotoReading {
             focal,
             max_tilt: Degrees(self.max_tilt_deg),
             metadata: !self.ignore_metadata,
@@ -253,9 +247,7 @@ impl PhotoArgs {
         Ok(PhotoOptions {
             frame: hevpr::photo::FrameOptions {
                 recipe: camera,
-                focal: r.focal,
-                max_tilt: r.max_tilt,
-                metadata: r.metadata,
+                reading: r,
             },
             heading: None,
             rotations,

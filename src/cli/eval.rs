@@ -91,7 +91,7 @@ pub struct EvalPhotoArgs {
 }
 
 impl EvalPhotoArgs {
-    fn reading(&self) -> Result<hevpr::eval::PhotoReading, String> {
+    fn reading(&self) -> Result<hevpr::photo::PhotoReading, String> {
         match (self.height_m, self.height_prior) {
             (Some(h), _) if !(h.is_finite() && h > 0.0) => {
                 return Err(format!("--height-m: {h} is not a positive height"))

@@ -159,9 +159,7 @@ fn truth(
     let m = &searcher.manifest;
     let pt = [(gps.value.lon.0, gps.value.lat.0)];
     let (x, y) = hevpr::imagery::transform_points(Epsg::WGS84, Epsg(m.epsg), &pt, path)?[0];
-    let inside = m
-        .area_bounds_m
-        .is_none_or(|[x0, y0, x1, y1]| (x0..=x1).contains(&x) && (y0..=y1).contains(&y));
+    let inside = m.area_contains(x, y);
     let error_m = (l.x_m - x).hypot(l.y_m - y);
     let said = if !inside {
         format!(

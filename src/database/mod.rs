@@ -236,6 +236,13 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// Whether (`x`, `y`), metres in the database's CRS, lies within its area's bounds (true where the
+    /// manifest records none).
+    pub fn area_contains(&self, x: f64, y: f64) -> bool {
+        self.area_bounds_m
+            .is_none_or(|[x0, y0, x1, y1]| (x0..=x1).contains(&x) && (y0..=y1).contains(&y))
+    }
+
     /// Reads and checks `DB/manifest.json`.
     pub fn load(db: &Path) -> Result<Manifest, DatabaseError> {
         Manifest::read(&db.join(MANIFEST))

@@ -105,19 +105,9 @@ pub(super) fn read_vpair(path: &Path, height_m: Option<f64>) -> Result<Vec<Query
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut out = Vec::new();
     for row in &rows.records {
-        let name = rows.text(row, "filename")?;
-        let beside = dir.join(name);
-        let image = if beside.exists() {
-            beside
-        } else {
-            dir.join("queries").join(name)
-        };
         out.push(QueryRecord {
-            image,
-            position: Position::LonLat {
-                lon: Degrees(rows.number(row, "lon", LON)?),
-                lat: Degrees(rows.number(row, "lat", LAT)?),
-            },
+            image: rows.image(row, dir, "queries")?,
+            position: rows.lonlat(row)?,
             height: height_m.map(Metres),
             yaw: None,
         });

@@ -90,29 +90,10 @@ pub struct EvalOptions {
     /// Which lookup is the default one, whose answers are refined.
     pub lookup: DefaultLookup,
     /// How the photos' metadata is read (their camera, tilt), for the database's camera.
-    pub photo: PhotoReading,
+    pub photo: crate::photo::PhotoReading,
     /// Add HE-VPR(K) modes whose height stage is restricted to each photo's height label (the query set's
     /// height, or the photo's height above take-off) within this tolerance, metres.
     pub height_prior_m: Option<f64>,
-}
-
-/// How an evaluation reads its photos: framed for the database's camera as [`crate::photo::FrameOptions`]
-/// says, with these of its fields.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PhotoReading {
-    pub focal: Option<crate::photo::FocalGiven>,
-    pub max_tilt: crate::units::Degrees,
-    pub metadata: bool,
-}
-
-impl Default for PhotoReading {
-    fn default() -> Self {
-        PhotoReading {
-            focal: None,
-            max_tilt: crate::units::Degrees(crate::photo::MAX_TILT_DEG),
-            metadata: true,
-        }
-    }
 }
 
 /// The lookup an evaluation takes as the default one: the lookup its localisation stage refines.
@@ -157,7 +138,7 @@ impl Default for EvalOptions {
             refine: crate::localise::DEFAULT_CANDIDATES,
             matcher: crate::localise::MatcherChoice::Sift,
             lookup: DefaultLookup::Database,
-            photo: PhotoReading::default(),
+            photo: crate::photo::PhotoReading::default(),
             height_prior_m: None,
         }
     }

@@ -293,7 +293,7 @@ impl Rows {
         Ok(())
     }
 
-    pub(super) fn text<'r>(&self, row: &'r (u64, csv::StringRecord), name: &str) -> Result<&'r str, QueryError> {
+    fn text<'r>(&self, row: &'r (u64, csv::StringRecord), name: &str) -> Result<&'r str, QueryError> {
         let i = self.columns.iter().position(|c| c == name).expect("checked by need");
         match row.1.get(i) {
             Some(v) if !v.is_empty() => Ok(v),
@@ -306,12 +306,31 @@ impl Rows {
         row.1.get(i).filter(|v| !v.is_empty())
     }
 
-    pub(super) fn number(
+    /// The image `filename` names: beside the CSV in `dir`, else in its `subfolder`.
+    pub(super) fn image(
         &self,
         row: &(u64, csv::StringRecord),
-        name: &str,
-        range: (f64, f64),
-    ) -> Result<f64, QueryError> {
+        dir: &Path,
+        subfolder: &str,
+    ) -> Result<PathBuf, QueryError> {
+        let name = self.text(row, "filename")?;
+        let beside = dir.join(name);
+        Ok(if beside.exists() {
+            beside
+        } else {
+            dir.join(subfolder).join(name)
+        })
+    }
+
+    /// The row's `lon` and `lat`, checked.
+    pub(super) fn lonlat(&self, row: &(u64, csv::StringRecord)) -> Result<Position, QueryError> {
+        Ok(Position::LonLat {
+            lon: Degrees(self.number(row, "lon", LON)?),
+            lat: Degrees(self.number(row, "lat", LAT)?),
+        })
+    }
+
+    fn number(&self, row: &(u64, csv::StringRecord), name: &str, range: (f64, f64)) -> Result<f64, QueryError> {
         let t = self.text(row, name)?;
         self.parse(row.0, name, t, range)
     }
@@ -432,19 +451,9 @@ fn read_visloc(path: &Path) -> Result<Vec<QueryRecord>, QueryError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut out = Vec::new();
     for row in &rows.records {
-        let name = rows.text(row, "filename")?;
-        let beside = dir.join(name);
-        let image = if beside.exists() {
-            beside
-        } else {
-            dir.join("drone").join(name)
-        };
         out.push(QueryRecord {
-            image,
-            position: Position::LonLat {
-                lon: Degrees(rows.number(row, "lon", LON)?),
-                lat: Degrees(rows.number(row, "lat", LAT)?),
-            },
+            image: rows.image(row, dir, "drone")?,
+            position: rows.lonlat(row)?,
             height: Some(Metres(rows.number(row, "height", HEIGHT)?)),
             // Phi1 is the dataset's flight yaw, degrees clockwise from north.
             yaw: match rows.optional(row, "phi1") {

@@ -57,7 +57,7 @@ fn inside_area(set: &QuerySet, m: &Manifest) -> Result<(QuerySet, Vec<SkippedQue
     let xy = ground_truth(set, Epsg(m.epsg))?;
     let (mut kept, mut outside) = (Vec::new(), Vec::new());
     for (q, (x, y)) in set.queries.iter().zip(xy) {
-        if (x0..=x1).contains(&x) && (y0..=y1).contains(&y) {
+        if m.area_contains(x, y) {
             kept.push(q.clone());
         } else {
             outside.push(SkippedQuery {
@@ -134,15 +134,11 @@ fn encode(
     set: &QuerySet,
     opts: &EvalOptions,
 ) -> Result<Encoded, EvalError> {
-    let photo_opts = crate::search::PhotoOptions::new(
-        crate::photo::FrameOptions {
-            recipe: camera,
-            focal: opts.photo.focal,
-            max_tilt: opts.photo.max_tilt,
-            metadata: opts.photo.metadata,
-        },
-        1,
-    );
+    let frame = crate::photo::FrameOptions {
+        recipe: camera,
+        reading: opts.photo,
+    };
+    let photo_opts = crate::search::PhotoOptions::new(frame, 1);
     let bar = crate::progress::bar(opts.progress, set.queries.len() as u64, "encoding queries");
     let batch = opts.batch_size.max(1);
     let headings = heading_modes(set, opts);

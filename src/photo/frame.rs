@@ -20,11 +20,10 @@ pub const MAX_TILT_DEG: f64 = 25.0;
 /// a wide recipe frame) is framed at a lower resolution.
 const MAX_SIDE_PX: f64 = 4096.0;
 
-/// How photos are framed.
+/// How photos are read, whatever the database: what the lookup says of their camera, and how far their
+/// metadata is trusted.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FrameOptions {
-    /// The database's camera, whose frame the tiles were cut for.
-    pub recipe: Camera,
+pub struct PhotoReading {
     /// A focal length given with the lookup, before anything the photo says.
     pub focal: Option<FocalGiven>,
     /// Photos tilted further than this are refused.
@@ -34,14 +33,31 @@ pub struct FrameOptions {
     pub metadata: bool,
 }
 
-impl FrameOptions {
+impl Default for PhotoReading {
     /// Metadata read, the default tilt limit, no focal length given.
-    pub fn new(recipe: Camera) -> FrameOptions {
-        FrameOptions {
-            recipe,
+    fn default() -> Self {
+        PhotoReading {
             focal: None,
             max_tilt: Degrees(MAX_TILT_DEG),
             metadata: true,
+        }
+    }
+}
+
+/// How photos are framed: for the database's camera, read as `reading` says.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameOptions {
+    /// The database's camera, whose frame the tiles were cut for.
+    pub recipe: Camera,
+    pub reading: PhotoReading,
+}
+
+impl FrameOptions {
+    /// Photos read as [`PhotoReading::default`] says.
+    pub fn new(recipe: Camera) -> FrameOptions {
+        FrameOptions {
+            recipe,
+            reading: PhotoReading::default(),
         }
     }
 }
@@ -94,10 +110,10 @@ pub enum FrameError {
 pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) -> Result<Framed, FrameError> {
     let (w, h) = image.dimensions();
     let blank = PhotoMeta::of_size(w, h);
-    let meta = if opts.metadata { meta } else { &blank };
-    let camera = PhotoCamera::of(meta, opts.focal, &opts.recipe);
+    let meta = if opts.reading.metadata { meta } else { &blank };
+    let camera = PhotoCamera::of(meta, opts.reading.focal, &opts.recipe);
     let mut notes = meta.problems.clone();
-    if !opts.metadata {
+    if !opts.reading.metadata {
         notes.push("metadata not read: taken as the recipe's camera, looking straight down".into());
     } else if camera.assumed {
         notes.push(format!("no focal length in the metadata: {}", camera.focal_source));
@@ -105,21 +121,18 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
     let attitude = meta.attitude().filter(|_| meta.tilt_known());
     let tilt = attitude.as_ref().map(|a| a.value.tilt().0);
     if let (Some(t), Some(a)) = (tilt, &attitude) {
-        if t > opts.max_tilt.0 {
+        if t > opts.reading.max_tilt.0 {
             return Err(FrameError::TooTilted {
                 tilt: t,
-                max: opts.max_tilt.0,
+                max: opts.reading.max_tilt.0,
                 fields: a.source.clone(),
             });
         }
     }
-    let mut heading = meta.heading();
+    let heading = meta.heading();
     let mut actions = Vec::new();
     let tilted = attitude.as_ref().filter(|a| a.value.tilt().0 >= 0.05);
     let mut ground_ahead = [0.0; 2];
-    if let (Some(a), Some(hd)) = (&attitude, heading.as_mut()) {
-        hd.value = a.value.heading();
-    }
     let (fo, size, size_px) = view_size(&camera, &opts.recipe, (w, h));
     let centred =
         (camera.principal_px.0 - w as f64 / 2.0).abs() < 0.01 && (camera.principal_px.1 - h as f64 / 2.0).abs() < 0.01;
@@ -300,10 +313,8 @@ mod tests {
         let recipe = Camera::from_hfov(Pixels(400.0), Pixels(300.0), Degrees(70.0));
         let wide = Camera::from_hfov(Pixels(400.0), Pixels(300.0), Degrees(105.0));
         let img = checker(400, 300);
-        let opts = FrameOptions {
-            focal: Some(FocalGiven::Px(wide.focal_px)),
-            ..FrameOptions::new(recipe)
-        };
+        let mut opts = FrameOptions::new(recipe);
+        opts.reading.focal = Some(FocalGiven::Px(wide.focal_px));
         let f = frame_photo(img.clone(), &PhotoMeta::of_size(400, 300), &opts).unwrap();
         let s = wide.focal_px.0 / recipe.focal_px.0;
         assert_eq!(f.image.width(), (400.0 * s).round() as u32);

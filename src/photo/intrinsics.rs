@@ -8,7 +8,7 @@ use serde::Serialize;
 
 /// The diagonal of a 35 mm film frame (36 x 24 mm), millimetres: what FocalLengthIn35mmFilm is
 /// defined on.
-const FILM_DIAGONAL_MM: f64 = 43.266_615;
+pub(super) const FILM_DIAGONAL_MM: f64 = 43.266_615;
 
 /// A focal length given with the lookup, which comes before anything the photo says.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -17,6 +17,26 @@ pub enum FocalGiven {
     Px(Pixels),
     /// The horizontal field of view.
     Hfov(Degrees),
+}
+
+impl FocalGiven {
+    /// A focal length of `f` pixels, checked: finite and positive.
+    pub fn px(f: f64) -> Result<FocalGiven, String> {
+        if f.is_finite() && f > 0.0 {
+            Ok(FocalGiven::Px(Pixels(f)))
+        } else {
+            Err(format!("{f} is not a positive number of pixels"))
+        }
+    }
+
+    /// A horizontal field of view of `deg` degrees, checked: within (1, 179).
+    pub fn hfov(deg: f64) -> Result<FocalGiven, String> {
+        if deg > 1.0 && deg < 179.0 {
+            Ok(FocalGiven::Hfov(Degrees(deg)))
+        } else {
+            Err(format!("{deg} is not a field of view in (1, 179) degrees"))
+        }
+    }
 }
 
 /// A photo's pinhole camera, in pixels of the file as it is.

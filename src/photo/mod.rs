@@ -24,7 +24,7 @@ use serde::Serialize;
 use std::path::Path;
 
 pub use attitude::{Attitude, Convention};
-pub use frame::{frame_photo, FrameError, FrameOptions, Framed, Framing, MAX_TILT_DEG};
+pub use frame::{frame_photo, FrameError, FrameOptions, Framed, Framing, PhotoReading, MAX_TILT_DEG};
 pub use intrinsics::{FocalGiven, PhotoCamera};
 
 /// A value and the metadata field it came from (`EXIF FocalLength`, `XMP drone-dji:GimbalYawDegree`).
@@ -155,6 +155,14 @@ impl PhotoMeta {
         let roll = c.roll_deg.unwrap_or(0.0);
         let a = Attitude::from_angles(Degrees(yaw), Degrees(pitch), Degrees(roll), c.convention);
         Some(Sourced::new(a, c.source.clone()))
+    }
+
+    /// The first problem with a field a heading comes from (a yaw, GPSImgDirection): why a heading
+    /// the photo carries may not have been used.
+    pub fn heading_problem(&self) -> Option<&str> {
+        (self.problems.iter())
+            .find(|p| p.contains("Yaw") || p.contains("GPSImgDirection"))
+            .map(String::as_str)
     }
 
     /// Whether the camera's pitch is recorded, so its tilt is known rather than assumed.

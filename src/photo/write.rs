@@ -3,6 +3,7 @@
 //! gimbal's yaw, pitch and roll and the height above take-off. `hevpr synth-queries` writes its photos
 //! with it, so a folder of simulated photos reads as a real flight's folder does.
 
+use super::intrinsics::FILM_DIAGONAL_MM;
 use super::{Attitude, Convention};
 use crate::units::{Degrees, Metres};
 use exif::experimental::Writer;
@@ -54,7 +55,7 @@ fn ascii(s: &str) -> Value {
 /// The EXIF block (a TIFF structure) of `r`.
 fn exif_block(r: &PhotoRecord) -> Result<Vec<u8>, String> {
     let px_per_mm = r.width_px as f64 / SENSOR_WIDTH_MM;
-    let f35 = r.focal_px * 43.266_615 / (r.width_px as f64).hypot(r.height_px as f64);
+    let f35 = r.focal_px * FILM_DIAGONAL_MM / (r.width_px as f64).hypot(r.height_px as f64);
     let f = |tag, value| Field {
         tag,
         ifd_num: In::PRIMARY,
@@ -112,8 +113,11 @@ drone-dji:FlightYawDegree=\"{:+.6}\" drone-dji:FlightPitchDegree=\"+0.00\" drone
     )
 }
 
+/// What opens a JPEG's XMP segment.
+pub(super) const XMP_SIGNATURE: &[u8] = b"http://ns.adobe.com/xap/1.0/\0";
+
 /// One APP1 segment holding `payload` after its `signature`.
-fn app1(signature: &[u8], payload: &[u8]) -> Result<Vec<u8>, String> {
+pub(super) fn app1(signature: &[u8], payload: &[u8]) -> Result<Vec<u8>, String> {
     let len = 2 + signature.len() + payload.len();
     if len > u16::MAX as usize {
         return Err(format!("APP1: {len} bytes is over a JPEG segment's 65,535"));
@@ -131,7 +135,7 @@ pub fn with_metadata(jpeg: &[u8], r: &PhotoRecord) -> Result<Vec<u8>, String> {
         return Err("not a JPEG: no start-of-image marker".into());
     }
     let exif = app1(b"Exif\0\0", &exif_block(r)?)?;
-    let xmp = app1(b"http://ns.adobe.com/xap/1.0/\0", xmp_packet(r).as_bytes())?;
+    let xmp = app1(XMP_SIGNATURE, xmp_packet(r).as_bytes())?;
     let mut out = Vec::with_capacity(jpeg.len() + exif.len() + xmp.len());
     out.extend(&jpeg[..2]);
     out.extend(exif);

@@ -215,17 +215,14 @@ mod tests {
 
     /// A small JPEG with `packet` in an XMP APP1 segment.
     fn jpeg(packet: &str) -> Vec<u8> {
+        use crate::photo::write::{app1, XMP_SIGNATURE};
         let img = image::RgbImage::from_pixel(16, 16, image::Rgb([90, 120, 60]));
         let mut j = Vec::new();
         image::codecs::jpeg::JpegEncoder::new(&mut j)
             .encode_image(&img)
             .unwrap();
-        let sig = b"http://ns.adobe.com/xap/1.0/\0";
         let mut out = j[..2].to_vec();
-        out.extend([0xff, 0xe1]);
-        out.extend(((2 + sig.len() + packet.len()) as u16).to_be_bytes());
-        out.extend(sig);
-        out.extend(packet.as_bytes());
+        out.extend(app1(XMP_SIGNATURE, packet.as_bytes()).unwrap());
         out.extend(&j[2..]);
         out
     }

@@ -237,16 +237,11 @@ impl QueryPhoto {
             heading,
             mut framing,
         } = frame_photo(photo.image, &meta, &opts.frame)?;
-        let metadata_heading = heading.filter(|_| opts.frame.metadata);
-        let (orientation, note) = Orientation::of(opts.heading, metadata_heading, opts.rotations);
-        let note = note.or_else(|| {
-            let unused = matches!(orientation, Orientation::Unknown { .. });
-            framing
-                .notes
-                .iter()
-                .find(|n| unused && (n.contains("Yaw") || n.contains("GPSImgDirection")))
-                .map(|n| format!("{n}; searched without it"))
-        });
+        let orientation = Orientation::of(opts.heading, heading, opts.rotations);
+        let note = meta
+            .heading_problem()
+            .filter(|_| matches!(orientation, Orientation::Unknown { .. }))
+            .map(|p| format!("{p}; searched without it"));
         let tolerance_m = opts.prior_tolerance_m;
         let prior = if let Some(h) = opts.height_m {
             Some(HeightPrior {
@@ -255,7 +250,7 @@ impl QueryPhoto {
                 source: "given".into(),
             })
         } else if opts.relative_altitude {
-            match meta.relative_altitude.as_ref().filter(|_| opts.frame.metadata) {
+            match meta.relative_altitude.as_ref().filter(|_| opts.frame.reading.metadata) {
                 Some(r) => Some(HeightPrior {
                     height_m: r.value.0 + opts.takeoff_above_ground_m,
                     tolerance_m,
@@ -325,23 +320,19 @@ impl QueryPhoto {
 
 impl Orientation {
     /// The orientation of a photo with an `explicit` heading, else the heading of its metadata, else
-    /// a search of `rotations` rotations; and why a heading it carries was not used.
-    pub fn of(
-        explicit: Option<Heading>,
-        metadata: Option<Sourced<Degrees>>,
-        rotations: usize,
-    ) -> (Orientation, Option<String>) {
+    /// a search of `rotations` rotations.
+    pub fn of(explicit: Option<Heading>, metadata: Option<Sourced<Degrees>>, rotations: usize) -> Orientation {
         match (explicit, metadata) {
-            (Some(h), _) if h.deg.is_some() => (Orientation::Known(h), None),
+            (Some(h), _) if h.deg.is_some() => Orientation::Known(h),
             (_, Some(d)) => {
                 let source = if d.source.starts_with("EXIF") {
                     HeadingSource::Exif
                 } else {
                     HeadingSource::Xmp
                 };
-                (Orientation::Known(Heading::new(d.value, source)), None)
+                Orientation::Known(Heading::new(d.value, source))
             }
-            _ => (Orientation::Unknown { rotations }, None),
+            _ => Orientation::Unknown { rotations },
         }
     }
 }

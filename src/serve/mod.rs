@@ -15,11 +15,11 @@ pub use snapshot::{Refresh, Snapshots};
 use crate::encoder::preprocess::{self, DecodeError};
 use crate::heading::{self, Heading, HeadingSource};
 use crate::localise::LocatedView;
-use crate::photo::{FocalGiven, FrameOptions, Photo, PhotoMeta};
+use crate::photo::{FocalGiven, FrameOptions, Photo, PhotoMeta, PhotoReading};
 use crate::search::{
     Locator, LookupOptions, PhotoOptions, PreparedPhoto, QueryPhoto, DEFAULT_ROTATIONS, MAX_ROTATIONS,
 };
-use crate::units::{Degrees, Pixels};
+use crate::units::Pixels;
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Query, Request, State};
 use axum::http::{header, StatusCode};
@@ -325,16 +325,13 @@ impl LocateParams {
             )));
         }
         let bad = |what: String| Err(ApiError::bad_request(format!("query string: {what}")));
+        let field = |name: &'static str| move |e: String| ApiError::bad_request(format!("query string: {name}: {e}"));
         let focal = match (self.focal_px, self.hfov_deg) {
-            (Some(f), _) if !(f.is_finite() && f > 0.0) => {
-                return bad(format!("focal_px: {f} is not a positive number of pixels"))
-            }
-            (_, Some(a)) if !(a > 1.0 && a < 179.0) => {
-                return bad(format!("hfov_deg: {a} is not a field of view in (1, 179) degrees"))
-            }
             (Some(_), Some(_)) => return bad("give focal_px or hfov_deg, not both".into()),
-            (_, Some(a)) => Some(FocalGiven::Hfov(Degrees(a))),
-            _ => None,
+            // Checked here, given once the photo is shrunk (its pixels scaled).
+            (Some(f), None) => FocalGiven::px(f).map(|_| None).map_err(field("focal_px"))?,
+            (None, Some(a)) => Some(FocalGiven::hfov(a).map_err(field("hfov_deg"))?),
+            (None, None) => None,
         };
         match (self.height_m, self.takeoff_ground_m) {
             (Some(h), _) if !(h.is_finite() && h > 0.0) => {
@@ -343,11 +340,15 @@ impl LocateParams {
             (_, Some(t)) if !t.is_finite() => return bad(format!("takeoff_ground_m: {t} is not a number of metres")),
             _ => {}
         }
+        let reading = PhotoReading {
+            focal,
+            metadata: !self.ignore_metadata.unwrap_or(false),
+            ..PhotoReading::default()
+        };
         let mut photo = PhotoOptions::new(
             FrameOptions {
-                focal,
-                metadata: !self.ignore_metadata.unwrap_or(false),
-                ..FrameOptions::new(camera)
+                recipe: camera,
+                reading,
             },
             rotations,
         );
@@ -481,7 +482,7 @@ fn prepare(
     // The metadata's pixel values refer to the file as sent.
     meta.exif_size = meta.exif_size.or(Some((img.width(), img.height())));
     if let Some(f) = focal_px {
-        opts.frame.focal = Some(FocalGiven::Px(Pixels(f * image.width() as f64 / img.width() as f64)));
+        opts.frame.reading.focal = Some(FocalGiven::Px(Pixels(f * image.width() as f64 / img.width() as f64)));
     }
     let q = QueryPhoto::from_photo(Photo { image, meta }, &opts)
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("image: {e}")))?;

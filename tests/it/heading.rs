@@ -42,27 +42,6 @@ fn photograph(recipe: &Path, tile: &hevpr::shards::PlaceRecord, heading_deg: f64
     })
 }
 
-/// A JPEG of `img` with a DJI-style XMP packet (APP1) holding `xmp_body`.
-fn jpeg_with_xmp(path: &Path, img: &RgbImage, xmp_body: &str) {
-    let mut jpeg = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
-        .encode_image(img)
-        .unwrap();
-    let mut payload = b"http://ns.adobe.com/xap/1.0/\0".to_vec();
-    payload.extend(
-        format!(
-            "<?xpacket begin=\"\"?><x:xmpmeta xmlns:x=\"adobe:ns:meta/\"><rdf:RDF xmlns:rdf=\"http://www.w3.org/1999/02/22-rdf-syntax-ns#\"><rdf:Description xmlns:drone-dji=\"http://www.dji.com/drone-dji/1.0/\" {xmp_body}/></rdf:RDF></x:xmpmeta><?xpacket end=\"w\"?>"
-        )
-        .as_bytes(),
-    );
-    let mut out = jpeg[..2].to_vec();
-    out.extend([0xFF, 0xE1]);
-    out.extend(((payload.len() + 2) as u16).to_be_bytes());
-    out.extend(payload);
-    out.extend(&jpeg[2..]);
-    std::fs::write(path, out).unwrap();
-}
-
 fn top1(out: &str) -> (String, serde_json::Value) {
     let v: serde_json::Value = serde_json::from_str(out).unwrap();
     let a = &v["answers"][0];

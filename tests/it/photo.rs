@@ -258,21 +258,11 @@ fn other_cameras_tilts_priors_and_bad_metadata() {
     // Impossible and damaged metadata: said in the answer, the photo searched without it.
     let plain = image::open(wide.join("q0001.jpg")).unwrap().to_rgb8();
     let bad = d.join("bad.jpg");
-    let mut jpeg = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
-        .encode_image(&plain)
-        .unwrap();
-    let packet = "<x:xmpmeta xmlns:x=\"adobe:ns:meta/\"><rdf:RDF xmlns:rdf=\"http://www.w3.org/1999/02/22-rdf-syntax-ns#\">\
-        <rdf:Description xmlns:drone-dji=\"http://www.dji.com/drone-dji/1.0/\" drone-dji:GimbalYawDegree=\"720\" \
-        drone-dji:CalibratedFocalLength=\"0\" drone-dji:GpsLatitude=\"91\" drone-dji:GpsLongitude=\"8\"/></rdf:RDF></x:xmpmeta>";
-    let sig = b"http://ns.adobe.com/xap/1.0/\0";
-    let mut bytes = jpeg[..2].to_vec();
-    bytes.extend([0xff, 0xe1]);
-    bytes.extend(((2 + sig.len() + packet.len()) as u16).to_be_bytes());
-    bytes.extend(sig);
-    bytes.extend(packet.as_bytes());
-    bytes.extend(&jpeg[2..]);
-    std::fs::write(&bad, &bytes).unwrap();
+    jpeg_with_xmp(
+        &bad,
+        &plain,
+        "drone-dji:GimbalYawDegree=\"720\" drone-dji:CalibratedFocalLength=\"0\" drone-dji:GpsLatitude=\"91\" drone-dji:GpsLongitude=\"8\"",
+    );
     let a = answer(&db, &bad, &["--rotations", "1"]);
     let notes = a["photo"]["notes"].to_string();
     for want in [
