@@ -4,7 +4,8 @@
 # built and tested in the unoptimised `quick` profile, that the `cuda` feature compiles (scripts/check-cuda.sh,
 # skipped when nothing it depends on changed since it last passed), cargo's tests (one integration-test
 # binary, tests/it, which runs `hevpr sql` through the quick hevpr-sql), and the independent checks
-# (pyarrow reads a built database, numpy recomputes an evaluation report, DataFusion checks `hevpr sql`).
+# (pyarrow reads a built database, numpy recomputes an evaluation report, DataFusion checks `hevpr sql`), and
+# the map page of `hevpr serve` in headless Chromium (tests/ui).
 # benches/README.md times each step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,4 +37,6 @@ step test
 cargo test --release -p hevpr
 step independent
 bash tests/independent/run.sh
+step browser
+HEVPR=$target/release/hevpr bash tests/ui/run.sh
 step done

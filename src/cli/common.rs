@@ -250,6 +250,7 @@ impl PhotoArgs {
                 reading: r,
             },
             heading: None,
+            heading_unknown: false,
             rotations,
             height_m: self.height_m,
             relative_altitude: self.relative_altitude,

@@ -121,7 +121,7 @@ pub fn run(a: QueryArgs) -> CliResult {
             };
             let mut v = serde_json::to_value(view)?;
             v["image"] = serde_json::json!(path);
-            if let Some(t) = truth(searcher, photo, &l, path)? {
+            if let Some(t) = truth(searcher, photo, (&ans, &l), path)? {
                 if !a.json {
                     println!("  {}", t["said"].as_str().unwrap_or_default());
                 }
@@ -150,34 +150,18 @@ pub fn run(a: QueryArgs) -> CliResult {
 fn truth(
     searcher: &Searcher,
     photo: &QueryPhoto,
-    l: &Localisation,
+    (answer, l): (&hevpr::search::Answer, &Localisation),
     path: &std::path::Path,
 ) -> Result<Option<serde_json::Value>, Box<dyn std::error::Error>> {
     let Some(gps) = photo.framing.as_ref().and_then(|f| f.gps.clone()) else {
         return Ok(None);
     };
     let m = &searcher.manifest;
-    let pt = [(gps.value.lon.0, gps.value.lat.0)];
-    let (x, y) = hevpr::imagery::transform_points(Epsg::WGS84, Epsg(m.epsg), &pt, path)?[0];
-    let inside = m.area_contains(x, y);
-    let error_m = (l.x_m - x).hypot(l.y_m - y);
-    let said = if !inside {
-        format!(
-            "the photo's GPS position ({}) lies outside the database's area: not compared",
-            gps.source
-        )
-    } else if error_m.is_finite() {
-        format!("{error_m:.1} m from the photo's GPS position ({})", gps.source)
-    } else {
-        format!(
-            "not placed; the photo's GPS position is x {x:.1}, y {y:.1} ({})",
-            gps.source
-        )
-    };
-    Ok(Some(serde_json::json!({
-        "lon": gps.value.lon.0, "lat": gps.value.lat.0, "x": x, "y": y, "source": gps.source,
-        "inside_area": inside, "error_m": (inside && error_m.is_finite()).then_some(error_m), "said": said,
-    })))
+    let ll = (gps.value.lon.0, gps.value.lat.0);
+    let xy = hevpr::imagery::transform_points(Epsg::WGS84, Epsg(m.epsg), &[ll], path)?[0];
+    let source = format!("the photo's GPS position, {}", gps.source);
+    let t = hevpr::localise::TruthView::compare(m, (xy, ll), source, answer, l);
+    Ok(Some(serde_json::to_value(t)?))
 }
 
 /// A photo's answer as GeoJSON features in WGS 84: its position (a point) and its footprint.

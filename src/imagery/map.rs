@@ -236,26 +236,35 @@ impl MapRaster {
     /// Reads `window` at `px` x `px` pixels, warped by GDAL from the overview nearest that resolution
     /// (bilinear): interleaved RGB and the fraction of the window the map covers (black outside it).
     pub fn read(&self, window: &GroundWindow, px: usize) -> Result<(Vec<u8>, f64), ImageryError> {
+        let rgba = self.read_rgba(window, px)?;
+        let covered = rgba.chunks_exact(4).map(|p| p[3] as f64 / 255.0).sum::<f64>();
+        let rgb = rgba
+            .chunks_exact(4)
+            .flat_map(|p| if p[3] > 0 { [p[0], p[1], p[2]] } else { [0; 3] })
+            .collect();
+        Ok((rgb, covered / (px * px) as f64))
+    }
+
+    /// Reads `window` (in its own CRS, which may differ from the map's) at `px` x `px` pixels, warped by
+    /// GDAL from the overview nearest that resolution (bilinear): interleaved RGBA, alpha 0 where the map
+    /// does not reach.
+    pub fn read_rgba(&self, window: &GroundWindow, px: usize) -> Result<Vec<u8>, ImageryError> {
         let err = |message: String| ImageryError::Read {
             path: self.path.clone(),
             message,
         };
         let mem = DriverManager::get_driver_by_name("MEM").map_err(|e| err(gdal_message(e)))?;
-        let dst = read::window_dataset::<u8>(&mem, window, px, 4, &self.ds.projection()).map_err(err)?;
+        let wkt = if window.epsg == self.grid.epsg {
+            self.ds.projection()
+        } else {
+            super::srs_from_epsg(window.epsg)
+                .and_then(|s| s.to_wkt())
+                .map_err(|e| err(gdal_message(e)))?
+        };
+        let dst = read::window_dataset::<u8>(&mem, window, px, 4, &wkt).map_err(err)?;
         read::warp(&self.ds, &dst, &["-r", "bilinear", "-dstalpha", "-et", "0"]).map_err(err)?;
         let band = |b: usize| read::read_square::<u8>(&dst, b, px).map_err(err);
-        let colour = [band(1)?, band(2)?, band(3)?];
-        let alpha = band(4)?;
-        let mut rgb = vec![0u8; px * px * 3];
-        let mut covered = 0.0;
-        for p in 0..px * px {
-            if alpha[p] > 0 {
-                covered += alpha[p] as f64 / 255.0;
-                for c in 0..3 {
-                    rgb[p * 3 + c] = colour[c][p];
-                }
-            }
-        }
-        Ok((rgb, covered / (px * px) as f64))
+        let bands = [band(1)?, band(2)?, band(3)?, band(4)?];
+        Ok((0..px * px).flat_map(|p| bands.each_ref().map(|b| b[p])).collect())
     }
 }

@@ -5,9 +5,11 @@
 mod map;
 mod read;
 mod stretch;
+mod tms;
 
 pub use map::{write_map, MapGrid, MapRaster, MAP_JPEG_QUALITY, MAX_MAP_PIXELS};
 pub use read::{resampling_for, TilePixels, TileReader};
+pub use tms::{encode_tile, EncodedTile, TileFormat, TileMatrixSet, TmsId, TILE_JPEG_QUALITY, TILE_PX};
 
 use crate::recipe::{CrsChoice, ImagerySpec, Recipe};
 use crate::units::{Degrees, Epsg, Metres};

@@ -111,7 +111,8 @@ pub fn resampling_for(source_pixel: Metres, target_pixel: Metres) -> &'static st
 }
 
 impl TileReader<'_> {
-    /// Reads `window` at `px` x `px` pixels: each source is warped straight to the final size (average when
+    /// Reads `window` (in the planning CRS, or another) at `px` x `px` pixels: each source is warped
+    /// straight to the final size (average when
     /// shrinking, bilinear when enlarging), scaled to 8 bits and composited in mosaic order by its alpha.
     pub fn read(&mut self, window: &GroundWindow, px: usize) -> Result<TilePixels, ImageryError> {
         let n = px * px;
@@ -119,14 +120,27 @@ impl TileReader<'_> {
         let mut cover = vec![0f32; n];
         let mut used = Vec::new();
         let rect = window.rect();
+        // A window in another CRS than the mosaic's (a web map tile) is warped to that CRS.
+        let other_crs = window.epsg != self.mosaic.epsg;
+        let wkt = if other_crs {
+            super::srs_from_epsg(window.epsg)
+                .and_then(|s| s.to_wkt())
+                .map_err(|e| ImageryError::Read {
+                    path: PathBuf::from(window.epsg.to_string()),
+                    message: gdal_message(e),
+                })?
+        } else {
+            self.mosaic.srs_wkt.clone()
+        };
         for (i, (source, handle)) in self.mosaic.sources.iter().zip(&self.handles).enumerate() {
             let Some(fb) = source.footprint.bounding_rect() else {
                 continue;
             };
-            if fb.max().x <= rect.min().x
-                || fb.min().x >= rect.max().x
-                || fb.max().y <= rect.min().y
-                || fb.min().y >= rect.max().y
+            if !other_crs
+                && (fb.max().x <= rect.min().x
+                    || fb.min().x >= rect.max().x
+                    || fb.max().y <= rect.min().y
+                    || fb.min().y >= rect.max().y)
             {
                 continue;
             }
@@ -135,7 +149,7 @@ impl TileReader<'_> {
                 message,
             };
             let nb = source.bands.len();
-            let dst = window_dataset::<f32>(&self.mem, window, px, nb + 1, &self.mosaic.srs_wkt).map_err(read_err)?;
+            let dst = window_dataset::<f32>(&self.mem, window, px, nb + 1, &wkt).map_err(read_err)?;
             let alg = resampling_for(source.pixel_size_m, Metres(window.side.0 / px as f64));
             warp(
                 &handle.vrt,

@@ -22,7 +22,7 @@ mod view;
 
 pub use calibration::Calibration;
 pub use reason::Reason;
-pub use view::{HeadingOut, LocalisationView, LocatedView, PositionView};
+pub use view::{HeadingOut, LocalisationView, LocatedView, PositionView, TruthView};
 
 use crate::camera::Camera;
 use crate::database::{Manifest, MANIFEST};

@@ -87,3 +87,63 @@ impl Localisation {
         }
     }
 }
+
+/// Where a photo was really taken (its GPS, or what the user says), and how far an answer lies from it.
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthView {
+    /// The position in the database's CRS, metres.
+    pub x: f64,
+    pub y: f64,
+    pub lon: f64,
+    pub lat: f64,
+    /// Where it came from: the metadata field, or the request.
+    pub source: String,
+    pub inside_area: bool,
+    /// The answer's distance from it, metres; absent outside the area or when not placed.
+    pub error_m: Option<f64>,
+    /// Each hit's distance from it (where the photo was taken if the hit is its tile), metres.
+    pub hit_errors_m: Vec<f64>,
+    /// The comparison in words.
+    pub said: String,
+}
+
+impl TruthView {
+    /// Compares `answer` and its localisation `l` with the true position (`x`, `y` in the database's CRS;
+    /// `lon`, `lat` in WGS 84) that `source` gave.
+    pub fn compare(
+        manifest: &crate::database::Manifest,
+        ((x, y), (lon, lat)): ((f64, f64), (f64, f64)),
+        source: String,
+        answer: &crate::search::Answer,
+        l: &Localisation,
+    ) -> TruthView {
+        let inside_area = manifest.area_contains(x, y);
+        let error_m = (l.x_m - x).hypot(l.y_m - y);
+        let said = if !inside_area {
+            format!("the true position ({source}) lies outside the database's area: not compared")
+        } else if error_m.is_finite() {
+            format!("{error_m:.1} m from the true position ({source})")
+        } else {
+            format!("not placed; the true position is x {x:.1}, y {y:.1} ({source})")
+        };
+        let hit_errors_m = answer
+            .hits
+            .iter()
+            .map(|h| {
+                let (hx, hy) = answer.photo_position(h);
+                (hx - x).hypot(hy - y)
+            })
+            .collect();
+        TruthView {
+            x,
+            y,
+            lon,
+            lat,
+            source,
+            inside_area,
+            error_m: (inside_area && error_m.is_finite()).then_some(error_m),
+            hit_errors_m,
+            said,
+        }
+    }
+}

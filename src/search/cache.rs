@@ -1,6 +1,8 @@
-//! The level cache: sub-databases held in memory under a byte budget, least recently used evicted first.
+//! The level cache: sub-databases (or any values of a known size, such as served map tiles) held in
+//! memory under a byte budget, least recently used evicted first.
 
 use std::collections::HashMap;
+use std::hash::Hash;
 use std::sync::{Arc, Mutex};
 
 /// Counters of a cache since it was made.
@@ -25,21 +27,21 @@ struct Entry<T> {
     last_use: u64,
 }
 
-struct State<T> {
-    entries: HashMap<usize, Entry<T>>,
+struct State<K, T> {
+    entries: HashMap<K, Entry<T>>,
     clock: u64,
     stats: CacheStats,
 }
 
-/// An LRU map from level index to a shared value of a known size. Loading happens outside the map's lock,
+/// An LRU map from a key (a level index unless told) to a shared value of a known size. Loading happens outside the map's lock,
 /// under a per-key lock, so concurrent lookups of one missing level load it once and others proceed.
-pub struct LevelCache<T> {
-    state: Mutex<State<T>>,
-    loading: Mutex<HashMap<usize, Arc<Mutex<()>>>>,
+pub struct LevelCache<T, K = usize> {
+    state: Mutex<State<K, T>>,
+    loading: Mutex<HashMap<K, Arc<Mutex<()>>>>,
 }
 
-impl<T> LevelCache<T> {
-    pub fn new(budget_bytes: u64) -> LevelCache<T> {
+impl<T, K: Hash + Eq + Clone> LevelCache<T, K> {
+    pub fn new(budget_bytes: u64) -> LevelCache<T, K> {
         LevelCache {
             state: Mutex::new(State {
                 entries: HashMap::new(),
@@ -53,11 +55,11 @@ impl<T> LevelCache<T> {
         }
     }
 
-    fn lookup(&self, key: usize) -> Option<Arc<T>> {
+    fn lookup(&self, key: &K) -> Option<Arc<T>> {
         let mut s = self.state.lock().expect("cache lock");
         s.clock += 1;
         let now = s.clock;
-        let hit = s.entries.get_mut(&key).map(|e| {
+        let hit = s.entries.get_mut(key).map(|e| {
             e.last_use = now;
             e.value.clone()
         });
@@ -69,26 +71,35 @@ impl<T> LevelCache<T> {
 
     /// The value of `key`, loaded by `load` (returning the value and its size in bytes) when absent. The
     /// flag says whether this call loaded it.
-    pub fn get_or_load<E>(&self, key: usize, load: impl FnOnce() -> Result<(T, u64), E>) -> Result<(Arc<T>, bool), E> {
-        if let Some(v) = self.lookup(key) {
+    pub fn get_or_load<E>(&self, key: K, load: impl FnOnce() -> Result<(T, u64), E>) -> Result<(Arc<T>, bool), E> {
+        if let Some(v) = self.lookup(&key) {
             return Ok((v, false));
         }
-        let gate = self.loading.lock().expect("cache lock").entry(key).or_default().clone();
+        let gate = self
+            .loading
+            .lock()
+            .expect("cache lock")
+            .entry(key.clone())
+            .or_default()
+            .clone();
         let _loading = gate.lock().expect("cache lock");
-        if let Some(v) = self.lookup(key) {
+        if let Some(v) = self.lookup(&key) {
             return Ok((v, false));
         }
-        let (value, bytes) = load()?;
+        // The gate is dropped once the value is in (or its load failed): the gates are the loads under way.
+        let (value, bytes) = load().inspect_err(|_| {
+            self.loading.lock().expect("cache lock").remove(&key);
+        })?;
         let value = Arc::new(value);
         let mut s = self.state.lock().expect("cache lock");
         s.stats.misses += 1;
         s.stats.loaded_bytes += bytes;
         while s.stats.resident_bytes + bytes > s.stats.budget_bytes && !s.entries.is_empty() {
-            let oldest = *s
+            let oldest = s
                 .entries
                 .iter()
                 .min_by_key(|(_, e)| e.last_use)
-                .map(|(k, _)| k)
+                .map(|(k, _)| k.clone())
                 .expect("non-empty");
             let e = s.entries.remove(&oldest).expect("present");
             s.stats.resident_bytes -= e.bytes;
@@ -97,7 +108,7 @@ impl<T> LevelCache<T> {
         s.clock += 1;
         let last_use = s.clock;
         s.entries.insert(
-            key,
+            key.clone(),
             Entry {
                 value: value.clone(),
                 bytes,
@@ -106,6 +117,8 @@ impl<T> LevelCache<T> {
         );
         s.stats.resident_bytes += bytes;
         s.stats.levels = s.entries.len();
+        drop(s);
+        self.loading.lock().expect("cache lock").remove(&key);
         Ok((value, true))
     }
 

@@ -199,6 +199,8 @@ pub struct PhotoOptions {
     pub frame: FrameOptions,
     /// A heading given with the lookup, before the photo's own.
     pub heading: Option<Heading>,
+    /// Search rotations whatever heading the photo's metadata gives.
+    pub heading_unknown: bool,
     /// Rotations searched when no heading is known.
     pub rotations: usize,
     /// A height given with the lookup.
@@ -217,6 +219,7 @@ impl PhotoOptions {
         PhotoOptions {
             frame,
             heading: None,
+            heading_unknown: false,
             rotations,
             height_m: None,
             relative_altitude: false,
@@ -237,6 +240,7 @@ impl QueryPhoto {
             heading,
             mut framing,
         } = frame_photo(photo.image, &meta, &opts.frame)?;
+        let heading = heading.filter(|_| !opts.heading_unknown);
         let orientation = Orientation::of(opts.heading, heading, opts.rotations);
         let note = meta
             .heading_problem()

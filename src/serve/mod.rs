@@ -5,8 +5,11 @@
 //! manifest; SIGTERM or Ctrl-C stops accepting and lets running requests finish.
 
 mod error;
+mod map;
 mod metrics;
 mod snapshot;
+mod truth;
+mod ui;
 mod worker;
 
 pub use error::ApiError;
@@ -113,6 +116,8 @@ pub struct AppState {
     encoder: crate::encoder::weights::Identity,
     /// The arithmetic queries are encoded in (the database's may differ).
     precision: crate::encoder::Precision,
+    /// Map tiles rendered, encoded, by snapshot.
+    tiles: Arc<map::TileCache>,
 }
 
 type Shared = Arc<AppState>;
@@ -142,6 +147,7 @@ pub fn start(locator: Locator, opts: &ServeOptions) -> Result<Server, ServeError
         image_size: encoder.config.image_size as u32,
         encoder: encoder.identity.clone(),
         precision: encoder.precision,
+        tiles: Arc::new(map::TileCache::new(map::TILE_CACHE_BYTES)),
     });
     let max_batch = opts.max_batch.max(1);
     let worker = std::thread::Builder::new()
@@ -187,9 +193,20 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/v1/info", get(info))
         .route("/v1/health", get(health))
         .route("/metrics", get(metrics_text))
+        .route("/v1/map/info", get(map::info))
+        .route("/v1/map/bounds", get(map::bounds))
+        .route("/v1/map/coverage", get(map::coverage_json))
+        .route("/v1/map/tiles/{tms}/{z}/{x}/{y}", get(map::tile))
+        .route("/v1/map/{tms}/tilejson.json", get(map::tilejson))
+        .route("/v1/map/tileMatrixSets/{tms}", get(map::tile_matrix_set))
+        .route("/", get(ui::page))
+        .route("/favicon.ico", get(ui::favicon))
+        .route("/ui/", get(ui::page))
+        .route("/ui/{*path}", get(ui::file))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .layer(middleware::from_fn_with_state(state.clone(), count_requests))
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(middleware::from_fn(ui::security_headers))
         .with_state(state)
 }
 
@@ -253,6 +270,9 @@ struct LocateParams {
     full: Option<bool>,
     /// The photo's heading, degrees clockwise from north to its top edge.
     yaw_deg: Option<f64>,
+    /// `unknown`: search rotations whatever the photo's metadata says of its heading; `known` (the default):
+    /// the given `yaw_deg`, else the metadata's heading, else a search of rotations.
+    heading: Option<String>,
     /// Rotations searched when the heading is unknown.
     rotations: Option<usize>,
     /// Candidates refined against the map (0: none).
@@ -269,6 +289,12 @@ struct LocateParams {
     relative_altitude: Option<bool>,
     /// How far the take-off point lies above the ground the photo sees, metres.
     takeoff_ground_m: Option<f64>,
+    /// Where the photo was taken, to compare the answer with: metres in the database's CRS...
+    truth_x: Option<f64>,
+    truth_y: Option<f64>,
+    /// ...or degrees of WGS 84.
+    truth_lon: Option<f64>,
+    truth_lat: Option<f64>,
 }
 
 /// A locate request's query string, checked.
@@ -278,6 +304,7 @@ struct Checked {
     /// The focal length given in pixels of the file, scaled once the photo is shrunk.
     focal_px: Option<f64>,
     refine: usize,
+    truth: Option<truth::Given>,
 }
 
 impl LocateParams {
@@ -353,6 +380,12 @@ impl LocateParams {
             rotations,
         );
         photo.heading = explicit;
+        photo.heading_unknown = match self.heading.as_deref() {
+            None | Some("known") => false,
+            Some("unknown") if explicit.is_none() => true,
+            Some("unknown") => return bad("heading: unknown, yet yaw_deg gives it".into()),
+            Some(other) => return bad(format!("heading: {other:?} is neither known nor unknown")),
+        };
         photo.height_m = self.height_m;
         photo.relative_altitude = self.relative_altitude.unwrap_or(false);
         photo.takeoff_above_ground_m = self.takeoff_ground_m.unwrap_or(0.0);
@@ -361,6 +394,7 @@ impl LocateParams {
             photo,
             focal_px: self.focal_px,
             refine,
+            truth: truth::Given::check(self.truth_x, self.truth_y, self.truth_lon, self.truth_lat)?,
         })
     }
 }
@@ -379,6 +413,7 @@ async fn locate(
         photo: photo_opts,
         focal_px,
         refine,
+        truth: given,
     } = p.check(
         state.limits.max_top,
         LookupOptions::for_database(&current.manifest),
@@ -440,7 +475,9 @@ async fn locate(
     m.batch_size.observe(located.batch as f64);
     m.count_heading(a.heading.source);
 
-    let manifest = &located.snapshot.searcher.manifest;
+    let searcher = &located.snapshot.searcher;
+    let manifest = &searcher.manifest;
+    let truth = truth::compare((manifest, &searcher.db), given, a, &localisation)?;
     let mut answer = a.view(manifest);
     answer.time_ms.decode = Some(decode_s * 1e3);
     answer.time_ms.queue = Some(located.queue_ms);
@@ -453,6 +490,7 @@ async fn locate(
         snapshot: manifest.snapshot,
         epsg: manifest.epsg,
         batch: located.batch,
+        truth,
     };
     Ok(Json(body).into_response())
 }
@@ -465,6 +503,9 @@ struct LocateResponse<'a> {
     snapshot: u64,
     epsg: u32,
     batch: usize,
+    /// The answer against the true position, when the request or the photo's GPS gives one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    truth: Option<crate::localise::TruthView>,
 }
 
 /// The encoder's square inputs of a decoded photo and the framed view refinement matches: the photo is

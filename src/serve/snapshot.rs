@@ -18,11 +18,12 @@ pub enum Refresh {
     Refused(String),
 }
 
-/// One snapshot as served: its searcher and the refiner of its map.
+/// One snapshot as served: its searcher, the refiner of its map, and its map as web tiles.
 #[derive(Clone)]
 pub struct Served {
     pub searcher: Arc<Searcher>,
     pub refiner: Arc<Refiner>,
+    pub map: Arc<super::map::ServedMap>,
 }
 
 impl Served {
@@ -31,6 +32,7 @@ impl Served {
         Served {
             searcher: Arc::new(searcher),
             refiner,
+            map: Arc::default(),
         }
     }
 }
