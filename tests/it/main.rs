@@ -11,6 +11,7 @@ mod heading;
 mod hostile;
 mod localise;
 mod map;
+mod map_page;
 mod parts;
 mod photo;
 mod precision;
