@@ -262,7 +262,10 @@ impl MapRaster {
                 .map_err(|e| err(gdal_message(e)))?
         };
         let dst = read::window_dataset::<u8>(&mem, window, px, 4, &wkt).map_err(err)?;
-        read::warp(&self.ds, &dst, &["-r", "bilinear", "-dstalpha", "-et", "0"]).map_err(err)?;
+        // Within the map's CRS the transform is exact; into another (a web map's) GDAL's approximation
+        // within an eighth of a pixel, its default, is several times faster.
+        let error_px = if window.epsg == self.grid.epsg { "0" } else { "0.125" };
+        read::warp(&self.ds, &dst, &["-r", "bilinear", "-dstalpha", "-et", error_px]).map_err(err)?;
         let band = |b: usize| read::read_square::<u8>(&dst, b, px).map_err(err);
         let bands = [band(1)?, band(2)?, band(3)?, band(4)?];
         Ok((0..px * px).flat_map(|p| bands.each_ref().map(|b| b[p])).collect())

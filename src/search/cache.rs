@@ -69,6 +69,11 @@ impl<T, K: Hash + Eq + Clone> LevelCache<T, K> {
         hit
     }
 
+    /// The value of `key` when it is held (a hit), else `None` without loading it.
+    pub fn get(&self, key: &K) -> Option<Arc<T>> {
+        self.lookup(key)
+    }
+
     /// The value of `key`, loaded by `load` (returning the value and its size in bytes) when absent. The
     /// flag says whether this call loaded it.
     pub fn get_or_load<E>(&self, key: K, load: impl FnOnce() -> Result<(T, u64), E>) -> Result<(Arc<T>, bool), E> {

@@ -242,7 +242,11 @@ fn coverage(db: &Path, m: &Manifest) -> Result<serde_json::Value, String> {
             .filter(|s| s.kind == ShardKind::Place && s.level == Some(l.index))
         {
             let rows = crate::shards::read_place_rows(&db.join(&s.path)).map_err(|e| e.to_string())?;
-            centres.extend(rows.iter().map(|r| [r.x, r.y]));
+            // To the centimetre: the page's first load reads every centre.
+            centres.extend(
+                rows.iter()
+                    .map(|r| [(r.x * 100.0).round() / 100.0, (r.y * 100.0).round() / 100.0]),
+            );
         }
         levels.push(serde_json::json!({
             "level": l.index, "height_m": l.centre_m, "footprint_m": l.footprint_m, "tiles": centres.len(),
@@ -339,8 +343,22 @@ pub async fn tile(
             ext.unwrap_or("")
         ))
     })?;
+    // A hit answers on the async thread; a miss renders on the blocking pool.
+    let snapshot = state.snapshots.served().searcher.manifest.snapshot;
     let cache = state.tiles.clone();
-    let cached = blocking(move || {
+    let cached = match cache.get(&(snapshot, id, z, x, y, format)) {
+        Some(hit) => hit,
+        None => render_tile(state, (id, z, x, y, format)).await?,
+    };
+    respond(&cached, &headers)
+}
+
+async fn render_tile(
+    state: Shared,
+    (id, z, x, y, format): (TmsId, u8, u32, u32, TileFormat),
+) -> Result<Arc<CachedTile>, ApiError> {
+    let cache = state.tiles.clone();
+    blocking(move || {
         let (map, snapshot) = current_map(&state)?;
         let key = (snapshot, id, z, x, y, format);
         cache
@@ -366,11 +384,14 @@ pub async fn tile(
             })
             .map(|(t, _)| t)
     })
-    .await?;
+    .await
+}
+
+fn respond(cached: &CachedTile, headers: &HeaderMap) -> Result<Response, ApiError> {
     let etag = HeaderValue::from_str(&cached.etag).map_err(ApiError::internal)?;
     let cache_control =
         HeaderValue::from_str(&format!("public, max-age={TILE_MAX_AGE_S}")).map_err(ApiError::internal)?;
-    if super::ui::etag_matches(&headers, &cached.etag) {
+    if super::ui::etag_matches(headers, &cached.etag) {
         return Ok((
             StatusCode::NOT_MODIFIED,
             [(header::ETAG, etag), (header::CACHE_CONTROL, cache_control)],

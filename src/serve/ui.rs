@@ -23,6 +23,8 @@ enum Caching {
 struct Asset {
     path: &'static str,
     bytes: &'static [u8],
+    /// The bytes gzipped ahead (`gzip -9n`), for browsers that accept gzip.
+    gzip: Option<&'static [u8]>,
     content_type: &'static str,
     caching: Caching,
 }
@@ -38,6 +40,16 @@ macro_rules! asset {
         Asset {
             path: $path,
             bytes: include_bytes!($file),
+            gzip: None,
+            content_type: $type,
+            caching: $caching,
+        }
+    };
+    ($path:literal, $file:literal, gzip $gz:literal, $type:literal, $caching:expr) => {
+        Asset {
+            path: $path,
+            bytes: include_bytes!($file),
+            gzip: Some(include_bytes!($gz)),
             content_type: $type,
             caching: $caching,
         }
@@ -62,18 +74,21 @@ static ASSETS: &[Asset] = &[
     Asset {
         path: "licenses.txt",
         bytes: LICENSES.as_bytes(),
+        gzip: None,
         content_type: "text/plain; charset=utf-8",
         caching: Caching::Revalidate,
     },
     asset!(
         "vendor/leaflet-1.9.4/leaflet.js",
         "ui/vendor/leaflet-1.9.4/leaflet.js",
+        gzip "ui/vendor/leaflet-1.9.4/leaflet.js.gz",
         "text/javascript; charset=utf-8",
         Caching::Immutable
     ),
     asset!(
         "vendor/leaflet-1.9.4/leaflet.css",
         "ui/vendor/leaflet-1.9.4/leaflet.css",
+        gzip "ui/vendor/leaflet-1.9.4/leaflet.css.gz",
         "text/css; charset=utf-8",
         Caching::Immutable
     ),
@@ -137,31 +152,49 @@ fn serve(path: &str, headers: &HeaderMap) -> Response {
         )
             .into_response();
     };
-    let (asset, etag) = (&ASSETS[i], &ETAGS[i]);
+    let asset = &ASSETS[i];
+    let gzip = asset.gzip.filter(|_| accepts_gzip(headers));
+    // Each encoding has its own tag, as a cache keeps each apart.
+    let etag = match gzip {
+        Some(_) => format!("{}-gz\"", ETAGS[i].trim_end_matches('"')),
+        None => ETAGS[i].clone(),
+    };
     let cache_control = match asset.caching {
         Caching::Immutable => "public, max-age=31536000, immutable",
         Caching::Revalidate => "no-cache",
     };
-    let etag_value = HeaderValue::from_str(etag).expect("hex digits and quotes");
-    if etag_matches(headers, etag) {
-        return (
-            StatusCode::NOT_MODIFIED,
-            [
-                (header::ETAG, etag_value),
-                (header::CACHE_CONTROL, HeaderValue::from_static(cache_control)),
-            ],
-        )
-            .into_response();
+    let mut h = HeaderMap::new();
+    h.insert(
+        header::ETAG,
+        HeaderValue::from_str(&etag).expect("hex digits and quotes"),
+    );
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static(cache_control));
+    if asset.gzip.is_some() {
+        h.insert(header::VARY, HeaderValue::from_static("accept-encoding"));
     }
-    (
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static(asset.content_type)),
-            (header::ETAG, etag_value),
-            (header::CACHE_CONTROL, HeaderValue::from_static(cache_control)),
-        ],
-        asset.bytes,
-    )
-        .into_response()
+    if etag_matches(headers, &etag) {
+        return (StatusCode::NOT_MODIFIED, h).into_response();
+    }
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(asset.content_type));
+    if gzip.is_some() {
+        h.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
+    }
+    (h, gzip.unwrap_or(asset.bytes)).into_response()
+}
+
+/// Whether the request's `Accept-Encoding` takes gzip (and does not refuse it with `q=0`).
+fn accepts_gzip(headers: &HeaderMap) -> bool {
+    headers
+        .get_all(header::ACCEPT_ENCODING)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|c| {
+            let mut parts = c.split(';').map(str::trim);
+            let coding = parts.next().unwrap_or("");
+            let refused = parts.any(|p| p.replace(' ', "") == "q=0" || p.replace(' ', "") == "q=0.0");
+            (coding == "gzip" || coding == "*") && !refused
+        })
 }
 
 pub async fn page(headers: HeaderMap) -> Response {
@@ -212,6 +245,17 @@ mod tests {
         }
         assert_eq!(checked + 1, sums.len(), "every vendored file but LICENSE is served");
         assert!(LICENSES.contains("Volodymyr Agafonkin"));
+    }
+
+    #[test]
+    fn gzip_is_taken_unless_refused() {
+        let with = |v: &'static str| {
+            let mut h = HeaderMap::new();
+            h.insert(header::ACCEPT_ENCODING, HeaderValue::from_static(v));
+            accepts_gzip(&h)
+        };
+        assert!(with("gzip, deflate, br") && with("br;q=1.0, gzip;q=0.5") && with("*"));
+        assert!(!with("br") && !with("gzip;q=0") && !accepts_gzip(&HeaderMap::new()));
     }
 
     #[test]

@@ -64,7 +64,10 @@ fn compare(a: &image::RgbaImage, b: &image::RgbaImage) -> (f64, f64) {
             both += 1;
         }
     }
-    (diff / both.max(1) as f64, cover_differs as f64 / a.pixels().len() as f64)
+    (
+        diff / both.max(1) as f64,
+        cover_differs as f64 / a.pixels().len() as f64,
+    )
 }
 
 #[test]
@@ -87,10 +90,22 @@ fn map_tiles_coverage_and_the_page() {
         native["zoom0_side_m"].as_f64().unwrap(),
         native["native_zoom"].as_u64().unwrap() as u32,
     );
-    assert_eq!(zoom0 / 2f64.powi(z as i32) / 256.0, g.gsd_m, "the native zoom's pixel is the map's");
+    assert_eq!(
+        zoom0 / 2f64.powi(z as i32) / 256.0,
+        g.gsd_m,
+        "the native zoom's pixel is the map's"
+    );
     let (s, b) = get(&base, "/v1/map/bounds");
-    let b: Vec<f64> = b["bounds"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-    assert!(s == 200 && b[0] < b[2] && b[1] < b[3] && (-73.0..-72.0).contains(&b[0]), "{b:?}");
+    let b: Vec<f64> = b["bounds"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(
+        s == 200 && b[0] < b[2] && b[1] < b[3] && (-73.0..-72.0).contains(&b[0]),
+        "{b:?}"
+    );
 
     // Native tiles against gdalwarp of the COG: the north-west tile at the native zoom (covered, JPEG)
     // and the one tile of zoom 0 (the map and transparency beyond it, PNG).
@@ -102,10 +117,18 @@ fn map_tiles_coverage_and_the_page() {
         let (s, h, body) = fetch(&base, &path, None);
         assert_eq!((s, header(&h, "content-type")), (200, kind), "{path}");
         let side = zoom0 / 2f64.powi(zoom as i32);
-        let want = gdalwarp_rgba(&cog, manifest.epsg, (g.min_x_m, g.max_y_m, side), &tmp.path().join("want.tif"));
+        let want = gdalwarp_rgba(
+            &cog,
+            manifest.epsg,
+            (g.min_x_m, g.max_y_m, side),
+            &tmp.path().join("want.tif"),
+        );
         let got = image::load_from_memory(&body).unwrap().to_rgba8();
         let (colour, cover) = compare(&got, &want);
-        assert!(colour < 6.0 && cover < 0.01, "{path}: colour off by {colour:.2}, coverage in {cover:.4}");
+        assert!(
+            colour < 6.0 && cover < 0.01,
+            "{path}: colour off by {colour:.2}, coverage in {cover:.4}"
+        );
         // Cached: the same ETag, and 304 when the browser has it.
         let tag = header(&h, "etag").to_string();
         let (s2, h2, _) = fetch(&base, &path, None);
@@ -129,21 +152,38 @@ fn map_tiles_coverage_and_the_page() {
 
     // WebMercatorQuad: the tile under the map's centre, against gdalwarp to EPSG:3857.
     let (lon, lat) = ((b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0);
-    let wz = info["tileMatrixSets"]["WebMercatorQuad"]["native_zoom"].as_u64().unwrap() as i32;
+    let wz = info["tileMatrixSets"]["WebMercatorQuad"]["native_zoom"]
+        .as_u64()
+        .unwrap() as i32;
     let n = 2f64.powi(wz);
     let tx = ((lon + 180.0) / 360.0 * n).floor();
     let lat_r = lat.to_radians();
     let ty = ((1.0 - (lat_r.tan() + 1.0 / lat_r.cos()).ln() / std::f64::consts::PI) / 2.0 * n).floor();
-    let (s, _, body) = fetch(&base, &format!("/v1/map/tiles/WebMercatorQuad/{wz}/{tx}/{ty}.png"), None);
+    let (s, _, body) = fetch(
+        &base,
+        &format!("/v1/map/tiles/WebMercatorQuad/{wz}/{tx}/{ty}.png"),
+        None,
+    );
     assert_eq!(s, 200);
     let half = 20_037_508.342_789_244;
     let side = 2.0 * half / n;
-    let want = gdalwarp_rgba(&cog, 3857, (-half + tx * side, half - ty * side, side), &tmp.path().join("wm.tif"));
+    let want = gdalwarp_rgba(
+        &cog,
+        3857,
+        (-half + tx * side, half - ty * side, side),
+        &tmp.path().join("wm.tif"),
+    );
     let (colour, cover) = compare(&image::load_from_memory(&body).unwrap().to_rgba8(), &want);
-    assert!(colour < 6.0 && cover < 0.01, "WebMercatorQuad: colour off by {colour:.2}, coverage in {cover:.4}");
+    assert!(
+        colour < 6.0 && cover < 0.01,
+        "WebMercatorQuad: colour off by {colour:.2}, coverage in {cover:.4}"
+    );
     let (s, tj) = get(&base, "/v1/map/WebMercatorQuad/tilejson.json");
     assert_eq!(s, 200);
-    assert!(tj["tiles"][0].as_str().unwrap().starts_with(&format!("{base}/v1/map/tiles/WebMercatorQuad/")));
+    assert!(tj["tiles"][0]
+        .as_str()
+        .unwrap()
+        .starts_with(&format!("{base}/v1/map/tiles/WebMercatorQuad/")));
     let (_, tms) = get(&base, "/v1/map/tileMatrixSets/WebMercatorQuad");
     assert_eq!(tms["tileMatrices"][0]["pointOfOrigin"][0].as_f64(), Some(-half));
 
@@ -161,11 +201,16 @@ fn map_tiles_coverage_and_the_page() {
     // vendored files cached for a year and byte-identical to the npm package's.
     let (s, h, html) = fetch(&base, "/", None);
     assert_eq!((s, header(&h, "content-type")), (200, "text/html; charset=utf-8"));
-    assert!(String::from_utf8(html).unwrap().contains("/ui/vendor/leaflet-1.9.4/leaflet.js"));
+    assert!(String::from_utf8(html)
+        .unwrap()
+        .contains("/ui/vendor/leaflet-1.9.4/leaflet.js"));
     for path in ["/", "/v1/info", "/v1/map/coverage", "/ui/nothing-here"] {
         let (_, h, _) = fetch(&base, path, None);
         assert_eq!(header(&h, "x-content-type-options"), "nosniff", "{path}");
-        assert!(header(&h, "content-security-policy").starts_with("default-src 'self'"), "{path}");
+        assert!(
+            header(&h, "content-security-policy").starts_with("default-src 'self'"),
+            "{path}"
+        );
     }
     let vendor: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(
@@ -177,7 +222,22 @@ fn map_tiles_coverage_and_the_page() {
     let (s, h, js) = fetch(&base, "/ui/vendor/leaflet-1.9.4/leaflet.js", None);
     assert_eq!((s, header(&h, "content-type")), (200, "text/javascript; charset=utf-8"));
     assert!(header(&h, "cache-control").contains("immutable"));
-    assert_eq!(hevpr::checksum::sha256_hex(&js), vendor["sha256"]["leaflet.js"].as_str().unwrap());
+    assert_eq!(
+        hevpr::checksum::sha256_hex(&js),
+        vendor["sha256"]["leaflet.js"].as_str().unwrap()
+    );
+    // Gzipped ahead for browsers that take it: the same bytes once gunzipped (by the gzip program).
+    let mut res = agent()
+        .get(format!("{base}/ui/vendor/leaflet-1.9.4/leaflet.js"))
+        .header("Accept-Encoding", "gzip, deflate")
+        .call()
+        .unwrap();
+    assert_eq!(header(res.headers(), "content-encoding"), "gzip");
+    assert_eq!(header(res.headers(), "vary"), "accept-encoding");
+    let gz = tmp.path().join("leaflet.js.gz");
+    std::fs::write(&gz, res.body_mut().with_config().limit(1 << 20).read_to_vec().unwrap()).unwrap();
+    let plain = Command::new("gzip").arg("-dc").arg(&gz).output().unwrap().stdout;
+    assert_eq!(plain, js);
     let (s, h, text) = fetch(&base, "/ui/licenses.txt", None);
     assert_eq!((s, header(&h, "content-type")), (200, "text/plain; charset=utf-8"));
     assert!(String::from_utf8(text).unwrap().contains("BSD 2-Clause License"));
@@ -213,7 +273,12 @@ fn map_tiles_coverage_and_the_page() {
     let pos = &v["position"];
     let err = dist(pos["x_m"].as_f64().unwrap(), pos["y_m"].as_f64().unwrap());
     assert!((t["error_m"].as_f64().unwrap() - err).abs() < 1e-6);
-    for (h, e) in v["hits"].as_array().unwrap().iter().zip(t["hit_errors_m"].as_array().unwrap()) {
+    for (h, e) in v["hits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(t["hit_errors_m"].as_array().unwrap())
+    {
         let d = dist(h["x"].as_f64().unwrap(), h["y"].as_f64().unwrap());
         assert!((e.as_f64().unwrap() - d).abs() < 1e-6);
     }
@@ -232,7 +297,10 @@ fn map_tiles_coverage_and_the_page() {
     }
     let (s, v) = post(&base, "?heading=unknown&rotations=2&refine=0", &body);
     assert_eq!(s, 200, "{v}");
-    assert_eq!(v["searched_heading"]["source"], "estimated", "the metadata's heading is left out");
+    assert_eq!(
+        v["searched_heading"]["source"], "estimated",
+        "the metadata's heading is left out"
+    );
     let (status, err) = server.stop();
     assert!(status.success(), "{err}");
 }
@@ -245,14 +313,18 @@ fn a_database_without_a_map_renders_from_its_imagery_while_it_is_there() {
     let (w, db) = database(tmp.path(), |t| {
         let t: Vec<String> = t
             .lines()
-            .map(|l| match l.starts_with("path = ") && l.ends_with("haiti_rgbn_5m.tif\"") {
-                true => format!("path = {:?}", image.display().to_string()),
-                false => l.to_string(),
-            })
+            .map(
+                |l| match l.starts_with("path = ") && l.ends_with("haiti_rgbn_5m.tif\"") {
+                    true => format!("path = {:?}", image.display().to_string()),
+                    false => l.to_string(),
+                },
+            )
             .collect();
         format!("{}\n[refine]\nmap = false\n", t.join("\n"))
     });
-    assert!(std::fs::read_to_string(tmp.path().join("sample.toml")).unwrap().contains(&*image.to_string_lossy()));
+    assert!(std::fs::read_to_string(tmp.path().join("sample.toml"))
+        .unwrap()
+        .contains(&*image.to_string_lossy()));
     assert!(hevpr::database::Manifest::load(&db).unwrap().map.is_none());
     let server = Server::start(&db, &w, &[]);
     let (s, info) = get(&server.base, "/v1/map/info");
