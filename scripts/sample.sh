@@ -31,6 +31,10 @@ url=$(grep -o 'http://[0-9.:]*' "$log")
 echo "POST $url/v1/locate?top=3:"
 curl -sS --data-binary @build/sample-tiles/centre_m=275/h0275-r0002-c0003.png "$url/v1/locate?top=3" \
   | grep -o '"tile_id":"[^"]*"\|"score":[0-9.]*' | paste - - | head -3
+echo "GET $url/ (the map page) and a map tile:"
+curl -sS -o /dev/null -w '  / %{http_code} %{content_type} %{size_download} bytes\n' "$url/"
+curl -sS -o /dev/null -w '  /v1/map/tiles/native/2/0/0 %{http_code} %{content_type} %{size_download} bytes\n' \
+  "$url/v1/map/tiles/native/2/0/0"
 kill -TERM $pid
 wait $pid
 rm -f "$log"

@@ -10,7 +10,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-/// Answer lookups over HTTP: POST /v1/locate, GET /v1/info, /v1/health, /metrics.
+/// Answer lookups over HTTP (POST /v1/locate, GET /v1/info, /v1/health, /metrics, map tiles under
+/// /v1/map/) and serve the map page at /.
 ///
 /// Example: hevpr serve build/sample-db --addr 127.0.0.1:8080, then
 /// curl --data-binary @photo.jpg 'http://127.0.0.1:8080/v1/locate?heights_top=5&top=5'
