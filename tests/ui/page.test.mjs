@@ -3,7 +3,8 @@
 // request, every request to the server's own origin; that the coverage toggle changes what is drawn; that
 // one photo, then three, draw footprints whose screen rectangles are the API's boxes within 1 px (placed
 // from the map tiles' own positions, not from the page's code); that a photo with a true position shows its
-// error, hits framed green or red; that a non-image shows the API's 415 message; and that the page looks
+// error, hits framed green or red; that a dropped non-image shows the API's 415 message and a body over the
+// server's limit its 413; and that the page looks
 // like expected.png (HEVPR_UPDATE_SCREENSHOT=1 rewrites it).
 import { test, before, after } from "node:test";
 import assert from "node:assert/strict";
@@ -27,7 +28,8 @@ const WITHIN_M = 100;
 let server, base, browser;
 
 before(async () => {
-  server = spawn(process.env.HEVPR, ["serve", process.env.HEVPR_DB, "--addr", "127.0.0.1:0", "--precision", "f32"], {
+  const args = ["serve", process.env.HEVPR_DB, "--addr", "127.0.0.1:0", "--precision", "f32", "--max-body", "4MiB"];
+  server = spawn(process.env.HEVPR, args, {
     stdio: ["ignore", "pipe", "inherit"],
   });
   base = await new Promise((resolve, reject) => {
@@ -200,16 +202,27 @@ test("the page draws coverage and answers from its own server alone, as the API 
   await context.close();
 });
 
-test("a file that is not an image shows the API's 415 message", { timeout: 30_000 }, async () => {
+test("the API's errors show in the page: 415 for a dropped non-image, 413 for a body too large", { timeout: 30_000 }, async () => {
   const { context, page } = await openPage();
   const api = await fetch(`${base}/v1/locate`, { method: "POST", body: readFileSync(process.env.HEVPR_TEXT) });
   assert.equal(api.status, 415);
   const message = (await api.json()).error.message;
-  await page.setInputFiles("#files", [process.env.HEVPR_TEXT]);
+  // Dropped on the map, as a user would.
+  const text = readFileSync(process.env.HEVPR_TEXT, "utf8");
+  const drop = await page.evaluateHandle((t) => {
+    const d = new DataTransfer();
+    d.items.add(new File([t], "notes.txt", { type: "text/plain" }));
+    return d;
+  }, text);
+  await page.dispatchEvent("#map", "drop", { dataTransfer: drop });
   const shown = page.locator("#errors p", { hasText: "415" });
   await shown.waitFor();
-  const text = await shown.textContent();
-  assert.ok(text.includes(message), `${text} shows ${message}`);
+  assert.ok((await shown.textContent()).includes(message), `${await shown.textContent()} shows ${message}`);
+  // Over the server's --max-body (4 MiB here).
+  await page.setInputFiles("#files", { name: "big.jpg", mimeType: "image/jpeg", buffer: Buffer.alloc(5 << 20, 7) });
+  const big = page.locator("#errors p", { hasText: "413" });
+  await big.waitFor();
+  assert.ok((await big.textContent()).includes("over the server's size limit"), await big.textContent());
   assert.equal(await page.locator("#answers > li").count(), 0);
   await context.close();
 });

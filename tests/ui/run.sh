@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The map page of `hevpr serve` in a real browser (Debian's headless Chromium, driven by playwright-core
-# under `node --test`): a database of the sample's 500-600 m levels (tiles a side apart) built with the default encoder, three
-# geotagged photos simulated from it, and `hevpr serve` on loopback; page.test.mjs says what it checks.
+# under `node --test`): a database of the sample's 500-600 m levels (tiles a side apart) built with the
+# default encoder in f32 (so that every CPU draws the same answers), three geotagged photos simulated from
+# it, and `hevpr serve` on loopback; page.test.mjs says what it checks.
 # scripts/test.sh runs it; $HEVPR names the hevpr binary (default: the release build).
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -20,7 +21,7 @@ sed -e "s#\.\./samples/#$root/samples/#" \
     -e 's#^photos = 200#photos = 0#' \
     -e "s#^weights = \"default\"#weights = \"$model\"#" \
     "$root/recipes/sample.toml" > "$work/recipe.toml"
-"$hevpr" build "$work/recipe.toml" --out "$work/db" -q
+"$hevpr" build "$work/recipe.toml" --out "$work/db" -q --precision f32
 "$hevpr" synth-queries "$work/recipe.toml" --heights 520,560,590 --count 3 --seed 33 --realism mild \
   --out "$work/photos" > /dev/null
 printf 'not an image\n' > "$work/notes.txt"
