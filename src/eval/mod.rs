@@ -2,6 +2,7 @@
 //! (the HE-VPR paper's evaluation conventions) into a report folder: report.json, report.md, PNG plots, a
 //! picture grid of examples, and the query descriptors (descriptors.parquet) for independent checks.
 
+pub mod flight;
 pub mod formats;
 pub mod localisation;
 pub mod metrics;

@@ -61,13 +61,23 @@ fn csv_row(
 
 /// The time simulated photo `i` is taken: one a second from 10:00 on 1 June 2026, as EXIF writes it.
 fn capture_time(i: usize) -> String {
-    let s = 10 * 3600 + i;
+    capture_time_at(i as f64)
+}
+
+/// The time `time_s` seconds after 10:00 on 1 June 2026, to the whole second, as EXIF writes it.
+pub(super) fn capture_time_at(time_s: f64) -> String {
+    let s = 10 * 3600 + time_s.max(0.0).floor() as usize;
     let (day, s) = (1 + s / 86_400, s % 86_400);
     format!("2026:06:{day:02} {:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
 
 /// Writes `photo` to `path` as a JPEG of `quality` carrying `record`'s metadata.
-fn write_photo(path: &Path, photo: &image::RgbImage, quality: u8, record: &PhotoRecord) -> Result<(), EvalError> {
+pub(super) fn write_photo(
+    path: &Path,
+    photo: &image::RgbImage,
+    quality: u8,
+    record: &PhotoRecord,
+) -> Result<(), EvalError> {
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality)
         .encode_image(photo)

@@ -62,7 +62,7 @@ impl TileMatrixSet {
     /// `epsg`, `gsd_m` a pixel.
     pub fn native(epsg: Epsg, (west_m, north_m): (f64, f64), (width_m, height_m): (f64, f64), gsd_m: f64) -> Self {
         let tiles = width_m.max(height_m) / (TILE_PX as f64 * gsd_m);
-        let native_zoom = tiles.log2().ceil().clamp(0.0, 30.0) as u8;
+        let native_zoom = tiles.log2().ceil().clamp(0.0, 28.0) as u8;
         TileMatrixSet {
             id: TmsId::Native,
             epsg,

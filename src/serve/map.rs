@@ -326,7 +326,7 @@ pub async fn tilejson(
 
 pub async fn tile(
     State(state): State<Shared>,
-    UrlPath((tms, z, x, y)): UrlPath<(String, u8, u32, String)>,
+    UrlPath((tms, z, x, y)): UrlPath<(String, String, String, String)>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = tms_of(&tms)?;
@@ -334,9 +334,13 @@ pub async fn tile(
         Some((y, ext)) => (y, Some(ext)),
         None => (y.as_str(), None),
     };
-    let y: u32 = y
-        .parse()
-        .map_err(|_| ApiError::bad_request(format!("tile row {y:?}: not a whole number")))?;
+    let number = |what: &str, v: &str| {
+        v.parse::<u32>()
+            .map_err(|_| ApiError::bad_request(format!("tile {what} {v:?}: not a whole number")))
+    };
+    let (x, y) = (number("column", &x)?, number("row", y)?);
+    // Zooms past the deepest served are outside the set, as tiles past its edge are.
+    let z = u8::try_from(number("zoom", &z)?).unwrap_or(u8::MAX);
     let format = TileFormat::from_extension(ext).ok_or_else(|| {
         ApiError::bad_request(format!(
             "tile format {:?}: use jpg or png, or none for either",

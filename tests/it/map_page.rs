@@ -144,6 +144,8 @@ fn map_tiles_coverage_and_the_page() {
         ("/v1/map/tiles/mercator/1/0/0".to_string(), 404),
         ("/v1/map/tiles/native/0/0/0.gif".to_string(), 400),
         ("/v1/map/tiles/native/0/0/x.png".to_string(), 400),
+        ("/v1/map/tiles/native/-1/0/0".to_string(), 400),
+        ("/v1/map/tiles/native/300/0/0".to_string(), 404),
     ] {
         let (s, v) = get(&base, &path);
         assert_eq!(s, status, "{path}: {v}");

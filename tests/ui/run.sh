@@ -5,9 +5,11 @@
 # it, and `hevpr serve` on loopback; page.test.mjs says what it checks.
 # scripts/test.sh runs it; $HEVPR names the hevpr binary (default: the release build).
 set -euo pipefail
+# A relative $HEVPR is the caller's, from the directory it was given in.
+hevpr=${HEVPR:+$(realpath "$HEVPR")}
 cd "$(dirname "$0")"
 root=$(cd ../.. && pwd)
-hevpr=${HEVPR:-$root/target/release/hevpr}
+hevpr=${hevpr:-$root/target/release/hevpr}
 model=$root/models/default.safetensors
 [ -f "$model" ] || { echo "tests/ui: $model is absent: run scripts/default-model.sh" >&2; exit 1; }
 command -v chromium >/dev/null || { echo "tests/ui: chromium is not installed: run scripts/setup.sh" >&2; exit 1; }
