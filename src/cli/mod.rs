@@ -5,6 +5,7 @@ mod check;
 mod common;
 mod encode;
 mod eval;
+mod flight;
 mod photo;
 mod plan;
 mod query;
@@ -49,6 +50,7 @@ pub enum Command {
     Serve(serve::ServeArgs),
     Eval(eval::EvalArgs),
     SynthQueries(synth::SynthArgs),
+    SynthFlight(flight::FlightArgs),
     Train(train::TrainArgs),
     Weights(weights::WeightsArgs),
     Encode(encode::EncodeArgs),
@@ -119,6 +121,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::Eval(a) => eval::run(a),
         Command::Train(a) => train::run(a),
         Command::SynthQueries(a) => synth::run(a),
+        Command::SynthFlight(a) => flight::run(a),
         Command::Weights(a) => weights::run(a),
         Command::Encode(a) => encode::run(a),
         Command::Sql(a) => sql::run(a),

@@ -101,7 +101,7 @@ pub struct RealismArgs {
 
 impl RealismArgs {
     /// The preset with the flags given, each checked against its range.
-    fn realism(&self) -> Result<Realism, String> {
+    pub fn realism(&self) -> Result<Realism, String> {
         let mut r = self.realism.realism();
         let set = |flag: &str, v: Option<f64>, max: f64, to: &mut f64| -> Result<(), String> {
             match v {

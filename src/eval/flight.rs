@@ -226,6 +226,69 @@ fn blank(width: u32, height: u32, rng: &mut ChaCha8Rng) -> image::RgbImage {
     })
 }
 
+/// Where a flight goes: each frame's ground point and yaw, which frames are dropouts, and the height
+/// swell's phase; `rng` continues for the frames' looks.
+struct Plan {
+    /// The rectangle every frame lies inside: (min x, min y, max x, max y).
+    rect: (f64, f64, f64, f64),
+    steps: Vec<((f64, f64), f64)>,
+    dropped: Vec<bool>,
+    phase: f64,
+}
+
+fn plan(recipe: &Recipe, mosaic: &Mosaic, opts: &FlightOptions, rng: &mut ChaCha8Rng) -> Result<Plan, EvalError> {
+    let (h_lo, h_hi) = (opts.heights.0 .0, opts.heights.1 .0);
+    let area = crate::tiles::mission_area(recipe, mosaic)?;
+    let rect = match opts.within {
+        Some(region) => region.rect(&area.rect).ok_or_else(|| {
+            EvalError::file(
+                &recipe.path,
+                format!("the region {region} lies outside the mission area"),
+            )
+        })?,
+        None => area.rect,
+    };
+    let camera = recipe.camera();
+    // Every frame fits inside the rectangle at the highest height, straight down; a tilted frame that
+    // would reach outside it is tilted less (`shoot`).
+    let widest = Frame {
+        centre_x: Metres(0.0),
+        centre_y: Metres(0.0),
+        width: camera.footprint_width(Metres(h_hi)),
+        aspect: camera.height_px.0 / camera.width_px.0,
+        yaw: Degrees(0.0),
+        height: Metres(h_hi),
+        pitch: Degrees(0.0),
+        roll: Degrees(0.0),
+    };
+    let margin = widest.reach().0;
+    let inner = (
+        rect.min().x + margin,
+        rect.min().y + margin,
+        rect.max().x - margin,
+        rect.max().y - margin,
+    );
+    if inner.0 >= inner.2 || inner.1 >= inner.3 {
+        return Err(EvalError::file(
+            &recipe.path,
+            format!(
+                "heights: a frame at {h_hi} m ({:.0} m across at any heading) does not fit in {}",
+                2.0 * margin,
+                opts.within
+                    .map_or("the mission area".into(), |w| format!("the region {w}"))
+            ),
+        ));
+    }
+    let lane = 0.8 * camera.footprint_width(Metres(h_lo)).0;
+    let route = waypoints(opts.path, inner, lane, rng);
+    Ok(Plan {
+        rect: (rect.min().x, rect.min().y, rect.max().x, rect.max().y),
+        steps: walk(&route, opts.speed_mps / opts.fps, opts.frames),
+        dropped: dropout_frames(opts.frames, opts.dropouts, rng),
+        phase: rng.random_range(0.0..std::f64::consts::TAU),
+    })
+}
+
 /// Simulates a flight from `recipe`'s imagery into the folder `out`: f00000.jpg... and flight.csv.
 pub fn synth_flight(recipe: &Recipe, out: &Path, opts: &FlightOptions) -> Result<Vec<FlightFrame>, EvalError> {
     let (h_lo, h_hi) = (opts.heights.0 .0, opts.heights.1 .0);
@@ -242,110 +305,31 @@ pub fn synth_flight(recipe: &Recipe, out: &Path, opts: &FlightOptions) -> Result
             "the dropouts take more frames than the flight has",
         ));
     }
-    let mosaic = {
-        let mut m = Mosaic::open(recipe)?;
-        m.resolve_stretches()?;
-        m
-    };
-    let area = crate::tiles::mission_area(recipe, &mosaic)?;
-    let rect = match opts.within {
-        Some(region) => region.rect(&area.rect).ok_or_else(|| {
-            EvalError::file(
-                &recipe.path,
-                format!("the region {region} lies outside the mission area"),
-            )
-        })?,
-        None => area.rect,
-    };
-    let camera = recipe.camera();
-    let aspect = camera.height_px.0 / camera.width_px.0;
-    // Every frame fits inside the rectangle at the highest height and the largest tilt.
-    let widest = Frame {
-        centre_x: Metres(0.0),
-        centre_y: Metres(0.0),
-        width: camera.footprint_width(Metres(h_hi)),
-        aspect,
-        yaw: Degrees(0.0),
-        height: Metres(h_hi),
-        pitch: opts.realism.tilt,
-        roll: opts.realism.tilt,
-    };
-    let margin = widest.reach().0;
-    let inner = (
-        rect.min().x + margin,
-        rect.min().y + margin,
-        rect.max().x - margin,
-        rect.max().y - margin,
-    );
-    if inner.0 >= inner.2 || inner.1 >= inner.3 {
-        return Err(EvalError::file(
-            &recipe.path,
-            format!(
-                "heights: a frame at {h_hi} m ({:.0} m across at any heading and tilt) does not fit in {}",
-                2.0 * margin,
-                opts.within
-                    .map_or("the mission area".into(), |w| format!("the region {w}"))
-            ),
-        ));
-    }
+    let mut mosaic = Mosaic::open(recipe)?;
+    mosaic.resolve_stretches()?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let lane = 0.8 * camera.footprint_width(Metres(h_lo)).0;
-    let route = waypoints(opts.path, inner, lane, &mut rng);
-    let steps = walk(&route, opts.speed_mps / opts.fps, opts.frames);
-    let dropped = dropout_frames(opts.frames, opts.dropouts, &mut rng);
-    let phase = rng.random_range(0.0..std::f64::consts::TAU);
+    let plan = plan(recipe, &mosaic, opts, &mut rng)?;
     let mut reader = mosaic.reader()?;
     let staged = Staged::begin(out, FLIGHT_CSV, "a flight")?;
     let mut csv = String::from(FLIGHT_HEADER);
     let mut made = Vec::with_capacity(opts.frames);
-    for (i, &((x, y), yaw)) in steps.iter().enumerate() {
+    for (i, &((x, y), yaw)) in plan.steps.iter().enumerate() {
         let time_s = i as f64 / opts.fps;
-        let swell = 0.5 - 0.5 * (std::f64::consts::TAU * time_s / HEIGHT_PERIOD_S + phase).cos();
-        let h = h_lo + (h_hi - h_lo) * swell;
-        let look = opts.realism.draw(&mut rng);
-        let frame = Frame {
-            centre_x: Metres(x),
-            centre_y: Metres(y),
-            width: camera.footprint_width(Metres(h)),
-            aspect,
-            yaw: Degrees(yaw),
-            height: Metres(h),
-            pitch: look.pitch,
-            roll: look.roll,
-        };
-        let (img, _) = render_frame(&mut reader, mosaic.epsg, &frame, opts.width_px)?;
-        let mut jitter = Jitter::draw(&mut rng, 0.1);
-        jitter.noise = jitter.noise.hypot(look.noise);
-        let photo = if dropped[i] {
-            blank(img.width(), img.height(), &mut rng)
-        } else {
-            develop(&degrade(img, &look), &jitter, &mut rng)
-        };
-        let name = format!("f{i:05}.jpg");
-        let path = staged.dir.join(&name);
-        let (lon, lat) = mosaic.to_lonlat(&[(Metres(x), Metres(y))])?[0];
-        let attitude = Attitude::from_frame(frame.yaw, frame.pitch, frame.roll);
-        let record = PhotoRecord {
-            width_px: photo.width(),
-            height_px: photo.height(),
-            focal_px: camera.focal_px.0 * photo.width() as f64 / camera.width_px.0,
-            lat,
-            lon,
-            relative_altitude: Metres(h),
-            time: capture_time_at(time_s),
-            attitude,
-        };
-        write_photo(&path, &photo, look.jpeg_quality, &record)?;
+        let swell = 0.5 - 0.5 * (std::f64::consts::TAU * time_s / HEIGHT_PERIOD_S + plan.phase).cos();
         let f = FlightFrame {
             time_s,
             x,
             y,
-            height_m: h,
-            yaw_deg: attitude.heading().0,
-            pitch_deg: look.pitch.0,
-            roll_deg: look.roll.0,
-            dropout: dropped[i],
+            height_m: h_lo + (h_hi - h_lo) * swell,
+            yaw_deg: yaw,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+            dropout: plan.dropped[i],
         };
+        let name = format!("f{i:05}.jpg");
+        let path = staged.dir.join(&name);
+        let at = (path.as_path(), plan.rect, opts);
+        let f = shoot(&mut reader, (recipe, &mosaic), f, at, &mut rng)?;
         csv.push_str(&format!(
             "{name},{:.3},{:.2},{:.2},{},{:.2},{:.4},{:.2},{:.2},{}\n",
             f.time_s,
@@ -364,6 +348,70 @@ pub fn synth_flight(recipe: &Recipe, out: &Path, opts: &FlightOptions) -> Result
     std::fs::write(&path, csv).at(&path)?;
     staged.publish()?;
     Ok(made)
+}
+
+/// Renders and writes the frame of `f` (its position, height, yaw and dropout) at `path`, with the tilt
+/// and look it draws (the tilt lessened until the frame lies inside `rect`); `f` with its tilt and the
+/// heading its metadata records.
+fn shoot(
+    reader: &mut crate::imagery::TileReader,
+    (recipe, mosaic): (&Recipe, &Mosaic),
+    f: FlightFrame,
+    (path, (x0, y0, x1, y1), opts): (&Path, (f64, f64, f64, f64), &FlightOptions),
+    rng: &mut ChaCha8Rng,
+) -> Result<FlightFrame, EvalError> {
+    let camera = recipe.camera();
+    let mut look = opts.realism.draw(rng);
+    let mut frame = Frame {
+        centre_x: Metres(f.x),
+        centre_y: Metres(f.y),
+        width: camera.footprint_width(Metres(f.height_m)),
+        aspect: camera.height_px.0 / camera.width_px.0,
+        yaw: Degrees(f.yaw_deg),
+        height: Metres(f.height_m),
+        pitch: look.pitch,
+        roll: look.roll,
+    };
+    let inside = |fr: &Frame| {
+        let r = fr.reach().0;
+        f.x - r >= x0 && f.x + r <= x1 && f.y - r >= y0 && f.y + r <= y1
+    };
+    let mut k = 1.0;
+    while !inside(&frame) && k > 0.01 {
+        k *= 0.8;
+        (frame.pitch, frame.roll) = (Degrees(look.pitch.0 * k), Degrees(look.roll.0 * k));
+    }
+    if !inside(&frame) {
+        (frame.pitch, frame.roll) = (Degrees(0.0), Degrees(0.0));
+    }
+    (look.pitch, look.roll) = (frame.pitch, frame.roll);
+    let (img, _) = render_frame(reader, mosaic.epsg, &frame, opts.width_px)?;
+    let mut jitter = Jitter::draw(rng, 0.1);
+    jitter.noise = jitter.noise.hypot(look.noise);
+    let photo = if f.dropout {
+        blank(img.width(), img.height(), rng)
+    } else {
+        develop(&degrade(img, &look), &jitter, rng)
+    };
+    let (lon, lat) = mosaic.to_lonlat(&[(Metres(f.x), Metres(f.y))])?[0];
+    let attitude = Attitude::from_frame(frame.yaw, frame.pitch, frame.roll);
+    let record = PhotoRecord {
+        width_px: photo.width(),
+        height_px: photo.height(),
+        focal_px: camera.focal_px.0 * photo.width() as f64 / camera.width_px.0,
+        lat,
+        lon,
+        relative_altitude: Metres(f.height_m),
+        time: capture_time_at(f.time_s),
+        attitude,
+    };
+    write_photo(path, &photo, look.jpeg_quality, &record)?;
+    Ok(FlightFrame {
+        yaw_deg: attitude.heading().0,
+        pitch_deg: look.pitch.0,
+        roll_deg: look.roll.0,
+        ..f
+    })
 }
 
 #[cfg(test)]
