@@ -70,7 +70,7 @@ pub fn run(a: FlightArgs) -> CliResult {
     if !(lo > 0.0 && hi >= lo && Metres(hi) <= MAX_HEIGHT_M) {
         return Err(format!("--heights: {lo},{hi} is not MIN,MAX with 0 < MIN <= MAX <= {MAX_HEIGHT_M}").into());
     }
-    if !(a.fps > 0.0 && a.fps <= 120.0) || !(0.0..=100.0).contains(&a.speed_mps) {
+    if !(a.fps > 0.0 && a.fps <= 120.0 && (0.0..=100.0).contains(&a.speed_mps)) {
         return Err("--fps must lie in (0, 120] frames a second and --speed-mps in [0, 100] metres a second".into());
     }
     let recipe = Recipe::load(&a.recipe)?;
