@@ -33,5 +33,6 @@ pub mod serve;
 pub mod shards;
 pub mod staging;
 pub mod tiles;
+pub mod track;
 pub mod train;
 pub mod units;

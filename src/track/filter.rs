@@ -1,0 +1,423 @@
+//! The particle filter of a flight: each particle a position, heading and height, moved by the relative
+//! motion measured between frames (or by its own velocity when none was measured), weighted by the
+//! absolute fixes that agree with the cloud; fixes that contradict it are rejected as outliers, and a run
+//! of rejected fixes that agree with one another re-initialises it.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::Serialize;
+
+/// How the filter moves and trusts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterOptions {
+    pub particles: usize,
+    /// The fastest the aircraft flies over the ground, metres a second.
+    pub max_speed_mps: f64,
+    /// The fastest it turns, degrees a second.
+    pub max_turn_dps: f64,
+    /// A fix farther from the cloud than this many standard deviations (the cloud's and the fix's
+    /// together) is an outlier.
+    pub gate_sigmas: f64,
+    /// This many rejected fixes in a row that agree with one another re-initialise the filter.
+    pub reinit_after: usize,
+    pub seed: u64,
+}
+
+impl Default for FilterOptions {
+    fn default() -> Self {
+        FilterOptions {
+            particles: 2000,
+            max_speed_mps: 30.0,
+            max_turn_dps: 45.0,
+            gate_sigmas: 3.5,
+            reinit_after: 3,
+            seed: 0,
+        }
+    }
+}
+
+/// The motion between the previous frame and this one, measured in the previous frame's view.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Motion {
+    /// This frame's centre seen in the previous frame: ahead of (toward its top edge) and right of the
+    /// previous centre, in the previous frame's pixels.
+    pub ahead_px: f64,
+    pub right_px: f64,
+    /// How far this frame's heading turned from the previous one, degrees clockwise.
+    pub turn_deg: f64,
+    /// This frame's height over the previous one's.
+    pub height_ratio: f64,
+    /// Ground metres a pixel of the previous view spans, per metre of its height.
+    pub metres_per_px_per_m: f64,
+    pub inliers: usize,
+}
+
+/// An absolute fix: where a frame's own lookup places it, and how far to trust that.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Fix {
+    pub x: f64,
+    pub y: f64,
+    /// Its standard deviation in each axis, metres.
+    pub sigma_m: f64,
+    pub heading_deg: Option<f64>,
+    pub height_m: Option<f64>,
+}
+
+/// What a frame's output is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FixKind {
+    /// From an absolute fix alone: the first, or one the filter re-initialised from.
+    Absolute,
+    /// An absolute fix fused with the track.
+    Fused,
+    /// The track moved on without an absolute fix (none, or one rejected).
+    Propagated,
+    /// No estimate yet: no fix has started the track.
+    None,
+}
+
+/// The filter's estimate after a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Estimate {
+    pub x: f64,
+    pub y: f64,
+    pub heading_deg: f64,
+    pub height_m: f64,
+    /// The radius holding 95% of the position's probability (its larger axis), metres.
+    pub error_radius_m: f64,
+    pub fix: FixKind,
+    /// Which of the frame's fixes it used; None when it used none.
+    pub used: Option<usize>,
+    /// Fixes it rejected as outliers.
+    pub rejected: usize,
+    pub reinitialised: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Particle {
+    x: f64,
+    y: f64,
+    heading: f64,
+    height: f64,
+    vx: f64,
+    vy: f64,
+}
+
+/// A flight's particle filter.
+pub struct ParticleFilter {
+    opts: FilterOptions,
+    particles: Vec<Particle>,
+    weights: Vec<f64>,
+    rng: ChaCha8Rng,
+    /// Rejected fixes in a row, with the time each came at.
+    rejected: Vec<(f64, Fix)>,
+    time_s: f64,
+    started: bool,
+}
+
+/// 95% of a 2-D Gaussian lies within this many standard deviations: sqrt of chi-square(2) at 0.95.
+const RADIUS_95: f64 = 2.447_746_83;
+
+fn gauss(rng: &mut ChaCha8Rng, sigma: f64) -> f64 {
+    if sigma > 0.0 {
+        Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(rng))
+    } else {
+        0.0
+    }
+}
+
+fn angle_diff(a: f64, b: f64) -> f64 {
+    (a - b + 540.0).rem_euclid(360.0) - 180.0
+}
+
+impl ParticleFilter {
+    pub fn new(opts: FilterOptions) -> ParticleFilter {
+        ParticleFilter {
+            opts,
+            particles: Vec::new(),
+            weights: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(opts.seed),
+            rejected: Vec::new(),
+            time_s: 0.0,
+            started: false,
+        }
+    }
+
+    /// Seeds the cloud around `f`; a fix without a heading spreads the headings all round.
+    fn start(&mut self, f: &Fix, height_m: f64) {
+        let n = self.opts.particles.max(1);
+        let rng = &mut self.rng;
+        self.particles = (0..n)
+            .map(|_| Particle {
+                x: f.x + gauss(rng, f.sigma_m),
+                y: f.y + gauss(rng, f.sigma_m),
+                heading: match f.heading_deg {
+                    Some(h) => (h + gauss(rng, 5.0)).rem_euclid(360.0),
+                    None => rng.random_range(0.0..360.0),
+                },
+                height: f.height_m.unwrap_or(height_m) * (1.0 + gauss(rng, 0.05)),
+                vx: 0.0,
+                vy: 0.0,
+            })
+            .collect();
+        self.weights = vec![1.0 / n as f64; n];
+        self.rejected.clear();
+        self.started = true;
+    }
+
+    /// Moves every particle by `dt` seconds: by `motion` when measured, else by its own velocity.
+    fn predict(&mut self, dt: f64, motion: Option<&Motion>) {
+        let (vmax, turn) = (self.opts.max_speed_mps, self.opts.max_turn_dps);
+        let rng = &mut self.rng;
+        for p in &mut self.particles {
+            let (dx, dy) = match motion {
+                Some(m) => {
+                    let scale = m.metres_per_px_per_m * p.height;
+                    let (ahead, right) = (m.ahead_px * scale, m.right_px * scale);
+                    let rad = p.heading.to_radians();
+                    let (dx, dy) = (
+                        ahead * rad.sin() + right * rad.cos(),
+                        ahead * rad.cos() - right * rad.sin(),
+                    );
+                    let spread = 0.03 * dx.hypot(dy) + 0.5 * dt;
+                    p.heading = (p.heading + m.turn_deg + gauss(rng, 1.0 + 0.05 * m.turn_deg.abs())).rem_euclid(360.0);
+                    p.height *= m.height_ratio * (1.0 + gauss(rng, 0.01));
+                    (dx + gauss(rng, spread), dy + gauss(rng, spread))
+                }
+                None => {
+                    let spread = (1.0 + 0.15 * p.vx.hypot(p.vy)) * dt;
+                    p.heading = (p.heading + gauss(rng, turn * dt / 3.0)).rem_euclid(360.0);
+                    (p.vx * dt + gauss(rng, spread), p.vy * dt + gauss(rng, spread))
+                }
+            };
+            // No faster than the aircraft flies.
+            let d = dx.hypot(dy);
+            let k = if d > vmax * dt && d > 0.0 { vmax * dt / d } else { 1.0 };
+            p.x += dx * k;
+            p.y += dy * k;
+            if motion.is_some() && dt > 0.0 {
+                (p.vx, p.vy) = (dx * k / dt, dy * k / dt);
+            }
+        }
+    }
+
+    /// The cloud's weighted mean position and covariance (xx, xy, yy).
+    fn moments(&self) -> ((f64, f64), (f64, f64, f64)) {
+        let (mut mx, mut my) = (0.0, 0.0);
+        for (p, w) in self.particles.iter().zip(&self.weights) {
+            mx += w * p.x;
+            my += w * p.y;
+        }
+        let (mut xx, mut xy, mut yy) = (0.0, 0.0, 0.0);
+        for (p, w) in self.particles.iter().zip(&self.weights) {
+            let (dx, dy) = (p.x - mx, p.y - my);
+            xx += w * dx * dx;
+            xy += w * dx * dy;
+            yy += w * dy * dy;
+        }
+        ((mx, my), (xx, xy, yy))
+    }
+
+    /// Weights the cloud by `f` and resamples when few particles carry the weight.
+    fn weigh(&mut self, f: &Fix) {
+        let s2 = f.sigma_m * f.sigma_m;
+        for (p, w) in self.particles.iter().zip(self.weights.iter_mut()) {
+            let d2 = (p.x - f.x).powi(2) + (p.y - f.y).powi(2);
+            let mut l = (-0.5 * d2 / s2).exp();
+            if let Some(h) = f.heading_deg {
+                l *= (-0.5 * (angle_diff(p.heading, h) / 10.0).powi(2)).exp();
+            }
+            if let Some(h) = f.height_m {
+                l *= (-0.5 * ((p.height - h) / (0.08 * h)).powi(2)).exp();
+            }
+            *w *= l + 1e-300;
+        }
+        let total: f64 = self.weights.iter().sum();
+        if !(total > 0.0 && total.is_finite()) {
+            // No particle agrees: the fix stands alone.
+            self.start(f, f.height_m.unwrap_or(self.particles[0].height));
+            return;
+        }
+        self.weights.iter_mut().for_each(|w| *w /= total);
+        let ess = 1.0 / self.weights.iter().map(|w| w * w).sum::<f64>();
+        if ess < self.particles.len() as f64 / 2.0 {
+            self.resample();
+        }
+    }
+
+    /// Systematic resampling.
+    fn resample(&mut self) {
+        let n = self.particles.len();
+        let step = 1.0 / n as f64;
+        let mut u = self.rng.random_range(0.0..step);
+        let (mut i, mut c) = (0, self.weights[0]);
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            while u > c && i + 1 < n {
+                i += 1;
+                c += self.weights[i];
+            }
+            out.push(self.particles[i]);
+            u += step;
+        }
+        self.particles = out;
+        self.weights = vec![step; n];
+    }
+
+    /// Whether the rejected fixes in a row, with `f` at `t`, agree with one another: each within reach
+    /// of the one before at the fastest speed.
+    fn rejected_agree(&self) -> bool {
+        self.rejected.len() >= self.opts.reinit_after
+            && self.rejected.windows(2).all(|w| {
+                let ((t0, a), (t1, b)) = (w[0], w[1]);
+                let reach = self.opts.max_speed_mps * (t1 - t0) + 3.0 * (a.sigma_m + b.sigma_m);
+                (a.x - b.x).hypot(a.y - b.y) <= reach
+            })
+    }
+
+    /// The filter after a frame `dt` seconds after the previous one, its `motion` since then, and its
+    /// absolute `fixes` (best first). `height_m` seeds the height when no fix gives one.
+    pub fn step(&mut self, dt: f64, motion: Option<&Motion>, fixes: &[Fix], height_m: f64) -> Estimate {
+        self.time_s += dt.max(0.0);
+        if !self.started {
+            return match fixes.first() {
+                Some(f) => {
+                    self.start(f, height_m);
+                    self.estimate(FixKind::Absolute, Some(0), 0, false)
+                }
+                None => Estimate {
+                    x: f64::NAN,
+                    y: f64::NAN,
+                    heading_deg: f64::NAN,
+                    height_m: f64::NAN,
+                    error_radius_m: f64::INFINITY,
+                    fix: FixKind::None,
+                    used: None,
+                    rejected: 0,
+                    reinitialised: false,
+                },
+            };
+        }
+        self.predict(dt.max(0.0), motion);
+        let ((mx, my), (xx, _, yy)) = self.moments();
+        let cloud = ((xx + yy) / 2.0).sqrt();
+        let mut rejected = 0;
+        for (i, f) in fixes.iter().enumerate() {
+            let gate = self.opts.gate_sigmas * (cloud * cloud + f.sigma_m * f.sigma_m).sqrt();
+            if (f.x - mx).hypot(f.y - my) <= gate {
+                self.weigh(f);
+                self.rejected.clear();
+                return self.estimate(FixKind::Fused, Some(i), rejected, false);
+            }
+            rejected += 1;
+        }
+        if let Some(best) = fixes.first() {
+            self.rejected.push((self.time_s, *best));
+            if self.rejected_agree() {
+                self.start(best, height_m);
+                return self.estimate(FixKind::Absolute, Some(0), rejected, true);
+            }
+        }
+        self.estimate(FixKind::Propagated, None, rejected, false)
+    }
+
+    fn estimate(&self, fix: FixKind, used: Option<usize>, rejected: usize, reinitialised: bool) -> Estimate {
+        let ((x, y), (xx, xy, yy)) = self.moments();
+        let (mut s, mut c, mut h) = (0.0, 0.0, 0.0);
+        for (p, w) in self.particles.iter().zip(&self.weights) {
+            s += w * p.heading.to_radians().sin();
+            c += w * p.heading.to_radians().cos();
+            h += w * p.height;
+        }
+        // The larger eigenvalue of the covariance.
+        let big = (xx + yy) / 2.0 + (((xx - yy) / 2.0).powi(2) + xy * xy).sqrt();
+        Estimate {
+            x,
+            y,
+            heading_deg: s.atan2(c).to_degrees().rem_euclid(360.0),
+            height_m: h,
+            error_radius_m: RADIUS_95 * big.max(0.0).sqrt(),
+            fix,
+            used,
+            rejected,
+            reinitialised,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fix(x: f64, y: f64) -> Fix {
+        Fix {
+            x,
+            y,
+            sigma_m: 5.0,
+            heading_deg: Some(0.0),
+            height_m: Some(200.0),
+        }
+    }
+
+    /// A frame flying north at 10 m/s, seen in a view of 0.5 m a pixel at 200 m.
+    fn north() -> Motion {
+        Motion {
+            ahead_px: 20.0,
+            right_px: 0.0,
+            turn_deg: 0.0,
+            height_ratio: 1.0,
+            metres_per_px_per_m: 0.5 / 200.0,
+            inliers: 100,
+        }
+    }
+
+    #[test]
+    fn motion_alone_carries_the_track_and_a_far_fix_is_rejected() {
+        let mut f = ParticleFilter::new(FilterOptions::default());
+        assert_eq!(f.step(0.0, None, &[], 200.0).fix, FixKind::None);
+        assert_eq!(f.step(1.0, None, &[fix(0.0, 0.0)], 200.0).fix, FixKind::Absolute);
+        for _ in 0..10 {
+            f.step(1.0, Some(&north()), &[], 200.0);
+        }
+        let e = f.step(1.0, Some(&north()), &[fix(3000.0, -2000.0)], 200.0);
+        assert_eq!((e.fix, e.rejected), (FixKind::Propagated, 1));
+        assert!(e.x.abs() < 15.0 && (e.y - 110.0).abs() < 15.0, "{e:?}");
+        // A good fix is fused and narrows the cloud.
+        let before = e.error_radius_m;
+        let e = f.step(1.0, Some(&north()), &[fix(1.0, 121.0)], 200.0);
+        assert_eq!(e.fix, FixKind::Fused);
+        assert!(e.error_radius_m < before && (e.y - 120.0).abs() < 5.0, "{e:?}");
+    }
+
+    #[test]
+    fn agreeing_rejected_fixes_reinitialise_it() {
+        let mut f = ParticleFilter::new(FilterOptions::default());
+        f.step(0.0, None, &[fix(0.0, 0.0)], 200.0);
+        let mut last = None;
+        for k in 0..3 {
+            last = Some(f.step(1.0, Some(&north()), &[fix(2000.0, 10.0 * k as f64)], 200.0));
+        }
+        let e = last.unwrap();
+        assert!(e.reinitialised && e.fix == FixKind::Absolute, "{e:?}");
+        assert!((e.x - 2000.0).abs() < 20.0);
+    }
+
+    #[test]
+    fn without_motion_the_cloud_keeps_its_velocity_and_widens() {
+        let mut f = ParticleFilter::new(FilterOptions::default());
+        f.step(0.0, None, &[fix(0.0, 0.0)], 200.0);
+        for _ in 0..5 {
+            f.step(1.0, Some(&north()), &[], 200.0);
+        }
+        let r0 = f.step(1.0, Some(&north()), &[], 200.0).error_radius_m;
+        let mut e = None;
+        for _ in 0..10 {
+            e = Some(f.step(1.0, None, &[], 200.0));
+        }
+        let e = e.unwrap();
+        assert!((e.y - 160.0).abs() < 30.0, "kept flying north: {e:?}");
+        assert!(e.error_radius_m > r0);
+    }
+}
