@@ -13,6 +13,7 @@ mod serve;
 mod sql;
 mod synth;
 mod tiles;
+mod track;
 mod train;
 mod update;
 mod weights;
@@ -46,6 +47,7 @@ pub enum Command {
     Rollback(update::RollbackArgs),
     Gc(update::GcArgs),
     Query(query::QueryArgs),
+    Track(track::TrackArgs),
     Photo(photo::PhotoArgs),
     Serve(serve::ServeArgs),
     Eval(eval::EvalArgs),
@@ -116,6 +118,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::Rollback(a) => update::run_rollback(a),
         Command::Gc(a) => update::run_gc(a),
         Command::Query(a) => query::run(a),
+        Command::Track(a) => track::run(a),
         Command::Photo(a) => photo::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Eval(a) => eval::run(a),

@@ -51,6 +51,11 @@ pub struct Motion {
     /// Ground metres a pixel of the previous view spans, per metre of its height.
     pub metres_per_px_per_m: f64,
     pub inliers: usize,
+    /// Where each view's centre (its optical axis) meets the ground from the point below its camera, east
+    /// and north per metre of height, before and after: a tilted camera looks ahead of where it is, so the
+    /// views' centres move by the cameras' motion and the change of that.
+    pub axis_before: [f64; 2],
+    pub axis_after: [f64; 2],
 }
 
 /// An absolute fix: where a frame's own lookup places it, and how far to trust that.
@@ -181,9 +186,15 @@ impl ParticleFilter {
                         ahead * rad.sin() + right * rad.cos(),
                         ahead * rad.cos() - right * rad.sin(),
                     );
-                    let spread = 0.03 * dx.hypot(dy) + 0.5 * dt;
+                    let before = p.height;
                     p.heading = (p.heading + m.turn_deg + gauss(rng, 1.0 + 0.05 * m.turn_deg.abs())).rem_euclid(360.0);
                     p.height *= m.height_ratio * (1.0 + gauss(rng, 0.01));
+                    let (a, b) = (m.axis_before, m.axis_after);
+                    let (dx, dy) = (
+                        dx - (b[0] * p.height - a[0] * before),
+                        dy - (b[1] * p.height - a[1] * before),
+                    );
+                    let spread = 0.03 * dx.hypot(dy) + 0.5 * dt;
                     (dx + gauss(rng, spread), dy + gauss(rng, spread))
                 }
                 None => {
@@ -370,6 +381,8 @@ mod tests {
             height_ratio: 1.0,
             metres_per_px_per_m: 0.5 / 200.0,
             inliers: 100,
+            axis_before: [0.0; 2],
+            axis_after: [0.0; 2],
         }
     }
 

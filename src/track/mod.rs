@@ -1,5 +1,359 @@
-//! Tracks: a flight's frames in time order, each frame's absolute answer fused with the motion measured
-//! between frames by a particle filter, into a position, heading, height and error radius a frame.
+//! Tracks: a flight's frames in time order, each frame's absolute answer (its lookup, refined against the
+//! map) fused with the motion measured from the frame before by a particle filter, into a position,
+//! heading, height and error radius a frame, with the fix type and the absolute answer it used.
 
 pub mod filter;
 pub mod motion;
+pub mod output;
+
+use crate::error::FileError;
+use crate::localise::{Localisation, Reason, Refiner};
+use crate::photo::{open_photos, read_meta};
+use crate::search::{Answer, Locator, LookupOptions, PhotoOptions, QueryBatch, QueryPhoto};
+use filter::{Estimate, FilterOptions, Fix, FixKind, Motion, ParticleFilter};
+use motion::FrameFeatures;
+use serde::Serialize;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// How a flight is tracked.
+#[derive(Debug, Clone)]
+pub struct TrackOptions {
+    pub filter: FilterOptions,
+    pub lookup: LookupOptions,
+    /// Candidates of each frame's lookup refined against the map.
+    pub refine: usize,
+    /// Frames encoded together.
+    pub batch: usize,
+    /// Hits of an unrefined frame offered to the filter as candidate positions.
+    pub candidates: usize,
+}
+
+/// One frame to track: its image and when it was taken.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameIn {
+    pub path: PathBuf,
+    /// Seconds from the flight's first frame.
+    pub time_s: f64,
+}
+
+/// Where the frames' times came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeSource {
+    /// EXIF DateTimeOriginal, every frame's, all different.
+    Exif,
+    /// The CSV's time column.
+    Csv,
+    /// The file names' order at the given frame rate.
+    Names,
+}
+
+/// Seconds since 1970 of an EXIF time `YYYY:MM:DD HH:MM:SS`.
+fn exif_seconds(t: &str) -> Option<f64> {
+    let n: Vec<i64> = t
+        .split([':', ' ', '-', 'T'])
+        .map(|p| p.trim().parse().ok())
+        .collect::<Option<_>>()?;
+    let [y, mo, d, h, mi, s] = n[..] else { return None };
+    if !(1..=12).contains(&mo) || !(1..=31).contains(&d) || h > 23 || mi > 59 || s > 60 {
+        return None;
+    }
+    // Days from the civil date (Howard Hinnant's algorithm).
+    let y = if mo <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let doy = (153 * (if mo > 2 { mo - 3 } else { mo + 9 }) + 2) / 5 + d - 1;
+    let days = era * 146_097 + (yoe * 365 + yoe / 4 - yoe / 100 + doy) - 719_468;
+    Some((days * 86_400 + h * 3600 + mi * 60 + s) as f64)
+}
+
+/// The frames of a flight in time order, and where their times came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Flight {
+    pub frames: Vec<FrameIn>,
+    pub times: TimeSource,
+    /// When the first frame was taken, seconds since 1970 (UTC as the camera's clock says); 0 when the
+    /// times are not the camera's.
+    pub start_s: f64,
+}
+
+/// The frames in time order: by EXIF time when every frame has one and no two share it, else by the
+/// CSV's times (keyed by file name) when it gives every frame's, else by name at `fps` frames a second.
+pub fn order(paths: &[PathBuf], csv_times: Option<&HashMap<String, f64>>, fps: f64) -> Flight {
+    let name = |p: &Path| {
+        p.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let exif: Option<Vec<f64>> = paths
+        .iter()
+        .map(|p| read_meta(p).ok().and_then(|m| m.time).and_then(|t| exif_seconds(&t)))
+        .collect();
+    let distinct = |ts: &[f64]| {
+        let mut s = ts.to_vec();
+        s.sort_by(f64::total_cmp);
+        s.windows(2).all(|w| w[0] != w[1])
+    };
+    let csv: Option<Vec<f64>> = csv_times.and_then(|c| paths.iter().map(|p| c.get(&name(p)).copied()).collect());
+    let (times, source) = match (exif, csv) {
+        (Some(t), _) if distinct(&t) => (t, TimeSource::Exif),
+        (_, Some(t)) => (t, TimeSource::Csv),
+        _ => {
+            let mut sorted: Vec<&PathBuf> = paths.iter().collect();
+            sorted.sort_by_key(|p| name(p));
+            let frames = sorted
+                .into_iter()
+                .enumerate()
+                .map(|(i, p)| FrameIn {
+                    path: p.clone(),
+                    time_s: i as f64 / fps,
+                })
+                .collect();
+            return Flight {
+                frames,
+                times: TimeSource::Names,
+                start_s: 0.0,
+            };
+        }
+    };
+    let mut frames: Vec<FrameIn> = paths
+        .iter()
+        .zip(&times)
+        .map(|(p, &t)| FrameIn {
+            path: p.clone(),
+            time_s: t,
+        })
+        .collect();
+    frames.sort_by(|a, b| {
+        a.time_s
+            .total_cmp(&b.time_s)
+            .then_with(|| name(&a.path).cmp(&name(&b.path)))
+    });
+    let t0 = frames.first().map_or(0.0, |f| f.time_s);
+    frames.iter_mut().for_each(|f| f.time_s -= t0);
+    Flight {
+        frames,
+        times: source,
+        start_s: if source == TimeSource::Exif { t0 } else { 0.0 },
+    }
+}
+
+/// The absolute answer a frame's own lookup gave.
+#[derive(Debug, Clone, Serialize)]
+pub struct Absolute {
+    pub x: f64,
+    pub y: f64,
+    pub heading_deg: Option<f64>,
+    pub height_m: f64,
+    pub confidence: f64,
+    pub refined: bool,
+    /// Why it was not refined.
+    pub reason: Option<String>,
+    /// The fixes offered to the filter (the refined position, or the top hits' positions).
+    pub fixes: Vec<Fix>,
+}
+
+/// One frame of a track.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackFrame {
+    pub image: PathBuf,
+    pub time_s: f64,
+    #[serde(flatten)]
+    pub estimate: Estimate,
+    /// The frame's own answer, when it could be looked up.
+    pub absolute: Option<Absolute>,
+    /// The motion measured from the frame before, when it matched.
+    pub motion: Option<Motion>,
+    /// What went wrong with the frame (it did not decode, time went backwards, a gap), if anything.
+    pub problems: Vec<String>,
+}
+
+/// The standard deviation of a refined fix of `confidence` (the probability of lying within 25 m).
+fn refined_sigma_m(confidence: f64) -> f64 {
+    if confidence >= 0.9 {
+        5.0
+    } else if confidence >= 0.5 {
+        12.0
+    } else {
+        30.0
+    }
+}
+
+/// The fixes of a frame's answer: its refined position, else its top hits (none for a frame with nothing
+/// to match, whose hits say nothing).
+fn fixes_of(answer: &Answer, l: &Localisation, candidates: usize) -> Vec<Fix> {
+    if l.refined {
+        return vec![Fix {
+            x: l.x_m,
+            y: l.y_m,
+            sigma_m: refined_sigma_m(l.confidence),
+            heading_deg: l.heading.deg,
+            height_m: Some(l.height_m),
+        }];
+    }
+    if matches!(l.reason, Some(Reason::NoTexture { .. })) {
+        return Vec::new();
+    }
+    answer
+        .hits
+        .iter()
+        .take(candidates)
+        .map(|h| {
+            let (x, y) = answer.photo_position(h);
+            Fix {
+                x,
+                y,
+                sigma_m: h.record.footprint_m / 3.0,
+                heading_deg: answer.heading.deg,
+                height_m: Some(h.record.height_m),
+            }
+        })
+        .collect()
+}
+
+/// Ground metres a pixel of `photo`'s framed view spans, per metre of height: the recipe camera's frame
+/// over the view's width.
+fn metres_per_px_per_m(photo: &QueryPhoto, camera: &crate::camera::Camera) -> f64 {
+    camera.width_px.0 / camera.focal_px.0 / photo.refine_view().width() as f64
+}
+
+/// What a frame brought: its photo, lookup and refinement, or why it has none.
+struct Looked {
+    photo: QueryPhoto,
+    answer: Answer,
+    localisation: Localisation,
+}
+
+/// Looks `frames` up in batches: each frame's photo, answer and refinement, or its problem.
+fn look_up(
+    (locator, refiner): (&Locator, &Refiner),
+    frames: &[FrameIn],
+    photo_opts: &PhotoOptions,
+    opts: &TrackOptions,
+) -> Result<Vec<Result<Looked, String>>, crate::search::LookupError> {
+    let mut out = Vec::with_capacity(frames.len());
+    for chunk in frames.chunks(opts.batch.max(1)) {
+        let paths: Vec<&Path> = chunk.iter().map(|f| f.path.as_path()).collect();
+        let mut framed: Vec<Result<QueryPhoto, String>> = open_photos(&paths)
+            .into_iter()
+            .zip(&paths)
+            .map(|(r, p)| {
+                r.map_err(|e| e.to_string()).and_then(|photo| {
+                    QueryPhoto::from_photo(photo, photo_opts).map_err(|e| FileError::new(p, e).to_string())
+                })
+            })
+            .collect();
+        let good: Vec<QueryPhoto> = framed.iter().filter_map(|r| r.as_ref().ok().cloned()).collect();
+        let q = QueryBatch::encode(locator.encoder(), &good, opts.batch.max(1))?;
+        let mut answers = q.answer(locator.searcher(), &vec![opts.lookup; q.len()])?.into_iter();
+        for r in framed.drain(..) {
+            out.push(r.map(|photo| {
+                let answer = answers.next().expect("one answer a photo");
+                let localisation = refiner.localise(photo.refine_view(), &answer, opts.refine);
+                Looked {
+                    photo,
+                    answer,
+                    localisation,
+                }
+            }));
+        }
+    }
+    Ok(out)
+}
+
+/// Tracks `frames` (in time order): each frame looked up and refined, its motion from the frame before
+/// measured, and both fused by the particle filter. A frame that cannot be read is said in its
+/// `problems` and propagated over; the track goes on.
+pub fn track(
+    (locator, refiner): (&Locator, &Refiner),
+    frames: &[FrameIn],
+    photo_opts: &PhotoOptions,
+    opts: &TrackOptions,
+) -> Result<Vec<TrackFrame>, crate::search::LookupError> {
+    let m = &locator.searcher().manifest;
+    let camera = m.camera;
+    let default_height = m.levels.get(m.levels.len() / 2).map_or(100.0, |l| l.centre_m);
+    let looked = look_up((locator, refiner), frames, photo_opts, opts)?;
+    let mut pf = ParticleFilter::new(opts.filter);
+    let mut prev: Option<(FrameFeatures, f64, [f64; 2])> = None;
+    let mut last_time: Option<f64> = None;
+    let mut out = Vec::with_capacity(frames.len());
+    for (f, l) in frames.iter().zip(looked) {
+        let mut problems = Vec::new();
+        let dt = match last_time {
+            Some(t) if f.time_s < t => {
+                problems.push(format!(
+                    "taken {:.3} s before the frame before it: out of time order",
+                    t - f.time_s
+                ));
+                0.0
+            }
+            Some(t) => f.time_s - t,
+            None => 0.0,
+        };
+        if dt > 10.0 {
+            problems.push(format!("{dt:.1} s after the frame before it: a gap in the flight"));
+        }
+        last_time = Some(f.time_s.max(last_time.unwrap_or(f.time_s)));
+        let (absolute, motion, fixes) = match l {
+            Ok(l) => {
+                let features = FrameFeatures::of(l.photo.refine_view());
+                let axis = l.photo.framing.as_ref().map_or([0.0; 2], |f| f.ground_ahead);
+                let motion = prev.as_ref().filter(|_| dt <= 10.0).and_then(|(p, mpp, before)| {
+                    motion::between(p, &features, *mpp).map(|m| Motion {
+                        axis_before: *before,
+                        axis_after: axis,
+                        ..m
+                    })
+                });
+                prev = Some((features, metres_per_px_per_m(&l.photo, &camera), axis));
+                let fixes = fixes_of(&l.answer, &l.localisation, opts.candidates);
+                let lz = &l.localisation;
+                let absolute = Absolute {
+                    x: lz.x_m,
+                    y: lz.y_m,
+                    heading_deg: lz.heading.deg,
+                    height_m: lz.height_m,
+                    confidence: lz.confidence,
+                    refined: lz.refined,
+                    reason: lz.reason.as_ref().map(|r| r.to_string()),
+                    fixes: fixes.clone(),
+                };
+                (Some(absolute), motion, fixes)
+            }
+            Err(e) => {
+                problems.push(e);
+                prev = None;
+                (None, None, Vec::new())
+            }
+        };
+        let estimate = pf.step(dt, motion.as_ref(), &fixes, default_height);
+        if estimate.fix == FixKind::None && fixes.is_empty() && problems.is_empty() {
+            problems.push("no absolute fix yet to start the track".into());
+        }
+        out.push(TrackFrame {
+            image: f.path.clone(),
+            time_s: f.time_s,
+            estimate,
+            absolute,
+            motion,
+            problems,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exif_times_count_seconds() {
+        let a = exif_seconds("2026:06:01 10:00:00").unwrap();
+        let b = exif_seconds("2026:06:02 10:00:01").unwrap();
+        assert_eq!(b - a, 86_401.0);
+        assert_eq!(exif_seconds("1970:01:01 00:00:00"), Some(0.0));
+        assert!(exif_seconds("2026:13:01 10:00:00").is_none() && exif_seconds("soon").is_none());
+    }
+}

@@ -42,7 +42,7 @@ impl FrameFeatures {
 }
 
 /// How `cur` moved from `prev` (`prev`'s view spanning `metres_per_px_per_m` ground metres a pixel per
-/// metre of height), or `None` when too little matches.
+/// metre of height), or `None` when too little matches; the views' axes are left straight down.
 pub fn between(prev: &FrameFeatures, cur: &FrameFeatures, metres_per_px_per_m: f64) -> Option<Motion> {
     let pairs: Vec<([f64; 2], [f64; 2])> = matches(&cur.features, &prev.features)
         .into_iter()
@@ -72,6 +72,8 @@ pub fn between(prev: &FrameFeatures, cur: &FrameFeatures, metres_per_px_per_m: f
         height_ratio: scale,
         metres_per_px_per_m,
         inliers,
+        axis_before: [0.0; 2],
+        axis_after: [0.0; 2],
     })
 }
 
