@@ -37,8 +37,8 @@ pub struct FlightArgs {
     #[arg(long, default_value_t = 12.0)]
     pub speed_mps: f64,
     /// The lowest and highest flight height in metres: MIN,MAX.
-    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [150.0, 550.0])]
-    pub heights: Vec<f64>,
+    #[arg(long, default_value = "150,550", value_parser = parse_heights)]
+    pub heights: (f64, f64),
     /// Stretches of blank frames: COUNT:FRAMES (for example 2:20).
     #[arg(long, default_value = "0:0", value_parser = parse_dropouts)]
     pub dropouts: (usize, usize),
@@ -55,6 +55,16 @@ pub struct FlightArgs {
     pub realism: RealismArgs,
 }
 
+fn parse_heights(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s.split_once(',').ok_or("give MIN,MAX in metres, for example 150,550")?;
+    let n = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .map_err(|_| format!("{v:?} is not a number of metres"))
+    };
+    Ok((n(a)?, n(b)?))
+}
+
 fn parse_dropouts(s: &str) -> Result<(usize, usize), String> {
     let (a, b) = s.split_once(':').ok_or("give COUNT:FRAMES, for example 2:20")?;
     let n = |v: &str| {
@@ -66,7 +76,7 @@ fn parse_dropouts(s: &str) -> Result<(usize, usize), String> {
 }
 
 pub fn run(a: FlightArgs) -> CliResult {
-    let (lo, hi) = (a.heights[0], a.heights[1]);
+    let (lo, hi) = a.heights;
     if !(lo > 0.0 && hi >= lo && Metres(hi) <= MAX_HEIGHT_M) {
         return Err(format!("--heights: {lo},{hi} is not MIN,MAX with 0 < MIN <= MAX <= {MAX_HEIGHT_M}").into());
     }

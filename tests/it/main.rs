@@ -23,5 +23,6 @@ mod serve;
 mod shard_schemas;
 mod sql;
 mod tiles;
+mod track;
 mod train;
 mod update;

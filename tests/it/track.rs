@@ -1,0 +1,190 @@
+//! `hevpr synth-flight` and `hevpr track` on the sample with the default model: a straight flight fuses
+//! within the bounds and recovers after its dropout, and the outputs parse (GeoJSON with a JSON
+//! parser, GPX with an XML parser against GPX 1.1's structure, the CSV's columns).
+
+use crate::common::*;
+use std::path::Path;
+
+/// The sample's 400-600 m levels, tiles a side apart, with `weights`; its recipe and database.
+fn database(dir: &Path, weights: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let r = sample_recipe(dir, weights, &[("min_height_m = 100", "min_height_m = 400")]);
+    let db = dir.join("db");
+    hevpr_ok(&["build", r.to_str().unwrap(), "--out", db.to_str().unwrap(), "-q"]);
+    (r, db)
+}
+
+/// Each frame's error from flight.csv's truth, per-frame answers and the fused track, from track.csv.
+fn errors(flight: &Path, track: &Path) -> Vec<(String, f64, f64, String)> {
+    let mut truth = std::collections::HashMap::new();
+    for r in csv::Reader::from_path(flight)
+        .unwrap()
+        .deserialize::<std::collections::HashMap<String, String>>()
+    {
+        let r = r.unwrap();
+        let xy: (f64, f64) = (r["x"].parse().unwrap(), r["y"].parse().unwrap());
+        truth.insert(r["image"].clone(), (xy, r["dropout"] == "1"));
+    }
+    let mut out = Vec::new();
+    for r in csv::Reader::from_path(track)
+        .unwrap()
+        .deserialize::<std::collections::HashMap<String, String>>()
+    {
+        let r = r.unwrap();
+        let ((x, y), dropout) = truth[&r["image"]];
+        let d = |a: &str, b: &str| match (r[a].parse::<f64>(), r[b].parse::<f64>()) {
+            (Ok(px), Ok(py)) => (px - x).hypot(py - y),
+            _ => f64::INFINITY,
+        };
+        let kind = if dropout { "dropout".into() } else { r["fix"].clone() };
+        out.push((r["image"].clone(), d("x", "y"), d("absolute_x", "absolute_y"), kind));
+    }
+    out
+}
+
+#[test]
+fn a_straight_flight_fuses_recovers_after_a_dropout_and_its_files_parse() {
+    let Some(model) = default_model() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (recipe, db) = database(tmp.path(), &model);
+    let flight = tmp.path().join("flight");
+    let s = hevpr_ok(&[
+        "synth-flight",
+        recipe.to_str().unwrap(),
+        "--path",
+        "transit",
+        "--frames",
+        "40",
+        "--speed-mps",
+        "12",
+        "--heights",
+        "420,520",
+        "--realism",
+        "mild",
+        "--dropouts",
+        "1:6",
+        "--seed",
+        "4",
+        "--out",
+        flight.to_str().unwrap(),
+    ]);
+    assert!(s.contains("40 frames") && s.contains("6 blank"), "{s}");
+    let mut frames: Vec<String> = std::fs::read_dir(&flight)
+        .unwrap()
+        .map(|e| e.unwrap().path().display().to_string())
+        .filter(|p| p.ends_with(".jpg"))
+        .collect();
+    // Given out of order: the EXIF times put them back.
+    frames.reverse();
+    let out = tmp.path().join("track");
+    let csv_path = flight.join("flight.csv");
+    let mut args = vec!["track".to_string(), db.display().to_string()];
+    args.extend(frames.iter().cloned());
+    args.extend(["--csv", csv_path.to_str().unwrap(), "--out", out.to_str().unwrap()].map(String::from));
+    let text = hevpr_ok(&args);
+    assert!(text.contains("40 frames (Exif times)"), "{text}");
+
+    let e = errors(&csv_path, &out.join("track.csv"));
+    assert_eq!(e.len(), 40);
+    assert!(e.windows(2).all(|w| w[0].0 < w[1].0), "in time order");
+    let fused: Vec<f64> = e.iter().map(|r| r.1).collect();
+    let mean = fused.iter().sum::<f64>() / fused.len() as f64;
+    let max = fused.iter().copied().fold(0.0, f64::max);
+    assert!(
+        mean <= 10.0 && max <= 100.0,
+        "fused: mean {mean:.1} m, max {max:.1} m: {e:?}"
+    );
+    // The dropout's frames are propagated, and within five frames after it the track is fused again.
+    let last_drop = e.iter().rposition(|r| r.3 == "dropout").unwrap();
+    assert!(e.iter().filter(|r| r.3 == "dropout").count() == 6);
+    let back = e[last_drop + 1..]
+        .iter()
+        .position(|r| r.3 == "fused" || r.3 == "absolute")
+        .unwrap();
+    assert!(back < 5, "fused again {back} frames after the dropout");
+
+    // track.geojson: a line and a point a placed frame.
+    let gj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("track.geojson")).unwrap()).unwrap();
+    let features = gj["features"].as_array().unwrap();
+    assert_eq!(features[0]["geometry"]["type"], "LineString");
+    assert_eq!(features.len(), 41);
+    assert!(features[1]["properties"]["fix"].is_string() && features[1]["properties"]["error_radius_m"].is_number());
+    // track.gpx: GPX 1.1's structure (gpx > trk > trkseg > trkpt, lat/lon in range, ele then time).
+    let gpx = std::fs::read_to_string(out.join("track.gpx")).unwrap();
+    let doc = roxmltree::Document::parse(&gpx).unwrap();
+    let root = doc.root_element();
+    assert_eq!(
+        (root.tag_name().name(), root.attribute("version")),
+        ("gpx", Some("1.1"))
+    );
+    assert_eq!(root.tag_name().namespace(), Some("http://www.topografix.com/GPX/1/1"));
+    assert!(root.attribute("creator").is_some());
+    let pts: Vec<roxmltree::Node> = root.descendants().filter(|n| n.has_tag_name("trkpt")).collect();
+    assert_eq!(pts.len(), 40);
+    for p in &pts {
+        assert_eq!(p.parent().unwrap().tag_name().name(), "trkseg");
+        let lat: f64 = p.attribute("lat").unwrap().parse().unwrap();
+        let lon: f64 = p.attribute("lon").unwrap().parse().unwrap();
+        assert!((-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon));
+        let kids: Vec<&str> = p
+            .children()
+            .filter(|c| c.is_element())
+            .map(|c| c.tag_name().name())
+            .collect();
+        assert_eq!(kids, ["ele", "time"]);
+        let time = p.children().find(|c| c.has_tag_name("time")).unwrap().text().unwrap();
+        assert!(time.starts_with("2026-06-01T10:00:") && time.ends_with('Z'), "{time}");
+    }
+    // track.csv: the columns first.
+    let head = std::fs::read_to_string(out.join("track.csv")).unwrap();
+    let cols = "image,time_s,x,y,epsg,lon,lat,heading_deg,height_m,error_radius_m,fix";
+    assert!(head.starts_with(cols), "{}", head.lines().next().unwrap());
+}
+
+#[test]
+fn bad_frames_are_said_and_the_track_goes_on() {
+    let Some(model) = default_model() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (recipe, db) = database(tmp.path(), &model);
+    let flight = tmp.path().join("flight");
+    hevpr_ok(&[
+        "synth-flight",
+        recipe.to_str().unwrap(),
+        "--path",
+        "transit",
+        "--frames",
+        "8",
+        "--heights",
+        "450,450",
+        "--out",
+        flight.to_str().unwrap(),
+    ]);
+    std::fs::write(flight.join("f00003.jpg"), b"not a jpeg").unwrap();
+    let mut args = vec!["track".to_string(), db.display().to_string()];
+    for i in 0..8 {
+        args.push(flight.join(format!("f{i:05}.jpg")).display().to_string());
+    }
+    args.extend([
+        "--csv".into(),
+        flight.join("flight.csv").display().to_string(),
+        "--json".into(),
+    ]);
+    let out = hevpr(&args);
+    assert_eq!(out.status.code(), Some(1), "a frame was left out");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("f00003.jpg") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 8);
+    assert_eq!(
+        v["times"], "csv",
+        "the broken frame has no EXIF time, so the CSV's are used"
+    );
+    let bad = &frames[3];
+    assert!(bad["problems"][0].as_str().unwrap().contains("f00003.jpg"));
+    assert_eq!(bad["fix"], "propagated");
+    assert_eq!(frames[7]["fix"], "fused");
+}
