@@ -67,6 +67,10 @@ pub struct Fix {
     pub sigma_m: f64,
     pub heading_deg: Option<f64>,
     pub height_m: Option<f64>,
+    /// A tile hit of an unrefined frame rather than a refined position: fused only when it lies within
+    /// its own standard deviation of the track, and never re-initialising it (a blank frame's hits are the
+    /// same wrong tiles frame after frame).
+    pub weak: bool,
 }
 
 /// What a frame's output is.
@@ -106,6 +110,9 @@ struct Particle {
     y: f64,
     heading: f64,
     height: f64,
+    /// Its own velocity over frames without measured motion (east, north, metres a second): it starts as
+    /// the track's and turns and changes speed at random, so the cloud fans out over the turns a blank
+    /// stretch may hide.
     vx: f64,
     vy: f64,
 }
@@ -120,7 +127,17 @@ pub struct ParticleFilter {
     rejected: Vec<(f64, Fix)>,
     time_s: f64,
     started: bool,
+    /// Frames in a row that offered only weak fixes before the track started.
+    weak_only: usize,
+    /// The recent estimates (time, x, y): the track's velocity carries the cloud over frames without
+    /// measured motion.
+    recent: std::collections::VecDeque<(f64, f64, f64)>,
+    /// Whether the last prediction had no measured motion: the particles fly on at their own velocities.
+    coasting: bool,
 }
+
+/// How far back the track's velocity is measured, seconds.
+const VELOCITY_WINDOW_S: f64 = 5.0;
 
 /// 95% of a 2-D Gaussian lies within this many standard deviations: sqrt of chi-square(2) at 0.95.
 const RADIUS_95: f64 = 2.447_746_83;
@@ -147,6 +164,9 @@ impl ParticleFilter {
             rejected: Vec::new(),
             time_s: 0.0,
             started: false,
+            weak_only: 0,
+            recent: std::collections::VecDeque::new(),
+            coasting: false,
         }
     }
 
@@ -169,12 +189,25 @@ impl ParticleFilter {
             .collect();
         self.weights = vec![1.0 / n as f64; n];
         self.rejected.clear();
+        self.recent.clear();
+        self.coasting = false;
         self.started = true;
     }
 
-    /// Moves every particle by `dt` seconds: by `motion` when measured, else by its own velocity.
+    /// The track's velocity over its recent estimates, metres a second; zero with fewer than two.
+    fn track_velocity(&self) -> (f64, f64) {
+        match (self.recent.front(), self.recent.back()) {
+            (Some(&(t0, x0, y0)), Some(&(t1, x1, y1))) if t1 - t0 > 0.5 => {
+                ((x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0))
+            }
+            _ => (0.0, 0.0),
+        }
+    }
+
+    /// Moves every particle by `dt` seconds: by `motion` when measured, else at the track's velocity.
     fn predict(&mut self, dt: f64, motion: Option<&Motion>) {
         let (vmax, turn) = (self.opts.max_speed_mps, self.opts.max_turn_dps);
+        let (tvx, tvy) = self.track_velocity();
         let rng = &mut self.rng;
         for p in &mut self.particles {
             let (dx, dy) = match motion {
@@ -198,8 +231,16 @@ impl ParticleFilter {
                     (dx + gauss(rng, spread), dy + gauss(rng, spread))
                 }
                 None => {
-                    let spread = (1.0 + 0.15 * p.vx.hypot(p.vy)) * dt;
-                    p.heading = (p.heading + gauss(rng, turn * dt / 3.0)).rem_euclid(360.0);
+                    if !self.coasting {
+                        (p.vx, p.vy) = (tvx, tvy);
+                    }
+                    // Turns of a fifth of the fastest rate and speed changes of a tenth, a second, at random.
+                    let a = gauss(rng, turn * dt / 5.0).to_radians();
+                    let k = 1.0 + gauss(rng, 0.1 * dt);
+                    let (c, s) = (a.cos(), a.sin());
+                    (p.vx, p.vy) = (k * (p.vx * c + p.vy * s), k * (-p.vx * s + p.vy * c));
+                    p.heading = (p.heading + a.to_degrees()).rem_euclid(360.0);
+                    let spread = 1.0 * dt;
                     (p.vx * dt + gauss(rng, spread), p.vy * dt + gauss(rng, spread))
                 }
             };
@@ -208,10 +249,8 @@ impl ParticleFilter {
             let k = if d > vmax * dt && d > 0.0 { vmax * dt / d } else { 1.0 };
             p.x += dx * k;
             p.y += dy * k;
-            if motion.is_some() && dt > 0.0 {
-                (p.vx, p.vy) = (dx * k / dt, dy * k / dt);
-            }
         }
+        self.coasting = motion.is_none();
     }
 
     /// The cloud's weighted mean position and covariance (xx, xy, yy).
@@ -241,7 +280,7 @@ impl ParticleFilter {
                 l *= (-0.5 * (angle_diff(p.heading, h) / 10.0).powi(2)).exp();
             }
             if let Some(h) = f.height_m {
-                l *= (-0.5 * ((p.height - h) / (0.08 * h)).powi(2)).exp();
+                l *= (-0.5 * ((p.height - h) / (0.04 * h)).powi(2)).exp();
             }
             *w *= l + 1e-300;
         }
@@ -277,15 +316,31 @@ impl ParticleFilter {
         self.weights = vec![step; n];
     }
 
-    /// Whether the rejected fixes in a row, with `f` at `t`, agree with one another: each within reach
-    /// of the one before at the fastest speed.
+    /// Whether the last rejected fixes in a row agree with one another: each within reach of the one
+    /// before at the fastest speed.
     fn rejected_agree(&self) -> bool {
-        self.rejected.len() >= self.opts.reinit_after
-            && self.rejected.windows(2).all(|w| {
+        let n = self.opts.reinit_after.max(1);
+        self.rejected.len() >= n
+            && self.rejected[self.rejected.len() - n..].windows(2).all(|w| {
                 let ((t0, a), (t1, b)) = (w[0], w[1]);
                 let reach = self.opts.max_speed_mps * (t1 - t0) + 3.0 * (a.sigma_m + b.sigma_m);
                 (a.x - b.x).hypot(a.y - b.y) <= reach
             })
+    }
+
+    /// The estimate before any fix started the track.
+    fn none() -> Estimate {
+        Estimate {
+            x: f64::NAN,
+            y: f64::NAN,
+            heading_deg: f64::NAN,
+            height_m: f64::NAN,
+            error_radius_m: f64::INFINITY,
+            fix: FixKind::None,
+            used: None,
+            rejected: 0,
+            reinitialised: false,
+        }
     }
 
     /// The filter after a frame `dt` seconds after the previous one, its `motion` since then, and its
@@ -293,22 +348,18 @@ impl ParticleFilter {
     pub fn step(&mut self, dt: f64, motion: Option<&Motion>, fixes: &[Fix], height_m: f64) -> Estimate {
         self.time_s += dt.max(0.0);
         if !self.started {
-            return match fixes.first() {
-                Some(f) => {
-                    self.start(f, height_m);
-                    self.estimate(FixKind::Absolute, Some(0), 0, false)
+            // A refined fix starts the track; tile hits only when frame after frame offers nothing better.
+            let strong = fixes.iter().position(|f| !f.weak);
+            if strong.is_none() && !fixes.is_empty() {
+                self.weak_only += 1;
+            }
+            let pick = strong.or_else(|| (self.weak_only > self.opts.reinit_after).then_some(0));
+            return match pick.filter(|&i| i < fixes.len()) {
+                Some(i) => {
+                    self.start(&fixes[i], height_m);
+                    self.estimate(FixKind::Absolute, Some(i), 0, false)
                 }
-                None => Estimate {
-                    x: f64::NAN,
-                    y: f64::NAN,
-                    heading_deg: f64::NAN,
-                    height_m: f64::NAN,
-                    error_radius_m: f64::INFINITY,
-                    fix: FixKind::None,
-                    used: None,
-                    rejected: 0,
-                    reinitialised: false,
-                },
+                None => ParticleFilter::none(),
             };
         }
         self.predict(dt.max(0.0), motion);
@@ -316,15 +367,16 @@ impl ParticleFilter {
         let cloud = ((xx + yy) / 2.0).sqrt();
         let mut rejected = 0;
         for (i, f) in fixes.iter().enumerate() {
+            let d = (f.x - mx).hypot(f.y - my);
             let gate = self.opts.gate_sigmas * (cloud * cloud + f.sigma_m * f.sigma_m).sqrt();
-            if (f.x - mx).hypot(f.y - my) <= gate {
+            if d <= gate && (!f.weak || d <= f.sigma_m) {
                 self.weigh(f);
                 self.rejected.clear();
                 return self.estimate(FixKind::Fused, Some(i), rejected, false);
             }
             rejected += 1;
         }
-        if let Some(best) = fixes.first() {
+        if let Some(best) = fixes.iter().find(|f| !f.weak) {
             self.rejected.push((self.time_s, *best));
             if self.rejected_agree() {
                 self.start(best, height_m);
@@ -334,7 +386,20 @@ impl ParticleFilter {
         self.estimate(FixKind::Propagated, None, rejected, false)
     }
 
-    fn estimate(&self, fix: FixKind, used: Option<usize>, rejected: usize, reinitialised: bool) -> Estimate {
+    fn estimate(&mut self, fix: FixKind, used: Option<usize>, rejected: usize, reinitialised: bool) -> Estimate {
+        let e = self.moments_estimate(fix, used, rejected, reinitialised);
+        self.recent.push_back((self.time_s, e.x, e.y));
+        while self
+            .recent
+            .front()
+            .is_some_and(|&(t, _, _)| self.time_s - t > VELOCITY_WINDOW_S)
+        {
+            self.recent.pop_front();
+        }
+        e
+    }
+
+    fn moments_estimate(&self, fix: FixKind, used: Option<usize>, rejected: usize, reinitialised: bool) -> Estimate {
         let ((x, y), (xx, xy, yy)) = self.moments();
         let (mut s, mut c, mut h) = (0.0, 0.0, 0.0);
         for (p, w) in self.particles.iter().zip(&self.weights) {
@@ -369,6 +434,7 @@ mod tests {
             sigma_m: 5.0,
             heading_deg: Some(0.0),
             height_m: Some(200.0),
+            weak: false,
         }
     }
 

@@ -190,6 +190,7 @@ fn fixes_of(answer: &Answer, l: &Localisation, candidates: usize) -> Vec<Fix> {
             sigma_m: refined_sigma_m(l.confidence),
             heading_deg: l.heading.deg,
             height_m: Some(l.height_m),
+            weak: false,
         }];
     }
     if matches!(l.reason, Some(Reason::NoTexture { .. })) {
@@ -207,15 +208,10 @@ fn fixes_of(answer: &Answer, l: &Localisation, candidates: usize) -> Vec<Fix> {
                 sigma_m: h.record.footprint_m / 3.0,
                 heading_deg: answer.heading.deg,
                 height_m: Some(h.record.height_m),
+                weak: true,
             }
         })
         .collect()
-}
-
-/// Ground metres a pixel of `photo`'s framed view spans, per metre of height: the recipe camera's frame
-/// over the view's width.
-fn metres_per_px_per_m(photo: &QueryPhoto, camera: &crate::camera::Camera) -> f64 {
-    camera.width_px.0 / camera.focal_px.0 / photo.refine_view().width() as f64
 }
 
 /// What a frame brought: its photo, lookup and refinement, or why it has none.
@@ -262,54 +258,78 @@ fn look_up(
     Ok(out)
 }
 
-/// Tracks `frames` (in time order): each frame looked up and refined, its motion from the frame before
-/// measured, and both fused by the particle filter. A frame that cannot be read is said in its
-/// `problems` and propagated over; the track goes on.
-pub fn track(
-    (locator, refiner): (&Locator, &Refiner),
-    frames: &[FrameIn],
-    photo_opts: &PhotoOptions,
-    opts: &TrackOptions,
-) -> Result<Vec<TrackFrame>, crate::search::LookupError> {
-    let m = &locator.searcher().manifest;
-    let camera = m.camera;
-    let default_height = m.levels.get(m.levels.len() / 2).map_or(100.0, |l| l.centre_m);
-    let looked = look_up((locator, refiner), frames, photo_opts, opts)?;
-    let mut pf = ParticleFilter::new(opts.filter);
-    let mut prev: Option<(FrameFeatures, f64, [f64; 2])> = None;
-    let mut last_time: Option<f64> = None;
-    let mut out = Vec::with_capacity(frames.len());
-    for (f, l) in frames.iter().zip(looked) {
+/// A track being followed, frame by frame: the filter, the previous frame's features, and the last time.
+pub struct Tracker {
+    filter: ParticleFilter,
+    camera: crate::camera::Camera,
+    /// The height a track starts from when its first fix gives none: the middle level's.
+    default_height: f64,
+    candidates: usize,
+    prev: Option<(FrameFeatures, f64, [f64; 2])>,
+    last_time: Option<f64>,
+}
+
+/// A frame as looked up: the view refinement matched (the frame framed for the recipe camera), its
+/// answer and its refinement.
+pub struct LookedUp<'a> {
+    pub view: &'a image::Rgb32FImage,
+    pub answer: &'a Answer,
+    pub localisation: &'a Localisation,
+}
+
+impl Tracker {
+    /// A new track over the database of `manifest`.
+    pub fn new(manifest: &crate::database::Manifest, opts: &TrackOptions) -> Tracker {
+        Tracker {
+            filter: ParticleFilter::new(opts.filter),
+            camera: manifest.camera,
+            default_height: manifest
+                .levels
+                .get(manifest.levels.len() / 2)
+                .map_or(100.0, |l| l.centre_m),
+            candidates: opts.candidates,
+            prev: None,
+            last_time: None,
+        }
+    }
+
+    /// The track after the frame `image` taken at `time_s`, as looked up (or why it could not be).
+    pub fn push(&mut self, image: &Path, time_s: f64, frame: Result<LookedUp, String>) -> TrackFrame {
         let mut problems = Vec::new();
-        let dt = match last_time {
-            Some(t) if f.time_s < t => {
+        let dt = match self.last_time {
+            Some(t) if time_s < t => {
                 problems.push(format!(
                     "taken {:.3} s before the frame before it: out of time order",
-                    t - f.time_s
+                    t - time_s
                 ));
                 0.0
             }
-            Some(t) => f.time_s - t,
+            Some(t) => time_s - t,
             None => 0.0,
         };
-        if dt > 10.0 {
+        if dt > MAX_GAP_S {
             problems.push(format!("{dt:.1} s after the frame before it: a gap in the flight"));
         }
-        last_time = Some(f.time_s.max(last_time.unwrap_or(f.time_s)));
-        let (absolute, motion, fixes) = match l {
+        self.last_time = Some(time_s.max(self.last_time.unwrap_or(time_s)));
+        let (absolute, motion, fixes) = match frame {
             Ok(l) => {
-                let features = FrameFeatures::of(l.photo.refine_view());
-                let axis = l.photo.framing.as_ref().map_or([0.0; 2], |f| f.ground_ahead);
-                let motion = prev.as_ref().filter(|_| dt <= 10.0).and_then(|(p, mpp, before)| {
-                    motion::between(p, &features, *mpp).map(|m| Motion {
-                        axis_before: *before,
-                        axis_after: axis,
-                        ..m
-                    })
-                });
-                prev = Some((features, metres_per_px_per_m(&l.photo, &camera), axis));
-                let fixes = fixes_of(&l.answer, &l.localisation, opts.candidates);
-                let lz = &l.localisation;
+                let features = FrameFeatures::of(l.view);
+                let axis = l.answer.framing.as_ref().map_or([0.0; 2], |f| f.ground_ahead);
+                let motion = self
+                    .prev
+                    .as_ref()
+                    .filter(|_| dt <= MAX_GAP_S)
+                    .and_then(|(p, mpp, before)| {
+                        motion::between(p, &features, *mpp).map(|m| Motion {
+                            axis_before: *before,
+                            axis_after: axis,
+                            ..m
+                        })
+                    });
+                let mpp = self.camera.width_px.0 / self.camera.focal_px.0 / l.view.width() as f64;
+                self.prev = Some((features, mpp, axis));
+                let fixes = fixes_of(l.answer, l.localisation, self.candidates);
+                let lz = l.localisation;
                 let absolute = Absolute {
                     x: lz.x_m,
                     y: lz.y_m,
@@ -324,24 +344,51 @@ pub fn track(
             }
             Err(e) => {
                 problems.push(e);
-                prev = None;
+                self.prev = None;
                 (None, None, Vec::new())
             }
         };
-        let estimate = pf.step(dt, motion.as_ref(), &fixes, default_height);
+        let estimate = self.filter.step(dt, motion.as_ref(), &fixes, self.default_height);
         if estimate.fix == FixKind::None && fixes.is_empty() && problems.is_empty() {
             problems.push("no absolute fix yet to start the track".into());
         }
-        out.push(TrackFrame {
-            image: f.path.clone(),
-            time_s: f.time_s,
+        TrackFrame {
+            image: image.to_path_buf(),
+            time_s,
             estimate,
             absolute,
             motion,
             problems,
-        });
+        }
     }
-    Ok(out)
+}
+
+/// A longer wait between frames is a gap: the motion between them is not measured.
+const MAX_GAP_S: f64 = 10.0;
+
+/// Tracks `frames` (in time order): each frame looked up and refined, its motion from the frame before
+/// measured, and both fused by the particle filter. A frame that cannot be read is said in its
+/// `problems` and propagated over; the track goes on.
+pub fn track(
+    (locator, refiner): (&Locator, &Refiner),
+    frames: &[FrameIn],
+    photo_opts: &PhotoOptions,
+    opts: &TrackOptions,
+) -> Result<Vec<TrackFrame>, crate::search::LookupError> {
+    let looked = look_up((locator, refiner), frames, photo_opts, opts)?;
+    let mut tracker = Tracker::new(&locator.searcher().manifest, opts);
+    Ok(frames
+        .iter()
+        .zip(looked)
+        .map(|(f, l)| {
+            let frame = l.as_ref().map_err(Clone::clone).map(|l| LookedUp {
+                view: l.photo.refine_view(),
+                answer: &l.answer,
+                localisation: &l.localisation,
+            });
+            tracker.push(&f.path, f.time_s, frame)
+        })
+        .collect())
 }
 
 #[cfg(test)]

@@ -60,7 +60,17 @@ pub fn between(prev: &FrameFeatures, cur: &FrameFeatures, metres_per_px_per_m: f
     let (ax, ay) = apply(&f.h, cx, cy)?;
     let (bx, by) = apply(&f.h, cx, cy - PROBE_PX)?;
     let (vx, vy) = (bx - ax, by - ay);
-    let scale = vx.hypot(vy) / PROBE_PX;
+    // The scale from a square a third of the view wide around the centre (the homography's scale at one
+    // point is noisy): its area in the previous view.
+    let half = cur.width.min(cur.height) / 6.0;
+    let corners =
+        [(-half, -half), (half, -half), (half, half), (-half, half)].map(|(dx, dy)| apply(&f.h, cx + dx, cy + dy));
+    let mut area = 0.0;
+    for k in 0..4 {
+        let (p, q) = (corners[k]?, corners[(k + 1) % 4]?);
+        area += p.0 * q.1 - q.0 * p.1;
+    }
+    let scale = (area.abs() / 2.0).sqrt() / (2.0 * half);
     if !(0.33..=3.0).contains(&scale) {
         return None;
     }
