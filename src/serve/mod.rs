@@ -8,6 +8,7 @@ mod error;
 mod map;
 mod metrics;
 mod snapshot;
+mod track;
 mod truth;
 mod ui;
 mod worker;
@@ -118,6 +119,8 @@ pub struct AppState {
     precision: crate::encoder::Precision,
     /// Map tiles rendered, encoded, by snapshot.
     tiles: Arc<map::TileCache>,
+    /// The flights followed frame by frame.
+    tracks: track::Tracks,
 }
 
 type Shared = Arc<AppState>;
@@ -148,6 +151,7 @@ pub fn start(locator: Locator, opts: &ServeOptions) -> Result<Server, ServeError
         encoder: encoder.identity.clone(),
         precision: encoder.precision,
         tiles: Arc::new(map::TileCache::new(map::TILE_CACHE_BYTES)),
+        tracks: track::Tracks::default(),
     });
     let max_batch = opts.max_batch.max(1);
     let worker = std::thread::Builder::new()
@@ -193,6 +197,9 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/v1/info", get(info))
         .route("/v1/health", get(health))
         .route("/metrics", get(metrics_text))
+        .route("/v1/track/{id}/frames", post(track::add_frame))
+        .route("/track/{id}/frames", post(track::add_frame))
+        .route("/v1/track/{id}", get(track::frames).delete(track::end))
         .route("/v1/map/info", get(map::info))
         .route("/v1/map/bounds", get(map::bounds))
         .route("/v1/map/coverage", get(map::coverage_json))
@@ -295,6 +302,10 @@ struct LocateParams {
     /// ...or degrees of WGS 84.
     truth_lon: Option<f64>,
     truth_lat: Option<f64>,
+    /// A track frame's time: seconds from the flight's first frame.
+    time_s: Option<f64>,
+    /// A track frame's name.
+    image: Option<String>,
 }
 
 /// A locate request's query string, checked.
@@ -407,6 +418,11 @@ async fn locate(
     let t0 = Instant::now();
     let Query(p) = params?;
     let body = body?;
+    if p.time_s.is_some() || p.image.is_some() {
+        return Err(ApiError::bad_request(
+            "query string: time_s and image are a track frame's: post it to /v1/track/ID/frames",
+        ));
+    }
     let current = state.snapshots.current();
     let Checked {
         opts,
@@ -426,6 +442,50 @@ async fn locate(
         ));
     }
 
+    let Looked {
+        located,
+        localisation,
+        decode_s,
+        ..
+    } = look_up(&state, (opts, photo_opts, focal_px, refine), body, t0).await?;
+    let a = &located.answer;
+    let searcher = &located.snapshot.searcher;
+    let manifest = &searcher.manifest;
+    let truth = truth::compare((manifest, &searcher.db), given, a, &localisation)?;
+    let mut answer = a.view(manifest);
+    answer.time_ms.decode = Some(decode_s * 1e3);
+    answer.time_ms.queue = Some(located.queue_ms);
+    answer.time_ms.total = t0.elapsed().as_secs_f64() * 1e3;
+    let body = LocateResponse {
+        answer: LocatedView {
+            answer,
+            localisation: localisation.view(),
+        },
+        snapshot: manifest.snapshot,
+        epsg: manifest.epsg,
+        batch: located.batch,
+        truth,
+    };
+    Ok(Json(body).into_response())
+}
+
+/// A photo looked up: the worker's answer (with the snapshot it came from), its refinement, the view
+/// refinement matched, and the seconds decoding took.
+struct Looked {
+    located: worker::Located,
+    localisation: crate::localise::Localisation,
+    view: image::Rgb32FImage,
+    decode_s: f64,
+}
+
+/// Decodes and frames `body` (a few at a time, on the blocking pool), has the encoder worker search it,
+/// refines the answer, and records the stages' times; `t0` is when the request came.
+async fn look_up(
+    state: &Shared,
+    (opts, photo_opts, focal_px, refine): (LookupOptions, PhotoOptions, Option<f64>, usize),
+    body: Bytes,
+    t0: Instant,
+) -> Result<Looked, ApiError> {
     let permit = state.decoders.acquire().await.map_err(ApiError::internal)?;
     let (size, max_pixels) = (state.image_size, state.limits.max_pixels);
     let (prepared, photo) = tokio::task::spawn_blocking(move || {
@@ -454,9 +514,9 @@ async fn locate(
     let located = answer
         .await
         .map_err(|_| ApiError::internal("the encoder worker stopped"))??;
-    let (located, localisation) = tokio::task::spawn_blocking(move || {
+    let (located, localisation, view) = tokio::task::spawn_blocking(move || {
         let l = located.snapshot.refiner.localise(&photo, &located.answer, refine);
-        (located, l)
+        (located, l, photo)
     })
     .await
     .map_err(ApiError::internal)?;
@@ -474,25 +534,12 @@ async fn locate(
     m.bytes_loaded.inc_by(a.bytes_loaded);
     m.batch_size.observe(located.batch as f64);
     m.count_heading(a.heading.source);
-
-    let searcher = &located.snapshot.searcher;
-    let manifest = &searcher.manifest;
-    let truth = truth::compare((manifest, &searcher.db), given, a, &localisation)?;
-    let mut answer = a.view(manifest);
-    answer.time_ms.decode = Some(decode_s * 1e3);
-    answer.time_ms.queue = Some(located.queue_ms);
-    answer.time_ms.total = t0.elapsed().as_secs_f64() * 1e3;
-    let body = LocateResponse {
-        answer: LocatedView {
-            answer,
-            localisation: localisation.view(),
-        },
-        snapshot: manifest.snapshot,
-        epsg: manifest.epsg,
-        batch: located.batch,
-        truth,
-    };
-    Ok(Json(body).into_response())
+    Ok(Looked {
+        located,
+        localisation,
+        view,
+        decode_s,
+    })
 }
 
 /// A locate answer: the search answer with the server's own fields flattened in.

@@ -29,6 +29,19 @@ pub struct TrackOptions {
     pub candidates: usize,
 }
 
+impl Default for TrackOptions {
+    /// The filter's defaults, the database's lookup, 5 candidates refined, batches of 8, 3 tile hits.
+    fn default() -> Self {
+        TrackOptions {
+            filter: FilterOptions::default(),
+            lookup: LookupOptions::DEFAULT,
+            refine: crate::localise::DEFAULT_CANDIDATES,
+            batch: 8,
+            candidates: 3,
+        }
+    }
+}
+
 /// One frame to track: its image and when it was taken.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameIn {
@@ -50,7 +63,7 @@ pub enum TimeSource {
 }
 
 /// Seconds since 1970 of an EXIF time `YYYY:MM:DD HH:MM:SS`.
-fn exif_seconds(t: &str) -> Option<f64> {
+pub fn exif_seconds(t: &str) -> Option<f64> {
     let n: Vec<i64> = t
         .split([':', ' ', '-', 'T'])
         .map(|p| p.trim().parse().ok())

@@ -139,6 +139,57 @@ fn a_straight_flight_fuses_recovers_after_a_dropout_and_its_files_parse() {
     let head = std::fs::read_to_string(out.join("track.csv")).unwrap();
     let cols = "image,time_s,x,y,epsg,lon,lat,heading_deg,height_m,error_radius_m,fix";
     assert!(head.starts_with(cols), "{}", head.lines().next().unwrap());
+
+    // The same flight streamed to `hevpr serve`, a frame a request in time order: the same track.
+    let server = Server::start(&db, &model, &[]);
+    let mut sorted = frames.clone();
+    sorted.sort();
+    let batch: Vec<csv::StringRecord> = csv::Reader::from_path(out.join("track.csv"))
+        .unwrap()
+        .records()
+        .map(|r| r.unwrap())
+        .collect();
+    for (i, path) in sorted.iter().enumerate() {
+        let name = Path::new(path).file_name().unwrap().to_str().unwrap().to_string();
+        let body = std::fs::read(path).unwrap();
+        let (s, v) = json(
+            agent()
+                .post(format!("{}/v1/track/flight-1/frames?image={name}", server.base))
+                .send(&body[..]),
+        );
+        assert_eq!(s, 200, "{v}");
+        assert_eq!(
+            (v["frame"].as_u64(), v["image"].as_str()),
+            (Some(i as u64), Some(name.as_str()))
+        );
+        let b = &batch[i];
+        assert_eq!(&b[0], name);
+        assert_eq!(v["fix"], &b[10], "frame {i}");
+        let (bx, by): (f64, f64) = (b[2].parse().unwrap(), b[3].parse().unwrap());
+        let d = (v["x"].as_f64().unwrap() - bx).hypot(v["y"].as_f64().unwrap() - by);
+        assert!(d < 1.0, "frame {i}: streamed {d:.2} m from the batch command's");
+    }
+    let (s, all) = get(&server.base, "/v1/track/flight-1");
+    assert_eq!((s, all["frames"].as_array().unwrap().len()), (200, 40));
+    let (s, _) = json(
+        agent()
+            .post(format!("{}/v1/track/bad%20id/frames", server.base))
+            .send(&b"x"[..]),
+    );
+    assert_eq!(s, 400);
+    let (s, _) = json(
+        agent()
+            .delete(format!("{}/v1/track/flight-1", server.base))
+            .call()
+            .map(|mut r| {
+                *r.body_mut() = ureq::Body::builder().data("{}");
+                r
+            }),
+    );
+    assert_eq!(s, 204);
+    let (s, _) = get(&server.base, "/v1/track/flight-1");
+    assert_eq!(s, 404);
+    server.stop();
 }
 
 #[test]
