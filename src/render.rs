@@ -251,6 +251,20 @@ impl Frame {
         Metres(far)
     }
 
+    /// Lessens the tilt (pitch and roll together, by a fifth at a time) until `fits` holds; straight down
+    /// when no tilt down to a hundredth of it does.
+    pub fn tilt_less_until(&mut self, fits: impl Fn(&Frame) -> bool) {
+        let (pitch, roll) = (self.pitch, self.roll);
+        let mut k = 1.0;
+        while !fits(self) && k > 0.01 {
+            k *= 0.8;
+            (self.pitch, self.roll) = (Degrees(pitch.0 * k), Degrees(roll.0 * k));
+        }
+        if !fits(self) {
+            (self.pitch, self.roll) = (Degrees(0.0), Degrees(0.0));
+        }
+    }
+
     /// Half the side of the north-up square around the camera's ground point that holds the frame (its
     /// corners below the horizon).
     pub fn half_extent(&self) -> Metres {

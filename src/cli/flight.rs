@@ -55,24 +55,19 @@ pub struct FlightArgs {
     pub realism: RealismArgs,
 }
 
-fn parse_heights(s: &str) -> Result<(f64, f64), String> {
-    let (a, b) = s.split_once(',').ok_or("give MIN,MAX in metres, for example 150,550")?;
-    let n = |v: &str| {
-        v.trim()
-            .parse::<f64>()
-            .map_err(|_| format!("{v:?} is not a number of metres"))
-    };
+/// Two values joined by `sep`, each parsed as `T` (`what` names them in errors).
+fn parse_pair<T: std::str::FromStr>(s: &str, sep: char, what: &str) -> Result<(T, T), String> {
+    let (a, b) = s.split_once(sep).ok_or_else(|| format!("give {what}"))?;
+    let n = |v: &str| v.trim().parse::<T>().map_err(|_| format!("{v:?}: give {what}"));
     Ok((n(a)?, n(b)?))
 }
 
+fn parse_heights(s: &str) -> Result<(f64, f64), String> {
+    parse_pair(s, ',', "MIN,MAX in metres, for example 150,550")
+}
+
 fn parse_dropouts(s: &str) -> Result<(usize, usize), String> {
-    let (a, b) = s.split_once(':').ok_or("give COUNT:FRAMES, for example 2:20")?;
-    let n = |v: &str| {
-        v.trim()
-            .parse::<usize>()
-            .map_err(|_| format!("{v:?} is not a whole number"))
-    };
-    Ok((n(a)?, n(b)?))
+    parse_pair(s, ':', "COUNT:FRAMES as whole numbers, for example 2:20")
 }
 
 pub fn run(a: FlightArgs) -> CliResult {

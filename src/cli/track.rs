@@ -3,6 +3,7 @@
 use super::common::{PhotoArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
+use hevpr::eval::metrics::percentile;
 use hevpr::localise::{Refiner, DEFAULT_CANDIDATES};
 use hevpr::search::{LookupOptions, DEFAULT_ROTATIONS};
 use hevpr::track::filter::{FilterOptions, FixKind};
@@ -94,20 +95,17 @@ fn read_csv(path: &Path) -> Result<CsvRows, String> {
     Ok((times, truth))
 }
 
-/// Mean, median, 95th percentile and maximum of `e`.
-fn spread(e: &mut [f64]) -> String {
-    if e.is_empty() {
+/// Mean, median, 95th percentile (numpy's, as `hevpr eval` reports them) and maximum of `e`, and the shares
+/// within 25 and 50 m.
+fn spread(e: &[f64]) -> String {
+    let (Some(median), Some(p95)) = (percentile(e, 50.0), percentile(e, 95.0)) else {
         return "none placed".into();
-    }
-    e.sort_by(f64::total_cmp);
-    let q = |p: f64| e[((p * e.len() as f64) as usize).min(e.len() - 1)];
+    };
     let within = |m: f64| 100.0 * e.iter().filter(|&&v| v <= m).count() as f64 / e.len() as f64;
     format!(
-        "mean {:.1} m, median {:.1}, p95 {:.1}, max {:.1}; {:.1}% within 25 m, {:.1}% within 50 m",
+        "mean {:.1} m, median {median:.1}, p95 {p95:.1}, max {:.1}; {:.1}% within 25 m, {:.1}% within 50 m",
         e.iter().sum::<f64>() / e.len() as f64,
-        q(0.5),
-        q(0.95),
-        e[e.len() - 1],
+        e.iter().copied().fold(0.0, f64::max),
         within(25.0),
         within(50.0)
     )
@@ -132,8 +130,8 @@ fn report(frames: &[TrackFrame], truth: &HashMap<String, (f64, f64)>) {
         }
     }
     println!("against the CSV's truth ({counted} frames):");
-    println!("  per-frame answers: {} placed, {}", alone.len(), spread(&mut alone));
-    println!("  fused track:       {} placed, {}", fused.len(), spread(&mut fused));
+    println!("  per-frame answers: {} placed, {}", alone.len(), spread(&alone));
+    println!("  fused track:       {} placed, {}", fused.len(), spread(&fused));
 }
 
 pub fn run(a: TrackArgs) -> CliResult {

@@ -5,7 +5,7 @@
 //! dropouts blank stretches of frames (water, cloud). Each JPEG carries the metadata a drone writes, as
 //! synth-queries' photos do.
 
-use super::synth::{capture_time_at, write_photo};
+use super::synth::{capture_time_at, region_rect, write_photo};
 use super::EvalError;
 use crate::error::{AtPath, FileProblem};
 use crate::imagery::Mosaic;
@@ -239,15 +239,7 @@ struct Plan {
 fn plan(recipe: &Recipe, mosaic: &Mosaic, opts: &FlightOptions, rng: &mut ChaCha8Rng) -> Result<Plan, EvalError> {
     let (h_lo, h_hi) = (opts.heights.0 .0, opts.heights.1 .0);
     let area = crate::tiles::mission_area(recipe, mosaic)?;
-    let rect = match opts.within {
-        Some(region) => region.rect(&area.rect).ok_or_else(|| {
-            EvalError::file(
-                &recipe.path,
-                format!("the region {region} lies outside the mission area"),
-            )
-        })?,
-        None => area.rect,
-    };
+    let rect = region_rect(recipe, area.rect, opts.within)?;
     let camera = recipe.camera();
     // Every frame fits inside the rectangle at the highest height, straight down; a tilted frame that
     // would reach outside it is tilted less (`shoot`).
@@ -372,18 +364,10 @@ fn shoot(
         pitch: look.pitch,
         roll: look.roll,
     };
-    let inside = |fr: &Frame| {
+    frame.tilt_less_until(|fr| {
         let r = fr.reach().0;
         f.x - r >= x0 && f.x + r <= x1 && f.y - r >= y0 && f.y + r <= y1
-    };
-    let mut k = 1.0;
-    while !inside(&frame) && k > 0.01 {
-        k *= 0.8;
-        (frame.pitch, frame.roll) = (Degrees(look.pitch.0 * k), Degrees(look.roll.0 * k));
-    }
-    if !inside(&frame) {
-        (frame.pitch, frame.roll) = (Degrees(0.0), Degrees(0.0));
-    }
+    });
     (look.pitch, look.roll) = (frame.pitch, frame.roll);
     let (img, _) = render_frame(reader, mosaic.epsg, &frame, opts.width_px)?;
     let mut jitter = Jitter::draw(rng, 0.1);

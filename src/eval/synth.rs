@@ -152,6 +152,23 @@ fn source_mosaic(recipe: &Recipe, imagery: Option<&Path>, planned: Epsg) -> Resu
     Ok(mosaic)
 }
 
+/// The part of the mission area `area` that simulated frames lie wholly inside: `within`, else all of it.
+pub(super) fn region_rect(
+    recipe: &Recipe,
+    area: geo::Rect,
+    within: Option<crate::tiles::Region>,
+) -> Result<geo::Rect, EvalError> {
+    match within {
+        Some(region) => region.rect(&area).ok_or_else(|| {
+            EvalError::file(
+                &recipe.path,
+                format!("the region {region} lies outside the mission area"),
+            )
+        }),
+        None => Ok(area),
+    }
+}
+
 /// Where frames are drawn: the rectangle they lie wholly inside, and what they are read from.
 struct Drawing<'a> {
     recipe: &'a Recipe,
@@ -178,15 +195,7 @@ impl Drawing<'_> {
         );
         let room = (x1 - x0).min(y1 - y0);
         // A tilted frame that would reach outside the region is tilted less, until it fits.
-        let (pitch, roll) = (frame.pitch, frame.roll);
-        let mut k = 1.0;
-        while 2.0 * frame.reach().0 >= room && k > 0.01 {
-            k *= 0.8;
-            (frame.pitch, frame.roll) = (Degrees(pitch.0 * k), Degrees(roll.0 * k));
-        }
-        if 2.0 * frame.reach().0 >= room {
-            (frame.pitch, frame.roll) = (Degrees(0.0), Degrees(0.0));
-        }
+        frame.tilt_less_until(|f| 2.0 * f.reach().0 < room);
         let r = frame.reach().0;
         if 2.0 * r >= room {
             return Err(EvalError::file(
@@ -243,15 +252,7 @@ pub fn synth_queries(
     let aspect = camera.height_px.0 / camera.width_px.0;
     let staged = Staged::begin(out, QUERIES_CSV, "a query set")?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let rect = match opts.within {
-        Some(region) => region.rect(&area.rect).ok_or_else(|| {
-            EvalError::file(
-                &recipe.path,
-                format!("the region {region} lies outside the mission area"),
-            )
-        })?,
-        None => area.rect,
-    };
+    let rect = region_rect(recipe, area.rect, opts.within)?;
     let drawing = Drawing {
         recipe,
         rect,

@@ -44,6 +44,8 @@ pub struct MapTiles {
     pub extent_m: [f64; 4],
     /// The extent in WGS 84, `[west, south, east, north]`, degrees.
     pub bounds_deg: [f64; 4],
+    /// That extent in Web Mercator (EPSG:3857), metres: which WebMercatorQuad tiles reach the map.
+    web_extent_m: [f64; 4],
     pub gsd_m: f64,
     pub native: TileMatrixSet,
     pub web: TileMatrixSet,
@@ -114,10 +116,14 @@ impl MapTiles {
         let lon = |f: fn(f64, f64) -> f64| ll.iter().map(|p| p.0).reduce(f).unwrap_or(0.0);
         let lat = |f: fn(f64, f64) -> f64| ll.iter().map(|p| p.1).reduce(f).unwrap_or(0.0);
         let bounds_deg = [lon(f64::min), lat(f64::min), lon(f64::max), lat(f64::max)];
+        let corners_deg = [(bounds_deg[0], bounds_deg[1]), (bounds_deg[2], bounds_deg[3])];
+        let web = imagery::transform_points(Epsg::WGS84, Epsg(3857), &corners_deg, db).map_err(|e| e.to_string())?;
+        let web_extent_m = [web[0].0, web[0].1, web[1].0, web[1].1];
         Ok(MapTiles {
             epsg,
             extent_m,
             bounds_deg,
+            web_extent_m,
             gsd_m,
             native: TileMatrixSet::native(epsg, (w, n), (e - w, n - s), gsd_m),
             web: TileMatrixSet::web_mercator(gsd_m, (bounds_deg[1] + bounds_deg[3]) / 2.0),
@@ -138,18 +144,7 @@ impl MapTiles {
         let r = window.rect();
         let [w, s, e, n] = match id {
             TmsId::Native => self.extent_m,
-            TmsId::WebMercatorQuad => {
-                let [w, s, e, n] = self.bounds_deg;
-                let merc = |lon: f64, lat: f64| {
-                    let half = std::f64::consts::PI * 6_378_137.0;
-                    (
-                        lon / 180.0 * half,
-                        (std::f64::consts::FRAC_PI_4 + lat.to_radians() / 2.0).tan().ln() * 6_378_137.0,
-                    )
-                };
-                let (a, b) = (merc(w, s), merc(e, n));
-                [a.0, a.1, b.0, b.1]
-            }
+            TmsId::WebMercatorQuad => self.web_extent_m,
         };
         r.min().x < e && r.max().x > w && r.min().y < n && r.max().y > s
     }

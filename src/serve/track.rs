@@ -44,24 +44,27 @@ fn check_id(id: &str) -> Result<(), ApiError> {
     }
 }
 
-/// The frame's fields with its position in WGS 84 and the frame's index.
-fn view(frame: &TrackFrame, index: usize, epsg: u32) -> serde_json::Value {
+/// The frame's fields with its position in WGS 84 (`lonlat`) and the frame's index.
+fn view(frame: &TrackFrame, index: usize, epsg: u32, lonlat: (f64, f64)) -> serde_json::Value {
     let mut v = serde_json::to_value(frame).unwrap_or_default();
-    let e = &frame.estimate;
-    let ll = crate::imagery::transform_points(
-        crate::units::Epsg(epsg),
-        crate::units::Epsg::WGS84,
-        &[(e.x, e.y)],
-        std::path::Path::new("track"),
-    )
-    .ok()
-    .filter(|_| e.x.is_finite())
-    .map(|p| p[0]);
+    let finite = |d: f64| {
+        if d.is_finite() {
+            d.into()
+        } else {
+            serde_json::Value::Null
+        }
+    };
     v["frame"] = index.into();
     v["epsg"] = epsg.into();
-    v["lon"] = ll.map_or(serde_json::Value::Null, |p| p.0.into());
-    v["lat"] = ll.map_or(serde_json::Value::Null, |p| p.1.into());
+    v["lon"] = finite(lonlat.0);
+    v["lat"] = finite(lonlat.1);
     v
+}
+
+/// The WGS 84 positions of `frames`' estimates, from the database's CRS `epsg`.
+fn lonlat(frames: &[TrackFrame], epsg: u32) -> Result<Vec<(f64, f64)>, ApiError> {
+    crate::track::output::lonlat(frames, crate::units::Epsg(epsg), std::path::Path::new("track"))
+        .map_err(ApiError::internal)
 }
 
 pub async fn add_frame(
@@ -151,7 +154,8 @@ pub async fn add_frame(
             localisation: &localisation,
         };
         let frame = f.tracker.push(&image_name, time, Ok(looked));
-        let v = view(&frame, n, epsg);
+        let ll = lonlat(std::slice::from_ref(&frame), epsg)?[0];
+        let v = view(&frame, n, epsg, ll);
         f.frames.push(frame);
         Ok(v)
     })
@@ -169,7 +173,14 @@ pub async fn frames(
     let flight = flight.ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("track {id:?}: no such flight")))?;
     let epsg = state.snapshots.current().manifest.epsg;
     let f = flight.lock().expect("flight lock");
-    let frames: Vec<serde_json::Value> = f.frames.iter().enumerate().map(|(i, fr)| view(fr, i, epsg)).collect();
+    let ll = lonlat(&f.frames, epsg)?;
+    let frames: Vec<serde_json::Value> = f
+        .frames
+        .iter()
+        .zip(ll)
+        .enumerate()
+        .map(|(i, (fr, ll))| view(fr, i, epsg, ll))
+        .collect();
     Ok(Json(serde_json::json!({"track": id, "frames": frames})))
 }
 

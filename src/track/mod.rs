@@ -62,7 +62,8 @@ pub enum TimeSource {
     Names,
 }
 
-/// Seconds since 1970 of an EXIF time `YYYY:MM:DD HH:MM:SS`.
+/// Seconds since 1970 of a photo's time: EXIF's `YYYY:MM:DD HH:MM:SS`, or `YYYY-MM-DDTHH:MM:SS` as
+/// `PhotoMeta::time` gives it.
 pub fn exif_seconds(t: &str) -> Option<f64> {
     let n: Vec<i64> = t
         .split([':', ' ', '-', 'T'])
@@ -244,28 +245,27 @@ fn look_up(
     let mut out = Vec::with_capacity(frames.len());
     for chunk in frames.chunks(opts.batch.max(1)) {
         let paths: Vec<&Path> = chunk.iter().map(|f| f.path.as_path()).collect();
-        let mut framed: Vec<Result<QueryPhoto, String>> = open_photos(&paths)
-            .into_iter()
-            .zip(&paths)
-            .map(|(r, p)| {
-                r.map_err(|e| e.to_string()).and_then(|photo| {
-                    QueryPhoto::from_photo(photo, photo_opts).map_err(|e| FileError::new(p, e).to_string())
-                })
-            })
-            .collect();
-        let good: Vec<QueryPhoto> = framed.iter().filter_map(|r| r.as_ref().ok().cloned()).collect();
+        // The frames that framed, in order, and each frame's place among them or its problem.
+        let mut good = Vec::new();
+        let mut slots: Vec<Result<(), String>> = Vec::with_capacity(chunk.len());
+        for (r, p) in open_photos(&paths).into_iter().zip(&paths) {
+            let framed = r.map_err(|e| e.to_string()).and_then(|photo| {
+                QueryPhoto::from_photo(photo, photo_opts).map_err(|e| FileError::new(p, e).to_string())
+            });
+            slots.push(framed.map(|photo| good.push(photo)));
+        }
         let q = QueryBatch::encode(locator.encoder(), &good, opts.batch.max(1))?;
-        let mut answers = q.answer(locator.searcher(), &vec![opts.lookup; q.len()])?.into_iter();
-        for r in framed.drain(..) {
-            out.push(r.map(|photo| {
-                let answer = answers.next().expect("one answer a photo");
-                let localisation = refiner.localise(photo.refine_view(), &answer, opts.refine);
-                Looked {
-                    photo,
-                    answer,
-                    localisation,
-                }
-            }));
+        let answers = q.answer(locator.searcher(), &vec![opts.lookup; q.len()])?;
+        let mut looked = good.into_iter().zip(answers).map(|(photo, answer)| {
+            let localisation = refiner.localise(photo.refine_view(), &answer, opts.refine);
+            Looked {
+                photo,
+                answer,
+                localisation,
+            }
+        });
+        for slot in slots {
+            out.push(slot.map(|()| looked.next().expect("one answer a framed frame")));
         }
     }
     Ok(out)
@@ -339,7 +339,7 @@ impl Tracker {
                             ..m
                         })
                     });
-                let mpp = self.camera.width_px.0 / self.camera.focal_px.0 / l.view.width() as f64;
+                let mpp = self.camera.footprint_width(crate::units::Metres(1.0)).0 / l.view.width() as f64;
                 self.prev = Some((features, mpp, axis));
                 let fixes = fixes_of(l.answer, l.localisation, self.candidates);
                 let lz = l.localisation;
