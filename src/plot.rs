@@ -49,8 +49,17 @@ pub fn draw_png(
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
 ) -> Result<(), FileError> {
+    draw_png_on(path, size, vec![255u8; (size.0 * size.1 * 3) as usize], draw)
+}
+
+/// [`draw_png`] over `buf`, an RGB picture of `size` (a map, say).
+pub fn draw_png_on(
+    path: &Path,
+    size: (u32, u32),
+    mut buf: Vec<u8>,
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
+) -> Result<(), FileError> {
     font().at(path)?;
-    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
         draw(&root).at(path)?;

@@ -4,11 +4,16 @@ use super::common::choice;
 use super::common::{FrameArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
+use hevpr::eval::track::{markdown, score, FlightCsv};
 use hevpr::eval::{evaluate, queries, EvalOptions, HeadingMode, QueryFormat};
 use hevpr::localise::MatcherChoice;
+use hevpr::localise::Refiner;
+use hevpr::search::{HeightPrior, LookupOptions, PhotoOptions};
 use hevpr::search::{DEFAULT_ROTATIONS, MAX_ROTATIONS};
+use hevpr::staging::{write_atomic, Staged};
+use hevpr::track::{order, track, TrackOptions};
 use hevpr::units::Epsg;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// Score a labelled query set with full and two-stage search: place and height recall, memory usage,
@@ -108,6 +113,73 @@ impl EvalPhotoArgs {
     }
 }
 
+/// A flight: its frames tracked, per-frame answers beside the fused track, into the report folder
+/// (report.json, report.md and the track's files).
+fn run_flight(a: &EvalArgs, csv_path: &Path) -> CliResult {
+    let csv = FlightCsv::read(csv_path)?;
+    let locator = a.search.open(&a.db)?;
+    let searcher = locator.searcher();
+    let m = &searcher.manifest;
+    if let Some(e) = csv.epsg.filter(|&e| e != Epsg(m.epsg)) {
+        return Err(format!(
+            "{}: epsg: the truth is in {e}, the database in EPSG:{}",
+            csv_path.display(),
+            m.epsg
+        )
+        .into());
+    }
+    let photo_opts = PhotoOptions {
+        frame: hevpr::photo::FrameOptions {
+            recipe: m.camera,
+            reading: a.photos.reading()?,
+        },
+        heading: None,
+        heading_unknown: false,
+        rotations: a.rotations as usize,
+        height_m: None,
+        relative_altitude: a.photos.height_prior.is_some(),
+        takeoff_above_ground_m: a.photos.takeoff_ground_m,
+        prior_tolerance_m: a.photos.height_prior.unwrap_or(HeightPrior::DEFAULT_TOLERANCE_M),
+    };
+    let flight = order(&csv.frames(), Some(&csv.times()), 1.0);
+    let refiner = Refiner::open(&a.db, m);
+    let opts = TrackOptions {
+        lookup: LookupOptions::for_database(m),
+        refine: a.refine,
+        ..TrackOptions::default()
+    };
+    let t = std::time::Instant::now();
+    let frames = track((&locator, &refiner), &flight.frames, &photo_opts, &opts)?;
+    let secs = t.elapsed().as_secs_f64();
+    let report = score(&frames, &csv);
+    let staged = Staged::begin(&a.out, "report.json", "an evaluation report")?;
+    super::track::write_outputs(&staged.dir, (&a.db, m), &frames, Some(&csv), flight.start_s)?;
+    let json = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>(), "db": a.db, "flight": csv_path,
+        "times": flight.times, "seconds": secs, "frames_per_s": frames.len() as f64 / secs.max(1e-9),
+        "refine": a.refine, "track": report,
+    });
+    write_atomic(
+        &staged.dir.join("report.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    let title = format!("Track of {}", csv_path.display());
+    write_atomic(&staged.dir.join("report.md"), markdown(&report, &title).as_bytes())?;
+    staged.publish()?;
+    for f in frames.iter().filter(|f| !f.problems.is_empty()) {
+        eprintln!("hevpr: {}: {}", f.image.display(), f.problems.join("; "));
+    }
+    println!(
+        "a flight of {} frames ({:?} times) tracked in {secs:.1} s ({:.2} frames/s); report in {}",
+        frames.len(),
+        flight.times,
+        frames.len() as f64 / secs.max(1e-9),
+        a.out.display()
+    );
+    super::track::print_report(&report);
+    Ok(ExitCode::SUCCESS)
+}
+
 /// `--refine K`: 0 to MAX_CANDIDATES.
 pub fn parse_refine(s: &str) -> Result<usize, String> {
     let k: usize = s.parse().map_err(|_| format!("{s:?} is not a number of candidates"))?;
@@ -142,6 +214,9 @@ fn parse_zone(s: &str) -> Result<Epsg, String> {
 pub fn run(a: EvalArgs) -> CliResult {
     if a.batch_size == 0 || a.thresholds.iter().any(|t| !(t.is_finite() && *t > 0.0)) || a.ks.contains(&0) {
         return Err("--batch-size and --ks must be at least 1, --thresholds positive metres".into());
+    }
+    if let Some(csv) = queries::flight_csv(&a.queries, a.format)? {
+        return run_flight(&a, &csv);
     }
     let reading = a.photos.reading()?;
     let labels = hevpr::eval::formats::PhotoLabels {

@@ -3,13 +3,16 @@
 use super::common::{PhotoArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
-use hevpr::eval::metrics::percentile;
+use hevpr::database::Manifest;
+use hevpr::error::FileError;
+use hevpr::eval::track::{score, FlightCsv, Side, TrackReport};
+use hevpr::imagery::MapRaster;
 use hevpr::localise::{Refiner, DEFAULT_CANDIDATES};
 use hevpr::search::{LookupOptions, DEFAULT_ROTATIONS};
 use hevpr::track::filter::{FilterOptions, FixKind};
+use hevpr::track::plot::plot;
 use hevpr::track::{order, output, track, TrackFrame, TrackOptions};
 use hevpr::units::Epsg;
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -60,89 +63,74 @@ pub struct TrackArgs {
     pub photo: PhotoArgs,
 }
 
-/// The CSV's times and truths by file name.
-type CsvRows = (HashMap<String, f64>, HashMap<String, (f64, f64)>);
-
-fn read_csv(path: &Path) -> Result<CsvRows, String> {
-    let err = |what: String| format!("{}: {what}", path.display());
-    let mut r = csv::Reader::from_path(path).map_err(|e| err(e.to_string()))?;
-    let head = r.headers().map_err(|e| err(e.to_string()))?.clone();
-    let col = |n: &str| head.iter().position(|h| h.trim() == n);
-    let image = col("image").ok_or_else(|| err("no image column".into()))?;
-    let (t, x, y) = (col("time_s"), col("x"), col("y"));
-    let (mut times, mut truth) = (HashMap::new(), HashMap::new());
-    for (i, row) in r.records().enumerate() {
-        let row = row.map_err(|e| err(format!("row {}: {e}", i + 2)))?;
-        let name = row.get(image).unwrap_or_default().to_string();
-        let num = |c: Option<usize>, what: &str| -> Result<Option<f64>, String> {
-            match c.and_then(|c| row.get(c)).map(str::trim).filter(|v| !v.is_empty()) {
-                None => Ok(None),
-                Some(v) => v
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .map(Some)
-                    .ok_or_else(|| err(format!("row {}: {what}: {v:?} is not a number", i + 2))),
-            }
-        };
-        if let Some(v) = num(t, "time_s")? {
-            times.insert(name.clone(), v);
-        }
-        if let (Some(x), Some(y)) = (num(x, "x")?, num(y, "y")?) {
-            truth.insert(name, (x, y));
-        }
-    }
-    Ok((times, truth))
-}
-
-/// Mean, median, 95th percentile (numpy's, as `hevpr eval` reports them) and maximum of `e`, and the shares
-/// within 25 and 50 m.
-fn spread(e: &[f64]) -> String {
-    let (Some(median), Some(p95)) = (percentile(e, 50.0), percentile(e, 95.0)) else {
-        return "none placed".into();
+/// Prints the per-frame answers beside the fused track, and the frames each dropout took to recover.
+pub fn print_report(r: &TrackReport) {
+    let line = |s: &Side| {
+        let e = s.error_m.map_or("none placed".into(), |e| {
+            format!(
+                "mean {:.1} m, median {:.1}, p95 {:.1}, max {:.1}",
+                e.mean, e.median, e.p95, e.max
+            )
+        });
+        let h = s.heading_error_deg.map_or(String::new(), |h| {
+            format!("; heading off {:.1} deg at the mean", h.mean)
+        });
+        format!(
+            "{} placed, {e}; {:.1}% within 25 m, {:.1}% within 50 m{h}",
+            s.placed,
+            100.0 * s.within_25m,
+            100.0 * s.within_50m
+        )
     };
-    let within = |m: f64| 100.0 * e.iter().filter(|&&v| v <= m).count() as f64 / e.len() as f64;
-    format!(
-        "mean {:.1} m, median {median:.1}, p95 {p95:.1}, max {:.1}; {:.1}% within 25 m, {:.1}% within 50 m",
-        e.iter().sum::<f64>() / e.len() as f64,
-        e.iter().copied().fold(0.0, f64::max),
-        within(25.0),
-        within(50.0)
-    )
+    println!("against the CSV's truth ({} frames):", r.with_truth);
+    println!("  per-frame answers: {}", line(&r.per_frame));
+    println!("  fused track:       {}", line(&r.fused));
+    if !r.recoveries.is_empty() {
+        let n = |v: Option<usize>| v.map_or("never".into(), |v| v.to_string());
+        let each: Vec<String> = (r.recoveries.iter())
+            .map(|d| format!("{} (per-frame {})", n(d.fused_after), n(d.per_frame_after)))
+            .collect();
+        println!(
+            "  frames after each dropout until within {} m: {}",
+            r.recovered_within_m,
+            each.join(", ")
+        );
+    }
 }
 
-/// Per-frame answers against the fused track, over the frames with a truth.
-fn report(frames: &[TrackFrame], truth: &HashMap<String, (f64, f64)>) {
-    let (mut alone, mut fused, mut counted) = (Vec::new(), Vec::new(), 0);
-    for f in frames {
-        let name = f
-            .image
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let Some(&(x, y)) = truth.get(&name) else { continue };
-        counted += 1;
-        if let Some(a) = f.absolute.as_ref().filter(|a| a.x.is_finite()) {
-            alone.push((a.x - x).hypot(a.y - y));
-        }
-        if f.estimate.x.is_finite() {
-            fused.push((f.estimate.x - x).hypot(f.estimate.y - y));
-        }
-    }
-    println!("against the CSV's truth ({counted} frames):");
-    println!("  per-frame answers: {} placed, {}", alone.len(), spread(&alone));
-    println!("  fused track:       {} placed, {}", fused.len(), spread(&fused));
+/// Writes `frames`' files into `dir`: track.csv, .geojson, .gpx, and track.png over the database's map
+/// when it has one (said when not).
+pub fn write_outputs(
+    dir: &Path,
+    (db, manifest): (&Path, &Manifest),
+    frames: &[TrackFrame],
+    truth: Option<&FlightCsv>,
+    start_s: f64,
+) -> Result<(), FileError> {
+    output::write(dir, frames, Epsg(manifest.epsg), start_s)?;
+    let Some(map) = &manifest.map else {
+        eprintln!(
+            "hevpr: no {}: the database has no map to draw it over",
+            output::TRACK_PNG
+        );
+        return Ok(());
+    };
+    let path = db.join(&map.path);
+    let raster = MapRaster::open(&path).map_err(|e| FileError::new(&path, e.to_string()))?;
+    let known: Vec<Option<(f64, f64)>> = frames
+        .iter()
+        .map(|f| truth.and_then(|t| t.row(&f.image)).and_then(|r| r.xy))
+        .collect();
+    plot(&dir.join(output::TRACK_PNG), &raster, frames, &known)
 }
 
 pub fn run(a: TrackArgs) -> CliResult {
     if !(a.fps > 0.0 && a.max_speed_mps > 0.0 && a.max_turn_dps > 0.0 && a.particles > 0) {
         return Err("--fps, --max-speed-mps and --max-turn-dps must be positive, --particles at least 1".into());
     }
-    let (times, truth) = match &a.csv {
-        Some(p) => read_csv(p)?,
-        None => Default::default(),
-    };
-    let flight = order(&a.frames, a.csv.as_ref().map(|_| &times), a.fps);
+    let csv = a.csv.as_deref().map(FlightCsv::read).transpose()?;
+    let times = csv.as_ref().map(FlightCsv::times);
+    let flight = order(&a.frames, times.as_ref(), a.fps);
     let locator = a.search.open(&a.db)?;
     let searcher = locator.searcher();
     let photo_opts = a.photo.options(searcher.manifest.camera, DEFAULT_ROTATIONS)?;
@@ -164,8 +152,16 @@ pub fn run(a: TrackArgs) -> CliResult {
     let frames = track((&locator, &refiner), &flight.frames, &photo_opts, &opts)?;
     let secs = t.elapsed().as_secs_f64();
     let epsg = Epsg(searcher.manifest.epsg);
+    if let Some(c) = csv.as_ref().filter(|c| c.epsg.is_some_and(|e| e != epsg)) {
+        return Err(format!(
+            "{}: epsg: the truth is in {}, the database in {epsg}",
+            c.path.display(),
+            c.epsg.unwrap_or(epsg)
+        )
+        .into());
+    }
     if let Some(dir) = &a.out {
-        output::write(dir, &frames, epsg, flight.start_s)?;
+        write_outputs(dir, (&a.db, &searcher.manifest), &frames, csv.as_ref(), flight.start_s)?;
     }
     let problems = frames.iter().filter(|f| !f.problems.is_empty()).count();
     for f in frames.iter().filter(|f| !f.problems.is_empty()) {
@@ -190,15 +186,16 @@ pub fn run(a: TrackArgs) -> CliResult {
         );
         if let Some(dir) = &a.out {
             println!(
-                "wrote {}/{{{}, {}, {}}}",
+                "wrote {}/{{{}, {}, {}, {}}}",
                 dir.display(),
                 output::TRACK_CSV,
                 output::TRACK_GEOJSON,
-                output::TRACK_GPX
+                output::TRACK_GPX,
+                output::TRACK_PNG
             );
         }
-        if !truth.is_empty() {
-            report(&frames, &truth);
+        if let Some(c) = csv.as_ref().filter(|c| c.rows.values().any(|r| r.xy.is_some())) {
+            print_report(&score(&frames, c));
         }
     }
     Ok(if problems > 0 {

@@ -12,6 +12,7 @@ mod report;
 mod run;
 pub mod selfcheck;
 pub mod synth;
+pub mod track;
 
 pub use queries::{QueryFormat, QueryRecord, QuerySet};
 

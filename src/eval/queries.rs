@@ -31,6 +31,8 @@ pub enum QueryFormat {
     Aerialvl,
     /// A folder of geotagged photos: each photo's GPS, height above take-off and heading.
     Photos,
+    /// A flight: its frames and its CSV with a time column (`image, time_s, x, y, epsg`), tracked.
+    Flight,
 }
 
 crate::choices!(QueryFormat {
@@ -43,6 +45,7 @@ crate::choices!(QueryFormat {
     Vpair => "vpair": "VPAir's poses.csv",
     Aerialvl => "aerialvl": "AerialVL file names (@lon@lat@.png)",
     Photos => "photos": "a folder of geotagged photos, labelled by their metadata",
+    Flight => "flight": "a flight's CSV with a time column (or its folder, holding flight.csv): tracked",
 });
 
 /// By label (position, height, heading), how many queries each source gave it.
@@ -114,6 +117,25 @@ pub fn read(path: &Path, format: QueryFormat, zone: Option<Epsg>) -> Result<Quer
 }
 
 /// [`read`], with `labels` for what geotagged photos (and sets without heights) do not say.
+/// The flight CSV a query set names: with `Flight`, or `Auto` and a CSV with a time column (or a
+/// folder holding such a flight.csv); `None` for other sets.
+pub fn flight_csv(path: &Path, format: QueryFormat) -> Result<Option<std::path::PathBuf>, QueryError> {
+    let csv = if path.is_dir() {
+        path.join(super::flight::FLIGHT_CSV)
+    } else {
+        path.to_path_buf()
+    };
+    match format {
+        QueryFormat::Flight if super::track::is_flight_csv(&csv) => Ok(Some(csv)),
+        QueryFormat::Flight => Err(QueryError::file(
+            &csv,
+            "not a flight's CSV: it needs image and time_s columns",
+        )),
+        QueryFormat::Auto if super::track::is_flight_csv(&csv) => Ok(Some(csv)),
+        _ => Ok(None),
+    }
+}
+
 pub fn read_with(
     path: &Path,
     format: QueryFormat,
@@ -159,6 +181,12 @@ pub fn read_with(
                 .collect::<Result<_, _>>()?
         }
         QueryFormat::Vpr | QueryFormat::Gestudio | QueryFormat::Mhflight => read_folder(path, format, zone)?,
+        QueryFormat::Flight => {
+            return Err(QueryError::file(
+                path,
+                "a flight is evaluated by tracking its frames (eval::track), not as separate queries",
+            ))
+        }
         QueryFormat::Auto => unreachable!("resolved above"),
     };
     if queries.is_empty() {

@@ -110,11 +110,13 @@ struct Particle {
     y: f64,
     heading: f64,
     height: f64,
-    /// Its own velocity over frames without measured motion (east, north, metres a second): it starts as
-    /// the track's and turns and changes speed at random, so the cloud fans out over the turns a blank
-    /// stretch may hide.
+    /// Its velocity over frames without measured motion (east, north, metres a second): it starts as the
+    /// track's recent velocity relative to its heading, turns as the frames' recorded headings turn (else
+    /// at random) and changes speed at random, so the cloud fans out over what a blank stretch may hide.
     vx: f64,
     vy: f64,
+    /// Its climb rate over frames without measured motion, metres a second: the track's recent one.
+    vz: f64,
 }
 
 /// A flight's particle filter.
@@ -129,9 +131,9 @@ pub struct ParticleFilter {
     started: bool,
     /// Frames in a row that offered only weak fixes before the track started.
     weak_only: usize,
-    /// The recent estimates (time, x, y): the track's velocity carries the cloud over frames without
-    /// measured motion.
-    recent: std::collections::VecDeque<(f64, f64, f64)>,
+    /// The recent estimates (time, x, y, heading, height): the track's velocity and climb carry the
+    /// cloud over frames without measured motion.
+    recent: std::collections::VecDeque<(f64, f64, f64, f64, f64)>,
     /// Whether the last prediction had no measured motion: the particles fly on at their own velocities.
     coasting: bool,
 }
@@ -150,8 +152,29 @@ fn gauss(rng: &mut ChaCha8Rng, sigma: f64) -> f64 {
     }
 }
 
-fn angle_diff(a: f64, b: f64) -> f64 {
+/// `a - b` in degrees, within -180..180.
+pub fn angle_diff(a: f64, b: f64) -> f64 {
     (a - b + 540.0).rem_euclid(360.0) - 180.0
+}
+
+/// The ground displacement (east, north, metres) of `p` by the measured motion `m`, which turns it and
+/// changes its height.
+fn measured_step(p: &mut Particle, m: &Motion, rng: &mut ChaCha8Rng) -> (f64, f64) {
+    let scale = m.metres_per_px_per_m * p.height;
+    let (ahead, right) = (m.ahead_px * scale, m.right_px * scale);
+    let rad = p.heading.to_radians();
+    let (dx, dy) = (
+        ahead * rad.sin() + right * rad.cos(),
+        ahead * rad.cos() - right * rad.sin(),
+    );
+    let before = p.height;
+    p.heading = (p.heading + m.turn_deg + gauss(rng, 1.0 + 0.05 * m.turn_deg.abs())).rem_euclid(360.0);
+    p.height *= m.height_ratio * (1.0 + gauss(rng, 0.01));
+    let (a, b) = (m.axis_before, m.axis_after);
+    (
+        dx - (b[0] * p.height - a[0] * before),
+        dy - (b[1] * p.height - a[1] * before),
+    )
 }
 
 impl ParticleFilter {
@@ -185,6 +208,7 @@ impl ParticleFilter {
                 height: f.height_m.unwrap_or(height_m) * (1.0 + gauss(rng, 0.05)),
                 vx: 0.0,
                 vy: 0.0,
+                vz: 0.0,
             })
             .collect();
         self.weights = vec![1.0 / n as f64; n];
@@ -194,52 +218,59 @@ impl ParticleFilter {
         self.started = true;
     }
 
-    /// The track's velocity over its recent estimates, metres a second; zero with fewer than two.
-    fn track_velocity(&self) -> (f64, f64) {
+    /// The track's velocity over its recent estimates relative to its heading (ahead, right, metres a
+    /// second) and its climb rate (metres a second): a turning aircraft keeps them; zero with fewer
+    /// than two estimates.
+    fn body_velocity(&self) -> (f64, f64, f64) {
+        let (mut ahead, mut right) = (0.0, 0.0);
+        for (a, b) in self.recent.iter().zip(self.recent.iter().skip(1)) {
+            let (dx, dy, h) = (b.1 - a.1, b.2 - a.2, a.3.to_radians());
+            ahead += dx * h.sin() + dy * h.cos();
+            right += dx * h.cos() - dy * h.sin();
+        }
         match (self.recent.front(), self.recent.back()) {
-            (Some(&(t0, x0, y0)), Some(&(t1, x1, y1))) if t1 - t0 > 0.5 => {
-                ((x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0))
+            (Some(a), Some(b)) if b.0 - a.0 > 0.5 => {
+                let t = b.0 - a.0;
+                (ahead / t, right / t, (b.4 - a.4) / t)
             }
-            _ => (0.0, 0.0),
+            _ => (0.0, 0.0, 0.0),
         }
     }
 
-    /// Moves every particle by `dt` seconds: by `motion` when measured, else at the track's velocity.
-    fn predict(&mut self, dt: f64, motion: Option<&Motion>) {
+    /// Moves every particle by `dt` seconds: by `motion` when measured, else at its own velocity, turned
+    /// by `turn_deg` (the change of the frames' recorded headings) when known.
+    fn predict(&mut self, dt: f64, motion: Option<&Motion>, turn_deg: Option<f64>) {
         let (vmax, turn) = (self.opts.max_speed_mps, self.opts.max_turn_dps);
-        let (tvx, tvy) = self.track_velocity();
+        let (ahead_v, right_v, climb) = self.body_velocity();
         let rng = &mut self.rng;
         for p in &mut self.particles {
             let (dx, dy) = match motion {
                 Some(m) => {
-                    let scale = m.metres_per_px_per_m * p.height;
-                    let (ahead, right) = (m.ahead_px * scale, m.right_px * scale);
-                    let rad = p.heading.to_radians();
-                    let (dx, dy) = (
-                        ahead * rad.sin() + right * rad.cos(),
-                        ahead * rad.cos() - right * rad.sin(),
-                    );
-                    let before = p.height;
-                    p.heading = (p.heading + m.turn_deg + gauss(rng, 1.0 + 0.05 * m.turn_deg.abs())).rem_euclid(360.0);
-                    p.height *= m.height_ratio * (1.0 + gauss(rng, 0.01));
-                    let (a, b) = (m.axis_before, m.axis_after);
-                    let (dx, dy) = (
-                        dx - (b[0] * p.height - a[0] * before),
-                        dy - (b[1] * p.height - a[1] * before),
-                    );
+                    let (dx, dy) = measured_step(p, m, rng);
                     let spread = 0.03 * dx.hypot(dy) + 0.5 * dt;
                     (dx + gauss(rng, spread), dy + gauss(rng, spread))
                 }
                 None => {
                     if !self.coasting {
-                        (p.vx, p.vy) = (tvx, tvy);
+                        let h = p.heading.to_radians();
+                        (p.vx, p.vy, p.vz) = (
+                            ahead_v * h.sin() + right_v * h.cos(),
+                            ahead_v * h.cos() - right_v * h.sin(),
+                            climb,
+                        );
                     }
-                    // Turns of a fifth of the fastest rate and speed changes of a tenth, a second, at random.
-                    let a = gauss(rng, turn * dt / 5.0).to_radians();
+                    // Climbing on, less sure a second.
+                    p.height = (p.height + p.vz * dt) * (1.0 + gauss(rng, 0.01 * dt));
+                    // The recorded turn, else turns of a fifth of the fastest rate a second at random; speed
+                    // changes of a tenth a second.
+                    let a = match turn_deg {
+                        Some(t) => t + gauss(rng, 1.0 + 0.05 * t.abs()),
+                        None => gauss(rng, turn * dt / 5.0),
+                    };
                     let k = 1.0 + gauss(rng, 0.1 * dt);
-                    let (c, s) = (a.cos(), a.sin());
+                    let (c, s) = (a.to_radians().cos(), a.to_radians().sin());
                     (p.vx, p.vy) = (k * (p.vx * c + p.vy * s), k * (-p.vx * s + p.vy * c));
-                    p.heading = (p.heading + a.to_degrees()).rem_euclid(360.0);
+                    p.heading = (p.heading + a).rem_euclid(360.0);
                     let spread = 1.0 * dt;
                     (p.vx * dt + gauss(rng, spread), p.vy * dt + gauss(rng, spread))
                 }
@@ -279,9 +310,6 @@ impl ParticleFilter {
             if let Some(h) = f.heading_deg {
                 l *= (-0.5 * (angle_diff(p.heading, h) / 10.0).powi(2)).exp();
             }
-            if let Some(h) = f.height_m {
-                l *= (-0.5 * ((p.height - h) / (0.04 * h)).powi(2)).exp();
-            }
             *w *= l + 1e-300;
         }
         let total: f64 = self.weights.iter().sum();
@@ -291,10 +319,31 @@ impl ParticleFilter {
             return;
         }
         self.weights.iter_mut().for_each(|w| *w /= total);
+        if let Some(h) = f.height_m {
+            self.fuse_height(h, if f.weak { 0.15 } else { 0.04 } * h);
+        }
         let ess = 1.0 / self.weights.iter().map(|w| w * w).sum::<f64>();
         if ess < self.particles.len() as f64 / 2.0 {
             self.resample();
         }
+    }
+
+    /// Fuses a height `h` of standard deviation `sigma` (metres) into the cloud's heights as a Kalman
+    /// update of their spread, not as a weight: a cloud whose height went stale over a blank stretch
+    /// lies so far from the fix that every weight would vanish alike.
+    fn fuse_height(&mut self, h: f64, sigma: f64) {
+        let mean: f64 = self
+            .particles
+            .iter()
+            .zip(&self.weights)
+            .map(|(p, w)| w * p.height)
+            .sum();
+        let var: f64 = (self.particles.iter().zip(&self.weights))
+            .map(|(p, w)| w * (p.height - mean).powi(2))
+            .sum::<f64>()
+            .max((0.02 * mean).powi(2));
+        let k = var / (var + sigma * sigma);
+        self.particles.iter_mut().for_each(|p| p.height += k * (h - p.height));
     }
 
     /// Systematic resampling.
@@ -343,9 +392,18 @@ impl ParticleFilter {
         }
     }
 
-    /// The filter after a frame `dt` seconds after the previous one, its `motion` since then, and its
-    /// absolute `fixes` (best first). `height_m` seeds the height when no fix gives one.
-    pub fn step(&mut self, dt: f64, motion: Option<&Motion>, fixes: &[Fix], height_m: f64) -> Estimate {
+    /// The filter after a frame `dt` seconds after the previous one, its `motion` since then, its
+    /// absolute `fixes` (best first) and the turn its recorded heading made since the frame before (the
+    /// metadata's, which turns the track over frames without measured motion). `height_m` seeds the
+    /// height when no fix gives one.
+    pub fn step(
+        &mut self,
+        dt: f64,
+        motion: Option<&Motion>,
+        fixes: &[Fix],
+        turn_deg: Option<f64>,
+        height_m: f64,
+    ) -> Estimate {
         self.time_s += dt.max(0.0);
         if !self.started {
             // A refined fix starts the track; tile hits only when frame after frame offers nothing better.
@@ -362,7 +420,7 @@ impl ParticleFilter {
                 None => ParticleFilter::none(),
             };
         }
-        self.predict(dt.max(0.0), motion);
+        self.predict(dt.max(0.0), motion, turn_deg);
         let ((mx, my), (xx, _, yy)) = self.moments();
         let cloud = ((xx + yy) / 2.0).sqrt();
         let mut rejected = 0;
@@ -388,11 +446,12 @@ impl ParticleFilter {
 
     fn estimate(&mut self, fix: FixKind, used: Option<usize>, rejected: usize, reinitialised: bool) -> Estimate {
         let e = self.moments_estimate(fix, used, rejected, reinitialised);
-        self.recent.push_back((self.time_s, e.x, e.y));
+        self.recent
+            .push_back((self.time_s, e.x, e.y, e.heading_deg, e.height_m));
         while self
             .recent
             .front()
-            .is_some_and(|&(t, _, _)| self.time_s - t > VELOCITY_WINDOW_S)
+            .is_some_and(|&(t, ..)| self.time_s - t > VELOCITY_WINDOW_S)
         {
             self.recent.pop_front();
         }
@@ -455,17 +514,17 @@ mod tests {
     #[test]
     fn motion_alone_carries_the_track_and_a_far_fix_is_rejected() {
         let mut f = ParticleFilter::new(FilterOptions::default());
-        assert_eq!(f.step(0.0, None, &[], 200.0).fix, FixKind::None);
-        assert_eq!(f.step(1.0, None, &[fix(0.0, 0.0)], 200.0).fix, FixKind::Absolute);
+        assert_eq!(f.step(0.0, None, &[], None, 200.0).fix, FixKind::None);
+        assert_eq!(f.step(1.0, None, &[fix(0.0, 0.0)], None, 200.0).fix, FixKind::Absolute);
         for _ in 0..10 {
-            f.step(1.0, Some(&north()), &[], 200.0);
+            f.step(1.0, Some(&north()), &[], None, 200.0);
         }
-        let e = f.step(1.0, Some(&north()), &[fix(3000.0, -2000.0)], 200.0);
+        let e = f.step(1.0, Some(&north()), &[fix(3000.0, -2000.0)], None, 200.0);
         assert_eq!((e.fix, e.rejected), (FixKind::Propagated, 1));
         assert!(e.x.abs() < 15.0 && (e.y - 110.0).abs() < 15.0, "{e:?}");
         // A good fix is fused and narrows the cloud.
         let before = e.error_radius_m;
-        let e = f.step(1.0, Some(&north()), &[fix(1.0, 121.0)], 200.0);
+        let e = f.step(1.0, Some(&north()), &[fix(1.0, 121.0)], None, 200.0);
         assert_eq!(e.fix, FixKind::Fused);
         assert!(e.error_radius_m < before && (e.y - 120.0).abs() < 5.0, "{e:?}");
     }
@@ -473,10 +532,10 @@ mod tests {
     #[test]
     fn agreeing_rejected_fixes_reinitialise_it() {
         let mut f = ParticleFilter::new(FilterOptions::default());
-        f.step(0.0, None, &[fix(0.0, 0.0)], 200.0);
+        f.step(0.0, None, &[fix(0.0, 0.0)], None, 200.0);
         let mut last = None;
         for k in 0..3 {
-            last = Some(f.step(1.0, Some(&north()), &[fix(2000.0, 10.0 * k as f64)], 200.0));
+            last = Some(f.step(1.0, Some(&north()), &[fix(2000.0, 10.0 * k as f64)], None, 200.0));
         }
         let e = last.unwrap();
         assert!(e.reinitialised && e.fix == FixKind::Absolute, "{e:?}");
@@ -486,17 +545,34 @@ mod tests {
     #[test]
     fn without_motion_the_cloud_keeps_its_velocity_and_widens() {
         let mut f = ParticleFilter::new(FilterOptions::default());
-        f.step(0.0, None, &[fix(0.0, 0.0)], 200.0);
+        f.step(0.0, None, &[fix(0.0, 0.0)], None, 200.0);
         for _ in 0..5 {
-            f.step(1.0, Some(&north()), &[], 200.0);
+            f.step(1.0, Some(&north()), &[], None, 200.0);
         }
-        let r0 = f.step(1.0, Some(&north()), &[], 200.0).error_radius_m;
+        let r0 = f.step(1.0, Some(&north()), &[], None, 200.0).error_radius_m;
         let mut e = None;
         for _ in 0..10 {
-            e = Some(f.step(1.0, None, &[], 200.0));
+            e = Some(f.step(1.0, None, &[], None, 200.0));
         }
         let e = e.unwrap();
         assert!((e.y - 160.0).abs() < 30.0, "kept flying north: {e:?}");
         assert!(e.error_radius_m > r0);
+    }
+
+    #[test]
+    fn without_motion_the_cloud_turns_with_the_recorded_heading() {
+        let mut f = ParticleFilter::new(FilterOptions::default());
+        f.step(0.0, None, &[fix(0.0, 0.0)], None, 200.0);
+        for _ in 0..5 {
+            f.step(1.0, Some(&north()), &[], Some(0.0), 200.0);
+        }
+        // Blank frames over a right turn to the east, then ten seconds east.
+        let mut e = None;
+        for t in [30.0; 3].into_iter().chain([0.0; 10]) {
+            e = Some(f.step(1.0, None, &[], Some(t), 200.0));
+        }
+        let e = e.unwrap();
+        assert!(e.x > 100.0 && (e.y - 50.0).abs() < 25.0, "turned east: {e:?}");
+        assert!(angle_diff(e.heading_deg, 90.0).abs() < 5.0, "{e:?}");
     }
 }

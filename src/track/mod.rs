@@ -5,12 +5,13 @@
 pub mod filter;
 pub mod motion;
 pub mod output;
+pub mod plot;
 
 use crate::error::FileError;
 use crate::localise::{Localisation, Reason, Refiner};
 use crate::photo::{open_photos, read_meta};
 use crate::search::{Answer, Locator, LookupOptions, PhotoOptions, QueryBatch, QueryPhoto};
-use filter::{Estimate, FilterOptions, Fix, FixKind, Motion, ParticleFilter};
+use filter::{angle_diff, Estimate, FilterOptions, Fix, FixKind, Motion, ParticleFilter};
 use motion::FrameFeatures;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -279,6 +280,8 @@ pub struct Tracker {
     default_height: f64,
     candidates: usize,
     prev: Option<(FrameFeatures, f64, [f64; 2])>,
+    /// The previous frame's recorded heading, degrees.
+    prev_heading: Option<f64>,
     last_time: Option<f64>,
 }
 
@@ -302,6 +305,7 @@ impl Tracker {
                 .map_or(100.0, |l| l.centre_m),
             candidates: opts.candidates,
             prev: None,
+            prev_heading: None,
             last_time: None,
         }
     }
@@ -324,23 +328,33 @@ impl Tracker {
             problems.push(format!("{dt:.1} s after the frame before it: a gap in the flight"));
         }
         self.last_time = Some(time_s.max(self.last_time.unwrap_or(time_s)));
+        let mut turn_deg = None;
         let (absolute, motion, fixes) = match frame {
             Ok(l) => {
-                let features = FrameFeatures::of(l.view);
+                let heading = recorded_heading(l.answer);
+                let turn_recorded = heading.zip(self.prev_heading).map(|(b, a)| angle_diff(b, a));
+                (turn_deg, self.prev_heading) = (turn_recorded, heading);
+                // A frame its refinement found nothing to match in (water, cloud) measures no motion
+                // either: what matches there is noise and the warp's edges.
+                let textured = !matches!(l.localisation.reason, Some(Reason::NoTexture { .. }));
+                let features = textured.then(|| FrameFeatures::of(l.view));
                 let axis = l.answer.framing.as_ref().map_or([0.0; 2], |f| f.ground_ahead);
                 let motion = self
                     .prev
                     .as_ref()
+                    .zip(features.as_ref())
                     .filter(|_| dt <= MAX_GAP_S)
-                    .and_then(|(p, mpp, before)| {
-                        motion::between(p, &features, *mpp).map(|m| Motion {
+                    .and_then(|((p, mpp, before), cur)| {
+                        motion::between(p, cur, *mpp).map(|m| Motion {
                             axis_before: *before,
                             axis_after: axis,
                             ..m
                         })
-                    });
+                    })
+                    // A measured turn the recorded headings contradict is a false match.
+                    .filter(|m| turn_recorded.is_none_or(|t| angle_diff(m.turn_deg, t).abs() <= MAX_TURN_MISMATCH_DEG));
                 let mpp = self.camera.footprint_width(crate::units::Metres(1.0)).0 / l.view.width() as f64;
-                self.prev = Some((features, mpp, axis));
+                self.prev = features.map(|f| (f, mpp, axis));
                 let fixes = fixes_of(l.answer, l.localisation, self.candidates);
                 let lz = l.localisation;
                 let absolute = Absolute {
@@ -357,11 +371,13 @@ impl Tracker {
             }
             Err(e) => {
                 problems.push(e);
-                self.prev = None;
+                (self.prev, self.prev_heading) = (None, None);
                 (None, None, Vec::new())
             }
         };
-        let estimate = self.filter.step(dt, motion.as_ref(), &fixes, self.default_height);
+        let estimate = self
+            .filter
+            .step(dt, motion.as_ref(), &fixes, turn_deg, self.default_height);
         if estimate.fix == FixKind::None && fixes.is_empty() && problems.is_empty() {
             problems.push("no absolute fix yet to start the track".into());
         }
@@ -375,6 +391,18 @@ impl Tracker {
         }
     }
 }
+
+/// The heading a frame's lookup took from what was recorded with it (its metadata, the CSV, or given),
+/// not one estimated from its pixels.
+fn recorded_heading(answer: &Answer) -> Option<f64> {
+    use crate::heading::HeadingSource as S;
+    matches!(answer.heading.source, S::Explicit | S::Xmp | S::Exif | S::Csv)
+        .then_some(answer.heading.deg)
+        .flatten()
+}
+
+/// A measured turn farther than this from the recorded headings' is not used, degrees.
+const MAX_TURN_MISMATCH_DEG: f64 = 20.0;
 
 /// A longer wait between frames is a gap: the motion between them is not measured.
 const MAX_GAP_S: f64 = 10.0;

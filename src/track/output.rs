@@ -11,6 +11,7 @@ use std::path::Path;
 pub const TRACK_CSV: &str = "track.csv";
 pub const TRACK_GEOJSON: &str = "track.geojson";
 pub const TRACK_GPX: &str = "track.gpx";
+pub const TRACK_PNG: &str = "track.png";
 
 /// track.csv's columns: the issue's, then the frame's own answer and its problems.
 pub const CSV_HEADER: &str = "image,time_s,x,y,epsg,lon,lat,heading_deg,height_m,error_radius_m,fix,\
