@@ -3,12 +3,12 @@
 # libgdal-dev; gdal-bin gives the tests an independent gdalwarp; curl talks to `hevpr serve` in
 # scripts/sample.sh; DejaVu Sans labels the plots of `hevpr eval` and the map page's screenshot; Chromium
 # and Node.js's npm run the map page's browser test, tests/ui, whose npm packages are pinned in its
-# package-lock.json), and Intel MKL from PyPI into
+# package-lock.json; libxml2-utils's xmllint checks track.gpx against GPX 1.1), and Intel MKL from PyPI into
 # build/venv-mkl for the bf16 encoder (`--precision`; hevpr opens it at run time from $HEVPR_MKL, so a
 # build needs none of it). Safe to run again.
 set -euo pipefail
 need=()
-for p in libgdal-dev gdal-bin pkg-config curl fonts-dejavu-core python3-venv chromium; do
+for p in libgdal-dev gdal-bin pkg-config curl fonts-dejavu-core python3-venv chromium libxml2-utils; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
 done
 if [ ${#need[@]} -gt 0 ]; then

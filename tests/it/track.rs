@@ -1,6 +1,7 @@
 //! `hevpr synth-flight` and `hevpr track` on the sample with the default model: a straight flight fuses
 //! within the bounds and recovers after its dropout, and the outputs parse (GeoJSON with a JSON
-//! parser, GPX with an XML parser against GPX 1.1's structure, the CSV's columns).
+//! parser, GPX against the GPX 1.1 schema's track part, the CSV's columns, the plot), `hevpr eval` of the
+//! flight reports the same track, and streaming it to `hevpr serve` gives the batch command's track.
 
 use crate::common::*;
 use std::path::Path;
@@ -109,36 +110,72 @@ fn a_straight_flight_fuses_recovers_after_a_dropout_and_its_files_parse() {
     assert_eq!(features[0]["geometry"]["type"], "LineString");
     assert_eq!(features.len(), 41);
     assert!(features[1]["properties"]["fix"].is_string() && features[1]["properties"]["error_radius_m"].is_number());
-    // track.gpx: GPX 1.1's structure (gpx > trk > trkseg > trkpt, lat/lon in range, ele then time).
+    // track.gpx: valid against GPX 1.1 (the part of its schema a track uses, tests/fixtures/gpx), by
+    // libxml2's xmllint; its times the frames' EXIF times.
+    let xsd = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/gpx/gpx-1.1-track.xsd");
+    let v = std::process::Command::new("xmllint")
+        .args(["--noout", "--schema"])
+        .arg(&xsd)
+        .arg(out.join("track.gpx"))
+        .output()
+        .expect("xmllint (Debian's libxml2-utils, which scripts/setup.sh installs)");
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
     let gpx = std::fs::read_to_string(out.join("track.gpx")).unwrap();
     let doc = roxmltree::Document::parse(&gpx).unwrap();
-    let root = doc.root_element();
-    assert_eq!(
-        (root.tag_name().name(), root.attribute("version")),
-        ("gpx", Some("1.1"))
+    let times: Vec<&str> = (doc.descendants())
+        .filter(|n| n.has_tag_name("time") && n.parent().is_some_and(|p| p.has_tag_name("trkpt")))
+        .filter_map(|n| n.text())
+        .collect();
+    assert_eq!(times.len(), 40);
+    assert!(
+        times
+            .iter()
+            .all(|t| t.starts_with("2026-06-01T10:00:") && t.ends_with('Z')),
+        "{times:?}"
     );
-    assert_eq!(root.tag_name().namespace(), Some("http://www.topografix.com/GPX/1/1"));
-    assert!(root.attribute("creator").is_some());
-    let pts: Vec<roxmltree::Node> = root.descendants().filter(|n| n.has_tag_name("trkpt")).collect();
-    assert_eq!(pts.len(), 40);
-    for p in &pts {
-        assert_eq!(p.parent().unwrap().tag_name().name(), "trkseg");
-        let lat: f64 = p.attribute("lat").unwrap().parse().unwrap();
-        let lon: f64 = p.attribute("lon").unwrap().parse().unwrap();
-        assert!((-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon));
-        let kids: Vec<&str> = p
-            .children()
-            .filter(|c| c.is_element())
-            .map(|c| c.tag_name().name())
-            .collect();
-        assert_eq!(kids, ["ele", "time"]);
-        let time = p.children().find(|c| c.has_tag_name("time")).unwrap().text().unwrap();
-        assert!(time.starts_with("2026-06-01T10:00:") && time.ends_with('Z'), "{time}");
-    }
+    // track.png: the track over the map.
+    let png = image::open(out.join("track.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1000, 1000));
     // track.csv: the columns first.
     let head = std::fs::read_to_string(out.join("track.csv")).unwrap();
     let cols = "image,time_s,x,y,epsg,lon,lat,heading_deg,height_m,error_radius_m,fix";
     assert!(head.starts_with(cols), "{}", head.lines().next().unwrap());
+
+    // `hevpr eval` of the flight's folder tracks it the same way, and reports both sides.
+    let report = tmp.path().join("eval");
+    let text = hevpr_ok(&[
+        "eval",
+        db.to_str().unwrap(),
+        flight.to_str().unwrap(),
+        "--out",
+        report.to_str().unwrap(),
+    ]);
+    assert!(text.contains("a flight of 40 frames"), "{text}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).unwrap()).unwrap();
+    let t = &r["track"];
+    assert!(
+        (t["fused"]["error_m"]["mean"].as_f64().unwrap() - mean).abs() < 0.01,
+        "{t}"
+    );
+    assert!(
+        (t["fused"]["error_m"]["max"].as_f64().unwrap() - max).abs() < 0.01,
+        "{t}"
+    );
+    let own: Vec<f64> = e.iter().map(|r| r.2).filter(|d| d.is_finite()).collect();
+    let own_mean = own.iter().sum::<f64>() / own.len() as f64;
+    assert!(
+        (t["per_frame"]["error_m"]["mean"].as_f64().unwrap() - own_mean).abs() < 0.01,
+        "{t}"
+    );
+    let rec = t["recoveries"].as_array().unwrap();
+    assert_eq!((rec.len(), rec[0]["frames"].as_u64()), (1, Some(6)), "{t}");
+    assert!(rec[0]["fused_after"].as_u64().is_some_and(|n| n < 5), "{t}");
+    assert!(t["fused"]["heading_error_deg"]["mean"].as_f64().unwrap() < 10.0, "{t}");
+    assert_eq!(t["fused"]["first_fix_s"], 0.0);
+    for f in ["report.md", "track.csv", "track.geojson", "track.gpx", "track.png"] {
+        assert!(report.join(f).is_file(), "{f}");
+    }
 
     // The same flight streamed to `hevpr serve`, a frame a request in time order: the same track.
     let server = Server::start(&db, &model, &[]);
