@@ -17,14 +17,16 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// Score a labelled query set with full and two-stage search: place and height recall, memory usage,
-/// performance ratio, latency; writes a report folder (report.json, report.md, PNG plots).
+/// performance ratio, latency; writes a report folder (report.json, report.md, PNG plots). A flight is
+/// tracked instead: its per-frame answers beside the fused track, with the track's files.
 ///
 /// Example: hevpr eval build/sample-db samples/queries/queries.csv --recipe recipes/sample.toml --out build/sample-eval
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// The database directory.
     pub db: PathBuf,
-    /// The query set: a CSV file (hevpr's columns or UAV-VisLoc's) or a folder of named images.
+    /// The query set: a CSV file (hevpr's columns or UAV-VisLoc's) or a folder of named images; or a
+    /// flight (a CSV with a time_s column, or its folder holding flight.csv), tracked.
     pub queries: PathBuf,
     /// The query set's layout.
     #[arg(long, value_parser = choice::<QueryFormat>(), default_value_t = QueryFormat::Auto)]

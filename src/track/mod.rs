@@ -279,6 +279,8 @@ pub struct Tracker {
     /// The height a track starts from when its first fix gives none: the middle level's.
     default_height: f64,
     candidates: usize,
+    /// The database's area (min x, min y, max x, max y, metres), where its manifest records it.
+    area_m: Option<[f64; 4]>,
     prev: Option<(FrameFeatures, f64, [f64; 2])>,
     /// The previous frame's recorded heading, degrees.
     prev_heading: Option<f64>,
@@ -304,6 +306,7 @@ impl Tracker {
                 .get(manifest.levels.len() / 2)
                 .map_or(100.0, |l| l.centre_m),
             candidates: opts.candidates,
+            area_m: manifest.area_bounds_m,
             prev: None,
             prev_heading: None,
             last_time: None,
@@ -381,6 +384,11 @@ impl Tracker {
         if estimate.fix == FixKind::None && fixes.is_empty() && problems.is_empty() {
             problems.push("no absolute fix yet to start the track".into());
         }
+        if let Some(out) = self.area_m.and_then(|a| outside_m(a, estimate.x, estimate.y)) {
+            problems.push(format!(
+                "the track is {out:.0} m outside the database's area: the map cannot place it there"
+            ));
+        }
         TrackFrame {
             image: image.to_path_buf(),
             time_s,
@@ -399,6 +407,13 @@ fn recorded_heading(answer: &Answer) -> Option<f64> {
     matches!(answer.heading.source, S::Explicit | S::Xmp | S::Exif | S::Csv)
         .then_some(answer.heading.deg)
         .flatten()
+}
+
+/// How far (`x`, `y`) lies outside `area` (min x, min y, max x, max y), metres; `None` inside it or
+/// when not placed.
+fn outside_m([x0, y0, x1, y1]: [f64; 4], x: f64, y: f64) -> Option<f64> {
+    let out = (x0 - x).max(x - x1).max(y0 - y).max(y - y1);
+    (out > 0.0).then_some(out)
 }
 
 /// A measured turn farther than this from the recorded headings' is not used, degrees.
@@ -435,6 +450,15 @@ pub fn track(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_track_off_the_area_is_measured_from_its_edge() {
+        let area = [0.0, 0.0, 100.0, 50.0];
+        assert_eq!(outside_m(area, 50.0, 25.0), None);
+        assert_eq!(outside_m(area, 130.0, 25.0), Some(30.0));
+        assert_eq!(outside_m(area, 50.0, -5.0), Some(5.0));
+        assert_eq!(outside_m(area, f64::NAN, 0.0), None);
+    }
 
     #[test]
     fn exif_times_count_seconds() {
