@@ -39,7 +39,8 @@ for i in range(1, 6):
     fps.append(rep["frames_per_s"])
 for name, e in (("per-frame answers", own), ("fused track", fused)):
     within = lambda d: 100 * sum(v <= d for v in e) / len(e)
-    print(f"all {len(e)} frames, {name}: mean {sum(e) / len(e):.1f} m, max {max(e):.1f} m, "
-          f"{within(25):.1f}% within 25 m, {within(50):.1f}% within 50 m")
+    placed = [v for v in e if v < math.inf]
+    print(f"all {len(e)} frames, {name}: {len(placed)} placed, mean {sum(placed) / len(placed):.1f} m, "
+          f"max {max(placed):.1f} m, {within(25):.1f}% within 25 m, {within(50):.1f}% within 50 m")
 print(f"frames after each dropout until within 25 m: {rec}; frames/s {min(fps):.2f}-{max(fps):.2f}")
 PY

@@ -155,7 +155,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
                 size_px.0, size_px.1
             ));
         }
-        Some(warp(&image, &camera, &level, &View::level(fo, size_px)))
+        Some(warp(&image, &camera, &level, &View::level(fo, size_px), Fill::Mean))
     };
     // A tilted photo's view looks straight down on the ground its camera looked at, so it keeps what the
     // photo shows; refinement, which fits the tilt itself, gets the photo as framed but not warped.
@@ -172,7 +172,7 @@ pub fn frame_photo(image: Rgb32FImage, meta: &PhotoMeta, opts: &FrameOptions) ->
             );
             let view = View::looking_down(&a.value, fo, size_px);
             ground_ahead = [view.ground.y, view.ground.x];
-            let warped = warp(&image, &camera, &a.value, &view);
+            let warped = warp(&image, &camera, &a.value, &view, Fill::Edge);
             (warped, Some(framed.unwrap_or(image)))
         }
         None => (framed.unwrap_or(image), None),
@@ -252,11 +252,22 @@ impl View {
     }
 }
 
+/// What a view shows of the ground outside its photo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fill {
+    /// The ImageNet mean colour, which the encoder's normalisation makes zero: a narrower camera's frame
+    /// padded out to the recipe camera's.
+    Mean,
+    /// The photo's nearest edge pixel: the near corners a tilted photo's view straight down leaves
+    /// (measured: 5-6 points of R@1 over the mean colour on 15-degree photos; benches/README.md).
+    Edge,
+}
+
 /// `view` as the photo `img` shows it, taken by `camera` at rotation `from`: each view pixel's ground
 /// point (the plane below the camera) is projected into the photo (a plane-induced homography;
-/// K_photo R_from^T K_view^-1 for a view below the camera) and sampled bilinearly. Ground outside the
-/// photo gets the ImageNet mean colour, which the encoder's normalisation makes zero.
-fn warp(img: &Rgb32FImage, camera: &PhotoCamera, from: &Attitude, view: &View) -> Rgb32FImage {
+/// K_photo R_from^T K_view^-1 for a view below the camera) and sampled bilinearly; ground outside the
+/// photo as `fill` says.
+fn warp(img: &Rgb32FImage, camera: &PhotoCamera, from: &Attitude, view: &View, fill: Fill) -> Rgb32FImage {
     let (w, h) = (img.width() as f64, img.height() as f64);
     let back = from.0.transpose();
     let (vw, vh) = view.size;
@@ -270,10 +281,11 @@ fn warp(img: &Rgb32FImage, camera: &PhotoCamera, from: &Attitude, view: &View) -
             let rgb = if r.z > 1e-6 {
                 let col = px + camera.focal_px * r.x / r.z;
                 let rw = py + camera.focal_px * r.y / r.z;
-                if (0.0..=w).contains(&col) && (0.0..=h).contains(&rw) {
-                    bilinear(img, col, rw)
-                } else {
-                    MEAN
+                let inside = (0.0..=w).contains(&col) && (0.0..=h).contains(&rw);
+                match (inside, fill) {
+                    (true, _) => bilinear(img, col, rw),
+                    (false, Fill::Edge) => bilinear(img, col.clamp(0.0, w), rw.clamp(0.0, h)),
+                    (false, Fill::Mean) => MEAN,
                 }
             } else {
                 MEAN
@@ -352,6 +364,10 @@ mod tests {
         assert!((row(f.image.get_pixel(200, 150).0) - 150.0).abs() < 1.5);
         let below = 150.0 + 300.0 * 10f64.to_radians().tan();
         assert!((row(f.image.get_pixel(200, below as u32).0) - below).abs() < 1.5);
+        // The near corners lie beyond the photo (its near edge spans less ground): they repeat its edge
+        // pixel (green is the photo's column), not the mean colour.
+        let corner = f.image.get_pixel(0, 299).0;
+        assert!(corner != MEAN && corner[1] < 0.002, "{corner:?}");
         assert_eq!(
             f.refine_image.as_ref(),
             Some(&img),

@@ -152,6 +152,16 @@ fn gauss(rng: &mut ChaCha8Rng, sigma: f64) -> f64 {
     }
 }
 
+/// The median of `v`: the mean of the middle two of an even count; 0 for none.
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
 /// `a - b` in degrees, within -180..180.
 pub fn angle_diff(a: f64, b: f64) -> f64 {
     (a - b + 540.0).rem_euclid(360.0) - 180.0
@@ -219,22 +229,23 @@ impl ParticleFilter {
     }
 
     /// The track's velocity over its recent estimates relative to its heading (ahead, right, metres a
-    /// second) and its climb rate (metres a second): a turning aircraft keeps them; zero with fewer
-    /// than two estimates.
+    /// second) and its climb rate (metres a second), each the median over the frames between them (a
+    /// corner turned between two frames does not skew it): a turning aircraft keeps them; zero with
+    /// fewer than two estimates.
     fn body_velocity(&self) -> (f64, f64, f64) {
-        let (mut ahead, mut right) = (0.0, 0.0);
+        let (mut ahead, mut right, mut climb) = (Vec::new(), Vec::new(), Vec::new());
         for (a, b) in self.recent.iter().zip(self.recent.iter().skip(1)) {
-            let (dx, dy, h) = (b.1 - a.1, b.2 - a.2, a.3.to_radians());
-            ahead += dx * h.sin() + dy * h.cos();
-            right += dx * h.cos() - dy * h.sin();
-        }
-        match (self.recent.front(), self.recent.back()) {
-            (Some(a), Some(b)) if b.0 - a.0 > 0.5 => {
-                let t = b.0 - a.0;
-                (ahead / t, right / t, (b.4 - a.4) / t)
+            let dt = b.0 - a.0;
+            if dt <= 0.0 {
+                continue;
             }
-            _ => (0.0, 0.0, 0.0),
+            let h = (a.3 + angle_diff(b.3, a.3) / 2.0).to_radians();
+            let (dx, dy) = ((b.1 - a.1) / dt, (b.2 - a.2) / dt);
+            ahead.push(dx * h.sin() + dy * h.cos());
+            right.push(dx * h.cos() - dy * h.sin());
+            climb.push((b.4 - a.4) / dt);
         }
+        (median(ahead), median(right), median(climb))
     }
 
     /// Moves every particle by `dt` seconds: by `motion` when measured, else at its own velocity, turned
