@@ -19,7 +19,8 @@ use std::process::ExitCode;
 /// Follow a flight: its frames in time order (EXIF time, else the CSV's time column, else the file
 /// names at --fps), each looked up and refined, the motion between frames measured by matching each with
 /// the one before, and both fused by a particle filter; a position, heading, height, error radius and fix
-/// type (absolute, fused, propagated) a frame. With --out: track.csv, track.geojson and track.gpx.
+/// type (absolute, fused, propagated) a frame. With --out: track.csv, track.geojson, track.gpx and
+/// track.png (the track over the map).
 ///
 /// Example: hevpr track build/sample-db build/flight/*.jpg --csv build/flight/flight.csv --out build/track
 #[derive(Args, Debug)]
@@ -37,7 +38,7 @@ pub struct TrackArgs {
     /// Frames a second, for frames timed by their names.
     #[arg(long, default_value_t = 1.0)]
     pub fps: f64,
-    /// The folder for track.csv, track.geojson and track.gpx.
+    /// The folder for track.csv, track.geojson, track.gpx and track.png.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Print JSON: every frame's estimate, its own answer and the motion measured.
