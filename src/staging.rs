@@ -14,9 +14,10 @@ pub fn partial_path(out: &Path) -> Result<PathBuf, FileError> {
     Ok(parent_of(out).join(format!(".{}{PARTIAL_SUFFIX}", file_name(out)?)))
 }
 
-/// Whether a directory entry is a temporary of [`partial_path`].
+/// Whether a directory entry is a temporary of [`partial_path`], or one a library derived from such a
+/// name (GDAL's COG driver builds overviews in `<output>.ovr.tmp` beside its output).
 pub fn is_partial(name: &str) -> bool {
-    name.starts_with('.') && name.ends_with(PARTIAL_SUFFIX)
+    name.starts_with('.') && (name.ends_with(PARTIAL_SUFFIX) || name.contains(".partial."))
 }
 
 fn file_name(out: &Path) -> Result<String, FileError> {
@@ -181,6 +182,13 @@ impl Drop for Staged {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn temporaries_are_the_staged_names_and_what_gdal_derives_from_them() {
+        assert!(is_partial(".map.tif.partial") && is_partial(".map.tif.partial.ovr.tmp"));
+        assert!(is_partial(".raw.map.tif.partial") && is_partial(".map.tif.partial.msk.ovr.tmp"));
+        assert!(!is_partial("map.tif.partial") && !is_partial(".map.tif") && !is_partial(".partialmap.tif"));
+    }
 
     #[test]
     fn atomic_write_names_the_final_path() {

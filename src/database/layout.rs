@@ -204,6 +204,14 @@ mod tests {
         at(".manifest.json.partial");
         at(".build/journal.json");
         assert!(is_resumable(d.path()), "killed before the manifest's rename");
+        at("map/.raw.map.tif.partial");
+        at("map/.map.tif.partial.ovr.tmp");
+        assert!(is_resumable(d.path()), "killed while GDAL built the map's overviews");
+        remove_partials(d.path()).unwrap();
+        assert!(
+            std::fs::read_dir(d.path().join("map")).unwrap().next().is_none(),
+            "removed on resume"
+        );
         at("place/notes.txt");
         assert!(!is_resumable(d.path()), "a file that is not hevpr's");
         std::fs::remove_file(d.path().join("place/notes.txt")).unwrap();
