@@ -4,14 +4,14 @@ use super::common::choice;
 use super::common::{FrameArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
-use hevpr::eval::track::{markdown, score, FlightCsv};
+use hevpr::eval::track::{markdown, score, summary, truth_of, FlightCsv};
 use hevpr::eval::{evaluate, queries, EvalOptions, HeadingMode, QueryFormat};
 use hevpr::localise::MatcherChoice;
 use hevpr::localise::Refiner;
 use hevpr::search::{HeightPrior, LookupOptions, PhotoOptions};
 use hevpr::search::{DEFAULT_ROTATIONS, MAX_ROTATIONS};
 use hevpr::staging::{write_atomic, Staged};
-use hevpr::track::{order, track, TrackOptions};
+use hevpr::track::{order, output, track, TrackOptions};
 use hevpr::units::Epsg;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -155,7 +155,8 @@ fn run_flight(a: &EvalArgs, csv_path: &Path) -> CliResult {
     let secs = t.elapsed().as_secs_f64();
     let report = score(&frames, &csv);
     let staged = Staged::begin(&a.out, "report.json", "an evaluation report")?;
-    super::track::write_outputs(&staged.dir, (&a.db, m), &frames, Some(&csv), flight.start_s)?;
+    let truth = truth_of(&frames, Some(&csv));
+    let note = output::write(&staged.dir, (&a.db, m), &frames, &truth, flight.start_s)?;
     let json = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>(), "db": a.db, "flight": csv_path,
         "times": flight.times, "seconds": secs, "frames_per_s": frames.len() as f64 / secs.max(1e-9),
@@ -178,7 +179,10 @@ fn run_flight(a: &EvalArgs, csv_path: &Path) -> CliResult {
         frames.len() as f64 / secs.max(1e-9),
         a.out.display()
     );
-    super::track::print_report(&report);
+    if let Some(note) = note {
+        eprintln!("hevpr: {note}");
+    }
+    println!("{}", summary(&report));
     Ok(ExitCode::SUCCESS)
 }
 

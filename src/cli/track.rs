@@ -3,17 +3,13 @@
 use super::common::{PhotoArgs, SearchArgs};
 use super::CliResult;
 use clap::Args;
-use hevpr::database::Manifest;
-use hevpr::error::FileError;
-use hevpr::eval::track::{score, FlightCsv, Side, TrackReport};
-use hevpr::imagery::MapRaster;
+use hevpr::eval::track::{score, summary, truth_of, FlightCsv};
 use hevpr::localise::{Refiner, DEFAULT_CANDIDATES};
 use hevpr::search::{LookupOptions, DEFAULT_ROTATIONS};
 use hevpr::track::filter::{FilterOptions, FixKind};
-use hevpr::track::plot::plot;
-use hevpr::track::{order, output, track, TrackFrame, TrackOptions};
+use hevpr::track::{order, output, track, TrackOptions};
 use hevpr::units::Epsg;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// Follow a flight: its frames in time order (EXIF time, else the CSV's time column, else the file
@@ -64,67 +60,6 @@ pub struct TrackArgs {
     pub photo: PhotoArgs,
 }
 
-/// Prints the per-frame answers beside the fused track, and the frames each dropout took to recover.
-pub fn print_report(r: &TrackReport) {
-    let line = |s: &Side| {
-        let e = s.error_m.map_or("none placed".into(), |e| {
-            format!(
-                "mean {:.1} m, median {:.1}, p95 {:.1}, max {:.1}",
-                e.mean, e.median, e.p95, e.max
-            )
-        });
-        let h = s.heading_error_deg.map_or(String::new(), |h| {
-            format!("; heading off {:.1} deg at the mean", h.mean)
-        });
-        format!(
-            "{} placed, {e}; {:.1}% within 25 m, {:.1}% within 50 m{h}",
-            s.placed,
-            100.0 * s.within_25m,
-            100.0 * s.within_50m
-        )
-    };
-    println!("against the CSV's truth ({} frames):", r.with_truth);
-    println!("  per-frame answers: {}", line(&r.per_frame));
-    println!("  fused track:       {}", line(&r.fused));
-    if !r.recoveries.is_empty() {
-        let n = |v: Option<usize>| v.map_or("never".into(), |v| v.to_string());
-        let each: Vec<String> = (r.recoveries.iter())
-            .map(|d| format!("{} (per-frame {})", n(d.fused_after), n(d.per_frame_after)))
-            .collect();
-        println!(
-            "  frames after each dropout until within {} m: {}",
-            r.recovered_within_m,
-            each.join(", ")
-        );
-    }
-}
-
-/// Writes `frames`' files into `dir`: track.csv, .geojson, .gpx, and track.png over the database's map
-/// when it has one (said when not).
-pub fn write_outputs(
-    dir: &Path,
-    (db, manifest): (&Path, &Manifest),
-    frames: &[TrackFrame],
-    truth: Option<&FlightCsv>,
-    start_s: f64,
-) -> Result<(), FileError> {
-    output::write(dir, frames, Epsg(manifest.epsg), start_s)?;
-    let Some(map) = &manifest.map else {
-        eprintln!(
-            "hevpr: no {}: the database has no map to draw it over",
-            output::TRACK_PNG
-        );
-        return Ok(());
-    };
-    let path = db.join(&map.path);
-    let raster = MapRaster::open(&path).map_err(|e| FileError::new(&path, e.to_string()))?;
-    let known: Vec<Option<(f64, f64)>> = frames
-        .iter()
-        .map(|f| truth.and_then(|t| t.row(&f.image)).and_then(|r| r.xy))
-        .collect();
-    plot(&dir.join(output::TRACK_PNG), &raster, frames, &known)
-}
-
 pub fn run(a: TrackArgs) -> CliResult {
     if !(a.fps > 0.0 && a.max_speed_mps > 0.0 && a.max_turn_dps > 0.0 && a.particles > 0) {
         return Err("--fps, --max-speed-mps and --max-turn-dps must be positive, --particles at least 1".into());
@@ -162,7 +97,10 @@ pub fn run(a: TrackArgs) -> CliResult {
         .into());
     }
     if let Some(dir) = &a.out {
-        write_outputs(dir, (&a.db, &searcher.manifest), &frames, csv.as_ref(), flight.start_s)?;
+        let truth = truth_of(&frames, csv.as_ref());
+        if let Some(note) = output::write(dir, (&a.db, &searcher.manifest), &frames, &truth, flight.start_s)? {
+            eprintln!("hevpr: {note}");
+        }
     }
     let problems = frames.iter().filter(|f| !f.problems.is_empty()).count();
     for f in frames.iter().filter(|f| !f.problems.is_empty()) {
@@ -196,7 +134,7 @@ pub fn run(a: TrackArgs) -> CliResult {
             );
         }
         if let Some(c) = csv.as_ref().filter(|c| c.rows.values().any(|r| r.xy.is_some())) {
-            print_report(&score(&frames, c));
+            println!("{}", summary(&score(&frames, c)));
         }
     }
     Ok(if problems > 0 {

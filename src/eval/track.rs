@@ -254,6 +254,53 @@ pub fn score(frames: &[TrackFrame], truth: &FlightCsv) -> TrackReport {
     }
 }
 
+/// The report in a few lines: the per-frame answers beside the fused track, and the frames each dropout
+/// took to recover.
+pub fn summary(r: &TrackReport) -> String {
+    let line = |s: &Side| {
+        let e = s.error_m.map_or("none placed".into(), |e| {
+            format!(
+                "mean {:.1} m, median {:.1}, p95 {:.1}, max {:.1}",
+                e.mean, e.median, e.p95, e.max
+            )
+        });
+        let h = (s.heading_error_deg).map_or(String::new(), |h| {
+            format!("; heading off {:.1} deg at the mean", h.mean)
+        });
+        format!(
+            "{} placed, {e}; {:.1}% within 25 m, {:.1}% within 50 m{h}",
+            s.placed,
+            100.0 * s.within_25m,
+            100.0 * s.within_50m
+        )
+    };
+    let mut out = format!(
+        "against the CSV's truth ({} frames):\n  per-frame answers: {}\n  fused track:       {}",
+        r.with_truth,
+        line(&r.per_frame),
+        line(&r.fused)
+    );
+    if !r.recoveries.is_empty() {
+        let n = |v: Option<usize>| v.map_or("never".into(), |v| v.to_string());
+        let each: Vec<String> = (r.recoveries.iter())
+            .map(|d| format!("{} (per-frame {})", n(d.fused_after), n(d.per_frame_after)))
+            .collect();
+        out.push_str(&format!(
+            "\n  frames after each dropout until within {} m: {}",
+            r.recovered_within_m,
+            each.join(", ")
+        ));
+    }
+    out
+}
+
+/// Each frame's truth from `csv` (by its file name), `None` where it has none.
+pub fn truth_of(frames: &[TrackFrame], csv: Option<&FlightCsv>) -> Vec<Option<(f64, f64)>> {
+    (frames.iter())
+        .map(|f| csv.and_then(|c| c.row(&f.image)).and_then(|r| r.xy))
+        .collect()
+}
+
 fn spread_cell(s: Option<Spread>, unit: &str) -> String {
     s.map_or("-".into(), |s| {
         format!("{:.1} / {:.1} / {:.1} / {:.1} {unit}", s.mean, s.median, s.p95, s.max)

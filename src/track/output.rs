@@ -1,8 +1,11 @@
 //! A track's files: track.csv (a row a frame), track.geojson (the line, and a point a frame with its
-//! fields) and track.gpx (GPX 1.1, which flight tools open), each written aside and renamed into place.
+//! fields), track.gpx (GPX 1.1, which flight tools open), each written aside and renamed into place, and
+//! track.png (plot.rs).
 
 use super::TrackFrame;
+use crate::database::Manifest;
 use crate::error::FileError;
+use crate::imagery::MapRaster;
 use crate::staging::write_atomic;
 use crate::units::Epsg;
 use std::path::Path;
@@ -165,15 +168,30 @@ pub fn gpx(frames: &[TrackFrame], ll: &[(f64, f64)], start_s: f64) -> String {
     out
 }
 
-/// Writes the three files into `dir` (made when absent).
-pub fn write(dir: &Path, frames: &[TrackFrame], epsg: Epsg, start_s: f64) -> Result<(), FileError> {
+/// Writes track.csv, .geojson and .gpx into `dir` (made when absent), and track.png over the map of the
+/// database at `db` with `truth` (a position a frame, `None` where unknown); without a map, the note why
+/// no picture was drawn.
+pub fn write(
+    dir: &Path,
+    (db, manifest): (&Path, &Manifest),
+    frames: &[TrackFrame],
+    truth: &[Option<(f64, f64)>],
+    start_s: f64,
+) -> Result<Option<String>, FileError> {
+    let epsg = Epsg(manifest.epsg);
     std::fs::create_dir_all(dir).map_err(|e| FileError::new(dir, e))?;
     let ll = lonlat(frames, epsg, dir)?;
     write_atomic(&dir.join(TRACK_CSV), csv(frames, &ll, epsg).as_bytes())?;
     let gj = serde_json::to_string_pretty(&geojson(frames, &ll)).map_err(|e| FileError::new(dir, e))?;
     write_atomic(&dir.join(TRACK_GEOJSON), gj.as_bytes())?;
     write_atomic(&dir.join(TRACK_GPX), gpx(frames, &ll, start_s).as_bytes())?;
-    Ok(())
+    let Some(map) = &manifest.map else {
+        return Ok(Some(format!("no {TRACK_PNG}: the database has no map to draw it over")));
+    };
+    let path = db.join(&map.path);
+    let raster = MapRaster::open(&path).map_err(|e| FileError::new(&path, e.to_string()))?;
+    super::plot::plot(&dir.join(TRACK_PNG), &raster, frames, truth)?;
+    Ok(None)
 }
 
 #[cfg(test)]
