@@ -109,6 +109,23 @@ impl std::fmt::Display for Precision {
     }
 }
 
+/// The place index a database searches by, as a recipe (`[index] kind`) or `hevpr index build --kind`
+/// chooses it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum IndexKind {
+    #[default]
+    Exact,
+    Pq,
+    IvfPq,
+}
+
+crate::choices!(IndexKind {
+    Exact => "exact": "every full descriptor scanned (the default)",
+    Pq => "pq": "product-quantisation codes scanned, the short list re-ranked from the full descriptors",
+    IvfPq => "ivf-pq": "inverted lists of product-quantisation codes: only the best lists scanned, then re-ranked",
+});
+
 /// How far simulated photos differ from the map: the presets of `hevpr synth-queries --realism`, which
 /// `crate::render` turns into each change's largest value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

@@ -28,6 +28,14 @@ pub mod col {
     pub const IMAGE: &str = "image";
     pub const HEIGHT: &str = "height";
     pub const PLACE: &str = "place";
+    /// Compact index files: a code's inverted list, its bytes; a codebook row's part, subspace, centroid
+    /// and values.
+    pub const LIST: &str = "list";
+    pub const CODE: &str = "code";
+    pub const PART: &str = "part";
+    pub const SUBSPACE: &str = "subspace";
+    pub const CENTROID: &str = "centroid";
+    pub const VALUES: &str = "values";
 }
 
 /// Parquet key-value metadata keys.
@@ -46,6 +54,12 @@ pub mod meta {
     pub const RECIPE: &str = "hevpr.recipe";
     /// The imagery sources (JSON).
     pub const SOURCES: &str = "hevpr.sources";
+    /// The sha256 of the codebook file a codes shard was encoded with.
+    pub const CODEBOOK: &str = "hevpr.codebook_sha256";
+    /// The place shard (path in the database) whose rows a codes shard encodes, in its order.
+    pub const PLACE_SHARD: &str = "hevpr.place_shard";
+    /// A codebook's index (JSON: kind, dims, bytes per tile, lists, seed, training rows).
+    pub const INDEX: &str = "hevpr.index";
     /// GeoParquet metadata.
     pub const GEO: &str = "geo";
 }

@@ -211,6 +211,39 @@ pub fn run_build(a: BuildArgs) -> CliResult {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The place index: its kind, bytes per tile and memory against the exact index's, and whether its
+/// codebooks are stale.
+fn print_index(m: &Manifest) {
+    let (dims, tiles) = (m.encoder.place_dims, m.tiles());
+    let exact_tile = dims as u64 * m.encoder.dtype.bytes();
+    let exact = tiles as u64 * exact_tile;
+    match &m.index {
+        None => println!(
+            "index    exact: {exact_tile} bytes per tile, {} of descriptors scanned in memory (hevpr index build DB --kind ivf-pq for codes)",
+            human_bytes(exact)
+        ),
+        Some(ix) => {
+            let mem = ix.memory_bytes(tiles, dims);
+            println!(
+                "index    {}: {} bytes per tile{} ({:.0} times smaller than {exact_tile}), {} in memory against {} exact; codebooks of {} trained on {} descriptors, seed {}, codes lose {:.1}% of their energy",
+                ix.kind,
+                ix.bytes_per_tile,
+                if ix.lists > 1 { format!(", {} lists", ix.lists) } else { String::new() },
+                exact_tile as f64 / ix.bytes_per_tile as f64,
+                human_bytes(mem),
+                human_bytes(exact),
+                ix.created_by,
+                ix.trained_rows,
+                ix.seed,
+                100.0 * ix.trained_error
+            );
+            if let Some(why) = ix.stale() {
+                println!("         stale: {why}");
+            }
+        }
+    }
+}
+
 pub fn run_info(a: InfoArgs) -> CliResult {
     let m = Manifest::load(&a.db)?;
     if a.verify {
@@ -221,6 +254,26 @@ pub fn run_info(a: InfoArgs) -> CliResult {
         let mut v = serde_json::to_value(&m)?;
         v["total_bytes"] = m.total_bytes().into();
         v["verified"] = a.verify.into();
+        let (dims, tiles) = (m.encoder.place_dims, m.tiles());
+        let exact = (dims as u64 * m.encoder.dtype.bytes(), tiles as u64 * dims as u64 * m.encoder.dtype.bytes());
+        v["place_index"] = match &m.index {
+            Some(ix) => serde_json::json!({
+                "kind": ix.kind.to_string(),
+                "bytes_per_tile": ix.bytes_per_tile,
+                "memory_bytes": ix.memory_bytes(tiles, dims),
+                "exact_bytes_per_tile": exact.0,
+                "exact_memory_bytes": exact.1,
+                "stale": ix.stale(),
+            }),
+            None => serde_json::json!({
+                "kind": "exact",
+                "bytes_per_tile": exact.0,
+                "memory_bytes": exact.1,
+                "exact_bytes_per_tile": exact.0,
+                "exact_memory_bytes": exact.1,
+                "stale": null,
+            }),
+        };
         v["history"] = serde_json::to_value(&history)?;
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
@@ -274,6 +327,7 @@ pub fn run_info(a: InfoArgs) -> CliResult {
         ),
         None => println!("map      none: lookups answer with tiles only (refine.map = false, or built by older hevpr)"),
     }
+    print_index(&m);
     match &m.self_check {
         Some(c) => check::print_check(c),
         None => println!(

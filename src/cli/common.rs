@@ -40,13 +40,30 @@ pub struct SearchArgs {
     /// from the database's.
     #[arg(long, value_parser = choice::<PrecisionChoice>(), default_value_t = PrecisionChoice::Auto)]
     pub precision: PrecisionChoice,
+    /// With a compact index (hevpr index build): candidates of the code scan re-ranked exactly from the
+    /// full descriptors.
+    #[arg(long, default_value_t = hevpr::search::DEFAULT_RERANK, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=100_000).map(|v| v as usize))]
+    pub rerank: usize,
+    /// With an ivf-pq index: inverted lists scanned per lookup (default an eighth of them, at least 8).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..).map(|v| v as usize))]
+    pub probes: Option<usize>,
 }
 
 impl SearchArgs {
     /// Opens the database with the encoder it was built with.
     pub fn open(&self, db: &Path) -> Result<Locator, LookupError> {
         let precision = self.precision.resolve()?;
-        Locator::open(db, self.weights.as_deref(), self.memory_budget.as_u64(), precision)
+        let mut l = Locator::open(db, self.weights.as_deref(), self.memory_budget.as_u64(), precision)?;
+        l.searcher_mut().index_params = self.index_params();
+        Ok(l)
+    }
+
+    /// How lookups search a compact index.
+    pub fn index_params(&self) -> hevpr::search::IndexParams {
+        hevpr::search::IndexParams {
+            rerank: self.rerank,
+            probes: self.probes.unwrap_or(0),
+        }
     }
 }
 

@@ -45,6 +45,10 @@ pub struct EvalArgs {
     /// K of the two-stage modes.
     #[arg(long, value_delimiter = ',', default_value = "1,5,10")]
     pub ks: Vec<usize>,
+    /// Place index kinds searched beside the database's own, each by its own modes, for example
+    /// exact,pq,ivf-pq: a compact kind the database lacks is trained in memory on its descriptors.
+    #[arg(long, value_delimiter = ',', value_parser = choice::<hevpr::quantise::IndexKind>())]
+    pub index: Vec<hevpr::quantise::IndexKind>,
     /// The recipe the database was built from: its imagery gives the tiles of the picture grid.
     #[arg(long)]
     pub recipe: Option<PathBuf>,
@@ -247,6 +251,8 @@ pub fn run(a: EvalArgs) -> CliResult {
         lookup: hevpr::eval::DefaultLookup::Database,
         photo: reading,
         height_prior_m: a.photos.height_prior,
+        index_kinds: a.index.clone(),
+        index_spec: None,
     };
     let r = evaluate(&locator, &set, &a.out, &opts)?;
     for s in &r.skipped {

@@ -6,6 +6,7 @@ mod common;
 mod encode;
 mod eval;
 mod flight;
+mod index;
 mod photo;
 mod plan;
 mod query;
@@ -46,6 +47,7 @@ pub enum Command {
     Update(update::UpdateArgs),
     Rollback(update::RollbackArgs),
     Gc(update::GcArgs),
+    Index(index::IndexArgs),
     Query(query::QueryArgs),
     Track(track::TrackArgs),
     Photo(photo::PhotoArgs),
@@ -117,6 +119,7 @@ fn dispatch(command: Command) -> CliResult {
         Command::Update(a) => update::run_update(a),
         Command::Rollback(a) => update::run_rollback(a),
         Command::Gc(a) => update::run_gc(a),
+        Command::Index(a) => index::run(a),
         Command::Query(a) => query::run(a),
         Command::Track(a) => track::run(a),
         Command::Photo(a) => photo::run(a),

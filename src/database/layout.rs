@@ -14,6 +14,8 @@ pub const SNAPSHOTS_DIR: &str = "snapshots";
 pub const HEIGHT_DIR: &str = "height";
 /// One folder per level below it.
 pub const PLACE_DIR: &str = "place";
+/// The compact index: its codebooks, and one folder of codes shards per level below it.
+pub const INDEX_DIR: &str = "index";
 /// The map's COG files.
 pub const MAP_DIR: &str = "map";
 /// Recipes that `hevpr update --imagery` wrote.
@@ -51,6 +53,11 @@ pub fn map_path(sha256: &str) -> String {
 /// File stem of the height shard.
 pub const HEIGHT_STEM: &str = "part";
 
+/// A level's codes folder, relative to the database: `index/centre_m=<centre m>`.
+pub fn codes_dir(label: u32) -> String {
+    format!("{INDEX_DIR}/{LEVEL_KEY}={label}")
+}
+
 /// The chunk number in a place shard's path (`.../part-<chunk>-<sha>.parquet`).
 pub fn chunk_of(path: &str) -> Option<usize> {
     path.rsplit('/')
@@ -86,17 +93,23 @@ pub fn link_or_copy(from: &Path, to: &Path) -> Result<(), FileError> {
     Ok(())
 }
 
-/// Every folder that holds shards: `height/` and each level's folder under `place/`.
+/// Every folder that holds shards: `height/`, each level's folder under `place/`, and the compact
+/// index's `index/` and its level folders.
 pub fn shard_dirs(db: &Path) -> Vec<PathBuf> {
     let mut dirs = vec![db.join(HEIGHT_DIR)];
-    if let Ok(levels) = std::fs::read_dir(db.join(PLACE_DIR)) {
-        let mut l: Vec<PathBuf> = levels
-            .filter_map(|e| e.ok())
-            .map(|e| e.path())
-            .filter(|p| p.is_dir())
-            .collect();
-        l.sort();
-        dirs.extend(l);
+    for parent in [PLACE_DIR, INDEX_DIR] {
+        if parent == INDEX_DIR && db.join(INDEX_DIR).is_dir() {
+            dirs.push(db.join(INDEX_DIR));
+        }
+        if let Ok(levels) = std::fs::read_dir(db.join(parent)) {
+            let mut l: Vec<PathBuf> = levels
+                .filter_map(|e| e.ok())
+                .map(|e| e.path())
+                .filter(|p| p.is_dir())
+                .collect();
+            l.sort();
+            dirs.extend(l);
+        }
     }
     dirs
 }
@@ -157,6 +170,10 @@ pub fn is_resumable(db: &Path) -> bool {
                 }),
                 SNAPSHOTS_DIR => only(&db.join(SNAPSHOTS_DIR), &|n, d| !d && n.ends_with(".json")),
                 MAP_DIR => only(&db.join(MAP_DIR), &|n, d| !d && n.ends_with(".tif")),
+                INDEX_DIR => only(&db.join(INDEX_DIR), &|n, d| {
+                    let file = |n: &str, d: bool| !d && n.ends_with(".parquet") && (n.starts_with("codebook-") || n.starts_with("codes-"));
+                    file(n, d) || (d && n.starts_with(&format!("{LEVEL_KEY}=")) && only(&db.join(INDEX_DIR).join(n), &file))
+                }),
                 _ => false,
             }
     })

@@ -201,6 +201,91 @@ pub struct SelfCheckEntry {
     pub seconds: f64,
 }
 
+/// A file of the compact index: where, how large, its checksum.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IndexFile {
+    /// Relative to the database directory.
+    pub path: String,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+/// A codes shard: the codes of one place shard's rows, in its order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CodesEntry {
+    pub level: usize,
+    /// The place shard it encodes (its `path` in `shards`).
+    pub place: String,
+    pub path: String,
+    pub rows: usize,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+/// A snapshot's compact place index ([`crate::quantise`]): its codebooks, their provenance and drift,
+/// and one codes shard per place shard. Absent: every full descriptor is scanned (the exact index).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IndexEntry {
+    pub kind: crate::choice::IndexKind,
+    /// Code bytes per tile: one per product-quantisation subspace.
+    pub bytes_per_tile: usize,
+    /// Inverted lists (1 for `pq`).
+    pub lists: usize,
+    /// Seed of the training sample and of every k-means.
+    pub seed: u64,
+    /// Who trained the codebooks: `hevpr <version>`.
+    pub created_by: String,
+    /// Descriptors the codebooks were trained on, and the tiles the database held then.
+    pub trained_rows: usize,
+    pub trained_tiles: usize,
+    /// The share of the training descriptors' energy their codes lose (mean squared error over mean
+    /// squared norm).
+    pub trained_error: f64,
+    /// Tiles encoded since with these codebooks (by `hevpr update`), and the same share over them.
+    pub since_tiles: usize,
+    pub since_error: f64,
+    pub codebook: IndexFile,
+    pub codes: Vec<CodesEntry>,
+}
+
+impl IndexEntry {
+    /// New tiles' codes may lose this much more of their energy than the training set's before the
+    /// codebooks are stale.
+    pub const MAX_ERROR_RISE: f64 = 1.2;
+
+    /// Why the codebooks are stale, if they are: the tiles encoded since training lose more than
+    /// [`IndexEntry::MAX_ERROR_RISE`] times the training error, or outnumber the tiles they were
+    /// trained with.
+    pub fn stale(&self) -> Option<String> {
+        if self.since_tiles > 0 && self.since_error > self.trained_error * IndexEntry::MAX_ERROR_RISE {
+            return Some(format!(
+                "the {} tiles encoded since training lose {:.1}% of their energy to their codes, {:.1}% for the training set (over {:.1} times): run hevpr index rebuild",
+                self.since_tiles,
+                100.0 * self.since_error,
+                100.0 * self.trained_error,
+                IndexEntry::MAX_ERROR_RISE
+            ));
+        }
+        if self.since_tiles > self.trained_tiles {
+            return Some(format!(
+                "{} tiles were encoded since the codebooks were trained with {}: run hevpr index rebuild",
+                self.since_tiles, self.trained_tiles
+            ));
+        }
+        None
+    }
+
+    /// Bytes the index holds in memory for `tiles`: the codes, each code's list and the codebooks.
+    pub fn memory_bytes(&self, tiles: usize, dims: usize) -> u64 {
+        let books = 4 * (self.bytes_per_tile * crate::quantise::CENTROIDS * (dims / self.bytes_per_tile.max(1))
+            + if self.lists > 1 { self.lists * dims } else { 0 });
+        (tiles * (self.bytes_per_tile + 4)) as u64 + books as u64
+    }
+}
+
 /// The snapshot manifest (JSON Schema: schemas/manifest.schema.json).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -233,6 +318,9 @@ pub struct Manifest {
     /// The self-check of this snapshot; absent until it ran, and in databases of older hevpr.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub self_check: Option<SelfCheckEntry>,
+    /// The compact place index; absent for the exact index.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub index: Option<IndexEntry>,
 }
 
 impl Manifest {
@@ -302,6 +390,9 @@ impl Manifest {
                 ));
             }
         }
+        if let Some(problem) = m.index_problem() {
+            return Err(DatabaseError::file(&path, problem));
+        }
         for l in &m.levels {
             let rows: usize = m
                 .shards
@@ -320,6 +411,50 @@ impl Manifest {
             }
         }
         Ok(m)
+    }
+
+    /// What is wrong with the compact index's entry: a file outside the database, a place shard without
+    /// exactly one codes shard of its rows, a budget that does not split the descriptors.
+    fn index_problem(&self) -> Option<String> {
+        let ix = self.index.as_ref()?;
+        let inside = |p: &str| {
+            let p = Path::new(p);
+            !p.is_absolute() && !p.components().any(|c| matches!(c, Component::ParentDir))
+        };
+        if ix.bytes_per_tile == 0 || self.encoder.place_dims % ix.bytes_per_tile != 0 || ix.lists == 0 {
+            return Some(format!(
+                "index: bytes_per_tile {} and lists {} do not fit {}-D place descriptors",
+                ix.bytes_per_tile, ix.lists, self.encoder.place_dims
+            ));
+        }
+        for f in std::iter::once(ix.codebook.path.as_str()).chain(ix.codes.iter().map(|c| c.path.as_str())) {
+            if !inside(f) {
+                return Some(format!("index: path {f:?} leaves the database directory"));
+            }
+        }
+        for s in self.shards.iter().filter(|s| s.kind == ShardKind::Place) {
+            let of: Vec<&CodesEntry> = ix.codes.iter().filter(|c| c.place == s.path).collect();
+            match of.as_slice() {
+                [c] if c.rows == s.rows && Some(c.level) == s.level => {}
+                [c] => {
+                    return Some(format!(
+                        "index: codes {} hold {} rows of level {}, place shard {} {} of level {:?}",
+                        c.path, c.rows, c.level, s.path, s.rows, s.level
+                    ))
+                }
+                _ => {
+                    return Some(format!(
+                        "index: place shard {} has {} codes shards, not one",
+                        s.path,
+                        of.len()
+                    ))
+                }
+            }
+        }
+        if ix.codes.len() != self.shards.iter().filter(|s| s.kind == ShardKind::Place).count() {
+            return Some("index: lists codes of a place shard the snapshot does not hold".into());
+        }
+        None
     }
 
     /// What is wrong with the camera, the levels' heights and footprints or the area's bounds, naming
@@ -490,7 +625,44 @@ impl Manifest {
             }
             self.check_shard(db, s)?;
         }
+        if let Some(ix) = &self.index {
+            let path = db.join(&ix.codebook.path);
+            same_sha256(&path, &sha256_file(&path).at(&path)?, &ix.codebook.sha256)?;
+            for c in &ix.codes {
+                let path = db.join(&c.path);
+                same_sha256(&path, &sha256_file(&path).at(&path)?, &c.sha256)?;
+                self.check_codes(db, c)?;
+            }
+        }
         Ok(())
+    }
+
+    /// Checks a codes shard's footer against this manifest: its rows, the codebook it was encoded with and
+    /// the place shard it encodes. Run each time one is opened.
+    pub fn check_codes(&self, db: &Path, c: &CodesEntry) -> Result<(), DatabaseError> {
+        let path = db.join(&c.path);
+        let ix = self.index.as_ref().ok_or_else(|| DatabaseError::file(&path, "the manifest has no index"))?;
+        let facts = shards::read_facts(&path)?;
+        let value = |key| shards::footer_value(&path, key);
+        let problem = if facts.kind.as_deref() != Some("codes") {
+            Some(format!("is a {:?} file, not a codes shard", facts.kind.unwrap_or_default()))
+        } else if facts.rows != c.rows {
+            Some(format!("holds {} rows, the manifest says {}", facts.rows, c.rows))
+        } else if value(crate::names::meta::CODEBOOK)?.as_deref() != Some(ix.codebook.sha256.as_str()) {
+            Some(format!(
+                "holds codes of another codebook ({}), not the manifest's {}",
+                value(crate::names::meta::CODEBOOK)?.unwrap_or_else(|| "(none)".into()),
+                ix.codebook.sha256
+            ))
+        } else if value(crate::names::meta::PLACE_SHARD)?.as_deref() != Some(c.place.as_str()) {
+            Some(format!("encodes another place shard than {}", c.place))
+        } else {
+            None
+        };
+        match problem {
+            Some(p) => Err(DatabaseError::file(&path, format!("{p}: the index is damaged; rebuild it with hevpr index rebuild"))),
+            None => Ok(()),
+        }
     }
 }
 

@@ -129,7 +129,10 @@ pub fn history(db: &Path) -> Result<Vec<SnapshotInfo>, DatabaseError> {
             shards: m.shards.len(),
             bytes: m.total_bytes(),
             recipe_sha256: m.recipe_sha256.clone(),
-            complete: m.shards.iter().all(|s| db.join(&s.path).exists()),
+            complete: m.shards.iter().all(|s| db.join(&s.path).exists())
+                && m.index.iter().all(|ix| {
+                    db.join(&ix.codebook.path).exists() && ix.codes.iter().all(|c| db.join(&c.path).exists())
+                }),
             live: m == live,
         });
     }
@@ -178,7 +181,10 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
     }
     let files = |m: &Manifest| -> Vec<PathBuf> {
         let shards = m.shards.iter().map(|s| db.join(&s.path));
-        shards.chain(m.map.iter().map(|map| db.join(&map.path))).collect()
+        let index = m.index.iter().flat_map(|ix| {
+            std::iter::once(db.join(&ix.codebook.path)).chain(ix.codes.iter().map(|c| db.join(&c.path)))
+        });
+        shards.chain(m.map.iter().map(|map| db.join(&map.path))).chain(index).collect()
     };
     let mut referenced: BTreeSet<PathBuf> = files(&live).into_iter().collect();
     for n in kept {
@@ -197,7 +203,7 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
                 summary.files_removed += 1;
             }
         }
-        if dir.starts_with(db.join(super::layout::PLACE_DIR)) {
+        if dir.starts_with(db.join(super::layout::PLACE_DIR)) || dir.starts_with(db.join(super::layout::INDEX_DIR)) {
             // A level folder left empty (a level dropped, or the legacy layout moved): only when empty.
             let _ = std::fs::remove_dir(&dir);
         }

@@ -96,6 +96,12 @@ pub struct EvalOptions {
     /// Add HE-VPR(K) modes whose height stage is restricted to each photo's height label (the query set's
     /// height, or the photo's height above take-off) within this tolerance, metres.
     pub height_prior_m: Option<f64>,
+    /// Place index kinds searched beside the database's own, each with its own modes: `exact` scans the
+    /// full descriptors; a compact kind the database lacks is trained in memory on its descriptors (the
+    /// database's budget and seed, else `index_spec`'s).
+    pub index_kinds: Vec<crate::quantise::IndexKind>,
+    /// Bytes per tile, lists and seed of an index trained in memory.
+    pub index_spec: Option<crate::quantise::IndexSpec>,
 }
 
 /// The lookup an evaluation takes as the default one: the lookup its localisation stage refines.
@@ -142,6 +148,8 @@ impl Default for EvalOptions {
             lookup: DefaultLookup::Database,
             photo: crate::photo::PhotoReading::default(),
             height_prior_m: None,
+            index_kinds: Vec::new(),
+            index_spec: None,
         }
     }
 }
@@ -168,8 +176,14 @@ pub struct ModeReport {
     pub heading_error_deg_mean: Option<f64>,
     /// Recall at each of RECALL_NS, by threshold in metres.
     pub place_recall: BTreeMap<String, Vec<f64>>,
-    /// Mean over queries of descriptor bytes searched over the full database's.
+    /// Mean over queries of descriptor bytes searched (codes scanned and full descriptors re-ranked,
+    /// with a compact index) over the full database's descriptors: the paper's memory measure.
     pub memory_usage: f64,
+    /// The place index searched: `exact`, or a compact one (kind, bytes per tile, lists, re-ranked).
+    pub index: String,
+    /// Mean bytes a lookup read from files: level data loaded into memory and the short list's full
+    /// descriptors.
+    pub bytes_read_mean: f64,
     /// (R@1 + R@5 + R@10) over full search's, by threshold.
     pub performance_ratio: BTreeMap<String, Option<f64>>,
     pub levels_searched_mean: f64,

@@ -226,7 +226,7 @@ fn place_table(s: &mut String, r: &Report) {
     }
     let _ = writeln!(
         s,
-        "{head} Memory usage | Levels searched | Fallbacks |\n{rule}---|---|---|"
+        "{head} Memory usage | Read per lookup | Index | Levels searched | Fallbacks |\n{rule}---|---|---|---|---|"
     );
     for m in &r.modes {
         let mut row = format!("| {} |", m.name);
@@ -241,8 +241,10 @@ fn place_table(s: &mut String, r: &Report) {
         }
         let _ = writeln!(
             row,
-            " {}% | {:.2} | {} |",
+            " {}% | {} | {} | {:.2} | {} |",
             pct(m.memory_usage),
+            human_bytes(m.bytes_read_mean),
+            m.index,
             m.levels_searched_mean,
             m.fallbacks
         );
@@ -255,6 +257,15 @@ fn place_table(s: &mut String, r: &Report) {
             "Queries with no tile within {t} m (left out of place recall at {t} m): {}.",
             r.no_positive[&super::threshold_key(*t)]
         );
+    }
+}
+
+/// Bytes in binary units.
+fn human_bytes(b: f64) -> String {
+    match b {
+        b if b >= 1024.0 * 1024.0 => format!("{:.1} MiB", b / (1024.0 * 1024.0)),
+        b if b >= 1024.0 => format!("{:.1} KiB", b / 1024.0),
+        b => format!("{b:.0} B"),
     }
 }
 

@@ -247,13 +247,13 @@ struct Mode {
 }
 
 /// Full search and HE-VPR(K) for each K, in each heading mode.
-fn search_modes(e: &Encoded, ks: &[usize], prior: bool) -> Vec<Mode> {
+fn search_modes(e: &Encoded, ks: &[usize], prior: bool, label: &str) -> Vec<Mode> {
     let top = *RECALL_NS.iter().max().expect("non-empty");
     let mut modes = Vec::new();
     for (hi, &mode) in e.headings.iter().enumerate() {
         let suffix = match mode {
-            HeadingMode::Unknown if e.headings.len() > 1 => format!(", heading unknown (R={})", e.rotations),
-            _ => String::new(),
+            HeadingMode::Unknown if e.headings.len() > 1 => format!(", heading unknown (R={}){label}", e.rotations),
+            _ => label.to_string(),
         };
         let full = LookupOptions {
             heights_top: 1,
@@ -321,7 +321,7 @@ fn run_mode(
     let n = truth.xy.len();
     let full_bytes = searcher.full_bytes() as f64;
     let mut stage: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
-    let (mut usage, mut levels_n, mut fallbacks) = (0.0, 0.0, 0);
+    let (mut usage, mut levels_n, mut fallbacks, mut read) = (0.0, 0.0, 0, 0.0);
     let mut heading_errors = Vec::new();
     let answers = e.batches[mode.heading].answer_in_batches(searcher, mode.lookup, opts.batch_size.max(1))?;
     let prior = mode
@@ -332,6 +332,7 @@ fn run_mode(
     for (i, a) in answers.into_iter().enumerate() {
         let (x, y) = truth.xy[i];
         usage += a.bytes_searched as f64 / full_bytes;
+        read += a.bytes_loaded as f64;
         levels_n += a.levels_searched.len() as f64;
         fallbacks += a.fallback as usize;
         let enc = a.times.encode_ms;
@@ -392,6 +393,8 @@ fn run_mode(
             .then(|| heading_errors.iter().sum::<f64>() / heading_errors.len() as f64),
         place_recall,
         memory_usage: usage / n as f64,
+        index: index_label(searcher),
+        bytes_read_mean: read / n as f64,
         performance_ratio: ratio,
         levels_searched_mean: levels_n / n as f64,
         fallbacks,
@@ -470,13 +473,82 @@ fn blank_outcomes(truth: &Truth, height_hits: &[Vec<f64>]) -> Vec<QueryOutcome> 
         .collect()
 }
 
+/// The place index a searcher scans, as a report names it.
+fn index_label(searcher: &Searcher) -> String {
+    match searcher.index() {
+        None => "exact".into(),
+        Some(ix) => {
+            let e = &ix.entry;
+            let lists = if e.lists > 1 {
+                let p = searcher.index_params;
+                let probes = if p.probes == 0 { crate::search::IndexParams::default_probes(e.lists) } else { p.probes.min(e.lists) };
+                format!(", {probes} of {} lists", e.lists)
+            } else {
+                String::new()
+            };
+            format!("{} {} B{lists}, {} re-ranked", e.kind, e.bytes_per_tile, searcher.index_params.rerank)
+        }
+    }
+}
+
+/// The modes of every index kind asked for beside the database's own: each kind searched by its own
+/// modes (names marked with the kind), the database's index restored after.
+fn search_other_indexes(
+    e: &Encoded,
+    (searcher, opts): (&Searcher, &EvalOptions),
+    truth: &Truth,
+    outcomes: &mut [QueryOutcome],
+) -> Result<Vec<ModeReport>, EvalError> {
+    use crate::quantise::{IndexKind, IndexSpec};
+    let own = searcher.index();
+    let own_kind = own.as_ref().map_or(IndexKind::Exact, |i| i.kind());
+    let mut out = Vec::new();
+    for &kind in opts.index_kinds.iter().filter(|&&k| k != own_kind) {
+        let index = match kind {
+            IndexKind::Exact => None,
+            kind => {
+                let tiles = searcher.manifest.tiles();
+                let base = own.as_ref().map(|i| IndexSpec {
+                    kind,
+                    bytes_per_tile: i.entry.bytes_per_tile,
+                    lists: if i.entry.lists > 1 { i.entry.lists } else { IndexSpec::lists_for(tiles) },
+                    seed: i.entry.seed,
+                });
+                let spec = IndexSpec {
+                    kind,
+                    ..opts.index_spec.or(base).unwrap_or(IndexSpec {
+                        kind,
+                        bytes_per_tile: IndexSpec::DEFAULT_BYTES_PER_TILE,
+                        lists: IndexSpec::lists_for(tiles),
+                        seed: 0,
+                    })
+                };
+                let levels = searcher.levels_with_shards()?;
+                let dims = searcher.manifest.encoder.place_dims;
+                let ix = crate::search::CompactIndex::in_memory(spec, levels, dims).map_err(|err| {
+                    FileError::new(&searcher.db.join(MANIFEST), format!("a {kind} index for the evaluation: {err}"))
+                })?;
+                Some(std::sync::Arc::new(ix))
+            }
+        };
+        searcher.set_index(index);
+        let label = format!(" [{kind}]");
+        let r = search_every_mode(e, (searcher, opts), truth, outcomes, &label);
+        searcher.set_index(own.clone());
+        out.extend(r?);
+    }
+    Ok(out)
+}
+
 /// Every search mode in turn (full search's recall first, which the HE-VPR(K) ratios divide by), each
-/// query's hits recorded in `outcomes`. The two-stage default a database's self-check chose is one of them.
+/// query's hits recorded in `outcomes`, mode names ending in `label`. The two-stage default a database's
+/// self-check chose is one of them.
 fn search_every_mode(
     e: &Encoded,
     (searcher, opts): (&Searcher, &EvalOptions),
     truth: &Truth,
     outcomes: &mut [QueryOutcome],
+    label: &str,
 ) -> Result<Vec<ModeReport>, EvalError> {
     let mut full_recall = FullRecall::new();
     let mut ks = opts.ks.clone();
@@ -486,7 +558,7 @@ fn search_every_mode(
         ks.push(own.heights_top);
         ks.sort_unstable();
     }
-    search_modes(e, &ks, opts.height_prior_m.is_some())
+    search_modes(e, &ks, opts.height_prior_m.is_some(), label)
         .iter()
         .map(|mode| run_mode(mode, e, (searcher, opts), truth, outcomes, &mut full_recall))
         .collect()
@@ -601,7 +673,8 @@ pub(super) fn run(
         .map(|hs| hs.into_iter().map(|h| m.levels[h.level].centre_m).collect())
         .collect();
     let mut outcomes = blank_outcomes(&truth, &height_hits);
-    let modes = search_every_mode(&e, (searcher, opts), &truth, &mut outcomes)?;
+    let mut modes = search_every_mode(&e, (searcher, opts), &truth, &mut outcomes, "")?;
+    modes.extend(search_other_indexes(&e, (searcher, opts), &truth, &mut outcomes)?);
     let search_s = t_search.elapsed().as_secs_f64();
     let height = height_report(m, &height_hits, &outcomes);
 

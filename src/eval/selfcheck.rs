@@ -343,6 +343,8 @@ mod tests {
             heading_error_deg_mean: None,
             place_recall: BTreeMap::new(),
             memory_usage: 0.0,
+            index: "exact".into(),
+            bytes_read_mean: 0.0,
             performance_ratio: BTreeMap::new(),
             levels_searched_mean: 0.0,
             fallbacks: 0,

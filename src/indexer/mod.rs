@@ -5,6 +5,7 @@
 
 mod encode;
 mod height;
+pub mod index;
 mod map;
 mod parts;
 mod update;
@@ -137,6 +138,40 @@ pub struct BuildSummary {
     pub map_bytes: u64,
     pub map_s: f64,
     pub total_s: f64,
+    /// Why the snapshot's index is exact although the recipe asks for another kind.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub index_note: Option<String>,
+}
+
+/// The index a snapshot gets: the recipe's; where the recipe says exact, the kind the previous snapshot
+/// was given (`hevpr index build`); its lists where the recipe leaves them to the tile count and the
+/// rest agrees, so that the codebooks are reused.
+fn index_spec(
+    recipe: &crate::recipe::IndexSection,
+    keep: Option<&crate::database::IndexEntry>,
+    tiles: usize,
+) -> crate::quantise::IndexSpec {
+    use crate::quantise::{IndexKind, IndexSpec};
+    match keep {
+        Some(ix) if recipe.kind == IndexKind::Exact => IndexSpec {
+            kind: ix.kind,
+            bytes_per_tile: ix.bytes_per_tile,
+            lists: ix.lists,
+            seed: ix.seed,
+        },
+        Some(ix)
+            if recipe.lists.is_none()
+                && recipe.kind == ix.kind
+                && recipe.bytes_per_tile == ix.bytes_per_tile
+                && recipe.seed == ix.seed =>
+        {
+            IndexSpec {
+                lists: ix.lists,
+                ..recipe.spec(tiles)
+            }
+        }
+        _ => recipe.spec(tiles),
+    }
 }
 
 /// Builds the database of `recipe` with `encoder` into `opts.out`.
@@ -266,6 +301,8 @@ struct Pipeline<'a> {
     summary: BuildSummary,
     timings: Timings,
     start: Instant,
+    /// The index of the snapshot this run follows (a rerun's or an update's), kept where it still fits.
+    keep_index: Option<crate::database::IndexEntry>,
 }
 
 impl<'a> Pipeline<'a> {
@@ -300,6 +337,10 @@ impl<'a> Pipeline<'a> {
             journal.adopt(m);
         }
         journal.store(db)?;
+        let keep_index = adopt
+            .as_ref()
+            .and_then(|m| m.index.clone())
+            .or_else(|| previous.and_then(|p| p.index().cloned()));
         Ok(Pipeline {
             recipe,
             encoder,
@@ -314,6 +355,7 @@ impl<'a> Pipeline<'a> {
             summary: BuildSummary::default(),
             timings: Timings::default(),
             start,
+            keep_index,
         })
     }
 
@@ -515,7 +557,7 @@ impl<'a> Pipeline<'a> {
     }
 
     fn publish(
-        self,
+        mut self,
         levels: Vec<LevelEntry>,
         shards: Vec<ShardEntry>,
         map: Option<MapEntry>,
@@ -556,6 +598,7 @@ impl<'a> Pipeline<'a> {
             shards,
             map,
             self_check: None,
+            index: None,
         };
         let level_changes = match previous {
             Some(p) => p.accept_levels(&manifest)?,
@@ -571,6 +614,10 @@ impl<'a> Pipeline<'a> {
                 &self.projjson,
             )?,
             None => {
+                let spec = index_spec(&self.recipe.index, self.keep_index.as_ref(), manifest.tiles());
+                let (entry, note, _) = index::index_for(self.db, &manifest, spec, self.keep_index.as_ref())?;
+                manifest.index = entry;
+                self.summary.index_note = note;
                 snapshots::number_and_keep_check(self.db, &mut manifest);
                 snapshots::publish(self.db, &manifest)?;
             }

@@ -188,6 +188,9 @@ pub struct AssembleSummary {
     pub shards_merged: usize,
     pub bytes: u64,
     pub total_s: f64,
+    /// Why the database's index is exact although the recipe asks for another kind.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub index_note: Option<String>,
 }
 
 /// Checks that `parts` are every part of one build (one recipe, one encoder, each part once, every
@@ -285,8 +288,18 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
         shards: all,
         map,
         self_check: None,
+        index: None,
         ..template.clone()
     };
+    // The codebooks are trained once, on the assembled database's descriptors.
+    let recipe_path = Path::new(template.recipe_path.as_deref().unwrap_or("recipe.toml"));
+    let section = Recipe::parse(recipe_path, &template.recipe)
+        .map(|r| r.index)
+        .map_err(|e| BuildError::file(recipe_path, e))?;
+    let spec = section.spec(manifest.tiles());
+    let (entry, note, _) = super::index::index_for(out, &manifest, spec, None)?;
+    manifest.index = entry;
+    summary.index_note = note;
     snapshots::number_and_keep_check(out, &mut manifest);
     snapshots::publish(out, &manifest)?;
     summary.bytes = manifest.total_bytes();

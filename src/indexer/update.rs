@@ -42,6 +42,13 @@ pub(super) struct Previous<'a> {
     policy: ChangePolicy,
 }
 
+impl Previous<'_> {
+    /// The previous snapshot's compact index.
+    pub(super) fn index(&self) -> Option<&crate::database::IndexEntry> {
+        self.manifest.index.as_ref()
+    }
+}
+
 /// One level of the previous snapshot.
 #[derive(Default)]
 pub(super) struct OldLevel {

@@ -52,6 +52,7 @@ pub struct Recipe {
     pub encoder: EncoderSpec,
     pub refine: RefineSpec,
     pub self_check: SelfCheckSpec,
+    pub index: IndexSection,
     pub output: Option<OutputSpec>,
 }
 
@@ -72,6 +73,8 @@ struct RawRecipe {
     refine: RefineSpec,
     #[serde(default)]
     self_check: SelfCheckSpec,
+    #[serde(default)]
+    index: IndexSection,
     output: Option<OutputSpec>,
 }
 
@@ -370,6 +373,50 @@ fn default_check_realism() -> RealismLevel {
     RealismLevel::Mild
 }
 
+/// `[index]`: the place index lookups search: every full descriptor (`exact`), or product-quantisation
+/// codes learned from the database's own descriptors (`pq`, `ivf-pq`), their short list re-ranked exactly.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IndexSection {
+    #[serde(default)]
+    pub kind: crate::choice::IndexKind,
+    /// Code bytes per tile; must divide the place descriptor's dimensions.
+    #[serde(default = "default_index_bytes")]
+    pub bytes_per_tile: usize,
+    /// Inverted lists of `ivf-pq`; default from the tile count.
+    pub lists: Option<usize>,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+impl Default for IndexSection {
+    fn default() -> Self {
+        IndexSection {
+            kind: crate::choice::IndexKind::Exact,
+            bytes_per_tile: default_index_bytes(),
+            lists: None,
+            seed: 0,
+        }
+    }
+}
+
+impl IndexSection {
+    /// The spec for a database of `tiles`.
+    pub fn spec(&self, tiles: usize) -> crate::quantise::IndexSpec {
+        crate::quantise::IndexSpec {
+            kind: self.kind,
+            bytes_per_tile: self.bytes_per_tile,
+            lists: self.lists.unwrap_or_else(|| crate::quantise::IndexSpec::lists_for(tiles)),
+            seed: self.seed,
+        }
+        .normalised()
+    }
+}
+
+fn default_index_bytes() -> usize {
+    crate::quantise::IndexSpec::DEFAULT_BYTES_PER_TILE
+}
+
 /// `[output]`: where the database is written.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -414,6 +461,7 @@ impl Recipe {
             encoder: raw.encoder,
             refine: raw.refine,
             self_check: raw.self_check,
+            index: raw.index,
             output: raw.output,
         };
         recipe.validate()?;

@@ -211,6 +211,18 @@ impl Recipe {
                 format!("{} is more than {}", self.self_check.photos, super::MAX_CHECK_PHOTOS),
             ));
         }
+        if self.index.bytes_per_tile == 0 {
+            return Err(self.invalid("index.bytes_per_tile", "must be at least 1 (one byte per subspace)"));
+        }
+        if self.index.lists == Some(0) {
+            return Err(self.invalid("index.lists", "must be at least 1"));
+        }
+        if self.index.lists.is_some() && self.index.kind != crate::choice::IndexKind::IvfPq {
+            return Err(self.invalid(
+                "index.lists",
+                format!("applies to kind = \"ivf-pq\" only, not {:?}", self.index.kind.to_string()),
+            ));
+        }
         Ok(())
     }
 

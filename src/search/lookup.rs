@@ -148,6 +148,11 @@ impl Locator {
         &self.searcher
     }
 
+    /// The database, to change how it searches (its index and the index's parameters).
+    pub fn searcher_mut(&mut self) -> &mut Searcher {
+        &mut self.searcher
+    }
+
     pub fn encoder(&self) -> &Encoder {
         &self.encoder
     }

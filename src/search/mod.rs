@@ -5,11 +5,12 @@
 //! against the manifest first. [`lookup`] is the one path from images to answers.
 
 mod cache;
-mod kernel;
+pub mod compact;
 pub mod lookup;
 
 pub use cache::{CacheStats, LevelCache};
-pub use kernel::{dot, dot_f16, products_into, scores, scores_batch, top_n};
+pub use compact::{CompactCost, CompactIndex, IndexParams, DEFAULT_RERANK};
+pub use crate::kernel::{dot, dot_f16, products_into, scores, scores_batch, top_n};
 pub use lookup::{
     Locator, LookupError, Orientation, PhotoOptions, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS,
     MAX_ROTATIONS,
@@ -187,6 +188,10 @@ pub struct Searcher {
     height_levels: Vec<usize>,
     height: DescriptorMatrix,
     cache: LevelCache<LevelMatrix>,
+    /// The compact place index lookups scan instead of the full descriptors, when there is one;
+    /// swappable while shared, so that an evaluation compares index kinds on one opened database.
+    index: std::sync::RwLock<Option<Arc<CompactIndex>>>,
+    pub index_params: IndexParams,
 }
 
 impl Searcher {
@@ -216,13 +221,37 @@ impl Searcher {
                 ),
             ));
         }
+        let index = std::sync::RwLock::new(CompactIndex::open(db, &manifest, budget_bytes)?.map(Arc::new));
         Ok(Searcher {
             db: db.to_path_buf(),
             manifest,
             height_levels,
             height,
             cache: LevelCache::new(budget_bytes),
+            index,
+            index_params: IndexParams::default(),
         })
+    }
+
+    /// The compact index lookups scan, if any.
+    pub fn index(&self) -> Option<Arc<CompactIndex>> {
+        self.index.read().expect("index lock").clone()
+    }
+
+    /// Searches by `index` from now on (`None`: every full descriptor, exactly).
+    pub fn set_index(&self, index: Option<Arc<CompactIndex>>) {
+        *self.index.write().expect("index lock") = index;
+    }
+
+    /// Each level's matrix with the place shards its rows came from and their row counts, in order: what
+    /// [`CompactIndex::in_memory`] trains on.
+    pub fn levels_with_shards(&self) -> Result<Vec<(Arc<LevelMatrix>, Vec<(String, usize)>)>, DatabaseError> {
+        (0..self.manifest.levels.len())
+            .map(|l| {
+                let shards = self.manifest.place_shards(l).map(|s| (s.path.clone(), s.rows)).collect();
+                Ok((self.level(l)?.0, shards))
+            })
+            .collect()
     }
 
     /// Levels that hold tiles.
@@ -438,6 +467,34 @@ impl Searcher {
         let height_ms = if opts.full { 0.0 } else { per_query_ms(t, count) };
 
         let t = Instant::now();
+        if let Some(index) = self.index() {
+            use rayon::prelude::*;
+            let pd = q.place_dim;
+            let found: Vec<Result<(Vec<PlaceHit>, CompactCost), DatabaseError>> = answers
+                .par_iter()
+                .enumerate()
+                .map(|(i, a)| {
+                    index.search(
+                        &self.db,
+                        &self.manifest,
+                        &q.place[i * pd..(i + 1) * pd],
+                        &a.levels_searched,
+                        self.index_params,
+                        opts.top,
+                    )
+                })
+                .collect();
+            let place_ms = per_query_ms(t, count);
+            for (a, f) in answers.iter_mut().zip(found) {
+                let (hits, cost) = f?;
+                a.hits = hits;
+                a.bytes_searched = cost.scanned + cost.reranked;
+                a.bytes_loaded = cost.read;
+                a.times.height_ms = height_ms;
+                a.times.place_ms = place_ms;
+            }
+            return Ok(answers);
+        }
         let mut wanted: Vec<usize> = answers.iter().flat_map(|a| a.levels_searched.clone()).collect();
         wanted.sort_unstable();
         wanted.dedup();

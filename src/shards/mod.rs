@@ -1,13 +1,20 @@
-//! Shards: the Parquet files of a database. One schema per kind (place, height), defined once here;
+//! Shards: the Parquet files of a database. One schema per kind (place, height, and the compact index's
+//! codebook and codes), defined once here;
 //! descriptors as a typed FixedSizeList of f16 or f32 so any Parquet reader sees float vectors; GeoParquet
 //! 1.1 metadata on place shards; provenance under `hevpr.*` keys; and a fast path that loads a descriptor
 //! column straight from its pages into one contiguous matrix.
 
+mod codes;
 mod read;
 mod write;
 
+pub use codes::{
+    codebook_schema, codes_metadata, codes_schema, footer_value, read_codebook, read_codes_shard, write_codebook,
+    write_codes_shard, CodebookTables, CodesShard,
+};
+
 pub use read::{
-    read_descriptors, read_descriptors_arrow, read_facts, read_height_levels, read_height_rows, read_place_rows,
+    read_descriptor_rows, read_descriptors, read_descriptors_arrow, read_facts, read_height_levels, read_height_rows, read_place_rows,
     DescriptorMatrix, ShardFacts,
 };
 pub use write::{

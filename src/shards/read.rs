@@ -265,17 +265,62 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
     }))
 }
 
+/// The descriptors of rows `rows` (ascending, distinct) of a place or height shard, in that order:
+/// only the pages that hold them are read, by the file's page index, so a short list costs its own
+/// rows and not the shard.
+pub fn read_descriptor_rows(path: &Path, rows: &[usize]) -> Result<DescriptorMatrix, ShardError> {
+    use parquet::arrow::arrow_reader::{ArrowReaderOptions, RowSelection, RowSelector};
+    if rows.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(ShardError::file(path, "rows to read must be ascending and distinct"));
+    }
+    let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
+    let options = ArrowReaderOptions::new().with_offset_index_policy(parquet::file::metadata::PageIndexPolicy::Optional);
+    let builder =
+        ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).map_err(|e| ShardError::file(path, e))?;
+    let total = builder.metadata().file_metadata().num_rows() as usize;
+    if let Some(&bad) = rows.iter().find(|&&r| r >= total) {
+        return Err(ShardError::file(path, format!("has {total} rows; row {bad} was asked for")));
+    }
+    let mut selectors = Vec::new();
+    let mut at = 0;
+    for &r in rows {
+        if r > at {
+            selectors.push(RowSelector::skip(r - at));
+        }
+        selectors.push(RowSelector::select(1));
+        at = r + 1;
+    }
+    if total > at {
+        selectors.push(RowSelector::skip(total - at));
+    }
+    let mask = ProjectionMask::columns(builder.parquet_schema(), [col::DESCRIPTOR]);
+    let reader = builder
+        .with_projection(mask)
+        .with_row_selection(RowSelection::from(selectors))
+        .build()
+        .map_err(|e| ShardError::file(path, e))?;
+    collect_descriptors(path, reader)
+}
+
 /// Reads the descriptor column through arrow's list decoding: the general path for any writer's files.
 pub fn read_descriptors_arrow(path: &Path) -> Result<DescriptorMatrix, ShardError> {
     let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ShardError::file(path, e))?;
     let mask = ProjectionMask::columns(builder.parquet_schema(), [col::DESCRIPTOR]);
-    let (mut f16s, mut f32s, mut rows, mut dims) = (Vec::new(), Vec::new(), 0, 0);
-    for batch in builder
+    let reader = builder
         .with_projection(mask)
         .build()
-        .map_err(|e| ShardError::file(path, e))?
-    {
+        .map_err(|e| ShardError::file(path, e))?;
+    collect_descriptors(path, reader)
+}
+
+/// The descriptor column of every batch `reader` gives, as one matrix.
+fn collect_descriptors(
+    path: &Path,
+    reader: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
+) -> Result<DescriptorMatrix, ShardError> {
+    let (mut f16s, mut f32s, mut rows, mut dims) = (Vec::new(), Vec::new(), 0, 0);
+    for batch in reader {
         let b = batch.map_err(|e| ShardError::file(path, e))?;
         let list = column::<FixedSizeListArray>(&b, col::DESCRIPTOR, path)?;
         dims = list.value_length() as usize;

@@ -106,7 +106,7 @@ fn encode(path: &Path, schema: SchemaRef, batch: &RecordBatch, props: WriterProp
 
 /// Writes `batch` into `dir` as `<stem>-<sha256 prefix>.parquet`, aside then renamed: the name changes
 /// with the content, so a file an existing manifest lists is never replaced.
-fn write_file(
+pub(super) fn write_file(
     dir: &Path,
     stem: &str,
     schema: SchemaRef,

@@ -9,6 +9,7 @@ mod encoder;
 mod eval;
 mod heading;
 mod hostile;
+mod index;
 mod localise;
 mod map;
 mod map_page;

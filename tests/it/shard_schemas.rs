@@ -138,6 +138,31 @@ fn manifest_schema_matches_a_built_manifest() {
             advice: Some("train".into()),
             seconds: 1.0,
         }),
+        index: Some(hevpr::database::IndexEntry {
+            kind: hevpr::quantise::IndexKind::IvfPq,
+            bytes_per_tile: 256,
+            lists: 16,
+            seed: 0,
+            created_by: "hevpr".into(),
+            trained_rows: 100,
+            trained_tiles: 100,
+            trained_error: 0.2,
+            since_tiles: 0,
+            since_error: 0.0,
+            codebook: hevpr::database::IndexFile {
+                path: "index/codebook-0-0.parquet".into(),
+                bytes: 1,
+                sha256: "0".repeat(64),
+            },
+            codes: vec![hevpr::database::CodesEntry {
+                level: 0,
+                place: "place/centre_m=100/part-00000-0.parquet".into(),
+                path: "index/centre_m=100/codes-0.parquet".into(),
+                rows: 1,
+                bytes: 1,
+                sha256: "0".repeat(64),
+            }],
+        }),
     };
     manifest_agrees(&serde_json::to_value(&m).unwrap());
 }

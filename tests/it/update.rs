@@ -15,7 +15,7 @@ const BLOCK: (usize, usize, usize, usize) = (120, 90, 80, 60);
 
 /// A copy of the sample imagery with `BLOCK` inverted in every band; returns its path and the block's
 /// ground rectangle (min x, min y, max x, max y) and pixel size.
-fn modified_copy(dir: &Path) -> (PathBuf, [f64; 4], f64) {
+pub(crate) fn modified_copy(dir: &Path) -> (PathBuf, [f64; 4], f64) {
     let src = gdal::Dataset::open(sample("haiti_rgbn_5m.tif")).unwrap();
     let out = dir.join("haiti_rgbn_5m_new.tif");
     let driver = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
