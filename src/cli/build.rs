@@ -255,7 +255,10 @@ pub fn run_info(a: InfoArgs) -> CliResult {
         v["total_bytes"] = m.total_bytes().into();
         v["verified"] = a.verify.into();
         let (dims, tiles) = (m.encoder.place_dims, m.tiles());
-        let exact = (dims as u64 * m.encoder.dtype.bytes(), tiles as u64 * dims as u64 * m.encoder.dtype.bytes());
+        let exact = (
+            dims as u64 * m.encoder.dtype.bytes(),
+            tiles as u64 * dims as u64 * m.encoder.dtype.bytes(),
+        );
         v["place_index"] = match &m.index {
             Some(ix) => serde_json::json!({
                 "kind": ix.kind.to_string(),

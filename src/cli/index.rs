@@ -127,7 +127,11 @@ fn print_summary(db: &std::path::Path, s: &IndexSummary) {
         println!("note: {note}");
     }
     match s.kind {
-        IndexKind::Exact => println!("{}: exact index (every full descriptor), snapshot {}", db.display(), s.snapshot),
+        IndexKind::Exact => println!(
+            "{}: exact index (every full descriptor), snapshot {}",
+            db.display(),
+            s.snapshot
+        ),
         kind => {
             println!(
                 "{}: {kind} index, {} bytes per tile{}, {} tiles; codebooks trained on {} descriptors (seed {}), codes lose {:.1}% of their energy",

@@ -171,8 +171,11 @@ pub fn is_resumable(db: &Path) -> bool {
                 SNAPSHOTS_DIR => only(&db.join(SNAPSHOTS_DIR), &|n, d| !d && n.ends_with(".json")),
                 MAP_DIR => only(&db.join(MAP_DIR), &|n, d| !d && n.ends_with(".tif")),
                 INDEX_DIR => only(&db.join(INDEX_DIR), &|n, d| {
-                    let file = |n: &str, d: bool| !d && n.ends_with(".parquet") && (n.starts_with("codebook-") || n.starts_with("codes-"));
-                    file(n, d) || (d && n.starts_with(&format!("{LEVEL_KEY}=")) && only(&db.join(INDEX_DIR).join(n), &file))
+                    let file = |n: &str, d: bool| {
+                        !d && n.ends_with(".parquet") && (n.starts_with("codebook-") || n.starts_with("codes-"))
+                    };
+                    file(n, d)
+                        || (d && n.starts_with(&format!("{LEVEL_KEY}=")) && only(&db.join(INDEX_DIR).join(n), &file))
                 }),
                 _ => false,
             }

@@ -280,8 +280,9 @@ impl IndexEntry {
 
     /// Bytes the index holds in memory for `tiles`: the codes, each code's list and the codebooks.
     pub fn memory_bytes(&self, tiles: usize, dims: usize) -> u64 {
-        let books = 4 * (self.bytes_per_tile * crate::quantise::CENTROIDS * (dims / self.bytes_per_tile.max(1))
-            + if self.lists > 1 { self.lists * dims } else { 0 });
+        let books = 4
+            * (self.bytes_per_tile * crate::quantise::CENTROIDS * (dims / self.bytes_per_tile.max(1))
+                + if self.lists > 1 { self.lists * dims } else { 0 });
         (tiles * (self.bytes_per_tile + 4)) as u64 + books as u64
     }
 }
@@ -641,11 +642,17 @@ impl Manifest {
     /// the place shard it encodes. Run each time one is opened.
     pub fn check_codes(&self, db: &Path, c: &CodesEntry) -> Result<(), DatabaseError> {
         let path = db.join(&c.path);
-        let ix = self.index.as_ref().ok_or_else(|| DatabaseError::file(&path, "the manifest has no index"))?;
+        let ix = self
+            .index
+            .as_ref()
+            .ok_or_else(|| DatabaseError::file(&path, "the manifest has no index"))?;
         let facts = shards::read_facts(&path)?;
         let value = |key| shards::footer_value(&path, key);
         let problem = if facts.kind.as_deref() != Some("codes") {
-            Some(format!("is a {:?} file, not a codes shard", facts.kind.unwrap_or_default()))
+            Some(format!(
+                "is a {:?} file, not a codes shard",
+                facts.kind.unwrap_or_default()
+            ))
         } else if facts.rows != c.rows {
             Some(format!("holds {} rows, the manifest says {}", facts.rows, c.rows))
         } else if value(crate::names::meta::CODEBOOK)?.as_deref() != Some(ix.codebook.sha256.as_str()) {
@@ -660,7 +667,10 @@ impl Manifest {
             None
         };
         match problem {
-            Some(p) => Err(DatabaseError::file(&path, format!("{p}: the index is damaged; rebuild it with hevpr index rebuild"))),
+            Some(p) => Err(DatabaseError::file(
+                &path,
+                format!("{p}: the index is damaged; rebuild it with hevpr index rebuild"),
+            )),
             None => Ok(()),
         }
     }

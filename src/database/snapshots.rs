@@ -184,7 +184,10 @@ pub fn gc(db: &Path, keep: Option<usize>) -> Result<GcSummary, DatabaseError> {
         let index = m.index.iter().flat_map(|ix| {
             std::iter::once(db.join(&ix.codebook.path)).chain(ix.codes.iter().map(|c| db.join(&c.path)))
         });
-        shards.chain(m.map.iter().map(|map| db.join(&map.path))).chain(index).collect()
+        shards
+            .chain(m.map.iter().map(|map| db.join(&map.path)))
+            .chain(index)
+            .collect()
     };
     let mut referenced: BTreeSet<PathBuf> = files(&live).into_iter().collect();
     for n in kept {

@@ -481,12 +481,19 @@ fn index_label(searcher: &Searcher) -> String {
             let e = &ix.entry;
             let lists = if e.lists > 1 {
                 let p = searcher.index_params;
-                let probes = if p.probes == 0 { crate::search::IndexParams::default_probes(e.lists) } else { p.probes.min(e.lists) };
+                let probes = if p.probes == 0 {
+                    crate::search::IndexParams::default_probes(e.lists)
+                } else {
+                    p.probes.min(e.lists)
+                };
                 format!(", {probes} of {} lists", e.lists)
             } else {
                 String::new()
             };
-            format!("{} {} B{lists}, {} re-ranked", e.kind, e.bytes_per_tile, searcher.index_params.rerank)
+            format!(
+                "{} {} B{lists}, {} re-ranked",
+                e.kind, e.bytes_per_tile, searcher.index_params.rerank
+            )
         }
     }
 }
@@ -511,7 +518,11 @@ fn search_other_indexes(
                 let base = own.as_ref().map(|i| IndexSpec {
                     kind,
                     bytes_per_tile: i.entry.bytes_per_tile,
-                    lists: if i.entry.lists > 1 { i.entry.lists } else { IndexSpec::lists_for(tiles) },
+                    lists: if i.entry.lists > 1 {
+                        i.entry.lists
+                    } else {
+                        IndexSpec::lists_for(tiles)
+                    },
                     seed: i.entry.seed,
                 });
                 let spec = IndexSpec {
@@ -526,7 +537,10 @@ fn search_other_indexes(
                 let levels = searcher.levels_with_shards()?;
                 let dims = searcher.manifest.encoder.place_dims;
                 let ix = crate::search::CompactIndex::in_memory(spec, levels, dims).map_err(|err| {
-                    FileError::new(&searcher.db.join(MANIFEST), format!("a {kind} index for the evaluation: {err}"))
+                    FileError::new(
+                        &searcher.db.join(MANIFEST),
+                        format!("a {kind} index for the evaluation: {err}"),
+                    )
                 })?;
                 Some(std::sync::Arc::new(ix))
             }

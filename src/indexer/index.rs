@@ -54,22 +54,27 @@ pub fn index_for(
     }
     let spec = spec.normalised();
     let place: Vec<_> = m.shards.iter().filter(|s| s.kind == ShardKind::Place).collect();
-    let reuse = reuse.filter(|ix| ix.kind == spec.kind && ix.bytes_per_tile == spec.bytes_per_tile && ix.lists == spec.lists && ix.seed == spec.seed);
+    let reuse = reuse.filter(|ix| {
+        ix.kind == spec.kind
+            && ix.bytes_per_tile == spec.bytes_per_tile
+            && ix.lists == spec.lists
+            && ix.seed == spec.seed
+    });
     let (books, mut entry) = match reuse {
         Some(ix) => (load_codebook(db, ix)?, ix.clone()),
-        None => {
-            match train(db, m, spec)? {
-                Ok(trained) => trained,
-                Err(QuantiseError::TooFewRows { rows, need }) => {
-                    let note = format!(
-                        "{rows} tiles are too few to train {} codebooks (they need at least {need}): the index stays exact",
-                        spec.kind
-                    );
-                    return Ok((None, Some(note), (0, 0)));
-                }
-                Err(e) => return Err(DatabaseError::file(&db.join(crate::database::MANIFEST), format!("index: {e}")).into()),
+        None => match train(db, m, spec)? {
+            Ok(trained) => trained,
+            Err(QuantiseError::TooFewRows { rows, need }) => {
+                let note = format!(
+                    "{rows} tiles are too few to train {} codebooks (they need at least {need}): the index stays exact",
+                    spec.kind
+                );
+                return Ok((None, Some(note), (0, 0)));
             }
-        }
+            Err(e) => {
+                return Err(DatabaseError::file(&db.join(crate::database::MANIFEST), format!("index: {e}")).into())
+            }
+        },
     };
     let old: std::collections::HashMap<&str, &CodesEntry> = reuse
         .map(|ix| ix.codes.iter().map(|c| (c.place.as_str(), c)).collect())
@@ -107,13 +112,16 @@ pub fn index_for(
 
 /// Trains codebooks of `spec` on `m`'s place descriptors, or finds the ones a run before trained: the
 /// codebook entry (without codes) and the codebooks, or why they cannot be trained.
-fn train(db: &Path, m: &Manifest, spec: IndexSpec) -> Result<Result<(Codebooks, IndexEntry), QuantiseError>, BuildError> {
+fn train(
+    db: &Path,
+    m: &Manifest,
+    spec: IndexSpec,
+) -> Result<Result<(Codebooks, IndexEntry), QuantiseError>, BuildError> {
     let dims = m.encoder.place_dims;
     let place: Vec<_> = m.shards.iter().filter(|s| s.kind == ShardKind::Place).collect();
     let tiles: usize = place.iter().map(|s| s.rows).sum();
-    crate::quantise::ProductQuantiser::check_split(dims, spec.bytes_per_tile).map_err(|e| {
-        DatabaseError::file(&db.join(crate::database::MANIFEST), format!("index: {e}"))
-    })?;
+    crate::quantise::ProductQuantiser::check_split(dims, spec.bytes_per_tile)
+        .map_err(|e| DatabaseError::file(&db.join(crate::database::MANIFEST), format!("index: {e}")))?;
     let mut key = format!("{}:{}:{}:{}", spec.kind, spec.bytes_per_tile, spec.lists, spec.seed);
     for s in &place {
         key.push(':');
@@ -127,7 +135,10 @@ fn train(db: &Path, m: &Manifest, spec: IndexSpec) -> Result<Result<(Codebooks, 
         if let Ok(t) = shards::read_codebook(&path) {
             let books = t.into_codebooks(spec.kind);
             if let Ok(value) = shards::footer_value(&path, meta::INDEX) {
-                if let Some(error) = value.and_then(|v| serde_json::from_str::<serde_json::Value>(&v).ok()).and_then(|v| v["trained_error"].as_f64()) {
+                if let Some(error) = value
+                    .and_then(|v| serde_json::from_str::<serde_json::Value>(&v).ok())
+                    .and_then(|v| v["trained_error"].as_f64())
+                {
                     let entry = entry_of(db, &path, spec, trained_rows, tiles, error)?;
                     return Ok(Ok((books, entry)));
                 }
@@ -140,7 +151,8 @@ fn train(db: &Path, m: &Manifest, spec: IndexSpec) -> Result<Result<(Codebooks, 
     let mut first = 0;
     for s in &place {
         let path = db.join(&s.path);
-        let wanted: Vec<usize> = std::iter::from_fn(|| next.next_if(|&&r| r < first + s.rows).map(|&r| r - first)).collect();
+        let wanted: Vec<usize> =
+            std::iter::from_fn(|| next.next_if(|&&r| r < first + s.rows).map(|&r| r - first)).collect();
         first += s.rows;
         if wanted.is_empty() {
             continue;
@@ -179,15 +191,26 @@ fn train(db: &Path, m: &Manifest, spec: IndexSpec) -> Result<Result<(Codebooks, 
 /// A file `<stem>-<sha>.parquet` in `dir`, finished (renamed into place) by an earlier run.
 fn finished(dir: &Path, stem: &str) -> Option<std::path::PathBuf> {
     let prefix = format!("{stem}-");
-    std::fs::read_dir(dir).ok()?.filter_map(|e| e.ok()).map(|e| e.path()).find(|p| {
-        p.file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with(&prefix) && n.ends_with(".parquet") && !crate::staging::is_partial(n))
-    })
+    std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(&prefix) && n.ends_with(".parquet") && !crate::staging::is_partial(n))
+        })
 }
 
 /// The entry of a codebook file (no codes yet).
-fn entry_of(db: &Path, path: &Path, spec: IndexSpec, trained_rows: usize, tiles: usize, error: f64) -> Result<IndexEntry, BuildError> {
+fn entry_of(
+    db: &Path,
+    path: &Path,
+    spec: IndexSpec,
+    trained_rows: usize,
+    tiles: usize,
+    error: f64,
+) -> Result<IndexEntry, BuildError> {
     let rel = path
         .strip_prefix(db)
         .map(|p| p.to_string_lossy().into_owned())
@@ -219,7 +242,10 @@ pub fn load_codebook(db: &Path, ix: &IndexEntry) -> Result<Codebooks, DatabaseEr
     if sha != ix.codebook.sha256 {
         return Err(DatabaseError::file(
             &path,
-            format!("sha256 is {sha}, the manifest says {}: the codebook is corrupt; rebuild it with hevpr index rebuild", ix.codebook.sha256),
+            format!(
+                "sha256 is {sha}, the manifest says {}: the codebook is corrupt; rebuild it with hevpr index rebuild",
+                ix.codebook.sha256
+            ),
         ));
     }
     let books = shards::read_codebook(&path)?.into_codebooks(ix.kind);
@@ -229,7 +255,11 @@ pub fn load_codebook(db: &Path, ix: &IndexEntry) -> Result<Codebooks, DatabaseEr
             format!(
                 "holds {} subspaces{}, the manifest says {} bytes per tile of a {} index",
                 books.bytes_per_tile(),
-                if books.coarse.is_some() { " and inverted lists" } else { "" },
+                if books.coarse.is_some() {
+                    " and inverted lists"
+                } else {
+                    ""
+                },
                 ix.bytes_per_tile,
                 ix.kind
             ),
@@ -261,7 +291,10 @@ fn encode_shard(
         Ok(CodesEntry {
             level,
             place: s.path.clone(),
-            path: format!("{dir_rel}/{}", path.file_name().and_then(|n| n.to_str()).unwrap_or_default()),
+            path: format!(
+                "{dir_rel}/{}",
+                path.file_name().and_then(|n| n.to_str()).unwrap_or_default()
+            ),
             rows,
             bytes: std::fs::metadata(path).at(path)?.len(),
             sha256: sha256_file(path).at(path)?,

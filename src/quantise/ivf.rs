@@ -5,8 +5,9 @@
 use super::kmeans::{self, Metric};
 use crate::kernel::products_into;
 
-/// Lloyd iterations of the coarse quantiser.
-const ITERATIONS: usize = 20;
+/// Lloyd iterations of the coarse quantiser: its centroids only spread the lists, and each iteration
+/// over 65,536 descriptors of 8448 dims into 1,024 lists is a 0.6 TFLOP product.
+const ITERATIONS: usize = 10;
 
 /// A coarse quantiser.
 #[derive(Debug, Clone, PartialEq)]

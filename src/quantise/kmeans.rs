@@ -1,10 +1,10 @@
-//! Seeded k-means (Lloyd's iterations from k distinct random rows), the clustering both codebooks are
+//! Seeded k-means (Lloyd's iterations from a k-means++ seeding, or from random rows for the coarse
+//! quantiser), the clustering both codebooks are
 //! learned by: by squared distance for product-quantisation subspaces, and spherical (unit centroids,
 //! nearest by inner product) for the inverted lists' coarse centroids, as FAISS clusters an
 //! inner-product index. Assignments are matrix products through [`crate::kernel::products_into`].
 
 use crate::kernel::products_into;
-use rand::seq::index::sample;
 use rand::SeedableRng;
 use rayon::prelude::*;
 
@@ -23,9 +23,19 @@ pub enum Metric {
 /// The nearest centroid of each row (row-major `rows.len() / dims` x `dims`) among `k` centroids, and
 /// its score: the squared distance less the row's own squared norm (L2), or the inner product.
 /// Parallel over blocks of rows when `parallel`.
-pub fn assign(rows: &[f32], dims: usize, centroids: &[f32], k: usize, metric: Metric, parallel: bool) -> Vec<(u32, f32)> {
+pub fn assign(
+    rows: &[f32],
+    dims: usize,
+    centroids: &[f32],
+    k: usize,
+    metric: Metric,
+    parallel: bool,
+) -> Vec<(u32, f32)> {
     let n = rows.len() / dims;
-    let norms: Vec<f32> = centroids.chunks_exact(dims).map(|c| c.iter().map(|v| v * v).sum()).collect();
+    let norms: Vec<f32> = centroids
+        .chunks_exact(dims)
+        .map(|c| c.iter().map(|v| v * v).sum())
+        .collect();
     let block = |chunk: &[f32]| {
         let nb = chunk.len() / dims;
         let mut s = vec![0f32; nb * k];
@@ -59,22 +69,25 @@ pub fn assign(rows: &[f32], dims: usize, centroids: &[f32], k: usize, metric: Me
     }
 }
 
-/// `k` centroids (row-major `k` x `dims`) of `rows` after `iterations` of Lloyd's algorithm from `k`
-/// distinct rows drawn with `seed`. A cluster left empty restarts at the row farthest from its own
-/// centroid, so every centroid stays in use. Needs at least `k` rows.
-pub fn train(rows: &[f32], dims: usize, k: usize, iterations: usize, metric: Metric, seed: u64, parallel: bool) -> Vec<f32> {
+/// `k` centroids (row-major `k` x `dims`) of `rows` after `iterations` of Lloyd's algorithm, seeded by
+/// k-means++ for squared distances and by `k` distinct rows for the spherical metric, drawn with `seed`.
+/// A cluster left empty restarts at the row farthest from its own centroid, so every centroid stays in
+/// use. Needs at least `k` rows.
+pub fn train(
+    rows: &[f32],
+    dims: usize,
+    k: usize,
+    iterations: usize,
+    metric: Metric,
+    seed: u64,
+    parallel: bool,
+) -> Vec<f32> {
     let n = rows.len() / dims;
     assert!(n >= k && k > 0, "k-means of {n} rows into {k} clusters");
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut picks: Vec<usize> = sample(&mut rng, n, k).into_vec();
-    picks.sort_unstable();
-    let mut centroids: Vec<f32> = picks
-        .iter()
-        .flat_map(|&i| rows[i * dims..(i + 1) * dims].iter().copied())
-        .collect();
-    if metric == Metric::Spherical {
-        normalise_rows(&mut centroids, dims);
-    }
+    let mut centroids = match metric {
+        Metric::L2 => plus_plus(rows, dims, k, seed),
+        Metric::Spherical => random_rows(rows, dims, k, seed),
+    };
     for _ in 0..iterations {
         let a = assign(rows, dims, &centroids, k, metric, parallel);
         let mut sums = vec![0f64; k * dims];
@@ -82,7 +95,10 @@ pub fn train(rows: &[f32], dims: usize, k: usize, iterations: usize, metric: Met
         for (i, &(c, _)) in a.iter().enumerate() {
             let c = c as usize;
             counts[c] += 1;
-            for (s, &v) in sums[c * dims..(c + 1) * dims].iter_mut().zip(&rows[i * dims..(i + 1) * dims]) {
+            for (s, &v) in sums[c * dims..(c + 1) * dims]
+                .iter_mut()
+                .zip(&rows[i * dims..(i + 1) * dims])
+            {
                 *s += v as f64;
             }
         }
@@ -110,6 +126,58 @@ pub fn train(rows: &[f32], dims: usize, k: usize, iterations: usize, metric: Met
         }
     }
     centroids
+}
+
+/// k-means++ seeding (Arthur and Vassilvitskii 2007), for the small codebooks of subspaces: the first
+/// centroid a random row, each next one a row drawn with probability proportional to its squared
+/// distance from the nearest chosen so far, so that well-separated clusters each get one.
+fn plus_plus(rows: &[f32], dims: usize, k: usize, seed: u64) -> Vec<f32> {
+    use rand::Rng;
+    let n = rows.len() / dims;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let row = |i: usize| &rows[i * dims..(i + 1) * dims];
+    let mut centroids: Vec<f32> = row(rng.random_range(0..n)).to_vec();
+    let update = |near: &mut [f64], c: &[f32]| {
+        for (i, d) in near.iter_mut().enumerate() {
+            let e: f32 = row(i).iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum();
+            *d = d.min(e as f64);
+        }
+    };
+    let mut near = vec![f64::INFINITY; n];
+    update(&mut near, &centroids[..dims]);
+    for _ in 1..k {
+        let total: f64 = near.iter().sum();
+        let pick = if total > 0.0 {
+            let mut target = rng.random_range(0.0..total);
+            near.iter()
+                .position(|&d| {
+                    target -= d;
+                    target < 0.0
+                })
+                .unwrap_or(n - 1)
+        } else {
+            rng.random_range(0..n)
+        };
+        let c = row(pick).to_vec();
+        update(&mut near, &c);
+        centroids.extend_from_slice(&c);
+    }
+    centroids
+}
+
+/// `k` distinct rows drawn with `seed`, unit length: the coarse quantiser's seeding (as FAISS's), where
+/// k-means++'s k passes over high-dimensional rows would cost more than the iterations.
+fn random_rows(rows: &[f32], dims: usize, k: usize, seed: u64) -> Vec<f32> {
+    let n = rows.len() / dims;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut picks: Vec<usize> = rand::seq::index::sample(&mut rng, n, k).into_vec();
+    picks.sort_unstable();
+    let mut c: Vec<f32> = picks
+        .iter()
+        .flat_map(|&i| rows[i * dims..(i + 1) * dims].iter().copied())
+        .collect();
+    normalise_rows(&mut c, dims);
+    c
 }
 
 fn normalise_rows(m: &mut [f32], dims: usize) {

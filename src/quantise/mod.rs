@@ -24,8 +24,15 @@ pub const MAX_TRAINING_ROWS: usize = 256 * CENTROIDS;
 /// Why codebooks cannot be made.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum QuantiseError {
-    #[error("{bytes} bytes per tile does not split {dims} dimensions into equal subspaces of one byte each{}", budgets(near))]
-    Unsplittable { dims: usize, bytes: usize, near: Vec<usize> },
+    #[error(
+        "{bytes} bytes per tile does not split {dims} dimensions into equal subspaces of one byte each{}",
+        budgets(near)
+    )]
+    Unsplittable {
+        dims: usize,
+        bytes: usize,
+        near: Vec<usize>,
+    },
     #[error("{rows} descriptors are too few to train the codebooks: they need at least {need}")]
     TooFewRows { rows: usize, need: usize },
     #[error("{lists} inverted lists: need at least 1")]
@@ -247,7 +254,12 @@ mod tests {
             scan(&t.table, &codes[i * 8..(i + 1) * 8], 8, t.bias(lists[i]), &mut one);
             *s = one[0];
             if i < 30 {
-                let d: f32 = books.decode(lists[i], &codes[i * 8..(i + 1) * 8]).iter().zip(q).map(|(a, b)| a * b).sum();
+                let d: f32 = books
+                    .decode(lists[i], &codes[i * 8..(i + 1) * 8])
+                    .iter()
+                    .zip(q)
+                    .map(|(a, b)| a * b)
+                    .sum();
                 assert!((d - *s).abs() < 1e-4);
             }
         }

@@ -39,7 +39,11 @@ impl ProductQuantiser {
             let near: Vec<usize> = (1..=dims.min(4096))
                 .filter(|s| dims % s == 0 && (subspaces / 2..=subspaces * 2).contains(s))
                 .collect();
-            return Err(QuantiseError::Unsplittable { dims, bytes: subspaces, near });
+            return Err(QuantiseError::Unsplittable {
+                dims,
+                bytes: subspaces,
+                near,
+            });
         }
         Ok(())
     }
@@ -50,14 +54,25 @@ impl ProductQuantiser {
         ProductQuantiser::check_split(dims, subspaces)?;
         let n = rows.len() / dims;
         if n < CENTROIDS {
-            return Err(QuantiseError::TooFewRows { rows: n, need: CENTROIDS });
+            return Err(QuantiseError::TooFewRows {
+                rows: n,
+                need: CENTROIDS,
+            });
         }
         let sub = dims / subspaces;
         let books: Vec<Vec<f32>> = (0..subspaces)
             .into_par_iter()
             .map(|s| {
                 let block = sub_block(rows, dims, s * sub, sub);
-                kmeans::train(&block, sub, CENTROIDS, ITERATIONS, Metric::L2, seed.wrapping_add(s as u64), false)
+                kmeans::train(
+                    &block,
+                    sub,
+                    CENTROIDS,
+                    ITERATIONS,
+                    Metric::L2,
+                    seed.wrapping_add(s as u64),
+                    false,
+                )
             })
             .collect();
         Ok(ProductQuantiser {
@@ -159,7 +174,11 @@ mod tests {
         let q = random_rows(1, dims, 2);
         let t = pq.table(&q);
         for (i, code) in codes.chunks_exact(m).enumerate().take(50) {
-            let by_table: f32 = code.iter().enumerate().map(|(s, &c)| t[s * CENTROIDS + c as usize]).sum();
+            let by_table: f32 = code
+                .iter()
+                .enumerate()
+                .map(|(s, &c)| t[s * CENTROIDS + c as usize])
+                .sum();
             let decoded: f32 = pq.decode(code).iter().zip(&q).map(|(a, b)| a * b).sum();
             assert!((by_table - decoded).abs() < 1e-4, "row {i}");
         }
@@ -169,21 +188,33 @@ mod tests {
             for s in 0..m {
                 let run = &row[s * sub..(s + 1) * sub];
                 let d = |c: usize| -> f32 {
-                    pq.book(s)[c * sub..(c + 1) * sub].iter().zip(run).map(|(a, b)| (a - b).powi(2)).sum()
+                    pq.book(s)[c * sub..(c + 1) * sub]
+                        .iter()
+                        .zip(run)
+                        .map(|(a, b)| (a - b).powi(2))
+                        .sum()
                 };
                 let best = d(code[s] as usize);
                 assert!((0..CENTROIDS).all(|c| d(c) >= best - 1e-4));
             }
         }
         // Far better than one centroid for everything: the codes keep most of the energy.
-        assert!(pq.relative_error(&rows, &codes) < 0.6, "{}", pq.relative_error(&rows, &codes));
+        assert!(
+            pq.relative_error(&rows, &codes) < 0.6,
+            "{}",
+            pq.relative_error(&rows, &codes)
+        );
     }
 
     #[test]
     fn refuses_budgets_the_dimension_cannot_split_and_too_few_rows() {
         let rows = random_rows(300, 10, 1);
         match ProductQuantiser::train(&rows, 10, 3, 0) {
-            Err(QuantiseError::Unsplittable { dims: 10, bytes: 3, near }) => assert_eq!(near, vec![2, 5]),
+            Err(QuantiseError::Unsplittable {
+                dims: 10,
+                bytes: 3,
+                near,
+            }) => assert_eq!(near, vec![1, 2, 5]),
             other => panic!("{other:?}"),
         }
         let few = random_rows(100, 10, 1);

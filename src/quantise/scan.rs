@@ -51,9 +51,23 @@ pub fn scan(table: &[f32], codes: &[u8], m: usize, bias: f32, out: &mut [f32]) {
 /// When the table is not `m` x 256, `out` does not hold one score per code, or the path is not
 /// available on this CPU.
 pub fn scan_with(path: ScanPath, table: &[f32], codes: &[u8], m: usize, bias: f32, out: &mut [f32]) {
-    assert_eq!(table.len(), m * CENTROIDS, "table of {} entries for {m} subspaces", table.len());
-    assert_eq!(codes.len(), out.len() * m, "{} code bytes for {} scores of {m}", codes.len(), out.len());
-    assert!(ScanPath::available().contains(&path), "{path:?} is not available on this CPU");
+    assert_eq!(
+        table.len(),
+        m * CENTROIDS,
+        "table of {} entries for {m} subspaces",
+        table.len()
+    );
+    assert_eq!(
+        codes.len(),
+        out.len() * m,
+        "{} code bytes for {} scores of {m}",
+        codes.len(),
+        out.len()
+    );
+    assert!(
+        ScanPath::available().contains(&path),
+        "{path:?} is not available on this CPU"
+    );
     let run = |(c, o): (&[u8], &mut [f32])| match path {
         ScanPath::Scalar => scan_scalar(table, c, m, bias, o),
         #[cfg(target_arch = "x86_64")]

@@ -406,7 +406,9 @@ impl IndexSection {
         crate::quantise::IndexSpec {
             kind: self.kind,
             bytes_per_tile: self.bytes_per_tile,
-            lists: self.lists.unwrap_or_else(|| crate::quantise::IndexSpec::lists_for(tiles)),
+            lists: self
+                .lists
+                .unwrap_or_else(|| crate::quantise::IndexSpec::lists_for(tiles)),
             seed: self.seed,
         }
         .normalised()

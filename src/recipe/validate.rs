@@ -220,7 +220,10 @@ impl Recipe {
         if self.index.lists.is_some() && self.index.kind != crate::choice::IndexKind::IvfPq {
             return Err(self.invalid(
                 "index.lists",
-                format!("applies to kind = \"ivf-pq\" only, not {:?}", self.index.kind.to_string()),
+                format!(
+                    "applies to kind = \"ivf-pq\" only, not {:?}",
+                    self.index.kind.to_string()
+                ),
             ));
         }
         Ok(())

@@ -67,8 +67,13 @@ impl LevelCodes {
         (self.codes.len() + self.origin.len() * 8 + self.rows.len() * std::mem::size_of::<PlaceRecord>()) as u64
     }
 
-    /// Files a level's rows by list: `parts` are (place shard path, records, lists, codes) in shard order.
-    fn grouped(parts: Vec<(String, Vec<PlaceRecord>, Vec<u32>, Vec<u8>)>, lists: usize, m: usize) -> LevelCodes {
+    /// A level's codes filed by list: `parts` are (place shard path relative to the database, its records,
+    /// lists and codes) in shard order, each shard's rows in its order.
+    pub fn from_shards(
+        parts: Vec<(String, Vec<PlaceRecord>, Vec<u32>, Vec<u8>)>,
+        lists: usize,
+        m: usize,
+    ) -> LevelCodes {
         let mut keys: Vec<(u32, u32, u32)> = Vec::new();
         let mut records: Vec<Option<PlaceRecord>> = Vec::new();
         let mut shards = Vec::new();
@@ -134,6 +139,9 @@ pub struct CompactCost {
     pub scanned: u64,
     pub reranked: u64,
     pub read: u64,
+    /// Milliseconds of the tables and code scan, and of the exact re-ranking (reads included).
+    pub scan_ms: f64,
+    pub rerank_ms: f64,
 }
 
 impl CompactIndex {
@@ -146,7 +154,11 @@ impl CompactIndex {
         if books.dims() != m.encoder.place_dims {
             return Err(DatabaseError::file(
                 &db.join(&entry.codebook.path),
-                format!("codes {}-D descriptors, the database's are {}-D", books.dims(), m.encoder.place_dims),
+                format!(
+                    "codes {}-D descriptors, the database's are {}-D",
+                    books.dims(),
+                    m.encoder.place_dims
+                ),
             ));
         }
         Ok(Some(CompactIndex {
@@ -198,7 +210,7 @@ impl CompactIndex {
                     ));
                     at += n;
                 }
-                Arc::new(LevelCodes::grouped(parts, books.lists(), m))
+                Arc::new(LevelCodes::from_shards(parts, books.lists(), m))
             })
             .collect();
         let entry = IndexEntry {
@@ -227,6 +239,16 @@ impl CompactIndex {
         })
     }
 
+    /// An index of codebooks and every level's codes made by the caller (level `l` at `levels[l]`).
+    pub fn from_levels(entry: IndexEntry, books: Codebooks, levels: Vec<Arc<LevelCodes>>) -> CompactIndex {
+        CompactIndex {
+            entry,
+            books,
+            given: Some(levels),
+            cache: LevelCache::new(u64::MAX),
+        }
+    }
+
     pub fn kind(&self) -> IndexKind {
         self.entry.kind
     }
@@ -237,10 +259,19 @@ impl CompactIndex {
 
     /// Level `index`'s codes, loaded from its codes shards on first use (each checked against the
     /// manifest: its rows, codebook and place shard); the flag says whether this call loaded them.
-    pub fn level(&self, db: &Path, m: &Manifest, index: usize) -> Result<(Arc<LevelCodes>, bool), DatabaseError> {
+    pub fn level(
+        &self,
+        db: &Path,
+        m: Option<&Manifest>,
+        index: usize,
+    ) -> Result<(Arc<LevelCodes>, bool), DatabaseError> {
         if let Some(given) = &self.given {
-            return Ok((given[index].clone(), false));
+            return given
+                .get(index)
+                .map(|l| (l.clone(), false))
+                .ok_or_else(|| DatabaseError::file(db, format!("the index holds no level {index}")));
         }
+        let m = m.ok_or_else(|| DatabaseError::file(db, "codes are loaded from a manifest, and none was given"))?;
         self.cache.get_or_load(index, || {
             let mut parts = Vec::new();
             for c in self.entry.codes.iter().filter(|c| c.level == index) {
@@ -266,15 +297,21 @@ impl CompactIndex {
                 {
                     return Err(DatabaseError::file(
                         &path,
-                        format!("row {i} codes tile {}, its place shard's row is {}: the index is damaged", codes.tile_ids[i], records[i].tile_id),
+                        format!(
+                            "row {i} codes tile {}, its place shard's row is {}: the index is damaged",
+                            codes.tile_ids[i], records[i].tile_id
+                        ),
                     ));
                 }
                 if let Some(&bad) = codes.lists.iter().find(|&&l| l as usize >= self.books.lists()) {
-                    return Err(DatabaseError::file(&path, format!("names list {bad} of {}: the index is damaged", self.books.lists())));
+                    return Err(DatabaseError::file(
+                        &path,
+                        format!("names list {bad} of {}: the index is damaged", self.books.lists()),
+                    ));
                 }
                 parts.push((c.place.clone(), records, codes.lists, codes.codes));
             }
-            let level = LevelCodes::grouped(parts, self.books.lists(), self.entry.bytes_per_tile);
+            let level = LevelCodes::from_shards(parts, self.books.lists(), self.entry.bytes_per_tile);
             let bytes = level.bytes();
             Ok((level, bytes))
         })
@@ -285,12 +322,13 @@ impl CompactIndex {
     pub fn search(
         &self,
         db: &Path,
-        m: &Manifest,
+        m: Option<&Manifest>,
         query: &[f32],
         levels: &[usize],
         params: IndexParams,
         top: usize,
     ) -> Result<(Vec<PlaceHit>, CompactCost), DatabaseError> {
+        let t = std::time::Instant::now();
         let tables = self.books.query(query);
         let lists = self.books.lists();
         let probed: Vec<u32> = if self.books.coarse.is_some() {
@@ -311,11 +349,23 @@ impl CompactIndex {
             }
             let found = scan_level(&codes, &tables, &probed, self.entry.bytes_per_tile, params.rerank);
             cost.scanned += found.1;
-            candidates.extend(found.0.into_iter().map(|(row, score)| Candidate { level: l, row, score }));
+            candidates.extend(
+                found
+                    .0
+                    .into_iter()
+                    .map(|(row, score)| Candidate { level: l, row, score }),
+            );
             held.push((l, codes));
         }
-        candidates.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.level.cmp(&b.level)).then(a.row.cmp(&b.row)));
+        candidates.sort_by(|a, b| {
+            b.score
+                .total_cmp(&a.score)
+                .then(a.level.cmp(&b.level))
+                .then(a.row.cmp(&b.row))
+        });
         candidates.truncate(params.rerank.max(top));
+        cost.scan_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = std::time::Instant::now();
         // The short list's full descriptors, read shard by shard.
         let mut by_shard: std::collections::BTreeMap<(usize, u32), Vec<(u32, usize)>> = Default::default();
         for (k, c) in candidates.iter().enumerate() {
@@ -333,7 +383,12 @@ impl CompactIndex {
             if d.rows() != rows.len() || d.dims() != query.len() {
                 return Err(DatabaseError::file(
                     &path,
-                    format!("gave {} of {} rows of {}-D descriptors for re-ranking", d.rows(), rows.len(), d.dims()),
+                    format!(
+                        "gave {} of {} rows of {}-D descriptors for re-ranking",
+                        d.rows(),
+                        rows.len(),
+                        d.dims()
+                    ),
                 ));
             }
             let width = d.dims() as u64 * d.dtype().bytes();
@@ -342,7 +397,9 @@ impl CompactIndex {
             for (i, &(_, k)) in wanted.iter().enumerate() {
                 exact[k] = match &d {
                     DescriptorMatrix::F16 { values, dims, .. } => dot_f16(&values[i * dims..(i + 1) * dims], query),
-                    DescriptorMatrix::F32 { values, dims, .. } => crate::kernel::dot(&values[i * dims..(i + 1) * dims], query),
+                    DescriptorMatrix::F32 { values, dims, .. } => {
+                        crate::kernel::dot(&values[i * dims..(i + 1) * dims], query)
+                    }
                 };
             }
         }
@@ -357,14 +414,25 @@ impl CompactIndex {
                 }
             })
             .collect();
-        hits.sort_by(|x, y| y.score.total_cmp(&x.score).then(x.record.tile_id.cmp(&y.record.tile_id)));
+        hits.sort_by(|x, y| {
+            y.score
+                .total_cmp(&x.score)
+                .then(x.record.tile_id.cmp(&y.record.tile_id))
+        });
         hits.truncate(top);
+        cost.rerank_ms = t.elapsed().as_secs_f64() * 1e3;
         Ok((hits, cost))
     }
 }
 
 /// The best `n` rows of one level among the probed lists, and the code bytes scanned.
-fn scan_level(codes: &LevelCodes, tables: &QueryTables, probed: &[u32], m: usize, n: usize) -> (Vec<(usize, f32)>, u64) {
+fn scan_level(
+    codes: &LevelCodes,
+    tables: &QueryTables,
+    probed: &[u32],
+    m: usize,
+    n: usize,
+) -> (Vec<(usize, f32)>, u64) {
     let mut scores = Vec::new();
     let mut rows = Vec::new();
     for &l in probed {
@@ -374,7 +442,13 @@ fn scan_level(codes: &LevelCodes, tables: &QueryTables, probed: &[u32], m: usize
         }
         let start = scores.len();
         scores.resize(start + (b - a), 0f32);
-        scan(&tables.table, &codes.codes[a * m..b * m], m, tables.bias(l), &mut scores[start..]);
+        scan(
+            &tables.table,
+            &codes.codes[a * m..b * m],
+            m,
+            tables.bias(l),
+            &mut scores[start..],
+        );
         rows.extend(a..b);
     }
     let scanned = (rows.len() * m) as u64;

@@ -8,9 +8,9 @@ mod cache;
 pub mod compact;
 pub mod lookup;
 
-pub use cache::{CacheStats, LevelCache};
-pub use compact::{CompactCost, CompactIndex, IndexParams, DEFAULT_RERANK};
 pub use crate::kernel::{dot, dot_f16, products_into, scores, scores_batch, top_n};
+pub use cache::{CacheStats, LevelCache};
+pub use compact::{CompactCost, CompactIndex, IndexParams, LevelCodes, DEFAULT_RERANK};
 pub use lookup::{
     Locator, LookupError, Orientation, PhotoOptions, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS,
     MAX_ROTATIONS,
@@ -248,7 +248,11 @@ impl Searcher {
     pub fn levels_with_shards(&self) -> Result<Vec<(Arc<LevelMatrix>, Vec<(String, usize)>)>, DatabaseError> {
         (0..self.manifest.levels.len())
             .map(|l| {
-                let shards = self.manifest.place_shards(l).map(|s| (s.path.clone(), s.rows)).collect();
+                let shards = self
+                    .manifest
+                    .place_shards(l)
+                    .map(|s| (s.path.clone(), s.rows))
+                    .collect();
                 Ok((self.level(l)?.0, shards))
             })
             .collect()
@@ -476,7 +480,7 @@ impl Searcher {
                 .map(|(i, a)| {
                     index.search(
                         &self.db,
-                        &self.manifest,
+                        Some(&self.manifest),
                         &q.place[i * pd..(i + 1) * pd],
                         &a.levels_searched,
                         self.index_params,

@@ -5,7 +5,7 @@
 
 use super::{col, meta, ShardError};
 use crate::error::{AtPath, FileProblem};
-use crate::quantise::{Codebooks, CoarseQuantiser, IndexKind, ProductQuantiser};
+use crate::quantise::{CoarseQuantiser, Codebooks, IndexKind, ProductQuantiser};
 use arrow::array::{Array, FixedSizeBinaryArray, Float32Array, ListArray, RecordBatch, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -162,7 +162,11 @@ pub fn read_codebook(path: &Path) -> Result<CodebookTables, ShardError> {
                     if cent.value(i) as usize >= crate::quantise::CENTROIDS || at != pq.len() / v.len().max(1) {
                         return Err(ShardError::file(
                             path,
-                            format!("row {i}: pq subspace {} centroid {} is out of order", sub.value(i), cent.value(i)),
+                            format!(
+                                "row {i}: pq subspace {} centroid {} is out of order",
+                                sub.value(i),
+                                cent.value(i)
+                            ),
                         ));
                     }
                     subspaces = sub.value(i) as usize + 1;
@@ -178,10 +182,18 @@ pub fn read_codebook(path: &Path) -> Result<CodebookTables, ShardError> {
                     lists += 1;
                     (&mut dims, &mut coarse)
                 }
-                other => return Err(ShardError::file(path, format!("row {i}: part {other:?} is not pq or coarse"))),
+                other => {
+                    return Err(ShardError::file(
+                        path,
+                        format!("row {i}: part {other:?} is not pq or coarse"),
+                    ))
+                }
             };
             if *width.get_or_insert(v.len()) != v.len() || v.is_empty() {
-                return Err(ShardError::file(path, format!("row {i}: {} values, unlike the rows before", v.len())));
+                return Err(ShardError::file(
+                    path,
+                    format!("row {i}: {} values, unlike the rows before", v.len()),
+                ));
             }
             store.extend_from_slice(v.values());
         }
@@ -262,8 +274,12 @@ pub fn read_codes_shard(path: &Path) -> Result<CodesShard, ShardError> {
     };
     for batch in builder.build().map_err(|e| ShardError::file(path, e))? {
         let b = batch.map_err(|e| ShardError::file(path, e))?;
-        let ids = b.column_by_name(col::TILE_ID).and_then(|c| c.as_any().downcast_ref::<StringArray>());
-        let lists = b.column_by_name(col::LIST).and_then(|c| c.as_any().downcast_ref::<UInt32Array>());
+        let ids = b
+            .column_by_name(col::TILE_ID)
+            .and_then(|c| c.as_any().downcast_ref::<StringArray>());
+        let lists = b
+            .column_by_name(col::LIST)
+            .and_then(|c| c.as_any().downcast_ref::<UInt32Array>());
         let codes = b
             .column_by_name(col::CODE)
             .and_then(|c| c.as_any().downcast_ref::<FixedSizeBinaryArray>());
@@ -388,7 +404,9 @@ mod tests {
             assert_eq!(m.row_f32(k), values[r * dims..(r + 1) * dims].to_vec(), "row {r}");
         }
         assert!(crate::shards::read_descriptor_rows(&path, &[3, 3]).is_err());
-        let e = crate::shards::read_descriptor_rows(&path, &[300]).unwrap_err().to_string();
+        let e = crate::shards::read_descriptor_rows(&path, &[300])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("has 300 rows; row 300"), "{e}");
     }
 }

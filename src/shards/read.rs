@@ -274,12 +274,16 @@ pub fn read_descriptor_rows(path: &Path, rows: &[usize]) -> Result<DescriptorMat
         return Err(ShardError::file(path, "rows to read must be ascending and distinct"));
     }
     let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
-    let options = ArrowReaderOptions::new().with_offset_index_policy(parquet::file::metadata::PageIndexPolicy::Optional);
+    let options =
+        ArrowReaderOptions::new().with_offset_index_policy(parquet::file::metadata::PageIndexPolicy::Optional);
     let builder =
         ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).map_err(|e| ShardError::file(path, e))?;
     let total = builder.metadata().file_metadata().num_rows() as usize;
     if let Some(&bad) = rows.iter().find(|&&r| r >= total) {
-        return Err(ShardError::file(path, format!("has {total} rows; row {bad} was asked for")));
+        return Err(ShardError::file(
+            path,
+            format!("has {total} rows; row {bad} was asked for"),
+        ));
     }
     let mut selectors = Vec::new();
     let mut at = 0;
