@@ -17,7 +17,7 @@
 use hevpr::database::{IndexEntry, IndexFile};
 use hevpr::kernel::products_into;
 use hevpr::quantise::{training_rows, Codebooks, IndexKind, IndexSpec};
-use hevpr::search::{CompactIndex, IndexParams, LevelCodes, Searcher};
+use hevpr::search::{CompactIndex, IndexParams, LevelCodes, Searcher, ShardCodes};
 use hevpr::shards::{self, DescriptorColumn, DescriptorDtype, PlaceRecord, SHARD_ROWS};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -177,7 +177,8 @@ fn main() {
     }
 
     // The region's shards, and exact search's best row of each query at each checkpoint.
-    let place_dir = out.join("region/place");
+    let region = out.join("region");
+    let place_dir = region.join("place");
     std::fs::create_dir_all(&place_dir).unwrap();
     let t = Instant::now();
     let mut best = vec![(f32::NEG_INFINITY, 0usize); q_count];
@@ -256,7 +257,12 @@ fn main() {
         let range = s * SHARD_ROWS..((s + 1) * SHARD_ROWS).min(n);
         let rows = model.rows(range.clone());
         let (l, c) = books.encode(&rows);
-        parts.push((path.clone(), range.map(record).collect::<Vec<_>>(), l, c));
+        parts.push(ShardCodes {
+            place: path.clone(),
+            records: range.map(record).collect(),
+            lists: l,
+            codes: c,
+        });
         if s % 100 == 0 {
             eprintln!(
                 "  encoded shard {s} of {shard_count}, {:.0} s",
@@ -285,12 +291,13 @@ fn main() {
     };
 
     // Lookups at each checkpoint, smallest first: each index holds only its prefix.
-    let region = out.join("region");
     let mut results = Vec::new();
     for (ci, &size) in checkpoints.iter().enumerate() {
         let shards_in = size.div_ceil(SHARD_ROWS);
         let rss_before = rss_bytes();
         let level = LevelCodes::from_shards(parts[..shards_in].to_vec(), books.lists(), bytes);
+        // As a database's level is loaded: every place shard's footer read before the first lookup.
+        level.open_readers(&region).unwrap();
         let index_bytes = level.bytes() + books.bytes() + strings_bytes(&parts[..shards_in]);
         let index = CompactIndex::from_levels(entry.clone(), books.clone(), vec![Arc::new(level)]);
         let rss_after = rss_bytes();
@@ -355,10 +362,10 @@ fn main() {
 }
 
 /// Heap bytes of the records' strings.
-fn strings_bytes(parts: &[(String, Vec<PlaceRecord>, Vec<u32>, Vec<u8>)]) -> u64 {
+fn strings_bytes(parts: &[ShardCodes]) -> u64 {
     parts
         .iter()
-        .flat_map(|p| &p.1)
+        .flat_map(|p| &p.records)
         .map(|r| (r.tile_id.capacity() + r.source.capacity() + r.source_fingerprint.capacity()) as u64)
         .sum()
 }

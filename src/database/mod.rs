@@ -422,7 +422,7 @@ impl Manifest {
             let p = Path::new(p);
             !p.is_absolute() && !p.components().any(|c| matches!(c, Component::ParentDir))
         };
-        if ix.bytes_per_tile == 0 || self.encoder.place_dims % ix.bytes_per_tile != 0 || ix.lists == 0 {
+        if ix.bytes_per_tile == 0 || !self.encoder.place_dims.is_multiple_of(ix.bytes_per_tile) || ix.lists == 0 {
             return Some(format!(
                 "index: bytes_per_tile {} and lists {} do not fit {}-D place descriptors",
                 ix.bytes_per_tile, ix.lists, self.encoder.place_dims

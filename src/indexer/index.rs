@@ -39,6 +39,27 @@ pub struct IndexSummary {
     pub seconds: f64,
 }
 
+/// What [`index_for`] made: the entry (`None` for exact), why a compact kind fell back to exact, and the
+/// codes files written and reused.
+#[derive(Debug)]
+pub struct IndexMade {
+    pub entry: Option<IndexEntry>,
+    pub note: Option<String>,
+    pub written: usize,
+    pub reused: usize,
+}
+
+impl IndexMade {
+    fn exact(note: Option<String>) -> IndexMade {
+        IndexMade {
+            entry: None,
+            note,
+            written: 0,
+            reused: 0,
+        }
+    }
+}
+
 /// The index entry `m` (a manifest about to be published, its shards written) should carry: codes of
 /// its place shards by `reuse`'s codebooks where given and still fitting (an update), else codebooks of
 /// `spec` trained on its descriptors; `None` for an exact spec. The note says why a non-exact spec fell
@@ -48,9 +69,9 @@ pub fn index_for(
     m: &Manifest,
     spec: IndexSpec,
     reuse: Option<&IndexEntry>,
-) -> Result<(Option<IndexEntry>, Option<String>, (usize, usize)), BuildError> {
+) -> Result<IndexMade, BuildError> {
     if spec.kind == IndexKind::Exact {
-        return Ok((None, None, (0, 0)));
+        return Ok(IndexMade::exact(None));
     }
     let spec = spec.normalised();
     let place: Vec<_> = m.shards.iter().filter(|s| s.kind == ShardKind::Place).collect();
@@ -69,7 +90,7 @@ pub fn index_for(
                     "{rows} tiles are too few to train {} codebooks (they need at least {need}): the index stays exact",
                     spec.kind
                 );
-                return Ok((None, Some(note), (0, 0)));
+                return Ok(IndexMade::exact(Some(note)));
             }
             Err(e) => {
                 return Err(DatabaseError::file(&db.join(crate::database::MANIFEST), format!("index: {e}")).into())
@@ -107,7 +128,12 @@ pub fn index_for(
         entry.since_tiles = total;
     }
     entry.codes = codes;
-    Ok((Some(entry), None, (written, reused)))
+    Ok(IndexMade {
+        entry: Some(entry),
+        note: None,
+        written,
+        reused,
+    })
 }
 
 /// Trains codebooks of `spec` on `m`'s place descriptors, or finds the ones a run before trained: the
@@ -334,7 +360,12 @@ pub fn build_index(db: &Path, spec: IndexSpec, rebuild: bool) -> Result<IndexSum
     let mut m = live.clone();
     let reuse = if rebuild { None } else { live.index.as_ref() };
     let spec = spec.normalised();
-    let (entry, note, (written, reused)) = index_for(db, &m, spec, reuse)?;
+    let IndexMade {
+        entry,
+        note,
+        written,
+        reused,
+    } = index_for(db, &m, spec, reuse)?;
     m.index = entry;
     if m != live {
         m.self_check = None;

@@ -615,7 +615,8 @@ impl<'a> Pipeline<'a> {
             )?,
             None => {
                 let spec = index_spec(&self.recipe.index, self.keep_index.as_ref(), manifest.tiles());
-                let (entry, note, _) = index::index_for(self.db, &manifest, spec, self.keep_index.as_ref())?;
+                let index::IndexMade { entry, note, .. } =
+                    index::index_for(self.db, &manifest, spec, self.keep_index.as_ref())?;
                 manifest.index = entry;
                 self.summary.index_note = note;
                 snapshots::number_and_keep_check(self.db, &mut manifest);

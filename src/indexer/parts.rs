@@ -297,7 +297,7 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
         .map(|r| r.index)
         .map_err(|e| BuildError::file(recipe_path, e))?;
     let spec = section.spec(manifest.tiles());
-    let (entry, note, _) = super::index::index_for(out, &manifest, spec, None)?;
+    let super::index::IndexMade { entry, note, .. } = super::index::index_for(out, &manifest, spec, None)?;
     manifest.index = entry;
     summary.index_note = note;
     snapshots::number_and_keep_check(out, &mut manifest);

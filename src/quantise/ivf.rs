@@ -4,6 +4,7 @@
 
 use super::kmeans::{self, Metric};
 use crate::kernel::products_into;
+use rayon::prelude::*;
 
 /// Lloyd iterations of the coarse quantiser: its centroids only spread the lists, and each iteration
 /// over 65,536 descriptors of 8448 dims into 1,024 lists is a 0.6 TFLOP product.
@@ -38,8 +39,14 @@ impl CoarseQuantiser {
 
     /// The query's inner product with every centroid.
     pub fn scores(&self, query: &[f32]) -> Vec<f32> {
+        const BLOCK: usize = 64;
         let mut s = vec![0f32; self.lists];
-        products_into(&mut s, query, 1, &self.centroids, self.lists, self.dims);
+        // Centroids are tens of megabytes read once per query: both cores share the reading.
+        s.par_chunks_mut(BLOCK).enumerate().for_each(|(b, out)| {
+            let rows = out.len();
+            let c = &self.centroids[b * BLOCK * self.dims..(b * BLOCK + rows) * self.dims];
+            products_into(out, query, 1, c, rows, self.dims);
+        });
         s
     }
 

@@ -1,7 +1,7 @@
 //! Compact place codes: codebooks learned from a database's own descriptors by seeded k-means
 //! ([`kmeans`]), product-quantisation codes of a fixed number of bytes per tile ([`pq`]), optionally
 //! filed in inverted lists under a coarse quantiser ([`ivf`], residuals coded, as FAISS's IndexIVFPQ),
-//! and the SIMD asymmetric-distance scan that scores them against an unquantised query ([`scan`]).
+//! and the SIMD asymmetric-distance scan that scores them against an unquantised query ([`scan()`]).
 //! This module is the arithmetic only: the codes' files are `crate::shards`', the manifest's entry
 //! `crate::database`'s, building them `crate::indexer`'s and searching them `crate::search`'s.
 

@@ -2,7 +2,7 @@
 //! `subspaces` equal runs of dimensions, and each run is replaced by the index of its nearest of 256
 //! centroids learned by k-means on that run, one byte per subspace. A query is not quantised: its inner
 //! product with a code is the sum, over subspaces, of a table of its products with every centroid
-//! (asymmetric distance computation), read by [`super::scan`].
+//! (asymmetric distance computation), read by [`super::scan()`].
 
 use super::kmeans::{self, Metric};
 use super::QuantiseError;
@@ -35,9 +35,9 @@ impl ProductQuantiser {
 
     /// Checks that `dims` splits into `subspaces` equal runs: the budget of one byte per subspace.
     pub fn check_split(dims: usize, subspaces: usize) -> Result<(), QuantiseError> {
-        if subspaces == 0 || dims % subspaces != 0 {
+        if subspaces == 0 || !dims.is_multiple_of(subspaces) {
             let near: Vec<usize> = (1..=dims.min(4096))
-                .filter(|s| dims % s == 0 && (subspaces / 2..=subspaces * 2).contains(s))
+                .filter(|s| dims.is_multiple_of(*s) && (subspaces / 2..=subspaces * 2).contains(s))
                 .collect();
             return Err(QuantiseError::Unsplittable {
                 dims,
@@ -123,9 +123,11 @@ impl ProductQuantiser {
     pub fn table(&self, query: &[f32]) -> Vec<f32> {
         let sub = self.sub_dims();
         let mut t = vec![0f32; self.subspaces * CENTROIDS];
-        for (s, out) in t.chunks_exact_mut(CENTROIDS).enumerate() {
-            products_into(out, &query[s * sub..(s + 1) * sub], 1, self.book(s), CENTROIDS, sub);
-        }
+        // The codebooks are megabytes read once per query: both cores share the reading.
+        t.par_chunks_exact_mut(CENTROIDS)
+            .enumerate()
+            .with_min_len(16)
+            .for_each(|(s, out)| products_into(out, &query[s * sub..(s + 1) * sub], 1, self.book(s), CENTROIDS, sub));
         t
     }
 

@@ -4,14 +4,14 @@
 //! shards on disk and scored exactly. The codes, their lists and the tiles' records are what a level
 //! holds in memory.
 
-use super::{CacheStats, LevelCache, LevelMatrix, PlaceHit};
+use super::{CacheStats, LevelCache, LevelWithShards, PlaceHit};
 use crate::database::{DatabaseError, IndexEntry, Manifest};
 use crate::error::FileProblem;
 use crate::kernel::{dot_f16, top_n};
 use crate::quantise::{scan, Codebooks, IndexKind, IndexSpec, QueryTables};
-use crate::shards::{self, DescriptorMatrix, PlaceRecord};
+use crate::shards::{self, DescriptorMatrix, DescriptorRows, PlaceRecord};
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 /// Candidates re-ranked exactly unless told.
 pub const DEFAULT_RERANK: usize = 100;
@@ -49,6 +49,19 @@ impl IndexParams {
     }
 }
 
+/// One place shard's share of a level's codes.
+#[derive(Debug, Clone)]
+pub struct ShardCodes {
+    /// The place shard, relative to the database.
+    pub place: String,
+    /// Its rows' records, in its order.
+    pub records: Vec<PlaceRecord>,
+    /// Each row's inverted list.
+    pub lists: Vec<u32>,
+    /// Each row's code, `bytes_per_tile` each.
+    pub codes: Vec<u8>,
+}
+
 /// One level's codes in memory, grouped by inverted list.
 pub struct LevelCodes {
     pub rows: Vec<PlaceRecord>,
@@ -59,6 +72,8 @@ pub struct LevelCodes {
     starts: Vec<usize>,
     /// Row-major, `bytes_per_tile` each, in list order.
     codes: Vec<u8>,
+    /// Each place shard's row positions, read from its footer on the first re-ranking that needs it.
+    readers: Vec<OnceLock<DescriptorRows>>,
 }
 
 impl LevelCodes {
@@ -67,24 +82,19 @@ impl LevelCodes {
         (self.codes.len() + self.origin.len() * 8 + self.rows.len() * std::mem::size_of::<PlaceRecord>()) as u64
     }
 
-    /// A level's codes filed by list: `parts` are (place shard path relative to the database, its records,
-    /// lists and codes) in shard order, each shard's rows in its order.
-    pub fn from_shards(
-        parts: Vec<(String, Vec<PlaceRecord>, Vec<u32>, Vec<u8>)>,
-        lists: usize,
-        m: usize,
-    ) -> LevelCodes {
+    /// A level's codes filed by list, from its place shards' codes in shard order.
+    pub fn from_shards(parts: Vec<ShardCodes>, lists: usize, m: usize) -> LevelCodes {
         let mut keys: Vec<(u32, u32, u32)> = Vec::new();
         let mut records: Vec<Option<PlaceRecord>> = Vec::new();
         let mut shards = Vec::new();
         let mut codes_in = Vec::new();
-        for (si, (path, recs, ls, codes)) in parts.into_iter().enumerate() {
-            shards.push(path);
-            for (r, (rec, l)) in recs.into_iter().zip(ls).enumerate() {
+        for (si, part) in parts.into_iter().enumerate() {
+            shards.push(part.place);
+            for (r, (rec, l)) in part.records.into_iter().zip(part.lists).enumerate() {
                 keys.push((l, si as u32, r as u32));
                 records.push(Some(rec));
             }
-            codes_in.push(codes);
+            codes_in.push(part.codes);
         }
         let mut order: Vec<usize> = (0..keys.len()).collect();
         order.sort_by_key(|&i| keys[i]);
@@ -108,10 +118,28 @@ impl LevelCodes {
         LevelCodes {
             rows,
             origin,
+            readers: shards.iter().map(|_| OnceLock::new()).collect(),
             shards,
             starts,
             codes,
         }
+    }
+
+    /// Opens every place shard's row reader now (one footer read each), so that no lookup pays for it.
+    pub fn open_readers(&self, db: &Path) -> Result<(), DatabaseError> {
+        (0..self.shards.len()).try_for_each(|si| self.reader(db, si).map(|_| ()))
+    }
+
+    /// Place shard `si`'s row reader, opened (its footer parsed) on first use.
+    fn reader(&self, db: &Path, si: usize) -> Result<&DescriptorRows, DatabaseError> {
+        let cell = &self.readers[si];
+        if let Some(r) = cell.get() {
+            return Ok(r);
+        }
+        let opened = DescriptorRows::open(&db.join(&self.shards[si]))?;
+        // A racing lookup may have opened it too; either copy serves.
+        let _ = cell.set(opened);
+        Ok(cell.get().expect("set above"))
     }
 }
 
@@ -174,7 +202,7 @@ impl CompactIndex {
     /// what `hevpr eval` compares kinds with before one is built.
     pub fn in_memory(
         spec: IndexSpec,
-        levels: Vec<(Arc<LevelMatrix>, Vec<(String, usize)>)>,
+        levels: Vec<LevelWithShards>,
         dims: usize,
     ) -> Result<CompactIndex, crate::quantise::QuantiseError> {
         let spec = spec.normalised();
@@ -202,12 +230,12 @@ impl CompactIndex {
                 let mut parts = Vec::new();
                 let mut at = 0;
                 for (shard, n) in shards {
-                    parts.push((
-                        shard,
-                        lm.rows[at..at + n].to_vec(),
-                        lists[at..at + n].to_vec(),
-                        codes[at * m..(at + n) * m].to_vec(),
-                    ));
+                    parts.push(ShardCodes {
+                        place: shard,
+                        records: lm.rows[at..at + n].to_vec(),
+                        lists: lists[at..at + n].to_vec(),
+                        codes: codes[at * m..(at + n) * m].to_vec(),
+                    });
                     at += n;
                 }
                 Arc::new(LevelCodes::from_shards(parts, books.lists(), m))
@@ -309,9 +337,15 @@ impl CompactIndex {
                         format!("names list {bad} of {}: the index is damaged", self.books.lists()),
                     ));
                 }
-                parts.push((c.place.clone(), records, codes.lists, codes.codes));
+                parts.push(ShardCodes {
+                    place: c.place.clone(),
+                    records,
+                    lists: codes.lists,
+                    codes: codes.codes,
+                });
             }
             let level = LevelCodes::from_shards(parts, self.books.lists(), self.entry.bytes_per_tile);
+            level.open_readers(db)?;
             let bytes = level.bytes();
             Ok((level, bytes))
         })
@@ -379,7 +413,7 @@ impl CompactIndex {
             let path = db.join(&codes.shards[si as usize]);
             wanted.sort_unstable();
             let rows: Vec<usize> = wanted.iter().map(|&(r, _)| r as usize).collect();
-            let d = shards::read_descriptor_rows(&path, &rows)?;
+            let d = codes.reader(db, si as usize)?.read(&rows)?;
             if d.rows() != rows.len() || d.dims() != query.len() {
                 return Err(DatabaseError::file(
                     &path,
@@ -425,7 +459,8 @@ impl CompactIndex {
     }
 }
 
-/// The best `n` rows of one level among the probed lists, and the code bytes scanned.
+/// The best `n` rows of one level among the probed lists, and the code bytes scanned; lists are
+/// scanned in parallel, each keeping its own best `n`.
 fn scan_level(
     codes: &LevelCodes,
     tables: &QueryTables,
@@ -433,25 +468,27 @@ fn scan_level(
     m: usize,
     n: usize,
 ) -> (Vec<(usize, f32)>, u64) {
-    let mut scores = Vec::new();
-    let mut rows = Vec::new();
-    for &l in probed {
-        let (a, b) = (codes.starts[l as usize], codes.starts[l as usize + 1]);
-        if a == b {
-            continue;
-        }
-        let start = scores.len();
-        scores.resize(start + (b - a), 0f32);
-        scan(
-            &tables.table,
-            &codes.codes[a * m..b * m],
-            m,
-            tables.bias(l),
-            &mut scores[start..],
-        );
-        rows.extend(a..b);
-    }
-    let scanned = (rows.len() * m) as u64;
-    let best = top_n(&scores, n).into_iter().map(|(i, s)| (rows[i], s)).collect();
+    use rayon::prelude::*;
+    let span = |l: u32| (codes.starts[l as usize], codes.starts[l as usize + 1]);
+    let scanned = probed.iter().map(|&l| (span(l).1 - span(l).0) * m).sum::<usize>() as u64;
+    let mut best: Vec<(usize, f32)> = probed
+        .par_iter()
+        .flat_map_iter(|&l| {
+            let (a, b) = span(l);
+            let mut scores = vec![0f32; b - a];
+            if a < b {
+                scan(
+                    &tables.table,
+                    &codes.codes[a * m..b * m],
+                    m,
+                    tables.bias(l),
+                    &mut scores,
+                );
+            }
+            top_n(&scores, n).into_iter().map(move |(i, s)| (a + i, s))
+        })
+        .collect();
+    best.sort_by(|x, y| y.1.total_cmp(&x.1).then(x.0.cmp(&y.0)));
+    best.truncate(n);
     (best, scanned)
 }

@@ -10,7 +10,7 @@ pub mod lookup;
 
 pub use crate::kernel::{dot, dot_f16, products_into, scores, scores_batch, top_n};
 pub use cache::{CacheStats, LevelCache};
-pub use compact::{CompactCost, CompactIndex, IndexParams, LevelCodes, DEFAULT_RERANK};
+pub use compact::{CompactCost, CompactIndex, IndexParams, LevelCodes, ShardCodes, DEFAULT_RERANK};
 pub use lookup::{
     Locator, LookupError, Orientation, PhotoOptions, PreparedPhoto, QueryBatch, QueryPhoto, DEFAULT_ROTATIONS,
     MAX_ROTATIONS,
@@ -28,6 +28,9 @@ use std::time::Instant;
 
 /// The memory budget for level matrices when none is given: 4 GiB.
 pub const DEFAULT_BUDGET_BYTES: u64 = 4 << 30;
+
+/// A level's matrix and the place shards its rows came from, with their row counts, in order.
+pub type LevelWithShards = (Arc<LevelMatrix>, Vec<(String, usize)>);
 
 /// One level's sub-database in memory.
 pub struct LevelMatrix {
@@ -245,7 +248,7 @@ impl Searcher {
 
     /// Each level's matrix with the place shards its rows came from and their row counts, in order: what
     /// [`CompactIndex::in_memory`] trains on.
-    pub fn levels_with_shards(&self) -> Result<Vec<(Arc<LevelMatrix>, Vec<(String, usize)>)>, DatabaseError> {
+    pub fn levels_with_shards(&self) -> Result<Vec<LevelWithShards>, DatabaseError> {
         (0..self.manifest.levels.len())
             .map(|l| {
                 let shards = self

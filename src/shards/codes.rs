@@ -72,7 +72,7 @@ impl CodebookTables {
                 subspaces: self.subspaces,
                 centroids: self.pq,
             },
-            coarse: (self.lists > 0).then(|| CoarseQuantiser {
+            coarse: (self.lists > 0).then_some(CoarseQuantiser {
                 dims,
                 lists: self.lists,
                 centroids: self.coarse,
@@ -91,7 +91,7 @@ pub fn write_codebook(
     let path = &dir.join(stem);
     let (mut parts, mut subs, mut cents, mut offsets) = (Vec::new(), Vec::new(), Vec::new(), vec![0i32]);
     let mut values: Vec<f32> = Vec::with_capacity(t.pq.len() + t.coarse.len());
-    let centroids = if t.sub_dims == 0 { 0 } else { t.pq.len() / t.sub_dims };
+    let centroids = t.pq.len().checked_div(t.sub_dims).unwrap_or(0);
     for (i, c) in t.pq.chunks_exact(t.sub_dims.max(1)).take(centroids).enumerate() {
         parts.push(PART_PQ);
         subs.push((i / crate::quantise::CENTROIDS) as u32);
@@ -99,8 +99,8 @@ pub fn write_codebook(
         values.extend_from_slice(c);
         offsets.push(values.len() as i32);
     }
-    if t.lists > 0 {
-        for (i, c) in t.coarse.chunks_exact(t.coarse.len() / t.lists).enumerate() {
+    if let Some(width) = t.coarse.len().checked_div(t.lists) {
+        for (i, c) in t.coarse.chunks_exact(width.max(1)).enumerate() {
             parts.push(PART_COARSE);
             subs.push(0);
             cents.push(i as u32);
@@ -398,15 +398,15 @@ mod tests {
         .unwrap();
         let path = tmp.path().join(&info.path);
         let want = [0usize, 7, 8, 150, 299];
-        let m = crate::shards::read_descriptor_rows(&path, &want).unwrap();
+        let reader = crate::shards::DescriptorRows::open(&path).unwrap();
+        assert!(reader.positioned(), "hevpr's own layout is read by position");
+        let m = reader.read(&want).unwrap();
         assert_eq!((m.rows(), m.dims()), (5, dims));
         for (k, &r) in want.iter().enumerate() {
             assert_eq!(m.row_f32(k), values[r * dims..(r + 1) * dims].to_vec(), "row {r}");
         }
-        assert!(crate::shards::read_descriptor_rows(&path, &[3, 3]).is_err());
-        let e = crate::shards::read_descriptor_rows(&path, &[300])
-            .unwrap_err()
-            .to_string();
+        assert!(reader.read(&[3, 3]).is_err());
+        let e = reader.read(&[300]).unwrap_err().to_string();
         assert!(e.contains("has 300 rows; row 300"), "{e}");
     }
 }

@@ -14,8 +14,8 @@ pub use codes::{
 };
 
 pub use read::{
-    read_descriptor_rows, read_descriptors, read_descriptors_arrow, read_facts, read_height_levels, read_height_rows,
-    read_place_rows, DescriptorMatrix, ShardFacts,
+    read_descriptors, read_descriptors_arrow, read_facts, read_height_levels, read_height_rows, read_place_rows,
+    DescriptorMatrix, DescriptorRows, ShardFacts,
 };
 pub use write::{
     shard_metadata, write_descriptor_table, write_height_shard, write_place_shard, DescriptorColumn, HeightRecord,

@@ -13,7 +13,7 @@ use parquet::arrow::ProjectionMask;
 use parquet::basic::{Encoding, Type as PhysicalType};
 use parquet::column::page::Page;
 use parquet::file::reader::{FileReader, SerializedFileReader};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// A shard's descriptors as one contiguous row-major matrix, in their stored type.
 #[derive(Debug, Clone, PartialEq)]
@@ -265,26 +265,172 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
     }))
 }
 
-/// The descriptors of rows `rows` (ascending, distinct) of a place or height shard, in that order:
-/// only the pages that hold them are read, by the file's page index, so a short list costs its own
-/// rows and not the shard.
-pub fn read_descriptor_rows(path: &Path, rows: &[usize]) -> Result<DescriptorMatrix, ShardError> {
-    use parquet::arrow::arrow_reader::{ArrowReaderOptions, RowSelection, RowSelector};
-    if rows.windows(2).any(|w| w[0] >= w[1]) {
-        return Err(ShardError::file(path, "rows to read must be ascending and distinct"));
+/// Random access to the descriptor rows of a place or height shard, for re-ranking a short list. In the
+/// layout hevpr writes (uncompressed PLAIN pages without nulls, one fixed-size list per row) a page's
+/// values are its last bytes, so each row is one positioned read found from the footer's offset index;
+/// the footer is parsed once, when opened. Files laid out otherwise are read through arrow with a row
+/// selection, which decodes every page that holds a wanted row.
+#[derive(Debug)]
+pub struct DescriptorRows {
+    path: PathBuf,
+    rows: usize,
+    layout: Option<RowLayout>,
+}
+
+/// Where each row's values lie in a shard hevpr wrote.
+#[derive(Debug)]
+struct RowLayout {
+    dtype: DescriptorDtype,
+    dims: usize,
+    /// Of each data page, in row order: its first row (in the file) and the file offset of that row's
+    /// first value byte.
+    pages: Vec<(usize, u64)>,
+}
+
+impl DescriptorRows {
+    /// Reads the footer of `path` and its offset index.
+    pub fn open(path: &Path) -> Result<DescriptorRows, ShardError> {
+        use parquet::file::metadata::{PageIndexPolicy, ParquetMetaDataReader};
+        let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
+        let meta = ParquetMetaDataReader::new()
+            .with_offset_index_policy(PageIndexPolicy::Optional)
+            .parse_and_finish(&file)
+            .map_err(|e| ShardError::file(path, e))?;
+        let rows = meta.file_metadata().num_rows() as usize;
+        Ok(DescriptorRows {
+            path: path.to_path_buf(),
+            rows,
+            layout: row_layout(&meta, rows),
+        })
     }
+
+    /// Rows the shard holds.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Whether rows are read by position (hevpr's own layout) rather than decoded through arrow.
+    pub fn positioned(&self) -> bool {
+        self.layout.is_some()
+    }
+
+    /// The descriptors of `rows` (ascending, distinct), in that order.
+    pub fn read(&self, rows: &[usize]) -> Result<DescriptorMatrix, ShardError> {
+        let path = self.path.as_path();
+        if rows.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(ShardError::file(path, "rows to read must be ascending and distinct"));
+        }
+        if let Some(&bad) = rows.iter().find(|&&r| r >= self.rows) {
+            return Err(ShardError::file(
+                path,
+                format!("has {} rows; row {bad} was asked for", self.rows),
+            ));
+        }
+        let Some(layout) = &self.layout else {
+            return read_rows_arrow(path, rows, self.rows);
+        };
+        use std::os::unix::fs::FileExt;
+        let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
+        let width = layout.dtype.bytes() as usize;
+        let row_bytes = layout.dims * width;
+        let mut bytes = vec![0u8; rows.len() * row_bytes];
+        for (k, &r) in rows.iter().enumerate() {
+            let page = layout.pages.partition_point(|&(first, _)| first <= r) - 1;
+            let (first, start) = layout.pages[page];
+            let at = start + ((r - first) * row_bytes) as u64;
+            file.read_exact_at(&mut bytes[k * row_bytes..(k + 1) * row_bytes], at)
+                .map_err(|e| ShardError::file(path, format!("row {r}: {e}")))?;
+        }
+        let dims = layout.dims;
+        Ok(match layout.dtype {
+            DescriptorDtype::F16 => DescriptorMatrix::F16 {
+                rows: rows.len(),
+                dims,
+                values: bytes
+                    .chunks_exact(2)
+                    .map(|c| half::f16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
+            },
+            DescriptorDtype::F32 => DescriptorMatrix::F32 {
+                rows: rows.len(),
+                dims,
+                values: bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            },
+        })
+    }
+}
+
+/// The positions of a shard's rows, when its descriptor column is laid out as hevpr writes it: a
+/// required fixed-size list of required floats, every row full, uncompressed, without a dictionary,
+/// PLAIN values, and an offset index whose every page is large enough for its rows' values.
+fn row_layout(meta: &parquet::file::metadata::ParquetMetaData, rows: usize) -> Option<RowLayout> {
+    use parquet::basic::Compression;
+    let schema = meta.file_metadata().schema_descr();
+    let ci = (0..schema.num_columns())
+        .find(|&i| schema.column(i).path().parts().first().map(String::as_str) == Some(col::DESCRIPTOR))?;
+    let descr = schema.column(ci);
+    let dtype = match (descr.physical_type(), descr.type_length()) {
+        (PhysicalType::FLOAT, _) => DescriptorDtype::F32,
+        (PhysicalType::FIXED_LEN_BYTE_ARRAY, 2) => DescriptorDtype::F16,
+        _ => return None,
+    };
+    // One repeated level and no optional one: a null list or item cannot be stored.
+    if rows == 0 || descr.max_rep_level() != 1 || descr.max_def_level() != 1 {
+        return None;
+    }
+    let width = dtype.bytes() as usize;
+    let mut dims = None;
+    let mut pages = Vec::new();
+    let mut first_of_group = 0usize;
+    for (rg, group) in meta.row_groups().iter().enumerate() {
+        let chunk = group.column(ci);
+        let group_rows = group.num_rows() as usize;
+        let plain = chunk.encodings().all(|e| matches!(e, Encoding::PLAIN | Encoding::RLE));
+        if chunk.compression() != Compression::UNCOMPRESSED || chunk.dictionary_page_offset().is_some() || !plain {
+            return None;
+        }
+        if group_rows == 0 || !(chunk.num_values() as usize).is_multiple_of(group_rows) {
+            return None;
+        }
+        let d = chunk.num_values() as usize / group_rows;
+        if *dims.get_or_insert(d) != d || d == 0 {
+            return None;
+        }
+        let locations = meta.page_index_for_row_group(rg).page_locations(ci)?.clone();
+        for (p, loc) in locations.iter().enumerate() {
+            let first = loc.first_row_index as usize;
+            let next = locations.get(p + 1).map_or(group_rows, |n| n.first_row_index as usize);
+            if next <= first || next > group_rows {
+                return None;
+            }
+            let values = ((next - first) * d * width) as u64;
+            let end = loc.offset as u64 + loc.compressed_page_size as u64;
+            if (loc.compressed_page_size as u64) <= values {
+                return None;
+            }
+            pages.push((first_of_group + first, end - values));
+        }
+        if locations.first()?.first_row_index != 0 {
+            return None;
+        }
+        first_of_group += group_rows;
+    }
+    let dims = dims?;
+    (first_of_group == rows).then_some(RowLayout { dtype, dims, pages })
+}
+
+/// Rows `rows` (ascending, distinct, below `total`) through arrow with a row selection: only the
+/// pages that hold them are decoded, by the file's page index where it has one.
+fn read_rows_arrow(path: &Path, rows: &[usize], total: usize) -> Result<DescriptorMatrix, ShardError> {
+    use parquet::arrow::arrow_reader::{ArrowReaderOptions, RowSelection, RowSelector};
     let file = std::fs::File::open(path).map_err(|e| ShardError::file(path, e))?;
     let options =
         ArrowReaderOptions::new().with_offset_index_policy(parquet::file::metadata::PageIndexPolicy::Optional);
     let builder =
         ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).map_err(|e| ShardError::file(path, e))?;
-    let total = builder.metadata().file_metadata().num_rows() as usize;
-    if let Some(&bad) = rows.iter().find(|&&r| r >= total) {
-        return Err(ShardError::file(
-            path,
-            format!("has {total} rows; row {bad} was asked for"),
-        ));
-    }
     let mut selectors = Vec::new();
     let mut at = 0;
     for &r in rows {
@@ -357,6 +503,80 @@ fn collect_descriptors(
 mod tests {
     use super::*;
     use crate::shards::{shard_metadata, write_height_shard};
+
+    #[test]
+    fn rows_are_read_by_position_across_pages_and_other_layouts_through_arrow() {
+        let dir = tempfile::tempdir().unwrap();
+        let (n, dims) = (700, 2048);
+        let rows: Vec<HeightRecord> = (0..n)
+            .map(|i| HeightRecord {
+                sample_id: format!("s{i}"),
+                level: 0,
+                height_m: 1.0,
+                footprint_m: 1.0,
+                x: 0.0,
+                y: 0.0,
+                source: "s".into(),
+                source_fingerprint: format!("{i:032x}"),
+            })
+            .collect();
+        let desc: Vec<f32> = (0..n * dims).map(|i| ((i * 7919) % 1013) as f32 - 500.0).collect();
+        for dtype in [DescriptorDtype::F16, DescriptorDtype::F32] {
+            let info = write_height_shard(
+                dir.path(),
+                &format!("{dtype:?}"),
+                &rows,
+                &desc,
+                dims,
+                dtype,
+                shard_metadata("height", "{}", 1, dims),
+            )
+            .unwrap();
+            let path = dir.path().join(info.path);
+            let reader = DescriptorRows::open(&path).unwrap();
+            assert!(reader.positioned());
+            let pages = &reader.layout.as_ref().unwrap().pages;
+            assert!(pages.len() > 2, "the rows span several pages");
+            // Each page's first and last rows, and one inside.
+            let mut want: Vec<usize> = pages
+                .iter()
+                .flat_map(|&(first, _)| [first.saturating_sub(1), first, first + 3])
+                .chain([n - 1])
+                .collect();
+            want.sort_unstable();
+            want.dedup();
+            let got = reader.read(&want).unwrap();
+            assert_eq!(got, read_rows_arrow(&path, &want, n).unwrap());
+            for (k, &r) in want.iter().enumerate() {
+                assert_eq!(got.row_f32(k), desc[r * dims..(r + 1) * dims], "row {r}");
+            }
+            // The same table re-written compressed, as another tool might: decoded through arrow.
+            let file = std::fs::File::open(&path).unwrap();
+            let batches: Vec<_> = ParquetRecordBatchReaderBuilder::try_new(file)
+                .unwrap()
+                .build()
+                .unwrap()
+                .map(Result::unwrap)
+                .collect();
+            let other = dir.path().join(format!("other-{dtype:?}.parquet"));
+            let props = parquet::file::properties::WriterProperties::builder()
+                .set_compression(parquet::basic::Compression::SNAPPY)
+                .build();
+            let mut w = parquet::arrow::ArrowWriter::try_new(
+                std::fs::File::create(&other).unwrap(),
+                batches[0].schema(),
+                Some(props),
+            )
+            .unwrap();
+            for b in &batches {
+                w.write(b).unwrap();
+            }
+            w.close().unwrap();
+            let foreign = DescriptorRows::open(&other).unwrap();
+            assert!(!foreign.positioned());
+            assert_eq!(foreign.read(&want).unwrap(), got);
+        }
+    }
 
     #[test]
     fn hevpr_files_take_the_page_copy_path_and_agree_with_arrow() {
