@@ -5,20 +5,22 @@
 //! (256 bytes per tile, 1,024 lists) is trained on 65,536 of them and encodes all, and Q queries (a
 //! tile's descriptor plus another combination at 0.6 of its weight, normalised: the same place looking
 //! different) are looked up through `CompactIndex::search`, the code scan and the exact re-ranking of
-//! the short list read from the shards on disk. Reported at nested prefixes of 10^4 to N tiles, each
-//! probe count: time per lookup (scan, re-rank), recall@100 of the short list and R@1 against exact
-//! search over the same f16 descriptors, and the index's bytes in memory. It writes what
-//! benches/region_faiss.py needs to run FAISS IndexIVFPQ on the same data. Run through
-//! `bash benches/region.sh`.
+//! the short list read from the shards on disk (every shard's footer read before the first lookup, as a
+//! database's level load does). Reported at nested prefixes of 10^4 to N tiles, each probe count and
+//! re-rank length: time per lookup (scan, re-rank), recall@100 (whether exact search's best tile is
+//! among the 100 answered) and R@1 against exact search over the same f16 descriptors, and the index's
+//! bytes in memory. It writes what benches/region_faiss.py needs to run FAISS IndexIVFPQ on the same
+//! data. Run through `bash benches/region.sh`. A rerun of the same region reuses OUT/cache (the exact
+//! answers, the codebooks and the codes) and times the lookups only.
 //!
 //! Environment: HEVPR_BENCH_DB (build/sample-db), HEVPR_BENCH_OUT (build/bench-region), HEVPR_REGION_TILES
-//! (2000000), HEVPR_REGION_QUERIES (200), HEVPR_REGION_PROBES (16,32,64).
+//! (2000000), HEVPR_REGION_QUERIES (200), HEVPR_REGION_PROBES (16,32,64), HEVPR_REGION_RERANK (100,400).
 
 use hevpr::database::{IndexEntry, IndexFile};
 use hevpr::kernel::products_into;
 use hevpr::quantise::{training_rows, Codebooks, IndexKind, IndexSpec};
 use hevpr::search::{CompactIndex, IndexParams, LevelCodes, Searcher, ShardCodes};
-use hevpr::shards::{self, DescriptorColumn, DescriptorDtype, PlaceRecord, SHARD_ROWS};
+use hevpr::shards::{self, CodebookTables, DescriptorColumn, DescriptorDtype, PlaceRecord, SHARD_ROWS};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
@@ -152,7 +154,14 @@ fn main() {
         .split(',')
         .map(|p| p.parse().unwrap())
         .collect();
+    let reranks: Vec<usize> = env_or("HEVPR_REGION_RERANK", "100,400")
+        .split(',')
+        .map(|p| p.parse().unwrap())
+        .collect();
     let (bytes, lists) = (256usize, 1024usize);
+    // What a rerun of the same region reuses: the exact answers, the codebooks and the codes.
+    let cache = out.join(format!("cache/n{n}-q{q_count}-seed{SEED}-b{bytes}-l{lists}"));
+    std::fs::create_dir_all(&cache).unwrap();
     std::fs::create_dir_all(&out).unwrap();
     let model = Model::load(&db);
     let dims = model.dims;
@@ -180,59 +189,74 @@ fn main() {
     let region = out.join("region");
     let place_dir = region.join("place");
     std::fs::create_dir_all(&place_dir).unwrap();
-    let t = Instant::now();
-    let mut best = vec![(f32::NEG_INFINITY, 0usize); q_count];
-    let mut exact: Vec<Vec<usize>> = Vec::new();
-    let mut shard_paths = Vec::new();
-    let projjson = r#"{"type":"ProjectedCRS","name":"synthetic region"}"#;
-    for s in 0..shard_count {
-        let range = s * SHARD_ROWS..((s + 1) * SHARD_ROWS).min(n);
-        let rows = model.rows(range.clone());
-        let m = range.len();
-        let mut scores = vec![0f32; q_count * m];
-        products_into(&mut scores, &queries, q_count, &rows, m, dims);
-        for (qi, row) in scores.chunks_exact(m).enumerate() {
-            for (k, &v) in row.iter().enumerate() {
-                if v > best[qi].0 {
-                    best[qi] = (v, range.start + k);
+    let exact_file = cache.join("exact.json");
+    let (exact, shard_paths, write_s): (Vec<Vec<usize>>, Vec<String>, f64) = match std::fs::read(&exact_file) {
+        Ok(b) => {
+            eprintln!("  shards and exact answers from {}", exact_file.display());
+            serde_json::from_slice(&b).unwrap()
+        }
+        Err(_) => {
+            let t = Instant::now();
+            let mut best = vec![(f32::NEG_INFINITY, 0usize); q_count];
+            let mut exact: Vec<Vec<usize>> = Vec::new();
+            let mut shard_paths = Vec::new();
+            let projjson = r#"{"type":"ProjectedCRS","name":"synthetic region"}"#;
+            for s in 0..shard_count {
+                let range = s * SHARD_ROWS..((s + 1) * SHARD_ROWS).min(n);
+                let rows = model.rows(range.clone());
+                let m = range.len();
+                let mut scores = vec![0f32; q_count * m];
+                products_into(&mut scores, &queries, q_count, &rows, m, dims);
+                for (qi, row) in scores.chunks_exact(m).enumerate() {
+                    for (k, &v) in row.iter().enumerate() {
+                        if v > best[qi].0 {
+                            best[qi] = (v, range.start + k);
+                        }
+                    }
+                }
+                if checkpoints.contains(&range.end) {
+                    exact.push(best.iter().map(|b| b.1).collect());
+                }
+                let stem = format!("part-{s:05}");
+                let existing = std::fs::read_dir(&place_dir)
+                    .unwrap()
+                    .filter_map(|e| e.ok())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .find(|f| f.starts_with(&format!("{stem}-")) && f.ends_with(".parquet"));
+                let name = match existing {
+                    Some(f) => f,
+                    None => {
+                        let records: Vec<PlaceRecord> = range.clone().map(record).collect();
+                        let info = shards::write_place_shard(
+                            &place_dir,
+                            &stem,
+                            &records,
+                            DescriptorColumn {
+                                values: &rows,
+                                dims,
+                                dtype: DescriptorDtype::F16,
+                            },
+                            vec![],
+                            projjson,
+                        )
+                        .unwrap();
+                        info.path
+                    }
+                };
+                shard_paths.push(format!("place/{name}"));
+                if s % 100 == 0 {
+                    eprintln!("  shard {s} of {shard_count}, {:.0} s", t.elapsed().as_secs_f64());
                 }
             }
+            let write_s = t.elapsed().as_secs_f64();
+            std::fs::write(
+                &exact_file,
+                serde_json::to_vec(&(&exact, &shard_paths, write_s)).unwrap(),
+            )
+            .unwrap();
+            (exact, shard_paths, write_s)
         }
-        if checkpoints.contains(&range.end) {
-            exact.push(best.iter().map(|b| b.1).collect());
-        }
-        let stem = format!("part-{s:05}");
-        let existing = std::fs::read_dir(&place_dir)
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .find(|f| f.starts_with(&format!("{stem}-")) && f.ends_with(".parquet"));
-        let name = match existing {
-            Some(f) => f,
-            None => {
-                let records: Vec<PlaceRecord> = range.clone().map(record).collect();
-                let info = shards::write_place_shard(
-                    &place_dir,
-                    &stem,
-                    &records,
-                    DescriptorColumn {
-                        values: &rows,
-                        dims,
-                        dtype: DescriptorDtype::F16,
-                    },
-                    vec![],
-                    projjson,
-                )
-                .unwrap();
-                info.path
-            }
-        };
-        shard_paths.push(format!("place/{name}"));
-        if s % 100 == 0 {
-            eprintln!("  shard {s} of {shard_count}, {:.0} s", t.elapsed().as_secs_f64());
-        }
-    }
-    let write_s = t.elapsed().as_secs_f64();
+    };
 
     // Codebooks on the seeded training sample, then every tile's codes.
     let picks = training_rows(n, SEED);
@@ -247,30 +271,74 @@ fn main() {
         lists,
         seed: SEED,
     };
-    let t = Instant::now();
-    let books = Codebooks::train(&train, dims, spec).unwrap();
-    let train_s = t.elapsed().as_secs_f64();
-    drop(train);
-    let t = Instant::now();
-    let mut parts = Vec::with_capacity(shard_count);
-    for (s, path) in shard_paths.iter().enumerate() {
-        let range = s * SHARD_ROWS..((s + 1) * SHARD_ROWS).min(n);
-        let rows = model.rows(range.clone());
-        let (l, c) = books.encode(&rows);
-        parts.push(ShardCodes {
-            place: path.clone(),
-            records: range.map(record).collect(),
-            lists: l,
-            codes: c,
+    let cached_book = std::fs::read_dir(&cache)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_name()
+                .is_some_and(|f| f.to_string_lossy().starts_with("codebook-"))
         });
-        if s % 100 == 0 {
-            eprintln!(
-                "  encoded shard {s} of {shard_count}, {:.0} s",
-                t.elapsed().as_secs_f64()
-            );
+    let times_file = cache.join("times.json");
+    let (books, train_s, encode_s, all_lists, all_codes) = match (&cached_book, std::fs::read(&times_file)) {
+        (Some(book), Ok(times)) => {
+            eprintln!("  codebooks and codes from {}", cache.display());
+            let books = shards::read_codebook(book).unwrap().into_codebooks(IndexKind::IvfPq);
+            let (train_s, encode_s): (f64, f64) = serde_json::from_slice(&times).unwrap();
+            let lists: Vec<u32> = std::fs::read(cache.join("lists.u32"))
+                .unwrap()
+                .chunks_exact(4)
+                .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (
+                books,
+                train_s,
+                encode_s,
+                lists,
+                std::fs::read(cache.join("codes.u8")).unwrap(),
+            )
         }
-    }
-    let encode_s = t.elapsed().as_secs_f64();
+        _ => {
+            let t = Instant::now();
+            let books = Codebooks::train(&train, dims, spec).unwrap();
+            let train_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let (mut all_lists, mut all_codes) = (Vec::with_capacity(n), Vec::with_capacity(n * bytes));
+            for s in 0..shard_count {
+                let rows = model.rows(s * SHARD_ROWS..((s + 1) * SHARD_ROWS).min(n));
+                let (l, c) = books.encode(&rows);
+                all_lists.extend(l);
+                all_codes.extend(c);
+                if s % 100 == 0 {
+                    eprintln!(
+                        "  encoded shard {s} of {shard_count}, {:.0} s",
+                        t.elapsed().as_secs_f64()
+                    );
+                }
+            }
+            let encode_s = t.elapsed().as_secs_f64();
+            shards::write_codebook(&cache, "codebook", &CodebookTables::of(&books), vec![]).unwrap();
+            std::fs::write(cache.join("lists.u32"), as_bytes(&all_lists)).unwrap();
+            std::fs::write(cache.join("codes.u8"), &all_codes).unwrap();
+            std::fs::write(&times_file, serde_json::to_vec(&(train_s, encode_s)).unwrap()).unwrap();
+            (books, train_s, encode_s, all_lists, all_codes)
+        }
+    };
+    drop(train);
+    let parts: Vec<ShardCodes> = shard_paths
+        .iter()
+        .enumerate()
+        .map(|(s, path)| {
+            let range = s * SHARD_ROWS..((s + 1) * SHARD_ROWS).min(n);
+            ShardCodes {
+                place: path.clone(),
+                lists: all_lists[range.clone()].to_vec(),
+                codes: all_codes[range.start * bytes..range.end * bytes].to_vec(),
+                records: range.map(record).collect(),
+            }
+        })
+        .collect();
+    drop((all_lists, all_codes));
     let entry = IndexEntry {
         kind: IndexKind::IvfPq,
         bytes_per_tile: bytes,
@@ -301,16 +369,16 @@ fn main() {
         let index_bytes = level.bytes() + books.bytes() + strings_bytes(&parts[..shards_in]);
         let index = CompactIndex::from_levels(entry.clone(), books.clone(), vec![Arc::new(level)]);
         let rss_after = rss_bytes();
-        for &p in &probes {
-            let params = IndexParams { rerank: 100, probes: p };
-            let (mut total, mut scan, mut rerank) = (Vec::new(), Vec::new(), Vec::new());
+        for (&p, &rerank) in probes.iter().flat_map(|p| reranks.iter().map(move |r| (p, r))) {
+            let params = IndexParams { rerank, probes: p };
+            let (mut total, mut scan, mut reranking) = (Vec::new(), Vec::new(), Vec::new());
             let (mut in_list, mut at1) = (0usize, 0usize);
             for (qi, q) in queries.chunks_exact(dims).enumerate() {
                 let t = Instant::now();
                 let (hits, cost) = index.search(&region, None, q, &[0], params, 100).unwrap();
                 total.push(t.elapsed().as_secs_f64() * 1e3);
                 scan.push(cost.scan_ms);
-                rerank.push(cost.rerank_ms);
+                reranking.push(cost.rerank_ms);
                 let want = format!("r{:07}", exact[ci][qi]);
                 in_list += hits.iter().any(|h| h.record.tile_id == want) as usize;
                 at1 += (hits[0].record.tile_id == want) as usize;
@@ -319,10 +387,10 @@ fn main() {
                 v.sort_by(f64::total_cmp);
                 v[v.len() / 2]
             };
-            let (lookup, scan_ms, rerank_ms) = (med(&mut total), med(&mut scan), med(&mut rerank));
+            let (lookup, scan_ms, rerank_ms) = (med(&mut total), med(&mut scan), med(&mut reranking));
             let p95 = total[total.len() * 95 / 100];
             let r = serde_json::json!({
-                "tiles": size, "probes": p, "rerank": 100,
+                "tiles": size, "probes": p, "rerank": rerank,
                 "lookup_ms_median": lookup, "scan_ms_median": scan_ms, "rerank_ms_median": rerank_ms, "lookup_ms_p95": p95,
                 "recall_at_100": in_list as f64 / q_count as f64, "r_at_1_after_rerank": at1 as f64 / q_count as f64,
                 "index_bytes": index_bytes, "rss_growth_bytes": rss_after.saturating_sub(rss_before), "rss_bytes": rss_after,
@@ -343,7 +411,7 @@ fn main() {
         .unwrap_or_default();
     let report = serde_json::json!({
         "tiles": n, "dims": dims, "bytes_per_tile": bytes, "lists": lists, "queries": q_count, "checkpoints": checkpoints,
-        "probes": probes, "seed": SEED, "cpu": cpu, "threads": rayon::current_num_threads(),
+        "probes": probes, "reranks": reranks, "seed": SEED, "cpu": cpu, "threads": rayon::current_num_threads(),
         "scan_path": format!("{:?}", hevpr::quantise::ScanPath::best()),
         "write_s": write_s, "train_s": train_s, "encode_s": encode_s, "training_rows": picks.len(),
         "exact_best": exact, "shards": shard_paths, "results": results,

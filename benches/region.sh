@@ -11,4 +11,5 @@ venv=build/venv-bench
 [ -x $venv/bin/python ] || python3 -m venv $venv
 $venv/bin/pip install -q numpy faiss-cpu pyarrow matplotlib
 HEVPR_BENCH_OUT=$out cargo bench --quiet --bench region
-$venv/bin/python benches/region_faiss.py "$out"
+# HEVPR_FAISS_REUSE=1 keeps FAISS's figures from the last run on the same region (faiss.json).
+$venv/bin/python benches/region_faiss.py "$out" ${HEVPR_FAISS_REUSE:+--reuse}

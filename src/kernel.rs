@@ -222,6 +222,15 @@ impl Ord for Hit {
 pub fn top_n(scores: &[f32], n: usize) -> Vec<(usize, f32)> {
     let mut heap = BinaryHeap::with_capacity(n + 1);
     for (i, &s) in scores.iter().enumerate() {
+        // Rows come in ascending order, so one that does not beat the worst kept (ties keep the lower
+        // row) would be popped at once: most rows of a long scan never touch the heap.
+        if heap.len() == n
+            && heap
+                .peek()
+                .is_some_and(|w: &Hit| s.total_cmp(&w.0) != std::cmp::Ordering::Greater)
+        {
+            continue;
+        }
         heap.push(Hit(s, i));
         if heap.len() > n {
             heap.pop();
@@ -265,6 +274,19 @@ mod tests {
         assert_eq!(top_n(&s, 3), vec![(1, 0.9), (3, 0.9), (5, 0.7)]);
         assert_eq!(top_n(&s, 10).len(), 6);
         assert!(top_n(&s, 0).is_empty());
+        // Against a full sort, with many ties and a NaN.
+        let mut many: Vec<f32> = (0..5000).map(|i| ((i * 7919) % 97) as f32 / 8.0).collect();
+        many[4321] = f32::NAN;
+        let mut sorted: Vec<(usize, f32)> = many.iter().copied().enumerate().collect();
+        sorted.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        for n in [1, 7, 100, 5000] {
+            let got = top_n(&many, n);
+            assert_eq!(got.len(), n);
+            assert!(got
+                .iter()
+                .zip(&sorted)
+                .all(|(g, w)| g.0 == w.0 && g.1.total_cmp(&w.1).is_eq()));
+        }
     }
 
     #[test]
