@@ -21,6 +21,9 @@ const EXCLUSIVE: [(&str, &str); 3] = [
     ("bbox", "polygon"),
 ];
 
+/// Keys that apply only beside another key's value: (section, key, the other key, its value).
+const NEEDS: [(&str, &str, &str, &str); 1] = [("index", "lists", "kind", "ivf-pq")];
+
 fn parse(t: &toml::Table) -> Result<Recipe, String> {
     Recipe::parse(Path::new("recipes/x.toml"), &toml::to_string(t).unwrap()).map_err(|e| e.to_string())
 }
@@ -62,6 +65,11 @@ fn every_schema_key_is_accepted_with_its_example() {
             }
             if name == "imagery" && ["low_pct", "high_pct", "min", "max", "method"].contains(&key.as_str()) {
                 continue; // covered by the scaling example as a whole
+            }
+            for (section, k, other, value) in NEEDS {
+                if name == section && key == k {
+                    s.insert(other.into(), toml::Value::String(value.into()));
+                }
             }
             s.insert(key.clone(), toml::Value::try_from(example).unwrap());
             parse(&t).unwrap_or_else(|e| panic!("{name}.{key}: {e}"));
