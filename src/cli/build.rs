@@ -215,8 +215,7 @@ pub fn run_build(a: BuildArgs) -> CliResult {
 /// codebooks are stale.
 fn print_index(m: &Manifest) {
     let (dims, tiles) = (m.encoder.place_dims, m.tiles());
-    let exact_tile = dims as u64 * m.encoder.dtype.bytes();
-    let exact = tiles as u64 * exact_tile;
+    let (exact_tile, exact) = exact_bytes(m);
     match &m.index {
         None => println!(
             "index    exact: {exact_tile} bytes per tile, {} of descriptors scanned in memory (hevpr index build DB --kind ivf-pq for codes)",
@@ -244,6 +243,35 @@ fn print_index(m: &Manifest) {
     }
 }
 
+/// Bytes per tile and in memory of the exact index of `m`'s tiles.
+fn exact_bytes(m: &Manifest) -> (u64, u64) {
+    let tile = m.encoder.place_dims as u64 * m.encoder.dtype.bytes();
+    (tile, m.tiles() as u64 * tile)
+}
+
+/// `info --json`'s `place_index`.
+fn index_json(m: &Manifest) -> serde_json::Value {
+    let (dims, tiles) = (m.encoder.place_dims, m.tiles());
+    let exact = exact_bytes(m);
+    let (kind, bytes_per_tile, memory, stale) = match &m.index {
+        Some(ix) => (
+            ix.kind.to_string(),
+            ix.bytes_per_tile as u64,
+            ix.memory_bytes(tiles, dims),
+            ix.stale(),
+        ),
+        None => ("exact".to_string(), exact.0, exact.1, None),
+    };
+    serde_json::json!({
+        "kind": kind,
+        "bytes_per_tile": bytes_per_tile,
+        "memory_bytes": memory,
+        "exact_bytes_per_tile": exact.0,
+        "exact_memory_bytes": exact.1,
+        "stale": stale,
+    })
+}
+
 pub fn run_info(a: InfoArgs) -> CliResult {
     let m = Manifest::load(&a.db)?;
     if a.verify {
@@ -254,29 +282,7 @@ pub fn run_info(a: InfoArgs) -> CliResult {
         let mut v = serde_json::to_value(&m)?;
         v["total_bytes"] = m.total_bytes().into();
         v["verified"] = a.verify.into();
-        let (dims, tiles) = (m.encoder.place_dims, m.tiles());
-        let exact = (
-            dims as u64 * m.encoder.dtype.bytes(),
-            tiles as u64 * dims as u64 * m.encoder.dtype.bytes(),
-        );
-        v["place_index"] = match &m.index {
-            Some(ix) => serde_json::json!({
-                "kind": ix.kind.to_string(),
-                "bytes_per_tile": ix.bytes_per_tile,
-                "memory_bytes": ix.memory_bytes(tiles, dims),
-                "exact_bytes_per_tile": exact.0,
-                "exact_memory_bytes": exact.1,
-                "stale": ix.stale(),
-            }),
-            None => serde_json::json!({
-                "kind": "exact",
-                "bytes_per_tile": exact.0,
-                "memory_bytes": exact.1,
-                "exact_bytes_per_tile": exact.0,
-                "exact_memory_bytes": exact.1,
-                "stale": null,
-            }),
-        };
+        v["place_index"] = index_json(&m);
         v["history"] = serde_json::to_value(&history)?;
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);

@@ -7,7 +7,7 @@
 use super::height::{height_sample_id, height_windows};
 use super::BuildError;
 use crate::checksum::sha256_file;
-use crate::database::{layout, snapshots, LevelEntry, Manifest, ShardEntry};
+use crate::database::{layout, snapshots, LevelEntry, Manifest, MapEntry, ShardEntry};
 use crate::error::{AtPath, FileError, FileProblem};
 use crate::imagery::Mosaic;
 use crate::recipe::Recipe;
@@ -269,17 +269,7 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
     }
     let height = assemble_height(&loaded, out, dtype)?;
     summary.height_samples = height.rows;
-    let map = match &template.map {
-        Some(m) => {
-            let to = out.join(&m.path);
-            std::fs::create_dir_all(out.join(layout::MAP_DIR)).at(out)?;
-            if !to.exists() {
-                layout::link_or_copy(&loaded[0].0.join(&m.path), &to)?;
-            }
-            Some(m.clone())
-        }
-        None => None,
-    };
+    let map = assemble_map(&loaded[0].0, out, template)?;
     let mut all = vec![height];
     all.extend(shard_entries);
     let mut manifest = Manifest {
@@ -292,19 +282,36 @@ pub fn assemble(parts: &[PathBuf], out: &Path) -> Result<(Manifest, AssembleSumm
         ..template.clone()
     };
     // The codebooks are trained once, on the assembled database's descriptors.
-    let recipe_path = Path::new(template.recipe_path.as_deref().unwrap_or("recipe.toml"));
-    let section = Recipe::parse(recipe_path, &template.recipe)
-        .map(|r| r.index)
-        .map_err(|e| BuildError::file(recipe_path, e))?;
-    let spec = section.spec(manifest.tiles());
-    let super::index::IndexMade { entry, note, .. } = super::index::index_for(out, &manifest, spec, None)?;
-    manifest.index = entry;
-    summary.index_note = note;
+    let made = assemble_index(out, &manifest)?;
+    manifest.index = made.entry;
+    summary.index_note = made.note;
     snapshots::number_and_keep_check(out, &mut manifest);
     snapshots::publish(out, &manifest)?;
     summary.bytes = manifest.total_bytes();
     summary.total_s = start.elapsed().as_secs_f64();
     Ok((manifest, summary))
+}
+
+/// The map part 1 wrote, linked or copied into `out` (once).
+fn assemble_map(part1: &Path, out: &Path, template: &Manifest) -> Result<Option<MapEntry>, BuildError> {
+    let Some(m) = &template.map else {
+        return Ok(None);
+    };
+    let to = out.join(&m.path);
+    std::fs::create_dir_all(out.join(layout::MAP_DIR)).at(out)?;
+    if !to.exists() {
+        layout::link_or_copy(&part1.join(&m.path), &to)?;
+    }
+    Ok(Some(m.clone()))
+}
+
+/// The index the stored recipe's `[index]` asks for, trained on the assembled `manifest`'s descriptors.
+fn assemble_index(out: &Path, manifest: &Manifest) -> Result<super::index::IndexMade, BuildError> {
+    let recipe_path = Path::new(manifest.recipe_path.as_deref().unwrap_or("recipe.toml"));
+    let section = Recipe::parse(recipe_path, &manifest.recipe)
+        .map(|r| r.index)
+        .map_err(|e| BuildError::file(recipe_path, e))?;
+    super::index::index_for(out, manifest, section.spec(manifest.tiles()), None)
 }
 
 /// Every part loaded and checked against the first: the same recipe and encoder, one copy of each of

@@ -189,19 +189,9 @@ impl Codebooks {
     /// norm. Rising on new tiles against its value at training time is the drift that makes codebooks
     /// stale.
     pub fn relative_error(&self, rows: &[f32], lists: &[u32], codes: &[u8]) -> f64 {
-        let (mut err, mut norm) = (0f64, 0f64);
         let m = self.bytes_per_tile();
-        for ((row, &l), code) in rows.chunks_exact(self.dims()).zip(lists).zip(codes.chunks_exact(m)) {
-            for (a, b) in row.iter().zip(self.decode(l, code)) {
-                err += ((a - b) as f64).powi(2);
-                norm += (*a as f64).powi(2);
-            }
-        }
-        if norm > 0.0 {
-            err / norm
-        } else {
-            0.0
-        }
+        let decoded = lists.iter().zip(codes.chunks_exact(m)).map(|(&l, c)| self.decode(l, c));
+        energy_lost(rows, self.dims(), decoded)
     }
 
     /// A query's tables.
@@ -215,6 +205,23 @@ impl Codebooks {
     /// Bytes the codebooks hold in memory.
     pub fn bytes(&self) -> u64 {
         4 * (self.pq.centroids.len() + self.coarse.as_ref().map_or(0, |c| c.centroids.len())) as u64
+    }
+}
+
+/// The mean squared error of `decoded` against `rows` (row-major, `dims` each) over the rows' mean squared
+/// norm; 0 for rows of no energy.
+pub(crate) fn energy_lost(rows: &[f32], dims: usize, decoded: impl Iterator<Item = Vec<f32>>) -> f64 {
+    let (mut err, mut norm) = (0f64, 0f64);
+    for (row, back) in rows.chunks_exact(dims).zip(decoded) {
+        for (a, b) in row.iter().zip(back) {
+            err += ((a - b) as f64).powi(2);
+            norm += (*a as f64).powi(2);
+        }
+    }
+    if norm > 0.0 {
+        err / norm
+    } else {
+        0.0
     }
 }
 

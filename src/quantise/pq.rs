@@ -134,18 +134,11 @@ impl ProductQuantiser {
     /// Mean squared error of the codes of `rows` against the rows, over their mean squared norm: the
     /// share of the descriptors' energy the codes lose.
     pub fn relative_error(&self, rows: &[f32], codes: &[u8]) -> f64 {
-        let (mut err, mut norm) = (0f64, 0f64);
-        for (row, code) in rows.chunks_exact(self.dims).zip(codes.chunks_exact(self.subspaces)) {
-            for (a, b) in row.iter().zip(self.decode(code)) {
-                err += ((a - b) as f64).powi(2);
-                norm += (*a as f64).powi(2);
-            }
-        }
-        if norm > 0.0 {
-            err / norm
-        } else {
-            0.0
-        }
+        super::energy_lost(
+            rows,
+            self.dims,
+            codes.chunks_exact(self.subspaces).map(|c| self.decode(c)),
+        )
     }
 }
 

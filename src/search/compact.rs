@@ -400,43 +400,7 @@ impl CompactIndex {
         candidates.truncate(params.rerank.max(top));
         cost.scan_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = std::time::Instant::now();
-        // The short list's full descriptors, read shard by shard.
-        let mut by_shard: std::collections::BTreeMap<(usize, u32), Vec<(u32, usize)>> = Default::default();
-        for (k, c) in candidates.iter().enumerate() {
-            let codes = &held.iter().find(|(l, _)| *l == c.level).expect("searched").1;
-            let (si, r) = codes.origin[c.row];
-            by_shard.entry((c.level, si)).or_default().push((r, k));
-        }
-        let mut exact = vec![f32::NEG_INFINITY; candidates.len()];
-        for ((level, si), mut wanted) in by_shard {
-            let codes = &held.iter().find(|(l, _)| *l == level).expect("searched").1;
-            let path = db.join(&codes.shards[si as usize]);
-            wanted.sort_unstable();
-            let rows: Vec<usize> = wanted.iter().map(|&(r, _)| r as usize).collect();
-            let d = codes.reader(db, si as usize)?.read(&rows)?;
-            if d.rows() != rows.len() || d.dims() != query.len() {
-                return Err(DatabaseError::file(
-                    &path,
-                    format!(
-                        "gave {} of {} rows of {}-D descriptors for re-ranking",
-                        d.rows(),
-                        rows.len(),
-                        d.dims()
-                    ),
-                ));
-            }
-            let width = d.dims() as u64 * d.dtype().bytes();
-            cost.reranked += width * rows.len() as u64;
-            cost.read += width * rows.len() as u64;
-            for (i, &(_, k)) in wanted.iter().enumerate() {
-                exact[k] = match &d {
-                    DescriptorMatrix::F16 { values, dims, .. } => dot_f16(&values[i * dims..(i + 1) * dims], query),
-                    DescriptorMatrix::F32 { values, dims, .. } => {
-                        crate::kernel::dot(&values[i * dims..(i + 1) * dims], query)
-                    }
-                };
-            }
-        }
+        let exact = rerank(db, &held, &candidates, query, &mut cost)?;
         let mut hits: Vec<PlaceHit> = candidates
             .iter()
             .zip(exact)
@@ -457,6 +421,54 @@ impl CompactIndex {
         cost.rerank_ms = t.elapsed().as_secs_f64() * 1e3;
         Ok((hits, cost))
     }
+}
+
+/// Exact scores of the short list `candidates` (of the levels `held`), their rows read from the place
+/// shards shard by shard; the bytes it re-ranked and read are added to `cost`.
+fn rerank(
+    db: &Path,
+    held: &[(usize, Arc<LevelCodes>)],
+    candidates: &[Candidate],
+    query: &[f32],
+    cost: &mut CompactCost,
+) -> Result<Vec<f32>, DatabaseError> {
+    let mut by_shard: std::collections::BTreeMap<(usize, u32), Vec<(u32, usize)>> = Default::default();
+    for (k, c) in candidates.iter().enumerate() {
+        let codes = &held.iter().find(|(l, _)| *l == c.level).expect("searched").1;
+        let (si, r) = codes.origin[c.row];
+        by_shard.entry((c.level, si)).or_default().push((r, k));
+    }
+    let mut exact = vec![f32::NEG_INFINITY; candidates.len()];
+    for ((level, si), mut wanted) in by_shard {
+        let codes = &held.iter().find(|(l, _)| *l == level).expect("searched").1;
+        let path = db.join(&codes.shards[si as usize]);
+        wanted.sort_unstable();
+        let rows: Vec<usize> = wanted.iter().map(|&(r, _)| r as usize).collect();
+        let d = codes.reader(db, si as usize)?.read(&rows)?;
+        if d.rows() != rows.len() || d.dims() != query.len() {
+            return Err(DatabaseError::file(
+                &path,
+                format!(
+                    "gave {} of {} rows of {}-D descriptors for re-ranking",
+                    d.rows(),
+                    rows.len(),
+                    d.dims()
+                ),
+            ));
+        }
+        let width = d.dims() as u64 * d.dtype().bytes();
+        cost.reranked += width * rows.len() as u64;
+        cost.read += width * rows.len() as u64;
+        for (i, &(_, k)) in wanted.iter().enumerate() {
+            exact[k] = match &d {
+                DescriptorMatrix::F16 { values, dims, .. } => dot_f16(&values[i * dims..(i + 1) * dims], query),
+                DescriptorMatrix::F32 { values, dims, .. } => {
+                    crate::kernel::dot(&values[i * dims..(i + 1) * dims], query)
+                }
+            };
+        }
+    }
+    Ok(exact)
 }
 
 /// The best `n` rows of one level among the probed lists, and the code bytes scanned; lists are

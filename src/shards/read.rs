@@ -245,7 +245,12 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
         return Ok(None);
     }
     let dims = bytes.len() / width / rows;
-    Ok(Some(match dtype {
+    Ok(Some(matrix_of_bytes(dtype, rows, dims, &bytes)))
+}
+
+/// Little-endian stored floats as a matrix of `rows` x `dims`.
+fn matrix_of_bytes(dtype: DescriptorDtype, rows: usize, dims: usize, bytes: &[u8]) -> DescriptorMatrix {
+    match dtype {
         DescriptorDtype::F16 => DescriptorMatrix::F16 {
             rows,
             dims,
@@ -262,7 +267,7 @@ fn read_pages(path: &Path) -> Result<Option<DescriptorMatrix>, ShardError> {
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect(),
         },
-    }))
+    }
 }
 
 /// Random access to the descriptor rows of a place or height shard, for re-ranking a short list. In the
@@ -341,25 +346,7 @@ impl DescriptorRows {
             file.read_exact_at(&mut bytes[k * row_bytes..(k + 1) * row_bytes], at)
                 .map_err(|e| ShardError::file(path, format!("row {r}: {e}")))?;
         }
-        let dims = layout.dims;
-        Ok(match layout.dtype {
-            DescriptorDtype::F16 => DescriptorMatrix::F16 {
-                rows: rows.len(),
-                dims,
-                values: bytes
-                    .chunks_exact(2)
-                    .map(|c| half::f16::from_le_bytes([c[0], c[1]]))
-                    .collect(),
-            },
-            DescriptorDtype::F32 => DescriptorMatrix::F32 {
-                rows: rows.len(),
-                dims,
-                values: bytes
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-            },
-        })
+        Ok(matrix_of_bytes(layout.dtype, rows.len(), layout.dims, &bytes))
     }
 }
 
